@@ -1,0 +1,95 @@
+"""The run configuration: one pydantic model loaded from YAML (presets under ``configs/``).
+
+Every threshold and sigma lives here (or in the nested front-end/estimator models) with its
+unit; none is buried in code. Presets are found by name (``gnss_fgo``) or by path, and work
+from a source checkout and after a wheel install.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .estimator.config import EkfConfig, FgoConfig
+from .gnss.config import GnssConfig
+
+
+class ConfigError(ValueError):
+    """A config file that is missing, not YAML, or fails validation (message names the file)."""
+
+
+class DatasetOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    clip_to_truth: bool = Field(True, description="replay only the truth window (plus margin) when truth exists")
+    truth_margin_s: float = Field(5.0, ge=0, description="seconds of data kept before/after the truth window")
+    max_gap_s: float = Field(30.0, gt=0, description="a time jump larger than this restarts the estimator [s]")
+
+
+class RunConfig(BaseModel):
+    """Everything a replay needs besides the data."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = "custom"
+    method: Literal["wls", "ekf", "fgo"] = "fgo"
+    gnss: GnssConfig = GnssConfig()
+    fgo: FgoConfig = FgoConfig()
+    ekf: EkfConfig = EkfConfig()
+    dataset: DatasetOptions = DatasetOptions()
+
+
+def _preset_dirs() -> list[Path]:
+    dirs = []
+    try:
+        packaged = resources.files("urbannav_gtsam") / "_configs"
+        if packaged.is_dir():
+            dirs.append(Path(str(packaged)))
+    except (ModuleNotFoundError, TypeError):
+        pass
+    source = Path(__file__).resolve().parents[1] / "configs"  # a source checkout / editable install
+    if source.is_dir():
+        dirs.append(source)
+    return dirs
+
+
+def list_presets() -> list[str]:
+    """Names of the bundled presets."""
+    names = {p.stem for d in _preset_dirs() for p in d.glob("*.yaml")}
+    return sorted(names)
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    """A preset name (``gnss_fgo``) or a YAML path to an existing file."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    for d in _preset_dirs():
+        cand = d / f"{p.stem}.yaml"
+        if cand.is_file() and (p.suffix in ("", ".yaml") and (p.parent == Path(".") or p.parent.name == "configs")):
+            return cand
+    raise ConfigError(f"config {str(name_or_path)!r} not found: not a file, and no preset of that name "
+                      f"(presets: {', '.join(list_presets()) or 'none'})")
+
+
+def load_config(name_or_path: str | Path | None = None) -> RunConfig:
+    """Load and validate a run config; ``None`` gives the default (``gnss_fgo``) preset."""
+    if name_or_path is None:
+        name_or_path = "gnss_fgo"
+    path = resolve_config_path(name_or_path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}:{where} is not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of settings at the top level, got {type(data).__name__}")
+    data.setdefault("name", path.stem)
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"{path}: invalid config: {problems}") from exc

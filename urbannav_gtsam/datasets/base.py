@@ -1,0 +1,83 @@
+"""The ``Dataset`` base class every adapter implements (modelled on KISS-ICP's dataset registry).
+
+A dataset is a time-ordered stream of records plus the static context a run needs:
+
+* ``gnss_epochs``: :class:`~urbannav_gtsam.records.GnssEpoch` list, time-ordered (GPST).
+* ``truth``: optional :class:`~urbannav_gtsam.records.Truth` (ECEF [m]).
+* ``origin_ecef_m``: the local ENU anchor, ECEF [m], shape (3,). The first truth point when truth
+  exists, else a position the adapter knows (RINEX header ``APPROX POSITION XYZ``), else ``None``
+  and the pipeline sets it (e.g. from the first epoch's fix).
+* ``iono_params``: Klobuchar alpha/beta (8,) or ``None``. **When it is None the GNSS front-end
+  must skip the ionospheric correction** (no broadcast model, or a synthetic scenario without
+  ionosphere).
+* ``tropo_free``: True when the pseudoranges carry no tropospheric delay (synthetic scenarios):
+  configs for such runs set the troposphere model to ``"none"``.
+* ``buildings``: path of a 3D building model (KML/GeoPackage) or ``None``.
+* ``lidar_odometry``: path of a LiDAR odometry file/folder for later use, or ``None``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from urbannav_gtsam.records import GnssEpoch, Truth
+
+
+class DatasetError(ValueError):
+    """A path is missing or does not match any known dataset layout, or files are missing."""
+
+
+class Dataset:
+    """Base class of all dataset adapters; subclasses fill the attributes in ``__init__``.
+
+    Iterating yields the records in time order (for now only ``GnssEpoch``; LiDAR records later).
+    """
+
+    name: str = "dataset"
+    path: Path | None = None
+    truth: Truth | None = None
+    origin_ecef_m: np.ndarray | None = None
+    buildings: Path | None = None
+    lidar_odometry: Path | None = None
+    iono_params: np.ndarray | None = None
+    tropo_free: bool = False
+    gnss_epochs: list[GnssEpoch]
+
+    def __init__(self) -> None:
+        self.gnss_epochs = []
+
+    def __iter__(self) -> Iterator[GnssEpoch]:
+        """Records in time order (currently only GNSS epochs)."""
+        return iter(self.gnss_epochs)
+
+    def __len__(self) -> int:
+        return len(self.gnss_epochs)
+
+    @property
+    def span_s(self) -> float:
+        """Data span [s]: last minus first GNSS epoch time (0 with fewer than two epochs)."""
+        if len(self.gnss_epochs) < 2:
+            return 0.0
+        return float(self.gnss_epochs[-1].time - self.gnss_epochs[0].time)
+
+    def _origin_from_truth(self) -> None:
+        """Set ``origin_ecef_m`` to the first truth point when truth exists."""
+        if self.truth is not None and len(self.truth) > 0:
+            self.origin_ecef_m = np.asarray(self.truth.pos_ecef_m[0], float).copy()
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(name={self.name!r}, path={self.path}, epochs={len(self)}, "
+            f"span_s={self.span_s:.1f}, truth={len(self.truth) if self.truth else 0})"
+        )
+
+
+def clip_epochs_to_truth(epochs: list[GnssEpoch], truth: Truth | None, margin_s: float) -> list[GnssEpoch]:
+    """GNSS epochs within [first truth - margin_s, last truth + margin_s] (all when no truth)."""
+    if truth is None or len(truth) == 0:
+        return list(epochs)
+    first, last = min(truth.times), max(truth.times)
+    return [e for e in epochs if (e.time - first) >= -margin_s and (e.time - last) <= margin_s]

@@ -1,0 +1,216 @@
+"""Ground-truth readers: UrbanNav-style LLH CSV and TUM trajectories, plus time interpolation.
+
+Formats (detected from the content; ``fmt`` forces one):
+
+* **LLH CSV** ``week,tow,lat_deg,lon_deg,h_m[,region]``: GPS week, GPS seconds of week [s],
+  geodetic latitude/longitude [deg] (WGS84), ellipsoidal height [m], and an optional text region
+  label. Comma- or whitespace-separated; one header line and ``#`` / ``%`` comments are tolerated.
+* **TUM** ``t x y z qx qy qz qw``: ``t`` is UNIX time [s] (UTC), ``x y z`` a position [m] in a
+  local frame whose ECEF origin must be given (``origin_ecef_m``). The local frame is rotated into
+  ENU by ``yaw_to_enu_rad`` about the up axis (counter-clockwise positive: ENU = Rz(yaw) @ local),
+  and the time is converted as::
+
+      gps_seconds = unix - 315964800 + leap_s + time_offset_s      (leap_s = 18 since 2017)
+      week        = floor(gps_seconds / 604800)
+      tow         = gps_seconds - week * 604800
+
+  i.e. ``TOW = unix - 315964800 - week*604800 + 18 + time_offset_s``; ``time_offset_s`` is any
+  extra alignment offset (UrbanNav TST TUM truth: about -2.75 s). Orientation is ignored.
+
+Malformed content raises :class:`TruthError` naming the file and line number.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from urbannav_gtsam.geodesy import LocalFrame, lla_to_ecef
+from urbannav_gtsam.records import SECONDS_PER_WEEK, GpsTime, Truth
+
+UNIX_TO_GPS_EPOCH_S = 315964800.0  # UNIX time of the GPS epoch 1980-01-06 00:00:00 UTC [s]
+GPS_UTC_LEAP_S = 18.0  # GPS - UTC since 2017-01-01 [s]
+
+_COMMENT_PREFIXES = ("#", "%", "//")
+
+
+class TruthError(ValueError):
+    """A truth file is empty or has a malformed line (message names file and line)."""
+
+
+def _split(line: str) -> list[str]:
+    return [t.strip() for t in line.split(",")] if "," in line else line.split()
+
+
+def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
+    """(line number, tokens) of the non-empty, non-comment lines; drops one leading header."""
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise TruthError(f"{path}: cannot read truth file ({exc})") from exc
+    rows: list[tuple[int, list[str]]] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith(_COMMENT_PREFIXES):
+            continue
+        tokens = _split(line)
+        if not rows and not _is_number(tokens[0]):
+            rows.append((-lineno, tokens))  # candidate header, marked by a negative line number
+            continue
+        rows.append((lineno, tokens))
+    if rows and rows[0][0] < 0:
+        rows = rows[1:]
+    if not rows:
+        raise TruthError(f"{path}: truth file has no data rows")
+    return rows
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _floats(path: Path, lineno: int, tokens: Sequence[str]) -> list[float]:
+    values: list[float] = []
+    for tok in tokens:
+        try:
+            v = float(tok)
+        except ValueError:
+            raise TruthError(f"{path}:{lineno}: non-numeric value {tok!r}") from None
+        if not math.isfinite(v):
+            raise TruthError(f"{path}:{lineno}: non-finite value {tok!r}")
+        values.append(v)
+    return values
+
+
+def read_truth(
+    path: Path,
+    *,
+    fmt: str | None = None,
+    origin_ecef_m: np.ndarray | None = None,
+    yaw_to_enu_rad: float = 0.0,
+    time_offset_s: float = 0.0,
+    leap_s: float = GPS_UTC_LEAP_S,
+) -> Truth:
+    """Read a truth trajectory (LLH CSV or TUM, see the module docstring) into ECEF [m].
+
+    ``fmt``: ``"llh"``, ``"tum"`` or None (detect: 5-6 columns -> LLH, 8 columns -> TUM).
+    ``origin_ecef_m`` (ECEF [m]), ``yaw_to_enu_rad`` [rad], ``time_offset_s`` [s] and ``leap_s``
+    [s] apply to TUM only. Rows are returned sorted by time.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise TruthError(f"{path}: truth file does not exist")
+    rows = _data_lines(path)
+    ncol = len(rows[0][1])
+    if fmt is None:
+        if ncol in (5, 6):
+            fmt = "llh"
+        elif ncol == 8:
+            fmt = "tum"
+        else:
+            raise TruthError(
+                f"{path}:{rows[0][0]}: {ncol} columns; expected 5-6 (week,tow,lat_deg,lon_deg,h_m"
+                "[,region]) or 8 (TUM: t x y z qx qy qz qw)"
+            )
+    if fmt == "llh":
+        return _read_llh(path, rows)
+    if fmt == "tum":
+        if origin_ecef_m is None:
+            raise TruthError(f"{path}: TUM truth needs origin_ecef_m (ECEF origin of its local frame)")
+        return _read_tum(path, rows, np.asarray(origin_ecef_m, float), yaw_to_enu_rad, time_offset_s, leap_s)
+    raise TruthError(f"{path}: unknown truth format {fmt!r} (expected 'llh' or 'tum')")
+
+
+def _read_llh(path: Path, rows: list[tuple[int, list[str]]]) -> Truth:
+    ncol = len(rows[0][1])
+    times: list[GpsTime] = []
+    lla = np.empty((len(rows), 3))
+    labels: list[str] = []
+    for i, (lineno, tokens) in enumerate(rows):
+        if len(tokens) != ncol:
+            raise TruthError(f"{path}:{lineno}: {len(tokens)} columns, expected {ncol}")
+        week, tow, lat, lon, h = _floats(path, lineno, tokens[:5])
+        if week != int(week) or week < 0:
+            raise TruthError(f"{path}:{lineno}: GPS week {tokens[0]!r} is not a non-negative integer")
+        if not (-90.0 <= lat <= 90.0) or not (-180.0 <= lon <= 360.0):
+            raise TruthError(f"{path}:{lineno}: latitude/longitude out of range ({lat}, {lon}) [deg]")
+        times.append(GpsTime(int(week), tow))
+        lla[i] = (lat, lon, h)
+        if ncol == 6:
+            labels.append(tokens[5])
+    pos = lla_to_ecef(np.radians(lla[:, 0]), np.radians(lla[:, 1]), lla[:, 2])
+    region = np.asarray(labels, dtype=str) if ncol == 6 else None
+    return _sorted_truth(times, pos, region, str(path))
+
+
+def _read_tum(
+    path: Path,
+    rows: list[tuple[int, list[str]]],
+    origin_ecef_m: np.ndarray,
+    yaw_to_enu_rad: float,
+    time_offset_s: float,
+    leap_s: float,
+) -> Truth:
+    times: list[GpsTime] = []
+    local = np.empty((len(rows), 3))
+    for i, (lineno, tokens) in enumerate(rows):
+        if len(tokens) != 8:
+            raise TruthError(f"{path}:{lineno}: {len(tokens)} columns, expected 8 (t x y z qx qy qz qw)")
+        values = _floats(path, lineno, tokens)
+        since_gps_epoch = values[0] - UNIX_TO_GPS_EPOCH_S  # still UTC-based, leap added below
+        week = int(math.floor((since_gps_epoch + leap_s + time_offset_s) / SECONDS_PER_WEEK))
+        tow = (since_gps_epoch - week * SECONDS_PER_WEEK) + leap_s + time_offset_s
+        times.append(GpsTime(week, tow))
+        local[i] = values[1:4]
+    c, s = math.cos(yaw_to_enu_rad), math.sin(yaw_to_enu_rad)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    enu = local @ rz.T
+    pos = LocalFrame(origin_ecef_m).to_ecef(enu)
+    return _sorted_truth(times, pos, None, str(path))
+
+
+def _sorted_truth(times: list[GpsTime], pos: np.ndarray, region: np.ndarray | None, source: str) -> Truth:
+    order = sorted(range(len(times)), key=lambda k: times[k])
+    if order != list(range(len(times))):
+        times = [times[k] for k in order]
+        pos = pos[order]
+        region = region[order] if region is not None else None
+    return Truth(times=times, pos_ecef_m=np.asarray(pos, float), region=region, source=source)
+
+
+def times_to_seconds(times: Sequence[GpsTime], ref: GpsTime) -> np.ndarray:
+    """Seconds [s] of each GPS time relative to ``ref`` (keeps sub-microsecond precision)."""
+    return np.array([t - ref for t in times], dtype=float)
+
+
+def truth_at(truth: Truth, times: Sequence[GpsTime], max_gap_s: float = 1.5) -> np.ndarray:
+    """Truth ECEF positions [m], (N,3), linearly interpolated in time at ``times``.
+
+    NaN rows where a time is outside the truth span or the bracketing truth samples are more than
+    ``max_gap_s`` [s] apart.
+    """
+    out = np.full((len(times), 3), np.nan)
+    if len(truth) == 0 or len(times) == 0:
+        return out
+    ref = truth.times[0]
+    tt = times_to_seconds(truth.times, ref)
+    tq = times_to_seconds(times, ref)
+    pos = np.asarray(truth.pos_ecef_m, float)
+    eps = 1e-9
+    idx = np.searchsorted(tt, tq, side="left")
+    for k, (t, i) in enumerate(zip(tq, idx)):
+        if i < len(tt) and abs(tt[i] - t) <= eps:
+            out[k] = pos[i]
+        elif 0 < i < len(tt) and tt[i] - tt[i - 1] <= max_gap_s:
+            w = (t - tt[i - 1]) / (tt[i] - tt[i - 1])
+            out[k] = (1.0 - w) * pos[i - 1] + w * pos[i]
+        elif i == 0 and abs(tt[0] - t) <= eps:
+            out[k] = pos[0]
+    return out

@@ -1,0 +1,73 @@
+"""Pydantic configuration of the factor-graph estimator and the baselines (units in names)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+RobustName = Literal["none", "huber", "cauchy", "dcs", "tukey"]
+
+
+class KernelConfig(BaseModel):
+    """A robust kernel for one factor type; ``k`` in sigmas of the factor (DCS: Phi)."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: RobustName = "none"
+    k: float = Field(1.345, gt=0, description="kernel threshold [sigmas]")
+
+
+class Isam2Config(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    relinearize_threshold: float = Field(0.01, gt=0, description="relinearise a variable when its delta exceeds this")
+    relinearize_skip: int = Field(1, ge=1)
+    factorization: Literal["cholesky", "qr"] = "cholesky"
+
+
+class BatchConfig(BaseModel):
+    """The periodic full re-solve of the whole graph (the paper's cloud offload)."""
+
+    model_config = ConfigDict(extra="forbid")
+    every_n_epochs: int = Field(100, ge=0, description="submit a full re-solve every N epochs; 0 = never during replay")
+    solver: Literal["lm", "gnc"] = "lm"
+    gnc_loss: Literal["tls", "gm"] = "tls"
+    gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 probability of the GNC inlier threshold")
+    max_iterations: int = Field(100, ge=1)
+    final: bool = Field(True, description="run one last re-solve at the end of the replay and report it")
+    merge: bool = Field(True, description="merge background results back into iSAM2 (with GNC: drop its outliers)")
+    executor: Literal["thread", "inline"] = "thread"
+
+
+class FgoConfig(BaseModel):
+    """Factor-graph estimator: process noise, priors, kernels, iSAM2 and the batch re-solve."""
+
+    model_config = ConfigDict(extra="forbid")
+    accel_psd_m2s3: float = Field(1.0, gt=0, description="white-noise acceleration PSD per ECEF axis [m^2/s^3]")
+    clock_bias_psd_m2s: float = Field(1.0, gt=0, description="random-walk PSD of c*bias beyond the drift [m^2/s]")
+    clock_drift_psd_m2s3: float = Field(0.1, gt=0, description="random-walk PSD of the clock drift [m^2/s^3]")
+    prior_position_sigma_m: float = Field(10.0, gt=0, description="floor of the first-fix position sigma [m]")
+    prior_velocity_sigma_mps: float = Field(5.0, gt=0)
+    prior_clock_sigma_m: float = Field(100.0, gt=0, description="first-fix clock sigma, as c*bias [m]")
+    prior_drift_sigma_mps: float = Field(100.0, gt=0)
+    pseudorange_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
+    doppler_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
+    linear_motion: bool | None = Field(None, description="constant velocity as a linear container (None: only when GNC needs it)")
+    isam2: Isam2Config = Isam2Config()
+    batch: BatchConfig = BatchConfig()
+    output: Literal["smoothed", "online"] = Field(
+        "smoothed", description="trajectory written and scored: the final smoothed graph, or each epoch as it was known then"
+    )
+
+    @property
+    def use_linear_motion(self) -> bool:
+        return self.batch.solver == "gnc" if self.linear_motion is None else self.linear_motion
+
+
+class EkfConfig(BaseModel):
+    """GPS-only extended Kalman filter baseline (position, velocity, per-system clock, drift)."""
+
+    model_config = ConfigDict(extra="forbid")
+    accel_psd_m2s3: float = Field(1.0, gt=0)
+    clock_bias_psd_m2s: float = Field(1.0, gt=0)
+    clock_drift_psd_m2s3: float = Field(0.1, gt=0)
+    innovation_gate_sigma: float = Field(0.0, ge=0, description="reject pseudoranges whose innovation exceeds this many sigmas; 0 = off")

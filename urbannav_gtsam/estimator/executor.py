@@ -1,0 +1,109 @@
+"""Where the full re-solve runs: behind a tiny interface so a remote backend can replace it.
+
+A ``BatchJob`` is self-contained (graph, initial values, solver settings); a ``BatchExecutor``
+turns it into a ``concurrent.futures.Future`` of a ``BatchResult``. The local thread executor
+is the paper's "cloud offload" done on this machine; ``InlineExecutor`` runs in the caller
+(deterministic, for tests and the final solve).
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import gtsam
+import numpy as np
+
+
+@dataclass
+class BatchJob:
+    """A full re-solve request. ``robust_factor_indices`` are the factors GNC may reject."""
+
+    graph: gtsam.NonlinearFactorGraph
+    initial: gtsam.Values
+    last_epoch: int
+    solver: str = "lm"  # "lm" | "gnc"
+    gnc_loss: str = "tls"
+    gnc_inlier_probability: float = 0.99
+    max_iterations: int = 100
+    robust_factor_indices: list[int] = field(default_factory=list)
+
+
+@dataclass
+class BatchResult:
+    values: gtsam.Values
+    last_epoch: int
+    runtime_s: float
+    error_before: float
+    error_after: float
+    iterations: int
+    weights: np.ndarray | None = None  # GNC weight per factor of the job's graph (1 = inlier)
+
+
+def solve(job: BatchJob) -> BatchResult:
+    """Run Levenberg-Marquardt (or GNC over LM) on the whole graph."""
+    t0 = time.perf_counter()
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(job.max_iterations)
+    lm.setRelativeErrorTol(1e-6)
+    lm.setAbsoluteErrorTol(1e-6)
+    err0 = job.graph.error(job.initial)
+    weights = None
+    if job.solver == "gnc":
+        params = gtsam.GncLMParams(lm)
+        params.setLossType(gtsam.GncLossType.TLS if job.gnc_loss == "tls" else gtsam.GncLossType.GM)
+        robust = set(job.robust_factor_indices)
+        params.setKnownInliers([i for i in range(job.graph.size()) if i not in robust])
+        opt = gtsam.GncLMOptimizer(job.graph, job.initial, params)
+        opt.setInlierCostThresholdsAtProbability(job.gnc_inlier_probability)
+        values = opt.optimize()
+        weights = np.asarray(opt.getWeights(), float)
+        iterations = -1
+    else:
+        opt = gtsam.LevenbergMarquardtOptimizer(job.graph, job.initial, lm)
+        values = opt.optimize()
+        iterations = opt.iterations()
+    return BatchResult(values, job.last_epoch, time.perf_counter() - t0, err0, job.graph.error(values), iterations, weights)
+
+
+class BatchExecutor(Protocol):
+    def submit(self, job: BatchJob) -> Future: ...
+    def shutdown(self) -> None: ...
+
+
+class ThreadExecutor:
+    """One background worker thread (GTSAM's optimizers run in C++)."""
+
+    def __init__(self) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-resolve")
+
+    def submit(self, job: BatchJob) -> Future:
+        return self._pool.submit(solve, job)
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True)
+
+
+class InlineExecutor:
+    """Runs the job immediately in the caller; the returned future is already done."""
+
+    def submit(self, job: BatchJob) -> Future:
+        fut: Future = Future()
+        try:
+            fut.set_result(solve(job))
+        except Exception as exc:  # noqa: BLE001 - handed to the caller through the future
+            fut.set_exception(exc)
+        return fut
+
+    def shutdown(self) -> None:
+        pass
+
+
+def make_executor(kind: str) -> BatchExecutor:
+    if kind == "thread":
+        return ThreadExecutor()
+    if kind == "inline":
+        return InlineExecutor()
+    raise ValueError(f"unknown batch executor {kind!r}; expected 'thread' or 'inline'")

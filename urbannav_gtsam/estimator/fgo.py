@@ -1,0 +1,431 @@
+"""The GNSS factor-graph estimator: iSAM2 every epoch, a background full re-solve, merge back.
+
+State per epoch k (keys in ``factors.keys``): ECEF position X(k) [m], ECEF velocity V(k)
+[m/s], one receiver clock bias per GNSS system B(s, k) [s] and one clock drift D(k) [m/s].
+The clock bias held in the graph is the *smooth* bias: the receiver's time-tag offset (its
+jumps of a few ms, see ``PseudorangeSet.clock_tag_offset_s``) is folded into the satellite
+clock term of each pseudorange factor, so the clock model sees no kilometre steps.
+
+Only this class touches the graph, the values and iSAM2. Front-ends hand it
+``PseudorangeSet`` records; it hands back ``Estimate`` records.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+import factors as F
+
+from ..geodesy import ecef_to_lla, enu_rotation
+from ..records import SPEED_OF_LIGHT, SYSTEMS, Estimate, GpsTime, PseudorangeSet
+from .config import FgoConfig
+from .executor import BatchExecutor, BatchJob, BatchResult, make_executor, solve
+
+log = logging.getLogger("urbannav_gtsam.estimator")
+
+OMEGA_E = 7.2921151467e-5  # [rad/s]
+
+
+@dataclass
+class _Epoch:
+    """Bookkeeping for one epoch of the graph."""
+
+    k: int
+    time: GpsTime
+    t_s: float  # seconds since the first epoch
+    systems: list[str]
+    sat_id: np.ndarray
+    pr_factor_idx: list[int] = field(default_factory=list)
+    pr_whitened: np.ndarray | None = None
+    weights: np.ndarray | None = None  # per satellite: robust / GNC inlier weight in [0, 1]
+    online: Estimate | None = None
+
+
+class FactorGraphEstimator:
+    """GNSS factor-graph estimator (library API, no CLI needed).
+
+    >>> est = FactorGraphEstimator(FgoConfig())
+    >>> est.add_epoch(prs, init_pos_ecef_m=fix.pos_ecef_m, init_clock_m=fix.clock_bias_m)  # doctest: +SKIP
+    >>> est.estimate().pos_ecef_m                                                        # doctest: +SKIP
+    """
+
+    def __init__(self, cfg: FgoConfig | None = None, executor: BatchExecutor | None = None) -> None:
+        self.cfg = cfg or FgoConfig()
+        self._executor = executor or make_executor(self.cfg.batch.executor)
+        self.graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()  # latest estimate of every key
+        self._isam = self._new_isam(self.cfg.isam2.factorization)
+        self._epochs: list[_Epoch] = []
+        self._bias_systems: list[str] = []  # systems whose clock chain exists
+        self._rejected: set[int] = set()  # factor indices GNC rejected (left out of iSAM2)
+        self._robust_idx: list[int] = []  # pseudorange/Doppler factor indices
+        self._pending: Future | None = None
+        self.batch_results: list[BatchResult] = []
+        self.recoveries: list[str] = []
+        self.update_times_s: list[float] = []
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def num_epochs(self) -> int:
+        return len(self._epochs)
+
+    def add_epoch(
+        self,
+        prs: PseudorangeSet,
+        init_pos_ecef_m: np.ndarray | None = None,
+        init_clock_m: dict[str, float] | None = None,
+        init_pos_cov: np.ndarray | None = None,
+    ) -> Estimate:
+        """Add one epoch of corrected pseudoranges (and Doppler); returns its online estimate.
+
+        The first epoch needs a first fix (``init_pos_ecef_m`` [m], ``init_clock_m`` c*bias per
+        system [m], optional 3x3 ``init_pos_cov`` [m^2]); later epochs are predicted from the
+        previous state by constant velocity.
+        """
+        import time as _time
+
+        t_start = _time.perf_counter()
+        k = len(self._epochs)
+        t_s = 0.0 if k == 0 else prs.time - self._epochs[0].time
+        if k > 0 and t_s <= self._epochs[-1].t_s:
+            raise ValueError(f"epoch at {prs.time} is not after the previous one at {self._epochs[-1].time}")
+        ep = _Epoch(k, prs.time, t_s, prs.systems, np.asarray(prs.sat_id))
+        new_f = gtsam.NonlinearFactorGraph()
+        new_v = gtsam.Values()
+        if k == 0:
+            if init_pos_ecef_m is None:
+                raise ValueError("the first epoch needs a first fix (init_pos_ecef_m)")
+            self._init_first(prs, ep, np.asarray(init_pos_ecef_m, float), init_clock_m or {}, init_pos_cov, new_f, new_v)
+        else:
+            self._predict(prs, ep, new_f, new_v, init_clock_m or {})
+        self._add_gnss_factors(prs, ep, new_f, new_v)
+        self._epochs.append(ep)
+        self._update_isam(new_f, new_v, ep)
+        ep.online = self._current_estimate(k, len(prs))
+        self._maybe_batch(k)
+        self.update_times_s.append(_time.perf_counter() - t_start)
+        return ep.online
+
+    def estimate(self, k: int | None = None) -> Estimate:
+        """The current (smoothed-so-far) estimate of epoch k (default: the latest)."""
+        k = self.num_epochs - 1 if k is None else k
+        return self._estimate_from(self._values, k, sigma=False)
+
+    def covariance(self, k: int | None = None) -> np.ndarray:
+        """3x3 ECEF position covariance [m^2] of epoch k from iSAM2 (default: the latest)."""
+        k = self.num_epochs - 1 if k is None else k
+        return np.asarray(self._isam.marginalCovariance(F.X(k)))
+
+    def online_trajectory(self) -> list[Estimate]:
+        """Each epoch's estimate as it was known right after that epoch was added (causal)."""
+        return [e.online for e in self._epochs if e.online is not None]
+
+    def smoothed_trajectory(self, with_sigma: bool = True) -> list[Estimate]:
+        """All epochs at the current best estimate (after ``finish()``: the final re-solve)."""
+        marg = None
+        if with_sigma:
+            try:
+                marg = gtsam.Marginals(self._active_graph(), self._values)
+            except RuntimeError as exc:
+                log.warning("marginals of the smoothed trajectory failed (%s); sigmas left NaN", exc)
+        out = []
+        for ep in self._epochs:
+            est = self._estimate_from(self._values, ep.k, sigma=False)
+            if marg is not None:
+                est.sigma_enu_m = self._sigma_enu(np.asarray(marg.marginalCovariance(F.X(ep.k))), est.pos_ecef_m)
+            out.append(est)
+        return out
+
+    def satellite_weights(self) -> list[tuple[GpsTime, np.ndarray, np.ndarray]]:
+        """Per epoch: (time, satellite ids, inlier weight in [0, 1]) of its pseudoranges."""
+        out = []
+        for ep in self._epochs:
+            w = ep.weights if ep.weights is not None else self._kernel_weights(ep)
+            out.append((ep.time, ep.sat_id, w))
+        return out
+
+    def batch_resolve(self) -> Future:
+        """Submit a full re-solve of the whole graph to the executor; returns its future."""
+        job = BatchJob(
+            graph=gtsam.NonlinearFactorGraph(self.graph),
+            initial=gtsam.Values(self._values),
+            last_epoch=self.num_epochs - 1,
+            solver=self.cfg.batch.solver,
+            gnc_loss=self.cfg.batch.gnc_loss,
+            gnc_inlier_probability=self.cfg.batch.gnc_inlier_probability,
+            max_iterations=self.cfg.batch.max_iterations,
+            robust_factor_indices=list(self._robust_idx),
+        )
+        return self._executor.submit(job)
+
+    def merge(self, result: BatchResult) -> None:
+        """Merge a re-solve of epochs 0..result.last_epoch into the running estimate.
+
+        Epochs added since the job was submitted are kept and shifted by the correction the
+        re-solve made at its last epoch; iSAM2 is then rebuilt around the merged values (with
+        GNC: without the factors it rejected).
+        """
+        self.batch_results.append(result)
+        if not self.cfg.batch.merge:
+            return
+        kb = result.last_epoch
+        merged = gtsam.Values(result.values)
+        dx = result.values.atPoint3(F.X(kb)) - self._values.atPoint3(F.X(kb))
+        dbs = {s: result.values.atDouble(F.B(s, kb)) - self._values.atDouble(F.B(s, kb))
+               for s in self._bias_systems if result.values.exists(F.B(s, kb))}
+        for ep in self._epochs[kb + 1:]:
+            for key in self._epoch_keys(ep.k):
+                if merged.exists(key):
+                    continue
+                sym = gtsam.Symbol(key)
+                ch = chr(sym.chr())
+                if ch == "x":
+                    merged.insert(key, self._values.atPoint3(key) + dx)
+                elif ch == "v":
+                    merged.insert(key, self._values.atPoint3(key))
+                elif ch == "d":
+                    merged.insert(key, self._values.atDouble(key))
+                else:
+                    system = next(s for s in SYSTEMS if F.B(s, ep.k) == key)
+                    merged.insert(key, self._values.atDouble(key) + dbs.get(system, 0.0))
+        if result.weights is not None:
+            self._apply_gnc_weights(result.weights, kb)
+        self._values = merged
+        self._rebuild_isam(self.cfg.isam2.factorization)
+
+    def finish(self) -> None:
+        """Wait for a pending re-solve, run the final one (if configured) and merge it."""
+        if self._pending is not None:
+            self._collect(wait=True)
+        if self.cfg.batch.final and self.num_epochs > 0:
+            job_future = self.batch_resolve()
+            self._pending = job_future
+            self._collect(wait=True)
+        self._executor.shutdown()
+
+    # ------------------------------------------------------------------ building the graph
+    def _init_first(self, prs, ep, pos, clock_m, pos_cov, new_f, new_v) -> None:
+        cfg = self.cfg
+        sig_p = cfg.prior_position_sigma_m
+        cov = np.eye(3) * sig_p**2
+        if pos_cov is not None and np.all(np.isfinite(pos_cov)):
+            cov = cov + np.asarray(pos_cov, float)
+        new_f.add(F.prior_point3(F.X(0), pos, cov))
+        new_f.add(F.prior_point3(F.V(0), np.zeros(3), np.eye(3) * cfg.prior_velocity_sigma_mps**2))
+        new_f.add(F.prior_scalar(F.D(0), 0.0, cfg.prior_drift_sigma_mps))
+        new_v.insert(F.X(0), pos)
+        new_v.insert(F.V(0), np.zeros(3))
+        new_v.insert(F.D(0), 0.0)
+        for s in prs.systems:
+            b0 = clock_m.get(s)
+            b0 = self._clock_from_ranges(prs, s, pos) if b0 is None else b0 / SPEED_OF_LIGHT
+            new_f.add(F.prior_scalar(F.B(s, 0), b0, cfg.prior_clock_sigma_m / SPEED_OF_LIGHT))
+            new_v.insert(F.B(s, 0), b0)
+            self._bias_systems.append(s)
+
+    def _predict(self, prs, ep, new_f, new_v, clock_m) -> None:
+        """Initial values of epoch k by constant velocity, and the process-model factors."""
+        cfg = self.cfg
+        prev = self._epochs[-1]
+        k0, k = prev.k, ep.k
+        dt = ep.t_s - prev.t_s
+        x0 = self._values.atPoint3(F.X(k0))
+        v0 = self._values.atPoint3(F.V(k0))
+        d0 = self._values.atDouble(F.D(k0))
+        x = x0 + v0 * dt
+        new_v.insert(F.X(k), x)
+        new_v.insert(F.V(k), v0)
+        new_v.insert(F.D(k), d0)
+        psd = np.full(3, cfg.accel_psd_m2s3)
+        new_f.add(F.constant_velocity(k0, k, prev.t_s, ep.t_s, psd, linear=cfg.use_linear_motion))
+        pairs = []
+        for s in self._bias_systems:
+            new_v.insert(F.B(s, k), self._values.atDouble(F.B(s, k0)) + d0 * dt / SPEED_OF_LIGHT)
+            pairs.append((F.B(s, k0), F.B(s, k)))
+        for f in F.clock(pairs, k0, k, dt, cfg.clock_bias_psd_m2s, cfg.clock_drift_psd_m2s3):
+            new_f.add(f)
+        for s in prs.systems:  # a system seen for the first time starts its own clock chain
+            if s not in self._bias_systems:
+                b0 = clock_m.get(s)
+                b0 = self._clock_from_ranges(prs, s, x) if b0 is None else b0 / SPEED_OF_LIGHT
+                new_v.insert(F.B(s, k), b0)
+                new_f.add(F.prior_scalar(F.B(s, k), b0, 1e4 / SPEED_OF_LIGHT))
+                self._bias_systems.append(s)
+                log.info("epoch %d: %s clock chain starts", k, s)
+
+    def _add_gnss_factors(self, prs: PseudorangeSet, ep: _Epoch, new_f, new_v) -> None:
+        cfg = self.cfg
+        pk, dk = cfg.pseudorange_kernel, cfg.doppler_kernel
+        base = self.graph.size() + new_f.size()
+        tag = prs.clock_tag_offset_s
+        for i in range(len(prs)):
+            s = str(prs.system[i])
+            new_f.add(F.pseudorange(F.X(ep.k), F.B(s, ep.k), prs.pseudorange_m[i], prs.sat_pos_ecef_m[i],
+                                    prs.sat_clock_s[i] - tag, prs.sigma_m[i], pk.kind, pk.k))
+        ep.pr_factor_idx = [base + i for i in range(len(prs))]
+        self._robust_idx.extend(ep.pr_factor_idx)
+        if ep.k == 0:
+            return
+        prev = self._epochs[-1]
+        dt = ep.t_s - prev.t_s
+        rx = new_v.atPoint3(F.X(ep.k))  # line of sight at the predicted position
+        for i in range(len(prs)):
+            s = str(prs.system[i])
+            if not np.isfinite(prs.doppler_hz[i]) or not np.isfinite(prs.doppler_sigma_mps[i]):
+                continue
+            if not self._key_known(F.B(s, prev.k)):
+                continue
+            new_f.add(F.doppler(F.V(ep.k), F.B(s, prev.k), F.B(s, ep.k), prs.doppler_hz[i], prs.wavelength_m[i],
+                                prs.sat_pos_ecef_m[i], prs.sat_vel_ecef_mps[i], rx, dt, prs.sat_clock_drift_sps[i],
+                                prs.doppler_sigma_mps[i], dk.kind, dk.k))
+            self._robust_idx.append(self.graph.size() + new_f.size() - 1)
+
+    # ------------------------------------------------------------------ iSAM2
+    def _new_isam(self, factorization: str) -> gtsam.ISAM2:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.cfg.isam2.relinearize_threshold)
+        p.relinearizeSkip = self.cfg.isam2.relinearize_skip
+        p.setFactorization("QR" if factorization == "qr" else "CHOLESKY")
+        return gtsam.ISAM2(p)
+
+    def _update_isam(self, new_f: gtsam.NonlinearFactorGraph, new_v: gtsam.Values, ep: _Epoch) -> None:
+        for i in range(new_f.size()):
+            self.graph.add(new_f.at(i))
+        self._values.insert(new_v)
+        try:
+            self._isam.update(new_f, new_v)
+            self._values = self._isam.calculateEstimate() if ep.k % 50 == 0 else self._latest_into_values(ep.k)
+        except RuntimeError as exc:
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            log.warning("epoch %d (%s): iSAM2 update failed: %s; rebuilding with QR", ep.k, ep.time, msg)
+            self.recoveries.append(f"epoch {ep.k}: {msg}")
+            try:
+                self._rebuild_isam("qr")
+            except RuntimeError as exc2:
+                log.warning("epoch %d: QR rebuild failed too (%s); adding loose priors on epoch %d", ep.k, exc2, ep.k)
+                self._add_loose_priors(ep.k)
+                self._rebuild_isam("qr")
+
+    def _latest_into_values(self, k: int) -> gtsam.Values:
+        """Refresh the values of the newest epoch (cheap) instead of the whole estimate."""
+        vals = self._values
+        for key in self._epoch_keys(k) + (self._epoch_keys(k - 1) if k > 0 else []):
+            if not self._isam.valueExists(key):
+                continue
+            ch = chr(gtsam.Symbol(key).chr())
+            new = self._isam.calculateEstimatePoint3(key) if ch in "xv" else self._isam.calculateEstimateDouble(key)
+            vals.update(key, new)
+        return vals
+
+    def _rebuild_isam(self, factorization: str) -> None:
+        self._isam = self._new_isam(factorization)
+        self._isam.update(self._active_graph(), self._values)
+        self._values = self._isam.calculateEstimate()
+
+    def _active_graph(self) -> gtsam.NonlinearFactorGraph:
+        if not self._rejected:
+            return self.graph
+        g = gtsam.NonlinearFactorGraph()
+        for i in range(self.graph.size()):
+            if i not in self._rejected:
+                g.add(self.graph.at(i))
+        return g
+
+    def _add_loose_priors(self, k: int) -> None:
+        x = self._values.atPoint3(F.X(k))
+        self.graph.add(F.prior_point3(F.X(k), x, np.eye(3) * 1e6))
+        self.graph.add(F.prior_point3(F.V(k), self._values.atPoint3(F.V(k)), np.eye(3) * 1e4))
+        for s in self._bias_systems:
+            if self._values.exists(F.B(s, k)):
+                self.graph.add(F.prior_scalar(F.B(s, k), self._values.atDouble(F.B(s, k)), 1e5 / SPEED_OF_LIGHT))
+        log.warning("loose priors added on %s", ", ".join(F.describe(key) for key in self._epoch_keys(k)))
+        self.recoveries.append(f"epoch {k}: loose priors")
+
+    # ------------------------------------------------------------------ batch
+    def _maybe_batch(self, k: int) -> None:
+        self._collect(wait=False)
+        n = self.cfg.batch.every_n_epochs
+        if n > 0 and self._pending is None and (k + 1) % n == 0:
+            self._pending = self.batch_resolve()
+
+    def _collect(self, wait: bool) -> None:
+        if self._pending is None or (not wait and not self._pending.done()):
+            return
+        fut, self._pending = self._pending, None
+        try:
+            result = fut.result()
+        except RuntimeError as exc:
+            log.warning("background re-solve failed: %s; keeping the iSAM2 estimate", exc)
+            self.recoveries.append(f"batch: {exc}")
+            return
+        self.merge(result)
+
+    def _apply_gnc_weights(self, weights: np.ndarray, last_epoch: int) -> None:
+        self._rejected = {i for i in self._robust_idx if i < weights.shape[0] and weights[i] < 0.5}
+        for ep in self._epochs[: last_epoch + 1]:
+            ep.weights = np.array([weights[i] if i < weights.shape[0] else 1.0 for i in ep.pr_factor_idx])
+
+    def _kernel_weights(self, ep: _Epoch) -> np.ndarray:
+        kind, kk = self.cfg.pseudorange_kernel.kind, self.cfg.pseudorange_kernel.k
+        errs = []
+        for i in ep.pr_factor_idx:
+            f = self.graph.at(i)
+            # whitened error of the Gaussian part: sqrt(2 * error) of an unwhitened residual
+            r = float(np.asarray(f.unwhitenedError(self._values))[0])
+            sigma = float(np.sqrt(1.0 / np.asarray(_noise_information(f))).ravel()[0])
+            errs.append(r / sigma)
+        return F.robust_weight(kind, kk, np.asarray(errs))
+
+    # ------------------------------------------------------------------ helpers
+    def _epoch_keys(self, k: int) -> list[int]:
+        keys = [F.X(k), F.V(k), F.D(k)]
+        keys += [F.B(s, k) for s in self._bias_systems if self._key_known(F.B(s, k))]
+        return keys
+
+    def _key_known(self, key: int) -> bool:
+        return self._values.exists(key)
+
+    @staticmethod
+    def _clock_from_ranges(prs: PseudorangeSet, system: str, pos: np.ndarray) -> float:
+        """Receiver clock [s] of one system from its pseudoranges at a known position."""
+        m = prs.system == system
+        sat = prs.sat_pos_ecef_m[m]
+        rng = np.linalg.norm(sat - pos, axis=1) + OMEGA_E * (sat[:, 0] * pos[1] - sat[:, 1] * pos[0]) / SPEED_OF_LIGHT
+        return float(np.median((prs.pseudorange_m[m] - rng) / SPEED_OF_LIGHT + prs.sat_clock_s[m]) - prs.clock_tag_offset_s)
+
+    def _current_estimate(self, k: int, n_sats: int) -> Estimate:
+        est = self._estimate_from(self._values, k, sigma=False)
+        try:
+            est.sigma_enu_m = self._sigma_enu(self.covariance(k), est.pos_ecef_m)
+        except RuntimeError:
+            pass
+        est.n_sats = n_sats
+        return est
+
+    def _estimate_from(self, values: gtsam.Values, k: int, sigma: bool) -> Estimate:
+        ep = self._epochs[k]
+        clocks = {s: values.atDouble(F.B(s, k)) * SPEED_OF_LIGHT for s in self._bias_systems if values.exists(F.B(s, k))}
+        return Estimate(ep.time, np.asarray(values.atPoint3(F.X(k))), np.asarray(values.atPoint3(F.V(k))),
+                        clock_bias_m=clocks, n_sats=len(ep.sat_id))
+
+    @staticmethod
+    def _sigma_enu(cov_ecef: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        lat, lon, _ = ecef_to_lla(pos)
+        r = enu_rotation(float(lat), float(lon))
+        return np.sqrt(np.clip(np.diag(r @ cov_ecef @ r.T), 0.0, None))
+
+
+def _noise_information(f) -> np.ndarray:
+    """Diagonal information of a 1-D noise model (unwrapping a Robust model)."""
+    model = f.noiseModel()
+    if isinstance(model, gtsam.noiseModel.Robust):
+        model = model.noise()
+    return np.diag(np.asarray(model.R()) ** 2) if hasattr(model, "R") else np.ones(1)
+
+
+__all__ = ["FactorGraphEstimator", "solve"]

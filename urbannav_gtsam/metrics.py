@@ -1,0 +1,168 @@
+"""Accuracy metrics of an estimated trajectory against truth, and the ``metrics.json`` writer.
+
+Errors are evaluated at the *truth* epochs. For each truth epoch with an estimate within
+``match_tol_s`` [s], the estimate is linearly interpolated in time between the estimates just
+before and just after the truth epoch when those two are at most ``interp_max_gap_s`` [s] apart
+(default 1.5 s: adjacent 1 Hz epochs, so receiver tags a few ms off the truth's integer seconds are
+interpolated, not taken as is); otherwise the nearest estimate within ``match_tol_s`` is used (a
+gap, or the ends of the span). With no estimate within ``match_tol_s`` the epoch is unavailable
+(truth epochs more than ``match_tol_s`` outside the estimate span are therefore unavailable). The error vector (estimate - truth, ECEF [m]) is rotated into the local ENU frame at
+the truth point; 2D error = horizontal (E, N) norm, 3D = full norm. All distances in metres.
+
+``metrics.json`` contract (``None`` -> JSON ``null`` where a value cannot be computed)::
+
+    dataset, config, epochs, availability, rmse_2d_m, rmse_3d_m, mean_2d_m, median_2d_m,
+    p95_2d_m, max_2d_m, runtime_s, realtime_factor, regions
+
+``epochs`` = number of truth epochs evaluated, ``availability`` = fraction of them with an
+estimate, ``realtime_factor`` = data span / runtime, ``regions`` = {label: {epochs, availability,
+rmse_2d_m, ..., max_2d_m}} when the truth has region labels, else {}.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from urbannav_gtsam.datasets.truth import times_to_seconds
+from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
+from urbannav_gtsam.records import Estimate, Truth
+
+ACCURACY_KEYS = ("rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m", "p95_2d_m", "max_2d_m")
+
+
+def estimates_at_truth(
+    estimates: list[Estimate], truth: Truth, match_tol_s: float = 0.5, interp_max_gap_s: float = 1.5
+) -> np.ndarray:
+    """Estimated ECEF positions [m] at each truth epoch, (N,3), NaN rows where unavailable.
+
+    Matching rule in the module docstring; ``match_tol_s`` and ``interp_max_gap_s`` in seconds.
+    """
+    out = np.full((len(truth), 3), np.nan)
+    good = [e for e in estimates if np.all(np.isfinite(np.asarray(e.pos_ecef_m, float)))]
+    if not good or len(truth) == 0:
+        return out
+    good.sort(key=lambda e: e.time)
+    ref = truth.times[0]
+    te = times_to_seconds([e.time for e in good], ref)
+    pe = np.array([np.asarray(e.pos_ecef_m, float).reshape(3) for e in good])
+    tt = times_to_seconds(truth.times, ref)
+    idx = np.searchsorted(te, tt, side="left")  # te[idx-1] < t <= te[idx]
+    n = len(te)
+    for k, (t, i) in enumerate(zip(tt, idx)):
+        left = i - 1 if i > 0 else None
+        right = i if i < n else None
+        dl = t - te[left] if left is not None else math.inf
+        dr = te[right] - t if right is not None else math.inf
+        if min(dl, dr) > match_tol_s:
+            continue  # unavailable
+        if dr == 0.0:
+            out[k] = pe[right]
+        elif dl + dr <= max(interp_max_gap_s, 2.0 * match_tol_s):
+            w = dl / (dl + dr)
+            out[k] = (1.0 - w) * pe[left] + w * pe[right]
+        else:
+            out[k] = pe[left] if dl <= dr else pe[right]
+    return out
+
+
+def epoch_errors_enu(
+    estimates: list[Estimate], truth: Truth, match_tol_s: float = 0.5, interp_max_gap_s: float = 1.5
+) -> np.ndarray:
+    """Estimate-minus-truth errors in ENU at the truth points [m], (N,3), NaN where unavailable."""
+    est = estimates_at_truth(estimates, truth, match_tol_s, interp_max_gap_s)
+    truth_pos = np.asarray(truth.pos_ecef_m, float).reshape(-1, 3)
+    err = np.full_like(est, np.nan)
+    if len(truth) == 0:
+        return err
+    lla = ecef_to_lla(truth_pos)
+    for k in range(len(truth)):
+        if np.all(np.isfinite(est[k])):
+            err[k] = enu_rotation(float(lla[k, 0]), float(lla[k, 1])) @ (est[k] - truth_pos[k])
+    return err
+
+
+def accuracy_stats(err_enu: np.ndarray) -> dict[str, Any]:
+    """``epochs``, ``availability`` and the accuracy keys from (N,3) ENU errors (NaN = missing)."""
+    err_enu = np.asarray(err_enu, float).reshape(-1, 3)
+    n = int(err_enu.shape[0])
+    ok = np.all(np.isfinite(err_enu), axis=1)
+    stats: dict[str, Any] = {"epochs": n, "availability": (float(ok.sum()) / n) if n else None}
+    if not ok.any():
+        stats.update({key: None for key in ACCURACY_KEYS})
+        return stats
+    e = err_enu[ok]
+    e2 = np.hypot(e[:, 0], e[:, 1])
+    e3 = np.linalg.norm(e, axis=1)
+    stats.update(
+        rmse_2d_m=float(np.sqrt(np.mean(e2**2))),
+        rmse_3d_m=float(np.sqrt(np.mean(e3**2))),
+        mean_2d_m=float(np.mean(e2)),
+        median_2d_m=float(np.median(e2)),
+        p95_2d_m=float(np.percentile(e2, 95.0)),
+        max_2d_m=float(np.max(e2)),
+    )
+    return stats
+
+
+def compute_metrics(
+    estimates: list[Estimate],
+    truth: Truth,
+    *,
+    dataset: str,
+    config: str,
+    runtime_s: float,
+    data_span_s: float,
+    match_tol_s: float = 0.5,
+    interp_max_gap_s: float = 1.5,
+) -> dict[str, Any]:
+    """The ``metrics.json`` dictionary (see the module docstring); runtime and span in seconds."""
+    err = epoch_errors_enu(estimates, truth, match_tol_s, interp_max_gap_s)
+    stats = accuracy_stats(err)
+    regions: dict[str, Any] = {}
+    if truth.region is not None and len(truth.region) == len(truth):
+        labels = np.asarray(truth.region).astype(str)
+        for label in dict.fromkeys(labels.tolist()):
+            regions[label] = accuracy_stats(err[labels == label])
+    rtf = (float(data_span_s) / float(runtime_s)) if runtime_s and runtime_s > 0 else None
+    metrics: dict[str, Any] = {
+        "dataset": dataset,
+        "config": config,
+        "epochs": stats["epochs"],
+        "availability": stats["availability"],
+        **{key: stats[key] for key in ACCURACY_KEYS},
+        "runtime_s": float(runtime_s),
+        "realtime_factor": rtf,
+        "regions": regions,
+    }
+    return _json_safe(metrics)
+
+
+def _json_safe(value: Any) -> Any:
+    """Recursively convert numpy scalars to Python and NaN/inf to None."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return [_json_safe(v) for v in value.tolist()]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    return value
+
+
+def write_metrics(path: Path, metrics: dict[str, Any]) -> Path:
+    """Write ``metrics`` as NaN-free JSON (NaN/inf -> null), creating parent folders."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return path

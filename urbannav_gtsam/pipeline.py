@@ -1,0 +1,207 @@
+"""Walk a dataset through the GNSS front-end into an estimator and hand each step to sinks.
+
+Data flows one way: dataset records -> front-end (corrections, weights, masks, at the current
+estimate) -> estimator -> ``Estimate`` records -> sinks and output files. The only loop back is
+the current estimate, which the front-end linearises around; it never writes it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from .config import RunConfig
+from .datasets.base import Dataset
+from .estimator.ekf import GnssEkf
+from .estimator.fgo import FactorGraphEstimator
+from .gnss.frontend import GnssFrontEnd
+from .gnss.wls import first_fix
+from .records import SPEED_OF_LIGHT, Estimate, GnssEpoch, PseudorangeSet
+
+log = logging.getLogger("urbannav_gtsam.pipeline")
+
+
+class Sink(Protocol):
+    """Receives every processed epoch (a viewer, a live writer)."""
+
+    def on_epoch(self, epoch: GnssEpoch, measurements: PseudorangeSet, estimate: Estimate) -> None: ...
+
+
+@dataclass
+class ReplayResult:
+    """What a replay produced: the scored trajectory, the causal one, skips and timing."""
+
+    estimates: list[Estimate]
+    online: list[Estimate]
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (time, reason)
+    runtime_s: float = 0.0
+    estimators: list[FactorGraphEstimator] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
+def _clock_without_tag(fix_clock_m: dict[str, float], tag_offset_s: float) -> dict[str, float]:
+    """WLS clocks contain the receiver's time-tag offset; the estimators hold the smooth part."""
+    return {s: b - SPEED_OF_LIGHT * tag_offset_s for s, b in fix_clock_m.items()}
+
+
+class Replay:
+    """One replay of a dataset with one config (library entry point; the CLI wraps it)."""
+
+    def __init__(self, dataset: Dataset, cfg: RunConfig, sinks: list[Sink] | None = None) -> None:
+        self.dataset = dataset
+        self.cfg = cfg
+        self.sinks = list(sinks or [])
+        gnss_cfg = cfg.gnss
+        if getattr(dataset, "tropo_free", False) and gnss_cfg.tropo != "none":
+            gnss_cfg = gnss_cfg.model_copy(update={"tropo": "none"})
+            log.info("dataset %s has no troposphere in its pseudoranges: tropo model off", dataset.name)
+        self.frontend = GnssFrontEnd(gnss_cfg, dataset.iono_params)
+
+    def run(self, progress: bool = False) -> ReplayResult:
+        t0 = time.perf_counter()
+        result = ReplayResult([], [])
+        epochs = list(self.dataset)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(epochs), unit="epoch", desc=f"{self.cfg.name} on {self.dataset.name}")
+        method = self.cfg.method
+        est = None
+        last_time = None
+        for epoch in epochs:
+            if bar is not None:
+                bar.update(1)
+            if last_time is not None and epoch.time - last_time <= 0:
+                result.skipped.append((str(epoch.time), "time does not increase"))
+                log.warning("epoch %s skipped: time does not increase (previous %s)", epoch.time, last_time)
+                continue
+            if last_time is not None and epoch.time - last_time > self.cfg.dataset.max_gap_s and est is not None:
+                log.warning("time jump of %.1f s before %s: estimator restarted", epoch.time - last_time, epoch.time)
+                self._finish(est, result)
+                est = None
+            estimate, est = self._step(method, est, epoch, result)
+            if estimate is None:
+                continue
+            last_time = epoch.time
+        if est is not None:
+            self._finish(est, result)
+        if bar is not None:
+            bar.close()
+        result.runtime_s = time.perf_counter() - t0
+        return result
+
+    # ------------------------------------------------------------------
+    def _step(self, method: str, est, epoch: GnssEpoch, result: ReplayResult):
+        if est is None or method == "wls":
+            fix = first_fix(epoch, self.frontend)
+            if fix is None:
+                result.skipped.append((str(epoch.time), "no single-point fix"))
+                return None, est
+            prs = self.frontend.measurements(epoch, fix.pos_ecef_m)
+            if prs is None:
+                result.skipped.append((str(epoch.time), "too few satellites"))
+                return None, est
+            if method == "wls":
+                estimate = Estimate(epoch.time, fix.pos_ecef_m, np.zeros(3),
+                                    FactorGraphEstimator._sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
+                                    dict(fix.clock_bias_m), int(fix.n_sats))
+                result.estimates.append(estimate)
+                result.online.append(estimate)
+                self._emit(epoch, prs, estimate)
+                return estimate, est
+            clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
+            if method == "ekf":
+                est = GnssEkf(self.cfg.ekf)
+                estimate = est.step(prs, fix.pos_ecef_m, clocks)
+            else:
+                est = FactorGraphEstimator(self.cfg.fgo)
+                estimate = est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
+        else:
+            prs = self.frontend.measurements(epoch, self._predicted_position(est, epoch))
+            if prs is None:
+                result.skipped.append((str(epoch.time), "too few satellites"))
+                return None, est
+            estimate = est.step(prs) if method == "ekf" else est.add_epoch(prs)
+        if method == "ekf":
+            result.estimates.append(estimate)
+        result.online.append(estimate)
+        self._emit(epoch, prs, estimate)
+        return estimate, est
+
+    @staticmethod
+    def _predicted_position(est, epoch: GnssEpoch) -> np.ndarray:
+        """Where the front-end linearises: the last estimate moved on by its velocity."""
+        if isinstance(est, GnssEkf):
+            dt = epoch.time - est._t_prev
+            return est.x[:3] + est.x[3:6] * dt
+        last = est.estimate()
+        return last.pos_ecef_m + last.vel_ecef_mps * (epoch.time - last.time)
+
+    def _finish(self, est, result: ReplayResult) -> None:
+        if isinstance(est, FactorGraphEstimator):
+            est.finish()
+            result.estimators.append(est)
+            if self.cfg.fgo.output == "smoothed":
+                result.estimates.extend(est.smoothed_trajectory())
+            else:
+                result.estimates.extend(est.online_trajectory())
+
+    def _emit(self, epoch: GnssEpoch, prs: PseudorangeSet, estimate: Estimate) -> None:
+        for sink in self.sinks:
+            sink.on_epoch(epoch, prs, estimate)
+
+
+def run_stats(result: ReplayResult) -> dict:
+    """Estimator statistics for metrics.json: iSAM2 timing, re-solves, iSAM2-vs-batch agreement."""
+    upd = [t for e in result.estimators for t in e.update_times_s]
+    batches = [b for e in result.estimators for b in e.batch_results]
+    stats: dict = {"skipped_epochs": len(result.skipped)}
+    if upd:
+        stats["isam2_update_ms_p50"] = float(np.percentile(upd, 50) * 1e3)
+        stats["isam2_update_ms_p99"] = float(np.percentile(upd, 99) * 1e3)
+    if batches:
+        stats["batch_resolves"] = len(batches)
+        stats["batch_runtime_s_max"] = float(max(b.runtime_s for b in batches))
+    if result.estimators:
+        stats["recoveries"] = [r for e in result.estimators for r in e.recoveries]
+    # iSAM2 (online) vs final smoothed estimate at the same epochs
+    if result.online and result.estimates and len(result.online) == len(result.estimates) and result.estimators:
+        d = [np.linalg.norm(a.pos_ecef_m - b.pos_ecef_m) for a, b in zip(result.online, result.estimates)]
+        stats["online_vs_smoothed_m_median"] = float(np.median(d))
+    return stats
+
+
+def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_dir: Path) -> dict | None:
+    """Write trajectory.csv, trajectory_tum.txt and (with truth) metrics.json; return the metrics."""
+    from .metrics import compute_metrics, write_metrics
+    from .outputs import write_trajectory_csv, write_trajectory_tum
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_trajectory_csv(out_dir / "trajectory.csv", result.estimates)
+    origin = dataset.origin_ecef_m if dataset.origin_ecef_m is not None else (
+        result.estimates[0].pos_ecef_m if result.estimates else np.zeros(3))
+    write_trajectory_tum(out_dir / "trajectory_tum.txt", result.estimates, origin)
+    span = dataset.span_s
+    metrics = None
+    if dataset.truth is not None:
+        metrics = compute_metrics(result.estimates, dataset.truth, dataset=dataset.name, config=cfg.name,
+                                  runtime_s=result.runtime_s, data_span_s=span)
+        if result.online is not result.estimates and result.estimators:
+            online = compute_metrics(result.online, dataset.truth, dataset=dataset.name, config=cfg.name,
+                                     runtime_s=result.runtime_s, data_span_s=span)
+            metrics["online"] = {k: online[k] for k in ("availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "max_2d_m")}
+        metrics["stats"] = run_stats(result)
+        write_metrics(out_dir / "metrics.json", metrics)
+    else:
+        (out_dir / "run.json").write_text(json.dumps({"dataset": dataset.name, "config": cfg.name,
+                                                     "runtime_s": result.runtime_s, "epochs": len(result.estimates),
+                                                     "stats": run_stats(result)}, indent=2))
+    return metrics

@@ -1,0 +1,165 @@
+"""Plain measurement records that flow dataset -> front-ends -> estimator -> outputs.
+
+Frames and units are in the field names or docstrings: ECEF positions in metres (WGS84),
+velocities in m/s, times as GPS week + seconds of week (never a single float across weeks).
+Per-satellite quantities are numpy arrays of equal length N (one entry per satellite), not
+lists of objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SECONDS_PER_WEEK = 604800.0
+SPEED_OF_LIGHT = 299792458.0  # [m/s]
+
+#: One-letter RINEX system codes used everywhere in the project.
+SYSTEMS = ("G", "C", "E", "R", "J")
+SYSTEM_NAMES = {"G": "GPS", "C": "BeiDou", "E": "Galileo", "R": "GLONASS", "J": "QZSS"}
+
+
+@dataclass(frozen=True, order=True)
+class GpsTime:
+    """GPS time as week number and seconds of week [s] (GPST, not UTC)."""
+
+    week: int
+    tow: float
+
+    def __sub__(self, other: "GpsTime") -> float:
+        """Difference in seconds."""
+        return (self.week - other.week) * SECONDS_PER_WEEK + (self.tow - other.tow)
+
+    def add(self, seconds: float) -> "GpsTime":
+        """This time plus ``seconds`` (normalised into [0, 604800))."""
+        week, tow = self.week, self.tow + seconds
+        while tow >= SECONDS_PER_WEEK:
+            week, tow = week + 1, tow - SECONDS_PER_WEEK
+        while tow < 0.0:
+            week, tow = week - 1, tow + SECONDS_PER_WEEK
+        return GpsTime(week, tow)
+
+    @property
+    def total_seconds(self) -> float:
+        """Seconds since the GPS epoch (1980-01-06), for plotting only (loses sub-us precision)."""
+        return self.week * SECONDS_PER_WEEK + self.tow
+
+
+@dataclass
+class GnssEpoch:
+    """One receiver epoch of pseudorange observations with satellite states.
+
+    ``time`` is the receiver's own time tag (GPST; the receiver clock error is *in* it).
+    Satellite states come from broadcast ephemeris at signal transmit time, in ECEF at
+    transmit time (the Sagnac/earth-rotation correction is NOT applied to them: the
+    pseudorange factor does that). Corrections (iono, tropo) and geometry (elevation,
+    azimuth) depend on the receiver position; readers may fill them at an approximate
+    position, and the GNSS front-end recomputes them at the current estimate.
+
+    Arrays, each of length N:
+      system [str 'G'|'C'|'E'|'R'|'J'], prn [int], sat_id [str like 'G05'],
+      pseudorange_m [m], doppler_hz [Hz] (NaN if absent), cn0_dbhz [dB-Hz] (NaN if absent),
+      wavelength_m [m] of the tracked signal,
+      sat_pos_ecef_m (N,3) [m], sat_vel_ecef_mps (N,3) [m/s],
+      sat_clock_s [s] (broadcast clock incl. relativistic term, group delay NOT included),
+      sat_clock_drift_sps [s/s], group_delay_m [m] (broadcast TGD scaled to the signal; to be
+      subtracted from the pseudorange), sat_var_m2 [m^2] (ephemeris variance),
+      iono_m, tropo_m [m] (slant delays, NaN until computed), elevation_rad, azimuth_rad.
+    """
+
+    time: GpsTime
+    system: np.ndarray
+    prn: np.ndarray
+    sat_id: np.ndarray
+    pseudorange_m: np.ndarray
+    doppler_hz: np.ndarray
+    cn0_dbhz: np.ndarray
+    wavelength_m: np.ndarray
+    sat_pos_ecef_m: np.ndarray
+    sat_vel_ecef_mps: np.ndarray
+    sat_clock_s: np.ndarray
+    sat_clock_drift_sps: np.ndarray
+    group_delay_m: np.ndarray
+    sat_var_m2: np.ndarray
+    iono_m: np.ndarray
+    tropo_m: np.ndarray
+    elevation_rad: np.ndarray
+    azimuth_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.pseudorange_m.shape[0])
+
+    def select(self, mask: np.ndarray) -> "GnssEpoch":
+        """A copy holding only the satellites where ``mask`` is True."""
+        kwargs = {"time": self.time}
+        for name in self.__dataclass_fields__:
+            if name != "time":
+                kwargs[name] = np.asarray(getattr(self, name))[mask]
+        return GnssEpoch(**kwargs)
+
+
+@dataclass
+class PseudorangeSet:
+    """What the GNSS front-end hands the estimator for one epoch.
+
+    ``pseudorange_m`` is already corrected: iono, tropo and group delay subtracted (the
+    satellite clock and the Sagnac term are NOT: the factor applies them).
+    ``sigma_m`` is the per-satellite 1-sigma of that pseudorange (the paper's eq. 39 weight is
+    1/sigma^2). Doppler in Hz with its wavelength; ``doppler_sigma_mps`` the range-rate sigma.
+    ``clock_tag_offset_s`` is the receiver time tag minus its nominal grid time [s]: the receiver
+    clock bias jumps with it, and the clock model subtracts it.
+    """
+
+    time: GpsTime
+    system: np.ndarray
+    sat_id: np.ndarray
+    pseudorange_m: np.ndarray
+    sigma_m: np.ndarray
+    sat_pos_ecef_m: np.ndarray
+    sat_vel_ecef_mps: np.ndarray
+    sat_clock_s: np.ndarray
+    sat_clock_drift_sps: np.ndarray
+    doppler_hz: np.ndarray
+    wavelength_m: np.ndarray
+    doppler_sigma_mps: np.ndarray
+    elevation_rad: np.ndarray
+    cn0_dbhz: np.ndarray
+    clock_tag_offset_s: float = 0.0
+
+    def __len__(self) -> int:
+        return int(self.pseudorange_m.shape[0])
+
+    @property
+    def systems(self) -> list[str]:
+        """Systems present, in the project's fixed order."""
+        present = set(self.system.tolist())
+        return [s for s in SYSTEMS if s in present]
+
+
+@dataclass
+class Truth:
+    """Reference trajectory: times and ECEF positions [m] (+ optional labels).
+
+    ``region`` is an optional per-epoch label array (str) used for per-region metrics.
+    """
+
+    times: list[GpsTime]
+    pos_ecef_m: np.ndarray
+    region: np.ndarray | None = None
+    source: str = ""
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+
+@dataclass
+class Estimate:
+    """One output state: time, ECEF position [m], velocity [m/s], and 1-sigma ENU [m]."""
+
+    time: GpsTime
+    pos_ecef_m: np.ndarray
+    vel_ecef_mps: np.ndarray
+    sigma_enu_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    clock_bias_m: dict[str, float] = field(default_factory=dict)
+    n_sats: int = 0
