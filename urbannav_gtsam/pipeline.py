@@ -58,9 +58,9 @@ class Replay:
         self.cfg = cfg
         self.sinks = list(sinks or [])
         gnss_cfg = cfg.gnss
-        if getattr(dataset, "tropo_free", False) and gnss_cfg.tropo != "none":
-            gnss_cfg = gnss_cfg.model_copy(update={"tropo": "none"})
-            log.info("dataset %s has no troposphere in its pseudoranges: tropo model off", dataset.name)
+        if getattr(dataset, "atmosphere_free", False):
+            gnss_cfg = gnss_cfg.model_copy(update={"tropo": "none", "iono": "none"})
+            log.info("dataset %s has no atmosphere in its pseudoranges: iono and tropo models off", dataset.name)
         self.frontend = GnssFrontEnd(gnss_cfg, dataset.iono_params)
 
     def run(self, progress: bool = False) -> ReplayResult:
@@ -171,10 +171,12 @@ def run_stats(result: ReplayResult) -> dict:
         stats["batch_runtime_s_max"] = float(max(b.runtime_s for b in batches))
     if result.estimators:
         stats["recoveries"] = [r for e in result.estimators for r in e.recoveries]
-    # iSAM2 (online) vs final smoothed estimate at the same epochs
-    if result.online and result.estimates and len(result.online) == len(result.estimates) and result.estimators:
-        d = [np.linalg.norm(a.pos_ecef_m - b.pos_ecef_m) for a, b in zip(result.online, result.estimates)]
-        stats["online_vs_smoothed_m_median"] = float(np.median(d))
+    # the final iSAM2 estimate of the whole graph against the full LM re-solve of the same graph
+    agree = [e.isam2_vs_batch_m for e in result.estimators if e.isam2_vs_batch_m is not None]
+    if agree:
+        d = np.concatenate(agree)
+        stats["isam2_vs_batch_m_median"] = float(np.median(d))
+        stats["isam2_vs_batch_m_max"] = float(np.max(d))
     return stats
 
 

@@ -7,11 +7,10 @@ A dataset is a time-ordered stream of records plus the static context a run need
 * ``origin_ecef_m``: the local ENU anchor, ECEF [m], shape (3,). The first truth point when truth
   exists, else a position the adapter knows (RINEX header ``APPROX POSITION XYZ``), else ``None``
   and the pipeline sets it (e.g. from the first epoch's fix).
-* ``iono_params``: Klobuchar alpha/beta (8,) or ``None``. **When it is None the GNSS front-end
-  must skip the ionospheric correction** (no broadcast model, or a synthetic scenario without
-  ionosphere).
-* ``tropo_free``: True when the pseudoranges carry no tropospheric delay (synthetic scenarios):
-  configs for such runs set the troposphere model to ``"none"``.
+* ``iono_params``: broadcast Klobuchar alpha/beta (8,) or ``None`` when the nav files carry none
+  (the GNSS front-end then uses RTKLIB's default set, as rnx2rtkp does).
+* ``atmosphere_free``: True when the pseudoranges carry no ionospheric or tropospheric delay
+  (synthetic scenarios): the pipeline then turns both models off.
 * ``buildings``: path of a 3D building model (KML/GeoPackage) or ``None``.
 * ``lidar_odometry``: path of a LiDAR odometry file/folder for later use, or ``None``.
 """
@@ -43,7 +42,7 @@ class Dataset:
     buildings: Path | None = None
     lidar_odometry: Path | None = None
     iono_params: np.ndarray | None = None
-    tropo_free: bool = False
+    atmosphere_free: bool = False
     gnss_epochs: list[GnssEpoch]
 
     def __init__(self) -> None:

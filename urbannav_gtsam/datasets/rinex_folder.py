@@ -92,7 +92,7 @@ def load_rinex_epochs(
 ) -> tuple[list[GnssEpoch], np.ndarray | None]:
     """Read epochs and Klobuchar parameters with the project's RINEX reader (lazy import).
 
-    All-zero iono parameters are returned as None (the front-end then skips the iono correction).
+    All-zero iono parameters are returned as None (the front-end then uses RTKLIB's default set).
     Reader errors become :class:`DatasetError` naming ``where``.
     """
     try:

@@ -18,9 +18,8 @@ with ``r`` the true receiver position at the epoch time tag ``t`` (the tag is th
 time; the receiver clock bias is only in the pseudorange). This is the model of
 ``gtsam.PseudorangeFactor`` (receiver clock in seconds, Sagnac included). No ionosphere, no
 troposphere and no group delay are in the pseudoranges: ``iono_m``/``tropo_m`` are NaN,
-``group_delay_m`` 0, the scenario's ``iono_params`` is **None** (the GNSS front-end must then skip
-the ionospheric correction) and ``tropo_free`` is True (configs for synthetic runs set the
-troposphere model to ``"none"``).
+``group_delay_m`` 0, the scenario's ``iono_params`` is None and ``atmosphere_free`` is True (the
+pipeline then turns the iono and tropo models off).
 
 Doppler matches ``gtsam.DopplerFactor`` (range rate including the Sagnac rate)::
 
@@ -162,7 +161,7 @@ class SyntheticScenario:
     ``epochs``: GNSS epochs; ``truth``: true positions (ECEF [m]) at the epoch times;
     ``truth_vel_ecef_mps`` (N,3) [m/s]; ``rx_clock_s``: per-system receiver clock bias [s] per epoch;
     ``rx_clock_drift_sps`` [s/s]; ``origin_ecef_m`` local ENU anchor (= first truth point).
-    ``iono_params`` is None and ``tropo_free`` True: see the module docstring.
+    ``iono_params`` is None and ``atmosphere_free`` True: see the module docstring.
     """
 
     epochs: list[GnssEpoch]
@@ -176,7 +175,7 @@ class SyntheticScenario:
     systems: tuple[str, ...]
     rate_hz: float
     iono_params: np.ndarray | None = None
-    tropo_free: bool = True
+    atmosphere_free: bool = True
     name: str = "synthetic_open_sky"
     sat_clock_s: dict[str, float] = field(default_factory=dict)
 
@@ -318,7 +317,7 @@ def make_open_sky_scenario(
 class SyntheticDataset(Dataset):
     """The built-in open-sky scenario wrapped as a :class:`Dataset` (name ``synthetic_open_sky``).
 
-    ``iono_params`` is None (skip the iono correction) and ``tropo_free`` is True (tropo "none").
+    ``atmosphere_free`` is True: its pseudoranges carry no iono or tropo delay (the pipeline turns both off).
     Keyword arguments go to :func:`make_open_sky_scenario`; ``scenario`` passes a prebuilt one.
     """
 
@@ -332,5 +331,5 @@ class SyntheticDataset(Dataset):
         self.buildings = None
         self.lidar_odometry = None
         self.iono_params = None
-        self.tropo_free = True
+        self.atmosphere_free = True
         self.gnss_epochs = list(self.scenario.epochs)

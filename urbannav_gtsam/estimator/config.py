@@ -19,8 +19,8 @@ class KernelConfig(BaseModel):
 
 class Isam2Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    relinearize_threshold: float = Field(0.01, gt=0, description="relinearise a variable when its delta exceeds this")
-    relinearize_skip: int = Field(1, ge=1)
+    relinearize_threshold: float = Field(0.1, gt=0, description="relinearise a variable when its delta exceeds this")
+    relinearize_skip: int = Field(10, ge=1, description="check for relinearisation every N updates")
     factorization: Literal["cholesky", "qr"] = "cholesky"
 
 

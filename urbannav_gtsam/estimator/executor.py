@@ -54,6 +54,7 @@ def solve(job: BatchJob) -> BatchResult:
     if job.solver == "gnc":
         params = gtsam.GncLMParams(lm)
         params.setLossType(gtsam.GncLossType.TLS if job.gnc_loss == "tls" else gtsam.GncLossType.GM)
+        params.setAllowNonNoiseModelFactors(True)  # the linear clock / motion containers
         robust = set(job.robust_factor_indices)
         params.setKnownInliers([i for i in range(job.graph.size()) if i not in robust])
         opt = gtsam.GncLMOptimizer(job.graph, job.initial, params)

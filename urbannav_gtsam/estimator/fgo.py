@@ -68,6 +68,7 @@ class FactorGraphEstimator:
         self.batch_results: list[BatchResult] = []
         self.recoveries: list[str] = []
         self.update_times_s: list[float] = []
+        self.isam2_vs_batch_m: np.ndarray | None = None  # per epoch, set by finish()
 
     # ------------------------------------------------------------------ public API
     @property
@@ -151,8 +152,11 @@ class FactorGraphEstimator:
 
     def batch_resolve(self) -> Future:
         """Submit a full re-solve of the whole graph to the executor; returns its future."""
+        graph = gtsam.NonlinearFactorGraph(self.graph)
+        if self.cfg.batch.solver == "gnc":
+            graph = self._gaussian_copy(graph)
         job = BatchJob(
-            graph=gtsam.NonlinearFactorGraph(self.graph),
+            graph=graph,
             initial=gtsam.Values(self._values),
             last_epoch=self.num_epochs - 1,
             solver=self.cfg.batch.solver,
@@ -163,6 +167,17 @@ class FactorGraphEstimator:
         )
         return self._executor.submit(job)
 
+    def _gaussian_copy(self, graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+        """The graph with the M-estimators of the GNSS factors removed: GNC brings its own loss."""
+        out = gtsam.NonlinearFactorGraph()
+        robust = set(self._robust_idx)
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if i in robust and isinstance(f.noiseModel(), gtsam.noiseModel.Robust):
+                f = f.cloneWithNewNoiseModel(f.noiseModel().noise())
+            out.add(f)
+        return out
+
     def merge(self, result: BatchResult) -> None:
         """Merge a re-solve of epochs 0..result.last_epoch into the running estimate.
 
@@ -171,8 +186,8 @@ class FactorGraphEstimator:
         GNC: without the factors it rejected).
         """
         self.batch_results.append(result)
-        if not self.cfg.batch.merge:
-            return
+        if not self.cfg.batch.merge and result.last_epoch < self.num_epochs - 1:
+            return  # background results are only recorded; a result covering every epoch is always used
         kb = result.last_epoch
         merged = gtsam.Values(result.values)
         dx = result.values.atPoint3(F.X(kb)) - self._values.atPoint3(F.X(kb))
@@ -203,9 +218,13 @@ class FactorGraphEstimator:
         if self._pending is not None:
             self._collect(wait=True)
         if self.cfg.batch.final and self.num_epochs > 0:
-            job_future = self.batch_resolve()
-            self._pending = job_future
+            isam_values = self._isam.calculateEstimate()
+            self._pending = self.batch_resolve()
             self._collect(wait=True)
+            if self.batch_results:
+                final = self.batch_results[-1].values
+                self.isam2_vs_batch_m = np.array([
+                    np.linalg.norm(isam_values.atPoint3(F.X(e.k)) - final.atPoint3(F.X(e.k))) for e in self._epochs])
         self._executor.shutdown()
 
     # ------------------------------------------------------------------ building the graph
@@ -290,6 +309,7 @@ class FactorGraphEstimator:
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(self.cfg.isam2.relinearize_threshold)
         p.relinearizeSkip = self.cfg.isam2.relinearize_skip
+        p.enablePartialRelinearizationCheck = True  # check only the cliques the update touched
         p.setFactorization("QR" if factorization == "qr" else "CHOLESKY")
         return gtsam.ISAM2(p)
 
@@ -314,7 +334,7 @@ class FactorGraphEstimator:
     def _latest_into_values(self, k: int) -> gtsam.Values:
         """Refresh the values of the newest epoch (cheap) instead of the whole estimate."""
         vals = self._values
-        for key in self._epoch_keys(k) + (self._epoch_keys(k - 1) if k > 0 else []):
+        for key in self._epoch_keys(k):
             if not self._isam.valueExists(key):
                 continue
             ch = chr(gtsam.Symbol(key).chr())
