@@ -174,7 +174,7 @@ def test_open_dataset_none_is_synthetic() -> None:
     ds = open_dataset(None)
     assert isinstance(ds, SyntheticDataset)
     assert ds.name == "synthetic_open_sky"
-    assert ds.iono_params is None and ds.tropo_free
+    assert ds.iono_params is None and ds.atmosphere_free
     assert ds.truth is not None and len(ds.truth) == len(ds.gnss_epochs) == 120
     np.testing.assert_allclose(ds.origin_ecef_m, ds.truth.pos_ecef_m[0])
     assert ds.span_s == pytest.approx(119.0)
@@ -221,7 +221,7 @@ def test_synthetic_pseudoranges_match_model(scenario) -> None:
 
 
 def test_synthetic_geometry_and_signals(scenario) -> None:
-    assert scenario.iono_params is None and scenario.tropo_free
+    assert scenario.iono_params is None and scenario.atmosphere_free
     for k, ep in enumerate(scenario.epochs):
         for sys in ("G", "C"):
             above = (ep.system == sys) & (ep.elevation_rad > math.radians(15.0))

@@ -1,0 +1,58 @@
+#!/usr/bin/env python3
+"""Run several presets on one dataset in the same process and print their metrics side by side.
+
+Usage: python scripts/compare_presets.py [DATASET] [--configs gnss_wls,gnss_ekf,gnss_fgo] [--out DIR]
+Default dataset: ../shared/data/urbannav_hk_tst_20190428 (the real UrbanNav TST drive).
+Each run writes DIR/<config>/{trajectory.csv,trajectory_tum.txt,metrics.json}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from urbannav_gtsam.config import load_config
+from urbannav_gtsam.datasets import open_dataset
+from urbannav_gtsam.pipeline import Replay, write_outputs
+
+DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urbannav_hk_tst_20190428"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset", nargs="?", type=Path, default=DEFAULT)
+    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo,gnss_fgo_gnc")
+    ap.add_argument("--out", type=Path, default=Path("results/compare"))
+    args = ap.parse_args(argv)
+    if not args.dataset.exists():
+        print(f"dataset {args.dataset} not found", file=sys.stderr)
+        return 2
+    rows = []
+    for name in args.configs.split(","):
+        cfg = load_config(name)
+        ds = open_dataset(args.dataset, systems=tuple(cfg.gnss.systems), clip_to_truth=cfg.dataset.clip_to_truth,
+                          truth_margin_s=cfg.dataset.truth_margin_s)
+        res = Replay(ds, cfg).run()
+        m = write_outputs(res, ds, cfg, args.out / name)
+        if m is None:
+            print(f"{name}: dataset has no truth; nothing to compare", file=sys.stderr)
+            return 2
+        rows.append((name, m))
+    base = rows[0][1]["rmse_2d_m"]
+    print(f"{'config':<16}{'avail':>7}{'rmse2d':>9}{'rmse3d':>9}{'med2d':>8}{'p95_2d':>8}{'online2d':>10}"
+          f"{'vs ' + rows[0][0]:>16}{'runtime':>9}")
+    for name, m in rows:
+        online = (m.get("online") or {}).get("rmse_2d_m")
+        online_s = f"{online:10.2f}" if online is not None else f"{'-':>10}"
+        print(f"{name:<16}{m['availability']:7.3f}{m['rmse_2d_m']:9.2f}{m['rmse_3d_m']:9.2f}{m['median_2d_m']:8.2f}"
+              f"{m['p95_2d_m']:8.2f}{online_s}{m['rmse_2d_m'] / base:16.2f}{m['runtime_s']:8.1f}s")
+        st = m.get("stats", {})
+        if "isam2_vs_batch_m_median" in st:
+            print(f"{'':<16}iSAM2 vs final LM on the same graph: median {st['isam2_vs_batch_m_median']:.3f} m, "
+                  f"max {st['isam2_vs_batch_m_max']:.2f} m; iSAM2 update p50 {st['isam2_update_ms_p50']:.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

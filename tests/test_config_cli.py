@@ -1,0 +1,222 @@
+"""Tests of the run configuration (presets, YAML errors) and the ``urbannav`` command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+from typer.testing import CliRunner
+
+from urbannav_gtsam.cli import app
+from urbannav_gtsam.config import ConfigError, RunConfig, list_presets, load_config, resolve_config_path
+
+METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
+               "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions")
+OUTPUT_FILES = ("trajectory.csv", "trajectory_tum.txt", "metrics.json")
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """The CLI reconfigures the root logger (file handler in --out): undo it after each test."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+            h.close()
+    for h in handlers:
+        if h not in root.handlers:
+            root.addHandler(h)
+    root.setLevel(level)
+
+
+def _output(result) -> str:
+    """stdout + stderr of a CliRunner result, whichever click version."""
+    text = result.output or ""
+    try:
+        text += result.stderr or ""
+    except ValueError:  # click < 8.2 without mix_stderr=False
+        pass
+    return text
+
+
+# ---------------------------------------------------------------------------- config
+def test_presets_listed():
+    names = list_presets()
+    assert {"gnss_wls", "gnss_ekf", "gnss_fgo"} <= set(names)
+    assert names == sorted(names)
+
+
+@pytest.mark.parametrize("name", list_presets())
+def test_every_preset_loads(name):
+    cfg = load_config(name)
+    assert isinstance(cfg, RunConfig)
+    assert cfg.name == name
+    assert cfg.method in ("wls", "ekf", "fgo")
+    assert load_config(resolve_config_path(name)) == cfg  # by path, too
+
+
+def test_preset_methods():
+    assert load_config("gnss_wls").method == "wls"
+    assert load_config("gnss_ekf").method == "ekf"
+    fgo = load_config("gnss_fgo")
+    assert fgo.method == "fgo"
+    assert load_config(None) == fgo  # default preset
+
+
+def test_yaml_file_loads(tmp_path):
+    p = tmp_path / "mine.yaml"
+    p.write_text("method: ekf\ngnss:\n  systems: [G]\n  elevation_mask_deg: 20\n")
+    cfg = load_config(p)
+    assert cfg.name == "mine" and cfg.method == "ekf"
+    assert cfg.gnss.systems == ["G"] and cfg.gnss.elevation_mask_deg == 20.0
+
+
+def test_empty_yaml_gives_defaults(tmp_path):
+    p = tmp_path / "empty.yaml"
+    p.write_text("")
+    cfg = load_config(p)
+    assert cfg.name == "empty" and cfg.method == "fgo"
+
+
+@pytest.mark.parametrize("text,where", [
+    ("method: fgo\nbogus_key: 1\n", "bogus_key"),
+    ("fgo:\n  batch:\n    every_n_epoch: 5\n", "every_n_epoch"),
+    ("gnss:\n  elevation_mask: 10\n", "elevation_mask"),
+])
+def test_unknown_key_names_file(tmp_path, text, where):
+    p = tmp_path / "bad_key.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_config(p)
+    msg = str(exc.value)
+    assert str(p) in msg
+    assert where in msg
+
+
+def test_invalid_value_names_file(tmp_path):
+    p = tmp_path / "bad_value.yaml"
+    p.write_text("method: kalman\n")
+    with pytest.raises(ConfigError, match="bad_value.yaml"):
+        load_config(p)
+    p.write_text("gnss:\n  systems: [G, X]\n")
+    with pytest.raises(ConfigError, match="bad_value.yaml"):
+        load_config(p)
+
+
+def test_invalid_yaml_names_file(tmp_path):
+    p = tmp_path / "broken.yaml"
+    p.write_text("method: fgo\ngnss: [unclosed\n  systems: {G\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config(p)
+    assert str(p) in str(exc.value)
+    assert "YAML" in str(exc.value)
+
+
+def test_non_mapping_yaml(tmp_path):
+    p = tmp_path / "list.yaml"
+    p.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="list.yaml"):
+        load_config(p)
+
+
+def test_unknown_preset_lists_presets():
+    with pytest.raises(ConfigError) as exc:
+        load_config("no_such_preset")
+    msg = str(exc.value)
+    assert "no_such_preset" in msg
+    for name in list_presets():
+        assert name in msg
+
+
+def test_config_error_is_value_error():
+    assert issubclass(ConfigError, ValueError)
+
+
+# ---------------------------------------------------------------------------- CLI
+runner = CliRunner()
+
+
+def test_cli_configs_lists_presets():
+    result = runner.invoke(app, ["configs"])
+    assert result.exit_code == 0, _output(result)
+    lines = result.output.split()
+    assert "gnss_fgo" in lines
+    assert set(list_presets()) <= set(lines)
+
+
+def test_cli_replay_builtin_scenario(tmp_path):
+    out = tmp_path / "run"
+    result = runner.invoke(app, ["replay", "--out", str(out), "--no-progress"])
+    assert result.exit_code == 0, _output(result)
+    for name in OUTPUT_FILES:
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert not [k for k in METRIC_KEYS if k not in metrics]
+    assert metrics["dataset"] == "synthetic_open_sky" and metrics["config"] == "gnss_fgo"
+    assert metrics["availability"] == pytest.approx(1.0)
+    assert metrics["rmse_2d_m"] < 3.0
+    assert "synthetic_open_sky" in result.output
+    assert (out / "replay.log").is_file()
+
+
+@pytest.mark.parametrize("preset", ["gnss_wls", "gnss_ekf"])
+def test_cli_replay_builtin_other_presets(tmp_path, preset):
+    result = runner.invoke(app, ["replay", "--config", preset, "--out", str(tmp_path), "--no-progress"])
+    assert result.exit_code == 0, _output(result)
+    assert json.loads((tmp_path / "metrics.json").read_text())["config"] == preset
+
+
+def test_cli_replay_missing_path(tmp_path):
+    missing = tmp_path / "nonexistent"
+    result = runner.invoke(app, ["replay", str(missing), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2, _output(result)
+    text = _output(result)
+    assert "error" in text.lower()
+    assert str(missing) in text
+    assert not (tmp_path / "out" / "trajectory.csv").exists()
+
+
+def test_cli_replay_nonexistent_root_path(tmp_path):
+    result = runner.invoke(app, ["replay", "/nonexistent", "--out", str(tmp_path)])
+    assert result.exit_code == 2, _output(result)
+    assert "/nonexistent" in _output(result)
+
+
+def test_cli_replay_unknown_config(tmp_path):
+    result = runner.invoke(app, ["replay", "--config", "nope", "--out", str(tmp_path)])
+    assert result.exit_code == 2, _output(result)
+    text = _output(result)
+    assert "nope" in text
+    assert "gnss_fgo" in text  # the presets are listed
+
+
+def test_cli_replay_bad_yaml_config(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("fgo:\n  nonsense: 1\n")
+    result = runner.invoke(app, ["replay", "--config", str(p), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2, _output(result)
+    assert "bad.yaml" in _output(result)
+
+
+def test_cli_no_args_shows_help():
+    result = runner.invoke(app, [])
+    assert "replay" in result.output
+
+
+# ---------------------------------------------------------------------------- real data
+def test_cli_replay_real_data_wls(shared_data, tmp_path):
+    data = shared_data / "urbannav_hk_tst_20190428"
+    if not data.is_dir():
+        pytest.skip(f"{data} not found")
+    out = tmp_path / "tst"
+    result = runner.invoke(app, ["replay", str(data), "--config", "gnss_wls", "--out", str(out), "--no-progress"])
+    assert result.exit_code == 0, _output(result)
+    for name in OUTPUT_FILES:
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["dataset"] == "urbannav_hk_tst_20190428"
+    assert metrics["availability"] == 1.0
+    assert metrics["rmse_2d_m"] < 30.0
