@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal
 
 import gtsam
@@ -13,8 +14,12 @@ _EST = gtsam.noiseModel.mEstimator
 _MAKERS = {"huber": _EST.Huber.Create, "cauchy": _EST.Cauchy.Create, "dcs": _EST.DCS.Create, "tukey": _EST.Tukey.Create}
 
 
+@lru_cache(maxsize=64)
 def m_estimator(kind: RobustKind, k: float):
-    """The GTSAM M-estimator ``kind`` with threshold ``k`` [sigmas] (DCS: ``k`` is Phi); None for 'none'."""
+    """The GTSAM M-estimator ``kind`` with threshold ``k`` [sigmas] (DCS: ``k`` is Phi); None for 'none'.
+
+    Cached: estimators are immutable and shared by every factor with the same kernel.
+    """
     if kind == "none":
         return None
     try:

@@ -177,6 +177,7 @@ def run_stats(result: ReplayResult) -> dict:
         d = np.concatenate(agree)
         stats["isam2_vs_batch_m_median"] = float(np.median(d))
         stats["isam2_vs_batch_m_max"] = float(np.max(d))
+        stats["batch_solver"] = result.estimators[0].cfg.batch.solver  # gnc: a different cost, not a check
     return stats
 
 

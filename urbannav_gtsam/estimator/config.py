@@ -19,9 +19,12 @@ class KernelConfig(BaseModel):
 
 class Isam2Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    relinearize_threshold: float = Field(0.1, gt=0, description="relinearise a variable when its delta exceeds this")
+    relinearize_threshold: float = Field(0.01, gt=0, description="relinearise a variable when its delta exceeds this")
     relinearize_skip: int = Field(10, ge=1, description="check for relinearisation every N updates")
     factorization: Literal["cholesky", "qr"] = "cholesky"
+    extra_steps: int = Field(0, ge=0, description="extra iSAM2 steps (forced relinearisation) after each epoch's update")
+    wildfire_threshold: float = Field(
+        0.001, gt=0, description="stop back-substitution where a variable's update is below this [m, m/s]")
 
 
 class BatchConfig(BaseModel):

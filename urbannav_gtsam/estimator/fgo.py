@@ -65,6 +65,8 @@ class FactorGraphEstimator:
         self._rejected: set[int] = set()  # factor indices GNC rejected (left out of iSAM2)
         self._robust_idx: list[int] = []  # pseudorange/Doppler factor indices
         self._pending: Future | None = None
+        self._last_new_values = gtsam.Values()  # initial values of the previous epoch's keys
+        self._merged_through = -1  # last epoch covered by the latest merged re-solve
         self.batch_results: list[BatchResult] = []
         self.recoveries: list[str] = []
         self.update_times_s: list[float] = []
@@ -107,6 +109,7 @@ class FactorGraphEstimator:
         self._add_gnss_factors(prs, ep, new_f, new_v)
         self._epochs.append(ep)
         self._update_isam(new_f, new_v, ep)
+        self._last_new_values = new_v
         ep.online = self._current_estimate(k, len(prs))
         self._maybe_batch(k)
         self.update_times_s.append(_time.perf_counter() - t_start)
@@ -115,6 +118,8 @@ class FactorGraphEstimator:
     def estimate(self, k: int | None = None) -> Estimate:
         """The current (smoothed-so-far) estimate of epoch k (default: the latest)."""
         k = self.num_epochs - 1 if k is None else k
+        if k < self.num_epochs - 1:
+            self._refresh_values()
         return self._estimate_from(self._values, k, sigma=False)
 
     def covariance(self, k: int | None = None) -> np.ndarray:
@@ -128,6 +133,8 @@ class FactorGraphEstimator:
 
     def smoothed_trajectory(self, with_sigma: bool = True) -> list[Estimate]:
         """All epochs at the current best estimate (after ``finish()``: the final re-solve)."""
+        if self._merged_through != self.num_epochs - 1:
+            self._refresh_values()  # else the running values are the merged full re-solve
         marg = None
         if with_sigma:
             try:
@@ -152,6 +159,7 @@ class FactorGraphEstimator:
 
     def batch_resolve(self) -> Future:
         """Submit a full re-solve of the whole graph to the executor; returns its future."""
+        self._refresh_values()
         graph = gtsam.NonlinearFactorGraph(self.graph)
         if self.cfg.batch.solver == "gnc":
             graph = self._gaussian_copy(graph)
@@ -211,13 +219,32 @@ class FactorGraphEstimator:
         if result.weights is not None:
             self._apply_gnc_weights(result.weights, kb)
         self._values = merged
-        self._rebuild_isam(self.cfg.isam2.factorization)
+        # After GNC the inliers are settled; iSAM2's step on the graph without its outliers
+        # (robust kernels kept) refines the estimate. After LM the result is kept as it is.
+        self._rebuild_isam(self.cfg.isam2.factorization, keep_values=result.weights is None)
+        self._merged_through = kb
+
+    def converge(self, max_steps: int = 20, tol_m: float = 1e-3) -> int:
+        """Iterate iSAM2 (forced relinearisation, no new factors) until its step is below tol_m.
+
+        iSAM2 takes one Gauss-Newton step per update; with robust kernels the newest epochs can
+        lag the optimum. Returns the number of steps taken.
+        """
+        for step in range(1, max_steps + 1):
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+            delta = self._isam.getDelta()
+            biggest = max((float(np.max(np.abs(delta.at(F.X(e.k))))) for e in self._epochs), default=0.0)
+            if biggest < tol_m:
+                break
+        self._refresh_values()
+        return step
 
     def finish(self) -> None:
         """Wait for a pending re-solve, run the final one (if configured) and merge it."""
         if self._pending is not None:
             self._collect(wait=True)
         if self.cfg.batch.final and self.num_epochs > 0:
+            self.converge()
             isam_values = self._isam.calculateEstimate()
             self._pending = self.batch_resolve()
             self._collect(wait=True)
@@ -246,9 +273,13 @@ class FactorGraphEstimator:
             new_f.add(F.prior_scalar(F.B(s, 0), b0, cfg.prior_clock_sigma_m / SPEED_OF_LIGHT))
             new_v.insert(F.B(s, 0), b0)
             self._bias_systems.append(s)
+        self._values.insert(new_v)
 
     def _predict(self, prs, ep, new_f, new_v, clock_m) -> None:
-        """Initial values of epoch k by constant velocity, and the process-model factors."""
+        """Initial values of epoch k by constant velocity, and the process-model factors.
+
+        The new values go into ``new_v`` (for iSAM2) and into the running values at once.
+        """
         cfg = self.cfg
         prev = self._epochs[-1]
         k0, k = prev.k, ep.k
@@ -260,14 +291,10 @@ class FactorGraphEstimator:
         new_v.insert(F.X(k), x)
         new_v.insert(F.V(k), v0)
         new_v.insert(F.D(k), d0)
-        psd = np.full(3, cfg.accel_psd_m2s3)
-        new_f.add(F.constant_velocity(k0, k, prev.t_s, ep.t_s, psd, linear=cfg.use_linear_motion))
         pairs = []
         for s in self._bias_systems:
             new_v.insert(F.B(s, k), self._values.atDouble(F.B(s, k0)) + d0 * dt / SPEED_OF_LIGHT)
             pairs.append((F.B(s, k0), F.B(s, k)))
-        for f in F.clock(pairs, k0, k, dt, cfg.clock_bias_psd_m2s, cfg.clock_drift_psd_m2s3):
-            new_f.add(f)
         for s in prs.systems:  # a system seen for the first time starts its own clock chain
             if s not in self._bias_systems:
                 b0 = clock_m.get(s)
@@ -276,6 +303,15 @@ class FactorGraphEstimator:
                 new_f.add(F.prior_scalar(F.B(s, k), b0, 1e4 / SPEED_OF_LIGHT))
                 self._bias_systems.append(s)
                 log.info("epoch %d: %s clock chain starts", k, s)
+        self._values.insert(new_v)
+        # The linear process models are anchored at the initial values of both epochs: any
+        # point serves (the models are linear), and a small Values is cheap to hand over.
+        lin = gtsam.Values(self._last_new_values)
+        lin.insert(new_v)
+        psd = np.full(3, cfg.accel_psd_m2s3)
+        new_f.add(F.constant_velocity(k0, k, prev.t_s, ep.t_s, psd, linear=cfg.use_linear_motion, linearization=lin))
+        for f in F.clock(pairs, k0, k, dt, cfg.clock_bias_psd_m2s, cfg.clock_drift_psd_m2s3, lin):
+            new_f.add(f)
 
     def _add_gnss_factors(self, prs: PseudorangeSet, ep: _Epoch, new_f, new_v) -> None:
         cfg = self.cfg
@@ -307,19 +343,34 @@ class FactorGraphEstimator:
     # ------------------------------------------------------------------ iSAM2
     def _new_isam(self, factorization: str) -> gtsam.ISAM2:
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(self.cfg.isam2.relinearize_threshold)
+        p.setRelinearizeThreshold(self._relinearize_thresholds())
         p.relinearizeSkip = self.cfg.isam2.relinearize_skip
         p.enablePartialRelinearizationCheck = True  # check only the cliques the update touched
         p.setFactorization("QR" if factorization == "qr" else "CHOLESKY")
+        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self.cfg.isam2.wildfire_threshold))
         return gtsam.ISAM2(p)
+
+    def _relinearize_thresholds(self) -> gtsam.ISAM2ThresholdMap:
+        """Per variable type: the config's threshold [m, m/s] for position, velocity and drift;
+        for the clock biases, held in seconds, the same length over c (else a clock would
+        never be relinearised, and the robust weights of its pseudoranges would go stale)."""
+        th = self.cfg.isam2.relinearize_threshold
+        m = gtsam.ISAM2ThresholdMap()
+        m.insert(("x", np.full(3, th)))
+        m.insert(("v", np.full(3, th)))
+        m.insert(("d", np.full(1, th)))
+        for s in SYSTEMS:
+            m.insert((chr(gtsam.Symbol(F.B(s, 0)).chr()), np.full(1, th / SPEED_OF_LIGHT)))
+        return m
 
     def _update_isam(self, new_f: gtsam.NonlinearFactorGraph, new_v: gtsam.Values, ep: _Epoch) -> None:
         for i in range(new_f.size()):
             self.graph.add(new_f.at(i))
-        self._values.insert(new_v)
         try:
             self._isam.update(new_f, new_v)
-            self._values = self._isam.calculateEstimate() if ep.k % 50 == 0 else self._latest_into_values(ep.k)
+            for _ in range(self.cfg.isam2.extra_steps):
+                self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+            self._latest_into_values(ep.k)  # older epochs are refreshed when needed (_refresh_values)
         except RuntimeError as exc:
             msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             log.warning("epoch %d (%s): iSAM2 update failed: %s; rebuilding with QR", ep.k, ep.time, msg)
@@ -330,6 +381,10 @@ class FactorGraphEstimator:
                 log.warning("epoch %d: QR rebuild failed too (%s); adding loose priors on epoch %d", ep.k, exc2, ep.k)
                 self._add_loose_priors(ep.k)
                 self._rebuild_isam("qr")
+
+    def _refresh_values(self) -> None:
+        """Bring every key of the running values up to the iSAM2 estimate (O(n): not per epoch)."""
+        self._values = self._isam.calculateEstimate()
 
     def _latest_into_values(self, k: int) -> gtsam.Values:
         """Refresh the values of the newest epoch (cheap) instead of the whole estimate."""
@@ -342,10 +397,16 @@ class FactorGraphEstimator:
             vals.update(key, new)
         return vals
 
-    def _rebuild_isam(self, factorization: str) -> None:
+    def _rebuild_isam(self, factorization: str, keep_values: bool = False) -> None:
+        """A fresh iSAM2 over the active graph, linearised at the running values.
+
+        ``keep_values``: keep those values as the estimate (a merged re-solve) instead of
+        taking iSAM2's first step from them.
+        """
         self._isam = self._new_isam(factorization)
         self._isam.update(self._active_graph(), self._values)
-        self._values = self._isam.calculateEstimate()
+        if not keep_values:
+            self._values = self._isam.calculateEstimate()
 
     def _active_graph(self) -> gtsam.NonlinearFactorGraph:
         if not self._rejected:
