@@ -22,7 +22,7 @@ DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urba
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", nargs="?", type=Path, default=DEFAULT)
-    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo,gnss_fgo_gnc")
+    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo_lm,gnss_fgo")
     ap.add_argument("--out", type=Path, default=Path("results/compare"))
     args = ap.parse_args(argv)
     if not args.dataset.exists():

@@ -259,7 +259,8 @@ def test_gnc_batch_succeeds_and_rejects_outliers(gnc_run, scenario):
     assert est.recoveries == [], est.recoveries
     assert est.batch_results and est.batch_results[-1].weights is not None
     out_w, in_w = [], []
-    for k, (_, ids, w) in enumerate(est.satellite_weights()):
+    for k, lab in enumerate(est.satellite_labels()):
+        ids, w = lab.sat_id, lab.weight
         m = np.isin(ids, bad) & (k in OUTLIER_EPOCHS)
         out_w += list(w[m])
         in_w += list(w[~m])
@@ -278,7 +279,8 @@ def test_robust_kernel_weights_flag_outliers(scenario, frontend):
     est.finish()
     assert est.recoveries == []
     out_w, in_w = [], []
-    for k, (_, ids, w) in enumerate(est.satellite_weights()):
+    for k, lab in enumerate(est.satellite_labels()):
+        ids, w = lab.sat_id, lab.weight
         m = np.isin(ids, bad) & (k in OUTLIER_EPOCHS)
         out_w += list(w[m])
         in_w += list(w[~m])
@@ -505,3 +507,46 @@ def test_fgo_qr_factorization(scenario, frontend):
     assert est.recoveries == []
     e2, _ = _errors(online, scenario)
     assert np.median(e2) < 1.5
+
+
+def test_satellite_labels_residuals(scenario, frontend):
+    """Labels carry each pseudorange's residual [m] at the estimate: +80 m outliers stand out."""
+    epochs, bad = _outlier_epochs(scenario)
+    est = FactorGraphEstimator(_cfg(executor="inline", every_n_epochs=0))
+    _feed(est, epochs, frontend)
+    est.finish()
+    labels = est.satellite_labels()
+    assert len(labels) == est.num_epochs
+    k = OUTLIER_EPOCHS[0]
+    m = np.isin(labels[k].sat_id, bad)
+    assert np.all(labels[k].residual_m[m] > 50.0)
+    assert np.all(np.abs(labels[k].residual_m[~m]) < 10.0)
+    assert labels[k].elevation_rad.shape == labels[k].sat_id.shape
+
+
+def test_isam2_failure_is_recovered(scenario, frontend, caplog, monkeypatch):
+    """An iSAM2 update that throws (e.g. an indeterminant system) is logged and rebuilt with QR."""
+    est = FactorGraphEstimator(_cfg(executor="inline", every_n_epochs=0))
+    calls = {"n": 0}
+
+    class Flaky:
+        def __init__(self, inner):
+            self._inner = inner
+
+        def update(self, *a, **kw):
+            calls["n"] += 1
+            if calls["n"] == 6:
+                raise RuntimeError("Indeterminant linear system detected while working near variable x5")
+            return self._inner.update(*a, **kw)
+
+        def __getattr__(self, name):
+            return getattr(self._inner, name)
+
+    est._isam = Flaky(est._isam)
+    with caplog.at_level(logging.WARNING, logger="urbannav_gtsam.estimator"):
+        _feed(est, scenario.epochs[:20], frontend)
+    assert est.recoveries and "Indeterminant" in est.recoveries[0]
+    assert any("rebuilding with QR" in r.getMessage() for r in caplog.records)
+    assert est.num_epochs == 20
+    e2, _ = _errors(est.online_trajectory(), scenario)
+    assert np.median(e2) < 2.0

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
-from urbannav_gtsam.records import SECONDS_PER_WEEK, Estimate, GpsTime
+from urbannav_gtsam.records import SECONDS_PER_WEEK, Estimate, GpsTime, SatelliteLabels
 
 CSV_HEADER = "gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m"
 
@@ -76,4 +76,22 @@ def write_trajectory_tum(path: Path, estimates: list[Estimate], origin_ecef_m: n
         t = est.time.week * SECONDS_PER_WEEK + est.time.tow
         lines.append(f"{t:.3f} {enu[0]:.4f} {enu[1]:.4f} {enu[2]:.4f} 0 0 0 1")
     path.write_text("\n".join(lines) + ("\n" if lines else ""), encoding="utf-8")
+    return path
+
+
+SATELLITES_HEADER = "gps_week,tow_s,sat_id,system,elevation_deg,cn0_dbhz,residual_m,weight"
+
+
+def write_satellites_csv(path: Path, labels: list[SatelliteLabels]) -> Path:
+    """Per epoch and satellite: elevation [deg], C/N0 [dB-Hz], pseudorange residual [m] at the
+    estimate and the estimator's inlier weight in [0, 1] (header :data:`SATELLITES_HEADER`)."""
+    path = _prepare(path)
+    lines = [SATELLITES_HEADER]
+    for lab in labels:
+        for i in range(len(lab.sat_id)):
+            lines.append(
+                f"{lab.time.week:d},{lab.time.tow:.6f},{lab.sat_id[i]},{lab.system[i]},"
+                f"{np.degrees(lab.elevation_rad[i]):.2f},{lab.cn0_dbhz[i]:.1f},{lab.residual_m[i]:.3f},{lab.weight[i]:.4f}"
+            )
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path

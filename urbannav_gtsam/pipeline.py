@@ -182,9 +182,10 @@ def run_stats(result: ReplayResult) -> dict:
 
 
 def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_dir: Path) -> dict | None:
-    """Write trajectory.csv, trajectory_tum.txt and (with truth) metrics.json; return the metrics."""
+    """Write trajectory.csv, trajectory_tum.txt, satellites.csv (factor graph: per-satellite
+    residuals and inlier weights) and, with truth, metrics.json; return the metrics."""
     from .metrics import compute_metrics, write_metrics
-    from .outputs import write_trajectory_csv, write_trajectory_tum
+    from .outputs import write_satellites_csv, write_trajectory_csv, write_trajectory_tum
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -192,6 +193,8 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     origin = dataset.origin_ecef_m if dataset.origin_ecef_m is not None else (
         result.estimates[0].pos_ecef_m if result.estimates else np.zeros(3))
     write_trajectory_tum(out_dir / "trajectory_tum.txt", result.estimates, origin)
+    if result.estimators:
+        write_satellites_csv(out_dir / "satellites.csv", [lab for e in result.estimators for lab in e.satellite_labels()])
     span = dataset.span_s
     metrics = None
     if dataset.truth is not None:

@@ -163,3 +163,21 @@ class Estimate:
     sigma_enu_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     clock_bias_m: dict[str, float] = field(default_factory=dict)
     n_sats: int = 0
+
+
+@dataclass
+class SatelliteLabels:
+    """Per-satellite labels of one epoch for reports and the viewer (arrays of length N).
+
+    ``residual_m``: pseudorange residual at the estimate [m] (measured minus predicted);
+    ``weight``: the inlier weight the estimator gave it, in [0, 1] (robust kernel or GNC).
+    Later front-ends add LOS/NLOS labels here.
+    """
+
+    time: GpsTime
+    sat_id: np.ndarray
+    system: np.ndarray
+    elevation_rad: np.ndarray
+    cn0_dbhz: np.ndarray
+    residual_m: np.ndarray
+    weight: np.ndarray

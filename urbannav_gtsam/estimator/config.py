@@ -32,10 +32,12 @@ class BatchConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     every_n_epochs: int = Field(100, ge=0, description="submit a full re-solve every N epochs; 0 = never during replay")
-    solver: Literal["lm", "gnc"] = "lm"
+    solver: Literal["lm", "gnc"] = Field("lm", description="solver of the periodic re-solves")
+    final_solver: Literal["lm", "gnc"] | None = Field(None, description="solver of the final re-solve (None: as solver)")
     gnc_loss: Literal["tls", "gm"] = "tls"
     gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 probability of the GNC inlier threshold")
     max_iterations: int = Field(100, ge=1)
+    relative_error_tol: float = Field(1e-5, gt=0, description="LM stops when the cost falls by less than this fraction")
     final: bool = Field(True, description="run one last re-solve at the end of the replay and report it")
     merge: bool = Field(True, description="merge background results back into iSAM2 (with GNC: drop its outliers)")
     executor: Literal["thread", "inline"] = "thread"
@@ -63,7 +65,9 @@ class FgoConfig(BaseModel):
 
     @property
     def use_linear_motion(self) -> bool:
-        return self.batch.solver == "gnc" if self.linear_motion is None else self.linear_motion
+        if self.linear_motion is not None:
+            return self.linear_motion
+        return "gnc" in (self.batch.solver, self.batch.final_solver)
 
 
 class EkfConfig(BaseModel):

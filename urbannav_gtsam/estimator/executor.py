@@ -28,6 +28,7 @@ class BatchJob:
     gnc_loss: str = "tls"
     gnc_inlier_probability: float = 0.99
     max_iterations: int = 100
+    relative_error_tol: float = 1e-5
     robust_factor_indices: list[int] = field(default_factory=list)
 
 
@@ -47,7 +48,7 @@ def solve(job: BatchJob) -> BatchResult:
     t0 = time.perf_counter()
     lm = gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(job.max_iterations)
-    lm.setRelativeErrorTol(1e-6)
+    lm.setRelativeErrorTol(job.relative_error_tol)
     lm.setAbsoluteErrorTol(1e-6)
     err0 = job.graph.error(job.initial)
     weights = None

@@ -22,7 +22,7 @@ import numpy as np
 import factors as F
 
 from ..geodesy import ecef_to_lla, enu_rotation
-from ..records import SPEED_OF_LIGHT, SYSTEMS, Estimate, GpsTime, PseudorangeSet
+from ..records import SPEED_OF_LIGHT, SYSTEMS, Estimate, GpsTime, PseudorangeSet, SatelliteLabels
 from .config import FgoConfig
 from .executor import BatchExecutor, BatchJob, BatchResult, make_executor, solve
 
@@ -40,6 +40,9 @@ class _Epoch:
     t_s: float  # seconds since the first epoch
     systems: list[str]
     sat_id: np.ndarray
+    system: np.ndarray
+    elevation_rad: np.ndarray
+    cn0_dbhz: np.ndarray
     pr_factor_idx: list[int] = field(default_factory=list)
     pr_whitened: np.ndarray | None = None
     weights: np.ndarray | None = None  # per satellite: robust / GNC inlier weight in [0, 1]
@@ -97,7 +100,8 @@ class FactorGraphEstimator:
         t_s = 0.0 if k == 0 else prs.time - self._epochs[0].time
         if k > 0 and t_s <= self._epochs[-1].t_s:
             raise ValueError(f"epoch at {prs.time} is not after the previous one at {self._epochs[-1].time}")
-        ep = _Epoch(k, prs.time, t_s, prs.systems, np.asarray(prs.sat_id))
+        ep = _Epoch(k, prs.time, t_s, prs.systems, np.asarray(prs.sat_id), np.asarray(prs.system),
+                    np.asarray(prs.elevation_rad), np.asarray(prs.cn0_dbhz))
         new_f = gtsam.NonlinearFactorGraph()
         new_v = gtsam.Values()
         if k == 0:
@@ -149,28 +153,38 @@ class FactorGraphEstimator:
             out.append(est)
         return out
 
-    def satellite_weights(self) -> list[tuple[GpsTime, np.ndarray, np.ndarray]]:
-        """Per epoch: (time, satellite ids, inlier weight in [0, 1]) of its pseudoranges."""
+    def satellite_labels(self) -> list[SatelliteLabels]:
+        """Per epoch: each pseudorange's residual at the current estimate and its inlier weight
+        (GNC's weight where a GNC re-solve covered the epoch, else the robust kernel's)."""
         out = []
         for ep in self._epochs:
-            w = ep.weights if ep.weights is not None else self._kernel_weights(ep)
-            out.append((ep.time, ep.sat_id, w))
+            resid, whitened = self._pseudorange_residuals(ep)
+            if ep.weights is not None:
+                w = ep.weights
+            else:
+                w = F.robust_weight(self.cfg.pseudorange_kernel.kind, self.cfg.pseudorange_kernel.k, whitened)
+            out.append(SatelliteLabels(ep.time, ep.sat_id, ep.system, ep.elevation_rad, ep.cn0_dbhz, resid, w))
         return out
 
-    def batch_resolve(self) -> Future:
-        """Submit a full re-solve of the whole graph to the executor; returns its future."""
+    def batch_resolve(self, solver: str | None = None) -> Future:
+        """Submit a full re-solve of the whole graph to the executor; returns its future.
+
+        ``solver``: "lm" or "gnc" (default: the config's periodic solver).
+        """
+        solver = solver or self.cfg.batch.solver
         self._refresh_values()
         graph = gtsam.NonlinearFactorGraph(self.graph)
-        if self.cfg.batch.solver == "gnc":
+        if solver == "gnc":
             graph = self._gaussian_copy(graph)
         job = BatchJob(
             graph=graph,
             initial=gtsam.Values(self._values),
             last_epoch=self.num_epochs - 1,
-            solver=self.cfg.batch.solver,
+            solver=solver,
             gnc_loss=self.cfg.batch.gnc_loss,
             gnc_inlier_probability=self.cfg.batch.gnc_inlier_probability,
             max_iterations=self.cfg.batch.max_iterations,
+            relative_error_tol=self.cfg.batch.relative_error_tol,
             robust_factor_indices=list(self._robust_idx),
         )
         return self._executor.submit(job)
@@ -246,7 +260,7 @@ class FactorGraphEstimator:
         if self.cfg.batch.final and self.num_epochs > 0:
             self.converge()
             isam_values = self._isam.calculateEstimate()
-            self._pending = self.batch_resolve()
+            self._pending = self.batch_resolve(self.cfg.batch.final_solver or self.cfg.batch.solver)
             self._collect(wait=True)
             if self.batch_results:
                 final = self.batch_results[-1].values
@@ -451,16 +465,18 @@ class FactorGraphEstimator:
         for ep in self._epochs[: last_epoch + 1]:
             ep.weights = np.array([weights[i] if i < weights.shape[0] else 1.0 for i in ep.pr_factor_idx])
 
-    def _kernel_weights(self, ep: _Epoch) -> np.ndarray:
-        kind, kk = self.cfg.pseudorange_kernel.kind, self.cfg.pseudorange_kernel.k
-        errs = []
+    def _pseudorange_residuals(self, ep: _Epoch) -> tuple[np.ndarray, np.ndarray]:
+        """Measured minus predicted pseudorange [m] and the same over its sigma."""
+        resid, whitened = [], []
         for i in ep.pr_factor_idx:
             f = self.graph.at(i)
-            # whitened error of the Gaussian part: sqrt(2 * error) of an unwhitened residual
-            r = float(np.asarray(f.unwhitenedError(self._values))[0])
-            sigma = float(np.sqrt(1.0 / np.asarray(_noise_information(f))).ravel()[0])
-            errs.append(r / sigma)
-        return F.robust_weight(kind, kk, np.asarray(errs))
+            r = -float(np.asarray(f.unwhitenedError(self._values))[0])  # the factor gives predicted - measured
+            model = f.noiseModel()
+            if isinstance(model, gtsam.noiseModel.Robust):
+                model = model.noise()
+            resid.append(r)
+            whitened.append(r / float(model.sigmas()[0]))
+        return np.asarray(resid), np.asarray(whitened)
 
     # ------------------------------------------------------------------ helpers
     def _epoch_keys(self, k: int) -> list[int]:
@@ -499,14 +515,6 @@ class FactorGraphEstimator:
         lat, lon, _ = ecef_to_lla(pos)
         r = enu_rotation(float(lat), float(lon))
         return np.sqrt(np.clip(np.diag(r @ cov_ecef @ r.T), 0.0, None))
-
-
-def _noise_information(f) -> np.ndarray:
-    """Diagonal information of a 1-D noise model (unwrapping a Robust model)."""
-    model = f.noiseModel()
-    if isinstance(model, gtsam.noiseModel.Robust):
-        model = model.noise()
-    return np.diag(np.asarray(model.R()) ** 2) if hasattr(model, "R") else np.ones(1)
 
 
 __all__ = ["FactorGraphEstimator", "solve"]
