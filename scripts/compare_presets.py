@@ -49,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{m['p95_2d_m']:8.2f}{online_s}{m['rmse_2d_m'] / base:16.2f}{m['runtime_s']:8.1f}s")
         st = m.get("stats", {})
         if "isam2_vs_batch_m_median" in st:
-            print(f"{'':<16}iSAM2 (converged) vs final {st.get('batch_solver', 'lm').upper()} on the same graph: median {st['isam2_vs_batch_m_median']:.3f} m, "
-                  f"max {st['isam2_vs_batch_m_max']:.2f} m; iSAM2 update p50 {st['isam2_update_ms_p50']:.1f} ms")
+            print(f"{'':<16}iSAM2 (converged) vs final {st.get('final_solver', 'lm').upper()} on the same graph: median {st['isam2_vs_batch_m_median']:.3f} m, "
+                  f"p95 {st['isam2_vs_batch_m_p95']:.3f} m, max {st['isam2_vs_batch_m_max']:.2f} m; iSAM2 update p50 {st['isam2_update_ms_p50']:.1f} ms")
     return 0
 
 

@@ -176,8 +176,10 @@ def run_stats(result: ReplayResult) -> dict:
     if agree:
         d = np.concatenate(agree)
         stats["isam2_vs_batch_m_median"] = float(np.median(d))
+        stats["isam2_vs_batch_m_p95"] = float(np.percentile(d, 95))
         stats["isam2_vs_batch_m_max"] = float(np.max(d))
-        stats["batch_solver"] = result.estimators[0].cfg.batch.solver  # gnc: a different cost, not a check
+        bcfg = result.estimators[0].cfg.batch
+        stats["final_solver"] = bcfg.final_solver or bcfg.solver  # gnc: a different cost, so not a check
     return stats
 
 

@@ -39,6 +39,9 @@ class BatchConfig(BaseModel):
     max_iterations: int = Field(100, ge=1)
     relative_error_tol: float = Field(1e-5, gt=0, description="LM stops when the cost falls by less than this fraction")
     final: bool = Field(True, description="run one last re-solve at the end of the replay and report it")
+    merge_lag_epochs: int | None = Field(
+        10, ge=1, description="merge a background re-solve this many epochs after submitting it (waits if not done): "
+        "reproducible replays; None merges whenever it is done")
     merge: bool = Field(True, description="merge background results back into iSAM2 (with GNC: drop its outliers)")
     executor: Literal["thread", "inline"] = "thread"
 

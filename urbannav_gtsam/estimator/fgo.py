@@ -68,6 +68,7 @@ class FactorGraphEstimator:
         self._rejected: set[int] = set()  # factor indices GNC rejected (left out of iSAM2)
         self._robust_idx: list[int] = []  # pseudorange/Doppler factor indices
         self._pending: Future | None = None
+        self._pending_epoch = -1  # epoch at which the pending re-solve was submitted
         self._last_new_values = gtsam.Values()  # initial values of the previous epoch's keys
         self._merged_through = -1  # last epoch covered by the latest merged re-solve
         self.batch_results: list[BatchResult] = []
@@ -443,10 +444,21 @@ class FactorGraphEstimator:
 
     # ------------------------------------------------------------------ batch
     def _maybe_batch(self, k: int) -> None:
-        self._collect(wait=False)
+        """Merge a finished re-solve, and submit a new one every N epochs.
+
+        With ``merge_lag_epochs`` set, a re-solve is merged exactly that many epochs after it
+        was submitted (waiting for it if needed), so a replay does not depend on thread timing.
+        """
+        lag = self.cfg.batch.merge_lag_epochs
+        if self._pending is not None and lag is not None:
+            if k >= self._pending_epoch + lag:
+                self._collect(wait=True)
+        else:
+            self._collect(wait=False)
         n = self.cfg.batch.every_n_epochs
         if n > 0 and self._pending is None and (k + 1) % n == 0:
             self._pending = self.batch_resolve()
+            self._pending_epoch = k
 
     def _collect(self, wait: bool) -> None:
         if self._pending is None or (not wait and not self._pending.done()):
