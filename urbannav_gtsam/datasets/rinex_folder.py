@@ -112,6 +112,27 @@ def load_rinex_epochs(
     return epochs, iono
 
 
+def require_rinex_files(folder: Path) -> tuple[list[Path], list[Path]]:
+    """The obs and nav files of ``folder``; a :class:`DatasetError` naming it if either is missing."""
+    obs, nav = find_rinex_files(folder)
+    if not obs:
+        raise DatasetError(f"{folder}: no RINEX observation files (*.obs, *.rnx, *.YYo)")
+    if not nav:
+        raise DatasetError(f"{folder}: no RINEX navigation files (*.nav, *.YYn, *.YYg, *.YYl, *.YYb, *.YYp, *_MN.rnx)")
+    return obs, nav
+
+
+def load_gnss(dataset: Dataset, obs: list[Path], nav: list[Path], systems: Sequence[str], where: Path,
+              clip_to_truth: bool, truth_margin_s: float) -> None:
+    """Fill a dataset's GNSS epochs (clipped to its truth window if asked), iono and origin."""
+    dataset.obs_paths, dataset.nav_paths = obs, nav
+    dataset.systems = tuple(systems)
+    epochs, dataset.iono_params = load_rinex_epochs(obs, nav, dataset.systems, where)
+    dataset.gnss_epochs = clip_epochs_to_truth(epochs, dataset.truth, truth_margin_s) if clip_to_truth else epochs
+    dataset.origin_ecef_m = read_approx_position(obs[0])
+    dataset._origin_from_truth()
+
+
 class RinexFolderDataset(Dataset):
     """A folder (or one obs file and its folder) of RINEX obs + nav files, optional truth.
 
@@ -139,25 +160,14 @@ class RinexFolderDataset(Dataset):
             if not is_obs_file(path):
                 raise DatasetError(f"{path}: not a RINEX observation file (*.obs, *.rnx, *.YYo)")
             folder, obs = path.parent, [path]
-            nav = find_rinex_files(folder)[1]
+            nav = require_rinex_files(folder)[1]  # the folder holds this obs file, so only nav can be missing
         else:
             folder = path
-            obs, nav = find_rinex_files(folder)
-        if not obs:
-            raise DatasetError(f"{folder}: no RINEX observation files (*.obs, *.rnx, *.YYo)")
-        if not nav:
-            raise DatasetError(
-                f"{folder}: no RINEX navigation files (*.nav, *.YYn, *.YYg, *.YYl, *.YYb, *.YYp, *_MN.rnx)"
-            )
+            obs, nav = require_rinex_files(folder)
         self.name = path.stem if path.is_file() else path.name
         self.path = path
-        self.obs_paths, self.nav_paths = obs, nav
-        self.systems = tuple(systems)
         self.truth = _load_truth(truth, truth_options)
-        epochs, self.iono_params = load_rinex_epochs(obs, nav, self.systems, folder)
-        self.gnss_epochs = clip_epochs_to_truth(epochs, self.truth, truth_margin_s) if clip_to_truth else epochs
-        self.origin_ecef_m = read_approx_position(obs[0])
-        self._origin_from_truth()
+        load_gnss(self, obs, nav, systems, folder, clip_to_truth, truth_margin_s)
 
 
 def _load_truth(truth: Path | None, options: Mapping[str, Any] | None) -> Truth | None:

@@ -19,8 +19,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from urbannav_gtsam.datasets.base import Dataset, DatasetError, clip_epochs_to_truth
-from urbannav_gtsam.datasets.rinex_folder import find_rinex_files, load_rinex_epochs, read_approx_position
+from urbannav_gtsam.datasets.base import Dataset, DatasetError
+from urbannav_gtsam.datasets.rinex_folder import load_gnss, require_rinex_files
 from urbannav_gtsam.datasets.truth import read_truth
 
 DEFAULT_TRUTH_NAME = "span_cpt_llh.csv"
@@ -62,15 +62,9 @@ class UrbanNavDataset(Dataset):
         if not is_urbannav_folder(path):
             raise DatasetError(f"{path}: not an UrbanNav folder (expected gnss/ and groundtruth/ subfolders)")
         gnss = path / "gnss"
-        obs, nav = find_rinex_files(gnss)
-        if not obs:
-            raise DatasetError(f"{gnss}: no RINEX observation files (*.obs, *.rnx, *.YYo)")
-        if not nav:
-            raise DatasetError(f"{gnss}: no RINEX navigation files (*.nav, *.YYn, *.YYb, *.YYg, *.YYl, *.YYp, *_MN.rnx)")
+        obs, nav = require_rinex_files(gnss)
         self.name = path.name
         self.path = path
-        self.obs_paths, self.nav_paths = obs, nav
-        self.systems = tuple(systems)
         truth_path = Path(truth) if truth is not None else _default_truth(path)
         if truth_path is None:
             raise DatasetError(f"{path / 'groundtruth'}: no truth file ({DEFAULT_TRUTH_NAME} or one *_llh.csv)")
@@ -81,7 +75,4 @@ class UrbanNavDataset(Dataset):
         self.buildings = buildings[0] if buildings else None
         self.lidar_odometry = path / "lidar_odometry" if (path / "lidar_odometry").is_dir() else None
         self.calibration = path / "calibration" if (path / "calibration").is_dir() else None
-        epochs, self.iono_params = load_rinex_epochs(obs, nav, self.systems, gnss)
-        self.gnss_epochs = clip_epochs_to_truth(epochs, self.truth, truth_margin_s) if clip_to_truth else epochs
-        self.origin_ecef_m = read_approx_position(obs[0])
-        self._origin_from_truth()
+        load_gnss(self, obs, nav, systems, gnss, clip_to_truth, truth_margin_s)
