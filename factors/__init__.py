@@ -11,6 +11,20 @@ from .priors import between_point3, prior_point3, prior_scalar
 from .robust import m_estimator, robust, robust_weight
 
 __all__ = [
-    "B", "D", "V", "X", "describe", "pseudorange", "doppler", "constant_velocity", "clock",
-    "wnoa_covariance", "prior_point3", "prior_scalar", "between_point3", "robust", "robust_weight", "m_estimator",
+    "B",
+    "D",
+    "V",
+    "X",
+    "between_point3",
+    "clock",
+    "constant_velocity",
+    "describe",
+    "doppler",
+    "m_estimator",
+    "prior_point3",
+    "prior_scalar",
+    "pseudorange",
+    "robust",
+    "robust_weight",
+    "wnoa_covariance",
 ]

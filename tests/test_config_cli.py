@@ -9,7 +9,13 @@ import pytest
 from typer.testing import CliRunner
 
 from urbannav_gtsam.cli import app
-from urbannav_gtsam.config import ConfigError, RunConfig, list_presets, load_config, resolve_config_path
+from urbannav_gtsam.config import (
+    ConfigError,
+    RunConfig,
+    list_presets,
+    load_config,
+    resolve_config_path,
+)
 
 METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
                "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions")

@@ -25,7 +25,12 @@ from urbannav_gtsam.gnss.corrections import (
 from urbannav_gtsam.gnss.frontend import GnssFrontEnd, clock_tag_offset_s
 from urbannav_gtsam.gnss.rinex import RinexData, RinexError, read_rinex
 from urbannav_gtsam.gnss.weighting import pseudorange_sigma
-from urbannav_gtsam.gnss.wls import first_fix, predicted_pseudorange_m, solve_wls, wls_velocity
+from urbannav_gtsam.gnss.wls import (
+    first_fix,
+    predicted_pseudorange_m,
+    solve_wls,
+    wls_velocity,
+)
 from urbannav_gtsam.records import SPEED_OF_LIGHT, GnssEpoch, GpsTime
 
 TST_OBS = "COM3_190428_124409.obs"
@@ -34,7 +39,7 @@ ION_TST = np.array([9.3132e-09, 1.4901e-08, -5.9605e-08, -1.1921e-07, 8.8064e04,
 HK_ECEF = np.array([-2418300.0, 5386060.0, 2405270.0])
 
 
-def _arr(values) -> "rtk.Arr1Ddouble":
+def _arr(values) -> rtk.Arr1Ddouble:
     a = rtk.Arr1Ddouble(len(values))
     for i, v in enumerate(values):
         a[i] = float(v)
@@ -78,7 +83,7 @@ def rtk_tst(tst_dir: Path):
     return obs, nav, idx
 
 
-def _pntpos_opt() -> "rtk.prcopt_t":
+def _pntpos_opt() -> rtk.prcopt_t:
     """prcopt for pntpos: GPS+BDS, 15 deg mask, broadcast iono, Saastamoinen (RTKLIB defaults else)."""
     opt, d = rtk.prcopt_t(), rtk.prcopt_default
     for name in ("mode", "nf", "sateph", "maxgdop", "niter"):
@@ -114,7 +119,7 @@ def test_read_tst_epochs(tst: RinexData) -> None:
     g = ep.system == "G"
     assert np.allclose(ep.wavelength_m[g], WAVELENGTH_L1_M)
     assert np.allclose(ep.wavelength_m[~g], SPEED_OF_LIGHT / 1.561098e9)
-    assert np.all((np.linalg.norm(ep.sat_pos_ecef_m, axis=1) > 2.0e7))
+    assert np.all(np.linalg.norm(ep.sat_pos_ecef_m, axis=1) > 2.0e7)
     assert np.nanmin(ep.cn0_dbhz) > 5 and np.nanmax(ep.cn0_dbhz) < 60
 
 

@@ -11,8 +11,18 @@ import pytest
 
 from urbannav_gtsam.datasets import make_open_sky_scenario
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, enu_rotation
-from urbannav_gtsam.metrics import ACCURACY_KEYS, compute_metrics, epoch_errors_enu, write_metrics
-from urbannav_gtsam.outputs import CSV_HEADER, read_trajectory_csv, write_trajectory_csv, write_trajectory_tum
+from urbannav_gtsam.metrics import (
+    ACCURACY_KEYS,
+    compute_metrics,
+    epoch_errors_enu,
+    write_metrics,
+)
+from urbannav_gtsam.outputs import (
+    CSV_HEADER,
+    read_trajectory_csv,
+    write_trajectory_csv,
+    write_trajectory_tum,
+)
 from urbannav_gtsam.records import Estimate, Truth
 
 CONTRACT_KEYS = [

@@ -6,7 +6,6 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -31,10 +30,10 @@ def _setup_logging(verbose: bool, out: Path | None) -> None:
 
 @app.command()
 def replay(
-    path: Optional[Path] = typer.Argument(None, help="dataset folder or RINEX obs file; omit for the built-in scenario"),
+    path: Path | None = typer.Argument(None, help="dataset folder or RINEX obs file; omit for the built-in scenario"),
     config: str = typer.Option("gnss_fgo", "--config", "-c", help="preset name or YAML file"),
     out: Path = typer.Option(Path("results"), "--out", "-o", help="output folder"),
-    truth: Optional[Path] = typer.Option(None, "--truth", help="truth file (week,tow,lat,lon,h CSV or TUM)"),
+    truth: Path | None = typer.Option(None, "--truth", help="truth file (week,tow,lat,lon,h CSV or TUM)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:

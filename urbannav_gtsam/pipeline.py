@@ -187,7 +187,11 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     """Write trajectory.csv, trajectory_tum.txt, satellites.csv (factor graph: per-satellite
     residuals and inlier weights) and, with truth, metrics.json; return the metrics."""
     from .metrics import compute_metrics, write_metrics
-    from .outputs import write_satellites_csv, write_trajectory_csv, write_trajectory_tum
+    from .outputs import (
+        write_satellites_csv,
+        write_trajectory_csv,
+        write_trajectory_tum,
+    )
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

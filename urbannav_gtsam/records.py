@@ -27,11 +27,11 @@ class GpsTime:
     week: int
     tow: float
 
-    def __sub__(self, other: "GpsTime") -> float:
+    def __sub__(self, other: GpsTime) -> float:
         """Difference in seconds."""
         return (self.week - other.week) * SECONDS_PER_WEEK + (self.tow - other.tow)
 
-    def add(self, seconds: float) -> "GpsTime":
+    def add(self, seconds: float) -> GpsTime:
         """This time plus ``seconds`` (normalised into [0, 604800))."""
         week, tow = self.week, self.tow + seconds
         while tow >= SECONDS_PER_WEEK:
@@ -90,7 +90,7 @@ class GnssEpoch:
     def __len__(self) -> int:
         return int(self.pseudorange_m.shape[0])
 
-    def select(self, mask: np.ndarray) -> "GnssEpoch":
+    def select(self, mask: np.ndarray) -> GnssEpoch:
         """A copy holding only the satellites where ``mask`` is True."""
         kwargs = {"time": self.time}
         for name in self.__dataclass_fields__:

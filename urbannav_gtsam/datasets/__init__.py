@@ -15,8 +15,16 @@ from pathlib import Path
 from typing import Any
 
 from urbannav_gtsam.datasets.base import Dataset, DatasetError, clip_epochs_to_truth
-from urbannav_gtsam.datasets.rinex_folder import RinexFolderDataset, find_rinex_files, is_obs_file
-from urbannav_gtsam.datasets.synthetic import SyntheticDataset, SyntheticScenario, make_open_sky_scenario
+from urbannav_gtsam.datasets.rinex_folder import (
+    RinexFolderDataset,
+    find_rinex_files,
+    is_obs_file,
+)
+from urbannav_gtsam.datasets.synthetic import (
+    SyntheticDataset,
+    SyntheticScenario,
+    make_open_sky_scenario,
+)
 from urbannav_gtsam.datasets.truth import TruthError, read_truth, truth_at
 from urbannav_gtsam.datasets.urbannav import UrbanNavDataset, is_urbannav_folder
 

@@ -15,9 +15,9 @@ is opened. ``origin_ecef_m`` is the first truth point, else the obs header's
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

@@ -1,10 +1,27 @@
 """Estimators: the GNSS factor graph (iSAM2 + background re-solve) and the EKF baseline."""
 
 from .config import BatchConfig, EkfConfig, FgoConfig, Isam2Config, KernelConfig
-from .executor import BatchExecutor, BatchJob, BatchResult, InlineExecutor, ThreadExecutor, make_executor
+from .executor import (
+    BatchExecutor,
+    BatchJob,
+    BatchResult,
+    InlineExecutor,
+    ThreadExecutor,
+    make_executor,
+)
 from .fgo import FactorGraphEstimator
 
 __all__ = [
-    "FactorGraphEstimator", "FgoConfig", "EkfConfig", "BatchConfig", "Isam2Config", "KernelConfig",
-    "BatchExecutor", "BatchJob", "BatchResult", "InlineExecutor", "ThreadExecutor", "make_executor",
+    "BatchConfig",
+    "BatchExecutor",
+    "BatchJob",
+    "BatchResult",
+    "EkfConfig",
+    "FactorGraphEstimator",
+    "FgoConfig",
+    "InlineExecutor",
+    "Isam2Config",
+    "KernelConfig",
+    "ThreadExecutor",
+    "make_executor",
 ]

@@ -22,7 +22,14 @@ import numpy as np
 import factors as F
 
 from ..geodesy import ecef_to_lla, enu_rotation
-from ..records import SPEED_OF_LIGHT, SYSTEMS, Estimate, GpsTime, PseudorangeSet, SatelliteLabels
+from ..records import (
+    SPEED_OF_LIGHT,
+    SYSTEMS,
+    Estimate,
+    GpsTime,
+    PseudorangeSet,
+    SatelliteLabels,
+)
 from .config import FgoConfig
 from .executor import BatchExecutor, BatchJob, BatchResult, make_executor, solve
 

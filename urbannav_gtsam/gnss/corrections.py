@@ -12,7 +12,7 @@ import numpy as np
 
 from urbannav_gtsam.geodesy import WGS84_A, ecef_to_lla
 from urbannav_gtsam.geodesy import elevation_azimuth as _geodesy_elevation_azimuth
-from urbannav_gtsam.records import GpsTime, SPEED_OF_LIGHT
+from urbannav_gtsam.records import SPEED_OF_LIGHT, GpsTime
 
 #: GPS L1 carrier frequency [Hz] and wavelength [m].
 FREQ_L1_HZ = 1.57542e9

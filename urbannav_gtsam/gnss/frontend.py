@@ -14,7 +14,11 @@ import logging
 import numpy as np
 
 from urbannav_gtsam.gnss.config import GnssConfig
-from urbannav_gtsam.gnss.corrections import elevation_azimuth, klobuchar_delay_m, saastamoinen_delay_m
+from urbannav_gtsam.gnss.corrections import (
+    elevation_azimuth,
+    klobuchar_delay_m,
+    saastamoinen_delay_m,
+)
 from urbannav_gtsam.gnss.weighting import pseudorange_sigma
 from urbannav_gtsam.records import GnssEpoch, PseudorangeSet
 

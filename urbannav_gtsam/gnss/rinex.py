@@ -389,7 +389,7 @@ def _validate(path: Path, kind: str, allow_tail: bool) -> tuple[_Header, list[fl
 # ----------------------------------------------------------------------------------------------
 
 
-def _gpst(t: "rtk.gtime_t") -> GpsTime:
+def _gpst(t: rtk.gtime_t) -> GpsTime:
     week = rtk.Arr1Dint(1)
     tow = rtk.time2gpst(t, week)
     return GpsTime(int(week[0]), float(tow))
@@ -398,7 +398,7 @@ def _gpst(t: "rtk.gtime_t") -> GpsTime:
 class _GroupDelays:
     """Broadcast group delays per satellite: TGD/BGD (eph) and -dtaun (GLONASS geph) [s]."""
 
-    def __init__(self, nav: "rtk.nav_t") -> None:
+    def __init__(self, nav: rtk.nav_t) -> None:
         self._eph: dict[int, list[tuple[float, list[float]]]] = {}
         eph = nav.eph
         for k in range(nav.n):
@@ -533,7 +533,7 @@ def read_rinex(
 
 
 def _build_epochs(
-    obs: "rtk.obs_t", nav: "rtk.nav_t", wanted: set[str], dropped_sod: list[float], obs_path: Path
+    obs: rtk.obs_t, nav: rtk.nav_t, wanted: set[str], dropped_sod: list[float], obs_path: Path
 ) -> list[GnssEpoch]:
     data = obs.data
     nobs = int(obs.n)

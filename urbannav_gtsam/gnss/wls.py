@@ -21,7 +21,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from urbannav_gtsam.gnss.frontend import GnssFrontEnd
-from urbannav_gtsam.records import SPEED_OF_LIGHT, SYSTEMS, GnssEpoch, GpsTime, PseudorangeSet
+from urbannav_gtsam.records import (
+    SPEED_OF_LIGHT,
+    SYSTEMS,
+    GnssEpoch,
+    GpsTime,
+    PseudorangeSet,
+)
 
 #: Earth rotation rate [rad/s] (WGS84), as in the pseudorange factor.
 OMEGA_E = 7.2921151467e-5
