@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .estimator.config import EkfConfig, FgoConfig
 from .gnss.config import GnssConfig
+from .gnss.nlos import NlosConfig
 
 
 class ConfigError(ValueError):
@@ -36,6 +37,7 @@ class RunConfig(BaseModel):
     name: str = "custom"
     method: Literal["wls", "ekf", "fgo"] = "fgo"
     gnss: GnssConfig = GnssConfig()
+    nlos: NlosConfig = NlosConfig()
     fgo: FgoConfig = FgoConfig()
     ekf: EkfConfig = EkfConfig()
     dataset: DatasetOptions = DatasetOptions()

@@ -79,19 +79,23 @@ def write_trajectory_tum(path: Path, estimates: list[Estimate], origin_ecef_m: n
     return path
 
 
-SATELLITES_HEADER = "gps_week,tow_s,sat_id,system,elevation_deg,cn0_dbhz,residual_m,weight"
+SATELLITES_HEADER = "gps_week,tow_s,sat_id,system,elevation_deg,cn0_dbhz,residual_m,weight,visibility,action"
 
 
 def write_satellites_csv(path: Path, labels: list[SatelliteLabels]) -> Path:
     """Per epoch and satellite: elevation [deg], C/N0 [dB-Hz], pseudorange residual [m] at the
-    estimate and the estimator's inlier weight in [0, 1] (header :data:`SATELLITES_HEADER`)."""
+    estimate, the estimator's inlier weight in [0, 1] and, with a building map, its visibility
+    class and action (header :data:`SATELLITES_HEADER`)."""
     path = _prepare(path)
     lines = [SATELLITES_HEADER]
     for lab in labels:
         for i in range(len(lab.sat_id)):
+            vis = "" if lab.visibility is None else lab.visibility[i]
+            act = "" if lab.action is None else lab.action[i]
             lines.append(
                 f"{lab.time.week:d},{lab.time.tow:.6f},{lab.sat_id[i]},{lab.system[i]},"
-                f"{np.degrees(lab.elevation_rad[i]):.2f},{lab.cn0_dbhz[i]:.1f},{lab.residual_m[i]:.3f},{lab.weight[i]:.4f}"
+                f"{np.degrees(lab.elevation_rad[i]):.2f},{lab.cn0_dbhz[i]:.1f},{lab.residual_m[i]:.3f},{lab.weight[i]:.4f},"
+                f"{vis},{act}"
             )
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path

@@ -17,12 +17,13 @@ from typing import Protocol
 import numpy as np
 
 from .config import RunConfig
-from .datasets.base import Dataset
+from .datasets.base import Dataset, DatasetError
 from .estimator.ekf import GnssEkf
 from .estimator.fgo import FactorGraphEstimator
 from .gnss.frontend import GnssFrontEnd
-from .gnss.wls import first_fix
-from .records import SPEED_OF_LIGHT, Estimate, GnssEpoch, PseudorangeSet
+from .gnss.nlos import NlosStage
+from .gnss.wls import first_fix, solve_wls
+from .records import SPEED_OF_LIGHT, Estimate, GnssEpoch, PseudorangeSet, SatelliteLabels
 
 log = logging.getLogger("urbannav_gtsam.pipeline")
 
@@ -43,6 +44,24 @@ class ReplayResult:
     runtime_s: float = 0.0
     estimators: list[FactorGraphEstimator] = field(default_factory=list)
     stats: dict = field(default_factory=dict)
+    # (week, tow) -> (measurements before the map stage, their visibility labels)
+    visibility: dict = field(default_factory=dict)
+
+
+def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
+    """The building map around the dataset's origin and the NLOS stage over it."""
+    from .maps import BuildingMap
+
+    path = cfg.nlos.buildings or dataset.buildings
+    if path is None:
+        raise DatasetError(f"{dataset.name}: NLOS handling is enabled but there is no building map "
+                           "(set nlos.buildings in the config, or add buildings/*.kml to the dataset)")
+    if dataset.origin_ecef_m is None:
+        raise DatasetError(f"{dataset.name}: no local origin for the building map")
+    bmap = BuildingMap.from_file(Path(path), dataset.origin_ecef_m, height_offset_m=cfg.nlos.height_offset_m,
+                                 crop_radius_m=cfg.nlos.crop_radius_m)
+    log.info("building map %s: %d buildings around the origin", path, len(bmap))
+    return NlosStage(cfg.nlos, bmap)
 
 
 def _clock_without_tag(fix_clock_m: dict[str, float], tag_offset_s: float) -> dict[str, float]:
@@ -62,6 +81,7 @@ class Replay:
             gnss_cfg = gnss_cfg.model_copy(update={"tropo": "none", "iono": "none"})
             log.info("dataset %s has no atmosphere in its pseudoranges: iono and tropo models off", dataset.name)
         self.frontend = GnssFrontEnd(gnss_cfg, dataset.iono_params)
+        self.nlos = make_nlos_stage(cfg, dataset) if cfg.nlos.enabled else None
 
     def run(self, progress: bool = False) -> ReplayResult:
         t0 = time.perf_counter()
@@ -108,6 +128,11 @@ class Replay:
             if prs is None:
                 result.skipped.append((str(epoch.time), "too few satellites"))
                 return None, est
+            if self.nlos is not None:
+                fix_sigma = FactorGraphEstimator._sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
+                prs = self._map_stage(prs, fix.pos_ecef_m, fix_sigma, result)
+                refit = solve_wls(prs, x0=fix.pos_ecef_m) if method == "wls" else None
+                fix = refit if refit is not None else fix
             if method == "wls":
                 estimate = Estimate(epoch.time, fix.pos_ecef_m, np.zeros(3),
                                     FactorGraphEstimator._sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
@@ -124,16 +149,26 @@ class Replay:
                 est = FactorGraphEstimator(self.cfg.fgo)
                 estimate = est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
         else:
-            prs = self.frontend.measurements(epoch, self._predicted_position(est, epoch))
+            rx = self._predicted_position(est, epoch)
+            prs = self.frontend.measurements(epoch, rx)
             if prs is None:
                 result.skipped.append((str(epoch.time), "too few satellites"))
                 return None, est
+            if self.nlos is not None:
+                prs = self._map_stage(prs, rx, result.online[-1].sigma_enu_m if result.online else None, result)
             estimate = est.step(prs) if method == "ekf" else est.add_epoch(prs)
         if method == "ekf":
             result.estimates.append(estimate)
         result.online.append(estimate)
         self._emit(epoch, prs, estimate)
         return estimate, est
+
+    def _map_stage(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu: np.ndarray | None,
+                   result: ReplayResult) -> PseudorangeSet:
+        """Building-map NLOS handling at the position the front-end linearised around."""
+        out, labels = self.nlos.apply(prs, rx_ecef_m, sigma_enu)
+        result.visibility[(prs.time.week, round(prs.time.tow, 6))] = (prs, labels)
+        return out
 
     @staticmethod
     def _predicted_position(est, epoch: GnssEpoch) -> np.ndarray:
@@ -158,6 +193,28 @@ class Replay:
             sink.on_epoch(epoch, prs, estimate)
 
 
+def satellite_labels(result: ReplayResult) -> list[SatelliteLabels]:
+    """Per epoch and satellite: the estimator's residual and weight joined with the building
+    map's visibility and action (excluded satellites appear with weight 0)."""
+    graph_labels = {(lab.time.week, round(lab.time.tow, 6)): lab for e in result.estimators for lab in e.satellite_labels()}
+    if not result.visibility:
+        return list(graph_labels.values())
+    out = []
+    for key, (prs, vis) in sorted(result.visibility.items()):
+        n = len(prs)
+        resid, weight = np.full(n, np.nan), np.full(n, np.nan)
+        glab = graph_labels.get(key)
+        if glab is not None:
+            where = {sid: i for i, sid in enumerate(glab.sat_id)}
+            for i, sid in enumerate(prs.sat_id):
+                if sid in where:
+                    resid[i], weight[i] = glab.residual_m[where[sid]], glab.weight[where[sid]]
+        weight[vis.action == "excluded"] = 0.0
+        out.append(SatelliteLabels(prs.time, np.asarray(prs.sat_id), np.asarray(prs.system), prs.elevation_rad,
+                                   prs.cn0_dbhz, resid, weight, vis.visibility, vis.action))
+    return out
+
+
 def run_stats(result: ReplayResult) -> dict:
     """Estimator statistics for metrics.json: iSAM2 timing, re-solves, iSAM2-vs-batch agreement."""
     upd = [t for e in result.estimators for t in e.update_times_s]
@@ -171,6 +228,12 @@ def run_stats(result: ReplayResult) -> dict:
         stats["batch_runtime_s_max"] = float(max(b.runtime_s for b in batches))
     if result.estimators:
         stats["recoveries"] = [r for e in result.estimators for r in e.recoveries]
+    if result.visibility:
+        vis = np.concatenate([lab.visibility for _, lab in result.visibility.values()])
+        act = np.concatenate([lab.action for _, lab in result.visibility.values()])
+        stats["satellites"] = {c: int(np.sum(vis == c)) for c in ("LOS", "NLOS", "EDGE", "UNKNOWN")}
+        stats["satellites"]["excluded"] = int(np.sum(act == "excluded"))
+        stats["satellites"]["deweighted"] = int(np.sum(act == "deweighted"))
     # the final iSAM2 estimate of the whole graph against the full LM re-solve of the same graph
     agree = [e.isam2_vs_batch_m for e in result.estimators if e.isam2_vs_batch_m is not None]
     if agree:
@@ -199,8 +262,9 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     origin = dataset.origin_ecef_m if dataset.origin_ecef_m is not None else (
         result.estimates[0].pos_ecef_m if result.estimates else np.zeros(3))
     write_trajectory_tum(out_dir / "trajectory_tum.txt", result.estimates, origin)
-    if result.estimators:
-        write_satellites_csv(out_dir / "satellites.csv", [lab for e in result.estimators for lab in e.satellite_labels()])
+    labels = satellite_labels(result)
+    if labels:
+        write_satellites_csv(out_dir / "satellites.csv", labels)
     span = dataset.span_s
     metrics = None
     if dataset.truth is not None:

@@ -170,8 +170,9 @@ class SatelliteLabels:
     """Per-satellite labels of one epoch for reports and the viewer (arrays of length N).
 
     ``residual_m``: pseudorange residual at the estimate [m] (measured minus predicted);
-    ``weight``: the inlier weight the estimator gave it, in [0, 1] (robust kernel or GNC).
-    Later front-ends add LOS/NLOS labels here.
+    ``weight``: the inlier weight the estimator gave it, in [0, 1] (robust kernel or GNC; 0 for a
+    satellite the building map excluded, NaN where no estimator weighs satellites).
+    ``visibility`` / ``action``: the building map's class and what it did, when a map is used.
     """
 
     time: GpsTime
@@ -181,3 +182,5 @@ class SatelliteLabels:
     cn0_dbhz: np.ndarray
     residual_m: np.ndarray
     weight: np.ndarray
+    visibility: np.ndarray | None = None  # building map: LOS / NLOS / EDGE / UNKNOWN
+    action: np.ndarray | None = None  # building map: kept / deweighted / excluded
