@@ -12,6 +12,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from urbannav_gtsam.config import load_config
 from urbannav_gtsam.datasets import open_dataset
 from urbannav_gtsam.pipeline import Replay, write_outputs
@@ -19,10 +21,22 @@ from urbannav_gtsam.pipeline import Replay, write_outputs
 DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urbannav_hk_tst_20190428"
 
 
+def label_map_coverage(ds, radius_m: float = 60.0) -> None:
+    """Label truth epochs 'mapped' / 'unmapped' (a building of the dataset's model within
+    ``radius_m``), so every preset is scored on both parts, with or without a map."""
+    if ds.truth is None or ds.buildings is None or ds.truth.region is not None:
+        return
+    from urbannav_gtsam.maps import BuildingMap
+
+    bmap = BuildingMap.from_file(ds.buildings, ds.origin_ecef_m)
+    covered = np.asarray(bmap.covers(bmap.frame.to_enu(ds.truth.pos_ecef_m), radius_m), bool)
+    ds.truth.region = np.where(covered, "mapped", "unmapped")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", nargs="?", type=Path, default=DEFAULT)
-    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo_lm,gnss_fgo")
+    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo_lm,gnss_fgo,gnss_fgo_nlos")
     ap.add_argument("--out", type=Path, default=Path("results/compare"))
     args = ap.parse_args(argv)
     if not args.dataset.exists():
@@ -33,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(name)
         ds = open_dataset(args.dataset, systems=tuple(cfg.gnss.systems), clip_to_truth=cfg.dataset.clip_to_truth,
                           truth_margin_s=cfg.dataset.truth_margin_s)
+        label_map_coverage(ds)
         res = Replay(ds, cfg).run()
         m = write_outputs(res, ds, cfg, args.out / name)
         if m is None:
@@ -47,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
         online_s = f"{online:10.2f}" if online is not None else f"{'-':>10}"
         print(f"{name:<16}{m['availability']:7.3f}{m['rmse_2d_m']:9.2f}{m['rmse_3d_m']:9.2f}{m['median_2d_m']:8.2f}"
               f"{m['p95_2d_m']:8.2f}{online_s}{m['rmse_2d_m'] / base:16.2f}{m['runtime_s']:8.1f}s")
+        regions = m.get("regions") or {}
+        if regions:
+            print(f"{'':<16}" + ", ".join(f"{r}: {v['rmse_2d_m']:.2f} m 2D RMSE over {v['epochs']} epochs"
+                                        for r, v in sorted(regions.items())))
         st = m.get("stats", {})
         if "isam2_vs_batch_m_median" in st:
             print(f"{'':<16}iSAM2 (converged) vs final {st.get('final_solver', 'lm').upper()} on the same graph: median {st['isam2_vs_batch_m_median']:.3f} m, "

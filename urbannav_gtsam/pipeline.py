@@ -82,8 +82,28 @@ class Replay:
             log.info("dataset %s has no atmosphere in its pseudoranges: iono and tropo models off", dataset.name)
         self.frontend = GnssFrontEnd(gnss_cfg, dataset.iono_params)
         self.nlos = make_nlos_stage(cfg, dataset) if cfg.nlos.enabled else None
+        self._map_positions: dict | None = None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
 
     def run(self, progress: bool = False) -> ReplayResult:
+        """Replay the dataset; with ``nlos.smoothed_passes`` > 0 (factor graph), replay again with
+        the building map looking from the previous pass's smoothed trajectory (an iterated
+        smoother: the map classifies far better from 3 m than from the online 8 m estimate).
+        The causal ``online`` trajectory and its metrics are always those of the first pass."""
+        t0 = time.perf_counter()
+        self._map_positions = None
+        result = self._run_once(progress)
+        passes = self.cfg.nlos.smoothed_passes if (self.nlos is not None and self.cfg.method == "fgo") else 0
+        for i in range(passes):
+            self._map_positions = {(e.time.week, round(e.time.tow, 6)): (e.pos_ecef_m, e.sigma_enu_m)
+                                   for e in result.estimates}
+            log.info("map pass %d: re-classifying satellites from the smoothed trajectory", i + 2)
+            again = self._run_once(progress)
+            again.online, again.stats["map_passes"] = result.online, i + 2
+            result = again
+        result.runtime_s = time.perf_counter() - t0
+        return result
+
+    def _run_once(self, progress: bool) -> ReplayResult:
         t0 = time.perf_counter()
         result = ReplayResult([], [])
         epochs = list(self.dataset)
@@ -166,6 +186,9 @@ class Replay:
     def _map_stage(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu: np.ndarray | None,
                    result: ReplayResult) -> PseudorangeSet:
         """Building-map NLOS handling at the position the front-end linearised around."""
+        looked_from = (self._map_positions or {}).get((prs.time.week, round(prs.time.tow, 6)))
+        if looked_from is not None:
+            rx_ecef_m, sigma_enu = looked_from
         out, labels = self.nlos.apply(prs, rx_ecef_m, sigma_enu)
         result.visibility[(prs.time.week, round(prs.time.tow, 6))] = (prs, labels)
         return out
@@ -219,7 +242,7 @@ def run_stats(result: ReplayResult) -> dict:
     """Estimator statistics for metrics.json: iSAM2 timing, re-solves, iSAM2-vs-batch agreement."""
     upd = [t for e in result.estimators for t in e.update_times_s]
     batches = [b for e in result.estimators for b in e.batch_results]
-    stats: dict = {"skipped_epochs": len(result.skipped)}
+    stats: dict = {"skipped_epochs": len(result.skipped), **result.stats}
     if upd:
         stats["isam2_update_ms_p50"] = float(np.percentile(upd, 50) * 1e3)
         stats["isam2_update_ms_p99"] = float(np.percentile(upd, 99) * 1e3)

@@ -9,7 +9,8 @@ map, at the estimate and at a few points within its 1-sigma horizontal uncertain
 * Outside the map's coverage (no mapped building within ``coverage_radius_m``) a satellite is
   UNKNOWN and left alone: the map must not hurt where it is silent.
 
-Policies (config): ``exclude`` drops NLOS satellites (unless that would leave too few to
+Policies (config), applied on epochs where at least ``min_nlos_share`` of the classified
+satellites is NLOS (robust kernels cope with a minority of outliers, not a majority): ``exclude`` drops NLOS satellites (unless that would leave too few to
 solve the epoch, in which case they are de-weighted instead); ``deweight`` multiplies their
 sigma by ``nlos_sigma_scale``; ``none`` only labels them (a robust kernel decides). EDGE
 satellites get their sigma scaled by 1 + (scale - 1) * blocked share. LOS satellites are
@@ -50,6 +51,12 @@ class NlosConfig(BaseModel):
     max_sample_offset_m: float = Field(10.0, ge=0, description="cap of the sample offsets [m]")
     multipath_gain: float = Field(1.0, ge=0, description="LOS variance x (1 + gain * blocked sky fraction)")
     min_satellites: int = Field(5, ge=4, description="exclusion never leaves fewer satellites than this")
+    smoothed_passes: int = Field(
+        0, ge=0, le=3, description="replays after the first, the map looking from the previous smoothed trajectory "
+        "(offline refinement; the online estimate is the first pass's)")
+    min_nlos_share: float = Field(
+        0.0, ge=0, le=1, description="act only on epochs where at least this share of the classified satellites is "
+        "NLOS (robust kernels handle a minority of outliers, not a majority); 0 = every epoch")
 
 
 @dataclass
@@ -106,8 +113,11 @@ class NlosStage:
         lab = self.classify(prs, rx_ecef_m, sigma_enu)
         for v in (LOS, NLOS, EDGE, UNKNOWN):
             self.counts[v] += int(np.sum(lab.visibility == v))
-        if np.all(lab.visibility == UNKNOWN):
+        known = lab.visibility != UNKNOWN
+        if not np.any(known):
             return prs, lab
+        if np.mean(lab.visibility[known] == NLOS) < cfg.min_nlos_share:
+            return prs, lab  # labelled only: the robust kernels handle a minority of NLOS
         scale = np.ones(len(prs))
         is_los = lab.visibility == LOS
         is_edge = lab.visibility == EDGE
