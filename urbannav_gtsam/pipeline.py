@@ -23,7 +23,13 @@ from .estimator.fgo import FactorGraphEstimator
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
 from .gnss.wls import first_fix, solve_wls
-from .records import SPEED_OF_LIGHT, Estimate, GnssEpoch, PseudorangeSet, SatelliteLabels
+from .records import (
+    SPEED_OF_LIGHT,
+    Estimate,
+    GnssEpoch,
+    PseudorangeSet,
+    SatelliteLabels,
+)
 
 log = logging.getLogger("urbannav_gtsam.pipeline")
 
