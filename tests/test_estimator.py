@@ -253,20 +253,25 @@ def test_gnc_uses_linear_motion_and_runs(gnc_run, scenario):
     assert e3.max() < 2.0
 
 
+def _outlier_weights(est, bad) -> tuple[np.ndarray, np.ndarray]:
+    """Inlier weights of the injected outliers, and of every other pseudorange."""
+    out_w, in_w = [], []
+    for k, lab in enumerate(est.satellite_labels()):
+        m = np.isin(lab.sat_id, bad) & (k in OUTLIER_EPOCHS)
+        out_w += list(lab.weight[m])
+        in_w += list(lab.weight[~m])
+    return np.asarray(out_w), np.asarray(in_w)
+
+
 def test_gnc_batch_succeeds_and_rejects_outliers(gnc_run, scenario):
     """GNC over LM actually runs (its graph holds LinearContainerFactors) and zeroes the +80 m ranges."""
     est, bad = gnc_run
     assert est.recoveries == [], est.recoveries
     assert est.batch_results and est.batch_results[-1].weights is not None
-    out_w, in_w = [], []
-    for k, lab in enumerate(est.satellite_labels()):
-        ids, w = lab.sat_id, lab.weight
-        m = np.isin(ids, bad) & (k in OUTLIER_EPOCHS)
-        out_w += list(w[m])
-        in_w += list(w[~m])
+    out_w, in_w = _outlier_weights(est, bad)
     assert len(out_w) == 2 * len(OUTLIER_EPOCHS)
-    assert np.all(np.asarray(out_w) < 0.5)
-    assert np.mean(np.asarray(in_w) > 0.5) > 0.9
+    assert np.all(out_w < 0.5)
+    assert np.mean(in_w > 0.5) > 0.9
     _, e3 = _errors(est.smoothed_trajectory(with_sigma=False), scenario)
     assert e3.max() < 2.0
 
@@ -278,14 +283,9 @@ def test_robust_kernel_weights_flag_outliers(scenario, frontend):
     _feed(est, epochs, frontend)
     est.finish()
     assert est.recoveries == []
-    out_w, in_w = [], []
-    for k, lab in enumerate(est.satellite_labels()):
-        ids, w = lab.sat_id, lab.weight
-        m = np.isin(ids, bad) & (k in OUTLIER_EPOCHS)
-        out_w += list(w[m])
-        in_w += list(w[~m])
-    assert np.all(np.asarray(out_w) < 0.5)
-    assert np.mean(np.asarray(in_w) > 0.5) > 0.9
+    out_w, in_w = _outlier_weights(est, bad)
+    assert np.all(out_w < 0.5)
+    assert np.mean(in_w > 0.5) > 0.9
     _, e3 = _errors(est.smoothed_trajectory(with_sigma=False), scenario)
     assert e3.max() < 2.0
 
