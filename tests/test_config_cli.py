@@ -226,3 +226,14 @@ def test_cli_replay_real_data_wls(shared_data, tmp_path):
     assert metrics["dataset"] == "urbannav_hk_tst_20190428"
     assert metrics["availability"] == 1.0
     assert metrics["rmse_2d_m"] < 30.0
+
+
+def test_cli_bad_building_file_exits_2(tmp_path):
+    """A malformed building model named by the config is a clear error, not a traceback."""
+    bad = tmp_path / "city.kml"
+    bad.write_text("<kml><Document><Placemark>")  # truncated XML
+    cfg = tmp_path / "nlos.yaml"
+    cfg.write_text(f"method: fgo\nnlos:\n  enabled: true\n  buildings: {bad}\n")
+    result = CliRunner().invoke(app, ["replay", "--config", str(cfg), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert result.exit_code == 2, result.output
+    assert "city.kml" in result.output

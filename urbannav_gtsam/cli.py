@@ -43,6 +43,7 @@ def replay(
     from .datasets.base import DatasetError
     from .datasets.truth import TruthError
     from .gnss.rinex import RinexError
+    from .maps import BuildingFileError
     from .pipeline import Replay, write_outputs
 
     _setup_logging(verbose, out)
@@ -50,10 +51,11 @@ def replay(
         cfg = load_config(config)
         dataset = open_dataset(path, truth=truth, systems=tuple(cfg.gnss.systems),
                                clip_to_truth=cfg.dataset.clip_to_truth, truth_margin_s=cfg.dataset.truth_margin_s)
-    except (ConfigError, DatasetError, TruthError, RinexError) as exc:
+        replay_ = Replay(dataset, cfg)
+    except (ConfigError, DatasetError, TruthError, RinexError, BuildingFileError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
-    result = Replay(dataset, cfg).run(progress=progress)
+    result = replay_.run(progress=progress)
     if not result.estimates:
         typer.echo(f"error: no epoch of {dataset.name} could be solved ({len(result.skipped)} skipped; see {out / 'replay.log'})", err=True)
         raise typer.Exit(1)
