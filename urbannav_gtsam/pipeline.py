@@ -34,10 +34,29 @@ from .records import (
 log = logging.getLogger("urbannav_gtsam.pipeline")
 
 
-class Sink(Protocol):
-    """Receives every processed epoch (a viewer, a live writer)."""
+@dataclass
+class EpochRecord:
+    """What one processed epoch hands to the sinks (viewer, live writers).
 
-    def on_epoch(self, epoch: GnssEpoch, measurements: PseudorangeSet, estimate: Estimate) -> None: ...
+    ``measurements``: what the estimator used (after the building map, if any);
+    ``visibility``: (measurements before the map stage, their ``VisibilityLabels``) or None;
+    ``estimate``: the online estimate; ``step_time_s``: wall time of front-end + estimator [s].
+    """
+
+    epoch: GnssEpoch
+    measurements: PseudorangeSet
+    estimate: Estimate
+    visibility: tuple | None
+    step_time_s: float
+
+
+class Sink(Protocol):
+    """Receives every processed epoch of the first (online) pass; ``on_finish`` gets the result.
+
+    ``on_start(replay)`` and ``on_finish(result)`` are optional.
+    """
+
+    def on_epoch(self, record: EpochRecord) -> None: ...
 
 
 @dataclass
@@ -97,6 +116,9 @@ class Replay:
         The causal ``online`` trajectory and its metrics are always those of the first pass."""
         t0 = time.perf_counter()
         self._map_positions = None
+        for sink in self.sinks:
+            if hasattr(sink, "on_start"):
+                sink.on_start(self)
         result = self._run_once(progress)
         passes = self.cfg.nlos.smoothed_passes if (self.nlos is not None and self.cfg.method == "fgo") else 0
         for i in range(passes):
@@ -107,11 +129,15 @@ class Replay:
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
         result.runtime_s = time.perf_counter() - t0
+        for sink in self.sinks:
+            if hasattr(sink, "on_finish"):
+                sink.on_finish(result)
         return result
 
     def _run_once(self, progress: bool) -> ReplayResult:
         t0 = time.perf_counter()
         result = ReplayResult([], [])
+        self._current_result = result
         epochs = list(self.dataset)
         bar = None
         if progress:
@@ -132,6 +158,7 @@ class Replay:
                 log.warning("time jump of %.1f s before %s: estimator restarted", epoch.time - last_time, epoch.time)
                 self._finish(est, result)
                 est = None
+            self._step_t0 = time.perf_counter()
             estimate, est = self._step(method, est, epoch, result)
             if estimate is None:
                 continue
@@ -218,8 +245,12 @@ class Replay:
                 result.estimates.extend(est.online_trajectory())
 
     def _emit(self, epoch: GnssEpoch, prs: PseudorangeSet, estimate: Estimate) -> None:
+        if not self.sinks or self._map_positions is not None:  # sinks see the online pass only
+            return
+        vis = self._current_result.visibility.get((prs.time.week, round(prs.time.tow, 6)))
+        rec = EpochRecord(epoch, prs, estimate, vis, time.perf_counter() - self._step_t0)
         for sink in self.sinks:
-            sink.on_epoch(epoch, prs, estimate)
+            sink.on_epoch(rec)
 
 
 def satellite_labels(result: ReplayResult) -> list[SatelliteLabels]:
