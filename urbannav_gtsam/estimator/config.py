@@ -57,6 +57,9 @@ class FgoConfig(BaseModel):
     prior_velocity_sigma_mps: float = Field(5.0, gt=0)
     prior_clock_sigma_m: float = Field(100.0, gt=0, description="first-fix clock sigma, as c*bias [m]")
     prior_drift_sigma_mps: float = Field(100.0, gt=0)
+    clock_jump_threshold_m: float = Field(
+        1000.0, gt=0, description="a median pseudorange residual beyond this at the prediction is a receiver "
+        "clock step (1 ms = 300 km): the clock chain is loosened for that epoch [m]")
     pseudorange_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
     doppler_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
     linear_motion: bool | None = Field(None, description="constant velocity as a linear container (None: only when GNC needs it)")

@@ -53,6 +53,7 @@ class _Epoch:
     pr_factor_idx: list[int] = field(default_factory=list)
     pr_whitened: np.ndarray | None = None
     weights: np.ndarray | None = None  # per satellite: robust / GNC inlier weight in [0, 1]
+    clock_jump: bool = False  # a receiver clock step was detected at this epoch
     online: Estimate | None = None
 
 
@@ -80,6 +81,7 @@ class FactorGraphEstimator:
         self._merged_through = -1  # last epoch covered by the latest merged re-solve
         self.batch_results: list[BatchResult] = []
         self.recoveries: list[str] = []
+        self.faults: dict[str, int] = {}  # fault name -> count (clock jumps, ...)
         self.update_times_s: list[float] = []
         self.isam2_vs_batch_m: np.ndarray | None = None  # per epoch, set by finish()
 
@@ -313,9 +315,20 @@ class FactorGraphEstimator:
         new_v.insert(F.X(k), x)
         new_v.insert(F.V(k), v0)
         new_v.insert(F.D(k), d0)
+        jump_m = self._clock_jump(prs, x, {s: self._values.atDouble(F.B(s, k0)) + d0 * dt / SPEED_OF_LIGHT
+                                           for s in self._bias_systems})
+        bias_psd = cfg.clock_bias_psd_m2s
+        if jump_m != 0.0:
+            # One oscillator: every system's bias steps together. The step is taken from the
+            # data, and the clock factor of this step is loosened to well beyond it.
+            ep.clock_jump = True
+            bias_psd = max(abs(jump_m), 1e4) ** 2 / dt
+            self.faults["clock_jumps"] = self.faults.get("clock_jumps", 0) + 1
+            log.warning("epoch %d (%s): receiver clock jump of %.3f ms (%.0f m); clock chain loosened, Doppler skipped",
+                        k, ep.time, jump_m / SPEED_OF_LIGHT * 1e3, jump_m)
         pairs = []
         for s in self._bias_systems:
-            new_v.insert(F.B(s, k), self._values.atDouble(F.B(s, k0)) + d0 * dt / SPEED_OF_LIGHT)
+            new_v.insert(F.B(s, k), self._values.atDouble(F.B(s, k0)) + (d0 * dt + jump_m) / SPEED_OF_LIGHT)
             pairs.append((F.B(s, k0), F.B(s, k)))
         for s in prs.systems:  # a system seen for the first time starts its own clock chain
             if s not in self._bias_systems:
@@ -332,8 +345,22 @@ class FactorGraphEstimator:
         lin.insert(new_v)
         psd = np.full(3, cfg.accel_psd_m2s3)
         new_f.add(F.constant_velocity(k0, k, prev.t_s, ep.t_s, psd, linear=cfg.use_linear_motion, linearization=lin))
-        for f in F.clock(pairs, k0, k, dt, cfg.clock_bias_psd_m2s, cfg.clock_drift_psd_m2s3, lin):
+        for f in F.clock(pairs, k0, k, dt, bias_psd, cfg.clock_drift_psd_m2s3, lin):
             new_f.add(f)
+
+    def _clock_jump(self, prs: PseudorangeSet, x: np.ndarray, b_pred_s: dict[str, float]) -> float:
+        """A receiver clock step [m] at this epoch (0 if none): the median pseudorange residual at
+        the predicted state, when it exceeds ``clock_jump_threshold_m``. A clock step is common to
+        all satellites; a position error or NLOS is not."""
+        m = np.isin(prs.system, list(b_pred_s))
+        if m.sum() < 2:
+            return 0.0
+        sat = prs.sat_pos_ecef_m[m]
+        rng = np.linalg.norm(sat - x, axis=1) + OMEGA_E * (sat[:, 0] * x[1] - sat[:, 1] * x[0]) / SPEED_OF_LIGHT
+        b = np.array([b_pred_s[str(sy)] for sy in prs.system[m]])
+        pred = rng + SPEED_OF_LIGHT * (b - (prs.sat_clock_s[m] - prs.clock_tag_offset_s))
+        jump = float(np.median(prs.pseudorange_m[m] - pred))
+        return jump if abs(jump) > self.cfg.clock_jump_threshold_m else 0.0
 
     def _add_gnss_factors(self, prs: PseudorangeSet, ep: _Epoch, new_f, new_v) -> None:
         cfg = self.cfg
@@ -346,7 +373,7 @@ class FactorGraphEstimator:
                                     prs.sat_clock_s[i] - tag, prs.sigma_m[i], pk.kind, pk.k))
         ep.pr_factor_idx = [base + i for i in range(len(prs))]
         self._robust_idx.extend(ep.pr_factor_idx)
-        if ep.k == 0:
+        if ep.k == 0 or ep.clock_jump:  # Doppler reads the drift from the bias change
             return
         prev = self._epochs[-1]
         dt = ep.t_s - prev.t_s

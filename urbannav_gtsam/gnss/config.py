@@ -70,6 +70,11 @@ class GnssConfig(BaseModel):
         4, ge=1, description="Minimum satellites after all masks; fewer -> the epoch is skipped."
     )
 
+    min_satellites_tracking: int = Field(
+        1, ge=1, description="Once an estimator runs (EKF, factor graph), an epoch with at least this many "
+        "satellites still adds them; the motion model carries the rest."
+    )
+
     @field_validator("systems")
     @classmethod
     def _check_systems(cls, value: list[str]) -> list[str]:

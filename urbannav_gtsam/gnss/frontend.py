@@ -30,6 +30,12 @@ def clock_tag_offset_s(tow: float, grid_s: float) -> float:
     return float(tow - round(tow / grid_s) * grid_s)
 
 
+#: Physical bounds of a code pseudorange [m]: MEO/GEO/IGSO ranges (19,000-42,000 km) plus a
+#: receiver clock offset of up to about +-30 ms (9,000 km).
+PSEUDORANGE_MIN_M = 1.0e7
+PSEUDORANGE_MAX_M = 5.2e7
+
+
 class GnssFrontEnd:
     """Per-epoch measurement preparation for the estimator (and the WLS baseline).
 
@@ -59,23 +65,32 @@ class GnssFrontEnd:
             ep.tropo_m = np.zeros(len(ep))
         return ep
 
-    def measurements(self, epoch: GnssEpoch, rx_ecef_m: np.ndarray) -> PseudorangeSet | None:
+    def measurements(self, epoch: GnssEpoch, rx_ecef_m: np.ndarray,
+                     min_satellites: int | None = None) -> PseudorangeSet | None:
         """Corrected pseudoranges [m] and sigmas [m] for one epoch at the estimate ``rx_ecef_m``.
 
         Returns None (info log with the epoch time and the reason) if fewer than
-        ``cfg.min_satellites`` satellites survive the filters.
+        ``min_satellites`` (default ``cfg.min_satellites``) satellites survive the filters.
+        Pseudoranges that are NaN or outside physical bounds are dropped with a warning.
         """
         cfg = self.cfg
+        need = cfg.min_satellites if min_satellites is None else min_satellites
         ep = self.corrected(epoch, rx_ecef_m)
         valid = np.isfinite(ep.pseudorange_m) & np.all(np.isfinite(ep.sat_pos_ecef_m), axis=1)
         valid &= np.isfinite(ep.sat_clock_s)
         for sid in ep.sat_id[~valid]:
             logger.debug("%s %s: NaN pseudorange or satellite state, dropped", epoch.time, sid)
+        with np.errstate(invalid="ignore"):
+            absurd = valid & ((ep.pseudorange_m < PSEUDORANGE_MIN_M) | (ep.pseudorange_m > PSEUDORANGE_MAX_M))
+        for sid, pr in zip(ep.sat_id[absurd], ep.pseudorange_m[absurd]):
+            logger.warning("GNSS epoch %d/%.3f %s: pseudorange %.6g m outside [%.0e, %.0e] m, dropped",
+                           epoch.time.week, epoch.time.tow, sid, pr, PSEUDORANGE_MIN_M, PSEUDORANGE_MAX_M)
+        valid &= ~absurd
         keep = valid & (ep.elevation_rad >= self._elev_mask_rad)
         cn0_ok = np.isnan(ep.cn0_dbhz) | (ep.cn0_dbhz >= cfg.min_cn0_dbhz)
         keep &= cn0_ok
         n_sys = int(np.isin(epoch.system, cfg.systems).sum())
-        if keep.sum() < cfg.min_satellites:
+        if keep.sum() < need:
             logger.info(
                 "GNSS epoch %d/%.3f skipped: %d satellites after masks (of %d in %s), need %d",
                 epoch.time.week,
@@ -83,7 +98,7 @@ class GnssFrontEnd:
                 int(keep.sum()),
                 n_sys,
                 ",".join(cfg.systems),
-                cfg.min_satellites,
+                need,
             )
             return None
         ep = ep.select(keep)
