@@ -435,21 +435,32 @@ def test_pipeline_replay_and_outputs(preset, method, dataset40, tmp_path):
     assert len([ln for ln in lines if not ln.startswith("#")]) == 40
 
 
-@pytest.mark.parametrize("preset", ["gnss_wls", "gnss_ekf", "gnss_fgo"])
-def test_pipeline_skips_epoch_with_three_satellites(preset, caplog):
+def _three_satellite_epoch(k: int = 20):
     ds = SyntheticDataset(n_epochs=40)
-    k = 20
     ep = ds.gnss_epochs[k]
     mask = np.zeros(len(ep), bool)
     mask[:3] = True
     ds.gnss_epochs[k] = ep.select(mask)
     assert len(ds.gnss_epochs[k]) == 3
-    cfg = load_config(preset)
+    return ds, ep
+
+
+def test_pipeline_skips_epoch_with_three_satellites(caplog):
+    """A single-point fix needs 4 satellites: WLS logs and skips the epoch."""
+    ds, ep = _three_satellite_epoch()
     with caplog.at_level(logging.INFO):
-        result = Replay(ds, cfg).run()
+        result = Replay(ds, load_config("gnss_wls")).run()
     assert [t for t, _ in result.skipped] == [str(ep.time)]
     assert len(result.estimates) == 39
     assert str(ep.time.tow) in caplog.text or f"{ep.time.tow:.3f}" in caplog.text
+
+
+@pytest.mark.parametrize("preset", ["gnss_ekf", "gnss_fgo"])
+def test_running_estimator_uses_epoch_with_three_satellites(preset):
+    """Once an estimator runs, the motion model carries an epoch with 3 (or fewer) satellites."""
+    ds, ep = _three_satellite_epoch()
+    result = Replay(ds, load_config(preset)).run()
+    assert result.skipped == [] and len(result.estimates) == 40
 
 
 def test_pipeline_time_gap_restarts_estimator():

@@ -36,6 +36,10 @@ def replay(
     truth: Path | None = typer.Option(None, "--truth", help="truth file (week,tow,lat,lon,h CSV or TUM)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
+    rerun: bool = typer.Option(False, "--rerun", help="show the replay live in a Rerun viewer (connects to a "
+                               "running `rerun`, else spawns one)"),
+    rerun_save: Path | None = typer.Option(None, "--rerun-save", help="record the replay to this Rerun .rrd file",
+                                           metavar="FILE.rrd"),
 ) -> None:
     """Replay a dataset through the estimator; write trajectory.csv, trajectory_tum.txt, metrics.json."""
     from .config import ConfigError, load_config
@@ -51,7 +55,12 @@ def replay(
         cfg = load_config(config)
         dataset = open_dataset(path, truth=truth, systems=tuple(cfg.gnss.systems),
                                clip_to_truth=cfg.dataset.clip_to_truth, truth_margin_s=cfg.dataset.truth_margin_s)
-        replay_ = Replay(dataset, cfg)
+        sinks = []
+        if rerun or rerun_save is not None:
+            from .viz.rerun_sink import RerunSink  # imports rerun: only when asked for
+
+            sinks.append(RerunSink(save_path=rerun_save, spawn=rerun))
+        replay_ = Replay(dataset, cfg, sinks=sinks)
     except (ConfigError, DatasetError, TruthError, RinexError, BuildingFileError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
@@ -65,6 +74,28 @@ def replay(
     if metrics is not None:
         keys = ("epochs", "availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "realtime_factor")
         typer.echo(json.dumps({k: metrics.get(k) for k in keys}))
+
+
+@app.command()
+def evaluate(
+    run_dirs: list[Path] = typer.Argument(..., help="run folders written by `urbannav replay --out`"),
+    out: Path | None = typer.Option(None, "--out", "-o", help="report folder (default: FIRST_RUN/../evaluation)"),
+    dataset: Path | None = typer.Option(None, "--dataset", "-d",
+                                        help="dataset for truth and buildings (default: the path in run.json)"),
+) -> None:
+    """Compare runs: Markdown table, PNG plots and report.html (evaluation.md in --out)."""
+    from .evaluate import EvaluationError
+    from .evaluate import evaluate as run_evaluation
+
+    try:
+        ev = run_evaluation(run_dirs, out=out, dataset=dataset)
+    except EvaluationError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(ev.table_md)
+    for note in ev.notes:
+        typer.echo(f"note: {note}", err=True)
+    typer.echo(f"wrote {ev.markdown_path}, {ev.html_path} and {', '.join(ev.plots)} in {ev.out_dir}/")
 
 
 @app.command()

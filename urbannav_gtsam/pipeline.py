@@ -7,7 +7,6 @@ the current estimate, which the front-end linearises around; it never writes it.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -203,7 +202,7 @@ class Replay:
                 estimate = est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
         else:
             rx = self._predicted_position(est, epoch)
-            prs = self.frontend.measurements(epoch, rx)
+            prs = self.frontend.measurements(epoch, rx, min_satellites=self.cfg.gnss.min_satellites_tracking)
             if prs is None:
                 result.skipped.append((str(epoch.time), "too few satellites"))
                 return None, est
@@ -307,12 +306,19 @@ def run_stats(result: ReplayResult) -> dict:
 
 
 def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_dir: Path) -> dict | None:
-    """Write trajectory.csv, trajectory_tum.txt, satellites.csv (factor graph: per-satellite
-    residuals and inlier weights) and, with truth, metrics.json; return the metrics."""
+    """Write trajectory.csv, trajectory_tum.txt, trajectory_kitti.txt, trajectory.kml,
+    trajectory.geojson, satellites.csv (factor graph: per-satellite residuals and inlier weights),
+    run.json (provenance) and, with truth, metrics.json; return the metrics."""
+    from datetime import UTC, datetime, timedelta
+
     from .metrics import compute_metrics, write_metrics
     from .outputs import (
+        write_run_json,
         write_satellites_csv,
         write_trajectory_csv,
+        write_trajectory_geojson,
+        write_trajectory_kitti,
+        write_trajectory_kml,
         write_trajectory_tum,
     )
 
@@ -322,6 +328,9 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     origin = dataset.origin_ecef_m if dataset.origin_ecef_m is not None else (
         result.estimates[0].pos_ecef_m if result.estimates else np.zeros(3))
     write_trajectory_tum(out_dir / "trajectory_tum.txt", result.estimates, origin)
+    write_trajectory_kitti(out_dir / "trajectory_kitti.txt", result.estimates, origin)
+    write_trajectory_kml(out_dir / "trajectory.kml", result.estimates, name=f"{dataset.name} {cfg.name}")
+    write_trajectory_geojson(out_dir / "trajectory.geojson", result.estimates)
     labels = satellite_labels(result)
     if labels:
         write_satellites_csv(out_dir / "satellites.csv", labels)
@@ -336,8 +345,8 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
             metrics["online"] = {k: online[k] for k in ("availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "max_2d_m")}
         metrics["stats"] = run_stats(result)
         write_metrics(out_dir / "metrics.json", metrics)
-    else:
-        (out_dir / "run.json").write_text(json.dumps({"dataset": dataset.name, "config": cfg.name,
-                                                     "runtime_s": result.runtime_s, "epochs": len(result.estimates),
-                                                     "stats": run_stats(result)}, indent=2))
+    write_run_json(out_dir / "run.json", config=cfg.model_dump(mode="json"), dataset=dataset, origin_ecef_m=origin,
+                   start_time=datetime.now(UTC) - timedelta(seconds=result.runtime_s),
+                   extra={"config": cfg.name, "runtime_s": result.runtime_s, "epochs": len(result.estimates),
+                          "skipped": len(result.skipped), "stats": run_stats(result)})
     return metrics

@@ -10,6 +10,7 @@ applied: the pseudorange factor models rho = |sat - rx| + sagnac + c*(dt_rx - dt
 from __future__ import annotations
 
 import logging
+from collections import Counter
 
 import numpy as np
 
@@ -47,6 +48,7 @@ class GnssFrontEnd:
         self.cfg = cfg
         self.iono_params = None if iono_params is None else np.asarray(iono_params, float).reshape(8)
         self._elev_mask_rad = float(np.deg2rad(cfg.elevation_mask_deg))
+        self.dropped: Counter[str] = Counter()  # reason -> measurements dropped, for the fault report
 
     def corrected(self, epoch: GnssEpoch, rx_ecef_m: np.ndarray) -> GnssEpoch:
         """A copy of ``epoch`` (configured systems only) with elevation, azimuth [rad], iono and
@@ -86,6 +88,8 @@ class GnssFrontEnd:
             logger.warning("GNSS epoch %d/%.3f %s: pseudorange %.6g m outside [%.0e, %.0e] m, dropped",
                            epoch.time.week, epoch.time.tow, sid, pr, PSEUDORANGE_MIN_M, PSEUDORANGE_MAX_M)
         valid &= ~absurd
+        self.dropped["absurd_pseudorange"] += int(absurd.sum())
+        self.dropped["nan_measurement"] += int((~np.isfinite(ep.pseudorange_m) | ~np.isfinite(ep.sat_clock_s)).sum())
         keep = valid & (ep.elevation_rad >= self._elev_mask_rad)
         cn0_ok = np.isnan(ep.cn0_dbhz) | (ep.cn0_dbhz >= cfg.min_cn0_dbhz)
         keep &= cn0_ok

@@ -500,7 +500,9 @@ class BuildingMap:
                     return m
                 except (OSError, ValueError, KeyError):
                     pass  # corrupt or stale cache: rebuild
-        from urbannav_gtsam.maps.readers import read_buildings  # looked up at call time (tests substitute it)
+        from urbannav_gtsam.maps.readers import (
+            read_buildings,  # looked up at call time (tests substitute it)
+        )
 
         buildings = read_buildings(path, **reader_kw)
         m = cls(buildings, origin_ecef_m, height_offset_m=height_offset_m,

@@ -1,0 +1,394 @@
+"""A pipeline sink that streams a replay to the Rerun viewer (live) and/or an ``.rrd`` file.
+
+Everything 3D is logged in metres in a local ENU frame at the dataset origin (the building
+map's frame when a map is used), under the ``world`` entity (view coordinates RIGHT_HAND_Z_UP):
+
+* ``world/buildings``            static Mesh3D of the building map (grey), if a map is used;
+* ``world/truth``                static LineStrips3D of the reference trajectory (green);
+* ``world/receiver``             Points3D, the online estimate at each epoch;
+* ``world/receiver/sigma``       Ellipsoids3D, its 1-sigma ENU extent (half sizes = sigma ENU);
+* ``world/receiver/satellites``  LineStrips3D, rays towards each satellite coloured by the
+  building map's class: LOS green, NLOS red, EDGE orange, excluded dark red, UNKNOWN (or no
+  map: every satellite the estimator used) blue;
+* ``world/online``               LineStrips3D, the online trajectory so far;
+* ``world/smoothed``             static LineStrips3D, the final (smoothed) trajectory (blue);
+* ``plots/error_2d_m``, ``plots/satellites_used``, ``plots/nlos_count``, ``plots/step_time_ms``:
+  Scalars (the 2D error against the truth interpolated at the epoch; NLOS count only with a map).
+
+To keep the cost low (a few % of the replay), each epoch is only buffered as numpy arrays; every
+1 s of wall time (and at the end) the buffered receiver, sigma, rays and plots go out in
+columns (``send_columns``), with the online trajectory so far as one strip. A live viewer
+therefore lags the replay by at most about 1 s.
+
+Timelines: ``gps_time`` is a *duration* timeline holding GPS seconds since the GPS epoch
+(week * 604800 + tow; a duration rather than a timestamp, which Rerun would show as a wrong
+Unix calendar date), and ``epoch`` is the sequence number of the processed epoch.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import socket
+import sys
+import time
+from pathlib import Path
+from urllib.parse import urlparse
+from uuid import uuid4
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from urbannav_gtsam.geodesy import LocalFrame
+
+log = logging.getLogger("urbannav_gtsam.viz")
+
+APP_ID = "urbannav_gtsam"
+DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_PORT = 9876
+
+GREY = (160, 160, 160)
+GREEN = (40, 200, 60)
+RED = (230, 40, 40)
+ORANGE = (255, 150, 0)
+DARK_RED = (120, 0, 0)
+BLUE = (70, 150, 255)  # satellites without a class
+TRACK_BLUE = (30, 80, 255)  # the smoothed trajectory
+YELLOW = (255, 210, 0)  # the online trajectory
+WHITE = (255, 255, 255)
+RAY_COLOURS = {"LOS": GREEN, "NLOS": RED, "EDGE": ORANGE, "UNKNOWN": BLUE}
+
+PLOTS = ("plots/error_2d_m", "plots/satellites_used", "plots/nlos_count", "plots/step_time_ms")
+PLOT_NAMES = ("2D error to truth [m]", "satellites used", "NLOS satellites", "step time [ms]")
+
+
+class RerunViewerError(RuntimeError):
+    """No live Rerun viewer could be spawned or reached."""
+
+
+def _listening(host: str, port: int, timeout_s: float = 0.3) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def _vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (the map's faces do not share vertices, so they stay flat)."""
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64)
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, t[:, k], fn)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.tile([0.0, 0.0, 1.0], (len(v), 1)), where=norm > 0)
+
+
+def _split_at_gaps(times_s: np.ndarray, pts: np.ndarray, max_gap_s: float) -> list[np.ndarray]:
+    """The polyline cut where consecutive samples are more than ``max_gap_s`` apart."""
+    if len(pts) == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(times_s) > max_gap_s) + 1
+    return [p for p in np.split(pts, cuts) if len(p)]
+
+
+class RerunSink:
+    """Pipeline sink logging a replay to Rerun (see the module docstring for the entities).
+
+    ``save_path``: write an ``.rrd`` recording there (headless). ``spawn``: show it live in a
+    viewer: connect to one already listening on the default port, else spawn one (needs a
+    display). ``connect``: the gRPC URL of a running viewer (e.g. ``rerun+http://host:9876/proxy``).
+    Without a live viewer the recording still goes to ``save_path``; a viewer that cannot be
+    reached is reported as a warning, never as an error of the replay.
+    ``sat_ray_length_m``: length of the satellite rays drawn from the receiver [m].
+    ``cost_s`` accumulates the wall time spent in this sink [s].
+    """
+
+    # Buffered epochs go out at most every FLUSH_INTERVAL_S of wall time (and at the end): few
+    # large sends, since each SDK call may hand the GIL to the estimator's batch thread and
+    # wait a whole switch interval (5 ms) to get it back.
+    FLUSH_INTERVAL_S = 1.0
+
+    def __init__(self, save_path: Path | None = None, spawn: bool = False, connect: str | None = None,
+                 sat_ray_length_m: float = 60.0) -> None:
+        self.save_path = None if save_path is None else Path(save_path)
+        self.spawn = bool(spawn)
+        self.connect = connect
+        self.sat_ray_length_m = float(sat_ray_length_m)
+        self.cost_s = 0.0
+        self.live = False
+        self._rec: rr.RecordingStream | None = None
+        self._frame: LocalFrame | None = None
+        self._truth = None
+        self._max_gap_s = 5.0
+        self._k = 0
+        self._track = np.empty((0, 3))
+        self._n_track = 0
+        self._last_send_s = 0.0
+        self._reset_scene_buffer()
+        self._reset_plot_buffer()
+
+    # ------------------------------------------------------------------ sink protocol
+    def on_start(self, replay) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._start(replay)
+        finally:
+            self.cost_s += time.perf_counter() - t0
+
+    def on_epoch(self, record) -> None:
+        if self._rec is None:
+            return
+        t0 = time.perf_counter()
+        try:
+            self._epoch(record)
+        finally:
+            self.cost_s += time.perf_counter() - t0
+
+    def on_finish(self, result) -> None:
+        if self._rec is None:
+            return
+        t0 = time.perf_counter()
+        try:
+            self._finish(result)
+        finally:
+            self.cost_s += time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ start
+    def _open_live(self, rec: rr.RecordingStream) -> rr.GrpcSink:
+        """A gRPC sink to a live viewer: the given URL, a viewer already running, or a spawned one."""
+        url = self.connect or DEFAULT_URL
+        parsed = urlparse(url)
+        host, port = parsed.hostname or "127.0.0.1", parsed.port or DEFAULT_PORT
+        if _listening(host, port):
+            return rr.GrpcSink(url)
+        if self.connect is not None:
+            raise RerunViewerError(f"no Rerun viewer is listening at {url}")
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise RerunViewerError("cannot spawn the Rerun viewer: no display (neither DISPLAY nor WAYLAND_DISPLAY is set)")
+        if shutil.which("rerun") is None:
+            raise RerunViewerError("cannot spawn the Rerun viewer: the `rerun` executable is not on PATH")
+        try:
+            rec.spawn(port=DEFAULT_PORT, connect=False)  # blocks until it listens, or warns after a timeout
+        except Exception as exc:
+            raise RerunViewerError(f"spawning the Rerun viewer failed: {exc}") from exc
+        if not _listening("127.0.0.1", DEFAULT_PORT, timeout_s=1.0):
+            raise RerunViewerError(f"the spawned Rerun viewer is not listening on port {DEFAULT_PORT}")
+        return rr.GrpcSink(DEFAULT_URL)
+
+    def _start(self, replay) -> None:
+        ds = replay.dataset
+        rec = rr.RecordingStream(APP_ID, recording_id=uuid4())
+        sinks: list = []
+        if self.spawn or self.connect is not None:
+            try:
+                sinks.append(self._open_live(rec))
+                self.live = True
+            except RerunViewerError as exc:
+                alt = (f"recording to {self.save_path} only" if self.save_path is not None
+                       else "nothing will be shown")
+                log.warning("%s; %s. Start a viewer yourself with `rerun` (a running viewer on port %d is "
+                            "connected to automatically), or record to a file with --rerun-save FILE.rrd and "
+                            "open it with `rerun FILE.rrd`", exc, alt, DEFAULT_PORT)
+        if self.save_path is not None:
+            self.save_path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.save_path)))
+        if not sinks:
+            return  # nothing to log to: stay disabled (a bare stream would buffer everything)
+        rec.set_sinks(*sinks, default_blueprint=self._blueprint())
+        rec.send_recording_name(f"{ds.name} / {replay.cfg.name}")
+        self._rec = rec
+        self._last_send_s = time.perf_counter()
+
+        bmap = replay.nlos.map if replay.nlos is not None else None
+        if bmap is not None:
+            self._frame = bmap.frame
+        elif ds.origin_ecef_m is not None:
+            self._frame = LocalFrame(ds.origin_ecef_m)
+        elif ds.truth is not None and len(ds.truth):
+            self._frame = LocalFrame(ds.truth.pos_ecef_m[0])
+        # else: at the first estimate
+        self._truth = ds.truth if (ds.truth is not None and len(ds.truth)) else None
+        self._max_gap_s = float(getattr(replay.cfg.dataset, "max_gap_s", 5.0))
+
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        if bmap is not None and len(getattr(bmap, "triangles", ())):
+            rec.log("world/buildings", rr.Mesh3D(vertex_positions=bmap.vertices, triangle_indices=bmap.triangles,
+                                                 vertex_normals=_vertex_normals(bmap.vertices, bmap.triangles),
+                                                 albedo_factor=GREY), static=True)
+        if self._truth is not None and self._frame is not None:
+            enu = self._frame.to_enu(self._truth.pos_ecef_m)
+            t = np.array([tt.total_seconds for tt in self._truth.times])
+            rec.log("world/truth", rr.LineStrips3D(_split_at_gaps(t, enu, max(self._max_gap_s, 1.5)), colors=GREEN,
+                                                   radii=0.25, labels="truth"), static=True)
+        for path, name in zip(PLOTS, PLOT_NAMES):
+            rec.log(path, rr.SeriesLines(names=name), static=True)
+        rec.log("world/receiver/satellites", rr.LineStrips3D.from_fields(show_labels=False), static=True)  # ids on hover
+
+    @staticmethod
+    def _blueprint() -> rrb.Blueprint:
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="world", name="ENU at the dataset origin"),
+                rrb.Vertical(*[rrb.TimeSeriesView(origin=p, name=n) for p, n in zip(PLOTS, PLOT_NAMES)]),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=True,
+        )
+
+    # ------------------------------------------------------------------ epochs
+    def _reset_scene_buffer(self) -> None:
+        self._s_t: list[float] = []  # GPS seconds
+        self._s_k: list[int] = []
+        self._s_p: list[np.ndarray] = []  # receiver ENU
+        self._s_sig: list[np.ndarray] = []  # sigma ENU (may hold NaN)
+        self._s_nrays: list[int] = []
+        self._s_rays: list[np.ndarray] = []  # (n, 2, 3) per epoch
+        self._s_cols: list[np.ndarray] = []  # (n, 3) uint8 per epoch
+        self._s_ids: list[np.ndarray] = []
+
+    def _reset_plot_buffer(self) -> None:
+        self._b_times: list = []  # GpsTime
+        self._b_k: list[int] = []
+        self._b_pos: list[np.ndarray] = []
+        self._b_used: list[int] = []
+        self._b_nlos: list[float] = []  # NaN where no map labels
+        self._b_step_ms: list[float] = []
+
+    def _epoch(self, record) -> None:
+        """Buffer this epoch (numpy only); the buffers go out in columns every few epochs."""
+        est = record.estimate
+        if self._frame is None:
+            self._frame = LocalFrame(est.pos_ecef_m)
+        frame = self._frame
+        rx_ecef = np.asarray(est.pos_ecef_m, float)
+        p = frame.to_enu(rx_ecef)
+        k = self._k
+        self._k += 1
+        t = est.time.total_seconds
+
+        # satellite rays: every satellite the map looked at (excluded ones too), else those used
+        nlos = float("nan")
+        if record.visibility is not None:
+            prs, labels = record.visibility
+            vis = np.asarray(labels.visibility).astype(str)
+            colours = np.empty((len(vis), 3), np.uint8)
+            colours[:] = BLUE
+            for name, c in RAY_COLOURS.items():
+                colours[vis == name] = c
+            colours[np.asarray(labels.action).astype(str) == "excluded"] = DARK_RED
+            nlos = float(np.sum(vis == "NLOS"))
+        else:
+            prs = record.measurements
+            colours = np.empty((len(prs), 3), np.uint8)
+            colours[:] = BLUE
+        los = np.asarray(prs.sat_pos_ecef_m, float) - rx_ecef
+        d = (los / np.linalg.norm(los, axis=1, keepdims=True)) @ frame.rotation.T
+        rays = np.empty((len(d), 2, 3))
+        rays[:, 0], rays[:, 1] = p, p + self.sat_ray_length_m * d
+
+        self._s_t.append(t)
+        self._s_k.append(k)
+        self._s_p.append(p)
+        self._s_sig.append(np.asarray(est.sigma_enu_m, float))
+        self._s_nrays.append(len(rays))
+        self._s_rays.append(rays)
+        self._s_cols.append(colours)
+        self._s_ids.append(np.asarray(prs.sat_id).astype(str))
+
+        if self._n_track == len(self._track):
+            self._track = np.resize(self._track, (max(256, 2 * len(self._track)), 3))
+        self._track[self._n_track] = p
+        self._n_track += 1
+
+        self._b_times.append(est.time)
+        self._b_k.append(k)
+        self._b_pos.append(rx_ecef)
+        self._b_used.append(len(record.measurements))
+        self._b_nlos.append(nlos)
+        self._b_step_ms.append(1e3 * float(record.step_time_s))
+        now = time.perf_counter()
+        if now - self._last_send_s >= self.FLUSH_INTERVAL_S:
+            self._send_scene()
+            self._send_plots()
+            self._last_send_s = now
+
+    @staticmethod
+    def _index(t: np.ndarray, k: np.ndarray) -> list:
+        return [rr.TimeColumn("gps_time", duration=t), rr.TimeColumn("epoch", sequence=k)]
+
+    def _send_scene(self) -> None:
+        """Receiver, sigma ellipsoid and satellite rays of the buffered epochs, in columns; then
+        the online trajectory so far (one strip, at the last buffered epoch)."""
+        if not self._s_k:
+            return
+        rec = self._rec
+        t, k = np.asarray(self._s_t), np.asarray(self._s_k, np.int64)
+        n = len(k)
+        p = np.asarray(self._s_p)
+        rec.send_columns("world/receiver", indexes=self._index(t, k),
+                         columns=rr.Points3D.columns(positions=p, colors=np.tile(WHITE, (n, 1)), radii=np.full(n, 0.8)))
+        sig = np.asarray(self._s_sig)
+        ok = np.all(np.isfinite(sig), axis=1)
+        if np.any(ok):
+            m = int(ok.sum())
+            rec.send_columns("world/receiver/sigma", indexes=self._index(t[ok], k[ok]),
+                             columns=rr.Ellipsoids3D.columns(centers=p[ok], half_sizes=sig[ok], colors=np.tile(WHITE, (m, 1)),
+                                                             line_radii=np.full(m, 0.05)))
+        nrays = np.asarray(self._s_nrays, np.int64)
+        rays = np.concatenate(self._s_rays)
+        rec.send_columns("world/receiver/satellites", indexes=self._index(t, k),
+                         columns=rr.LineStrips3D.columns(strips=rays, colors=np.concatenate(self._s_cols),
+                                                         labels=np.concatenate(self._s_ids),
+                                                         radii=np.full(len(rays), 0.1, np.float32)).partition(nrays))
+        rec.set_time("gps_time", duration=float(t[-1]))
+        rec.set_time("epoch", sequence=int(k[-1]))
+        rec.log("world/online", rr.LineStrips3D([self._track[: self._n_track]], colors=YELLOW, radii=0.15))
+        self._reset_scene_buffer()
+
+    def _send_plots(self) -> None:
+        """The buffered scalar series as columns (one ``send_columns`` per plot)."""
+        if not self._b_k:
+            return
+        from urbannav_gtsam.datasets.truth import truth_at
+
+        t = np.array([tt.total_seconds for tt in self._b_times])
+        k = np.asarray(self._b_k, np.int64)
+        series = {
+            "plots/satellites_used": (np.ones(len(k), bool), np.asarray(self._b_used, float)),
+            "plots/step_time_ms": (np.ones(len(k), bool), np.asarray(self._b_step_ms, float)),
+        }
+        nlos = np.asarray(self._b_nlos, float)
+        series["plots/nlos_count"] = (np.isfinite(nlos), nlos)
+        if self._truth is not None:
+            truth = truth_at(self._truth, self._b_times)
+            d_enu = (np.asarray(self._b_pos) - truth) @ self._frame.rotation.T
+            err = np.hypot(d_enu[:, 0], d_enu[:, 1])
+            series["plots/error_2d_m"] = (np.isfinite(err), err)
+        for path, (ok, values) in series.items():
+            if np.any(ok):
+                self._rec.send_columns(path, indexes=self._index(t[ok], k[ok]),
+                                       columns=rr.Scalars.columns(scalars=values[ok]))
+        self._reset_plot_buffer()
+
+    # ------------------------------------------------------------------ finish
+    def _finish(self, result) -> None:
+        rec = self._rec
+        self._send_scene()  # the rest, and the complete online track at the last epoch's time
+        self._send_plots()
+        est = list(result.estimates)
+        if est and self._frame is not None:
+            enu = self._frame.to_enu(np.array([e.pos_ecef_m for e in est]))
+            t = np.array([e.time.total_seconds for e in est])
+            rec.log("world/smoothed", rr.LineStrips3D(_split_at_gaps(t, enu, self._max_gap_s), colors=TRACK_BLUE,
+                                                      radii=0.2, labels="final trajectory"), static=True)
+        try:
+            rec.flush(timeout_sec=30.0)
+        except Exception as exc:  # noqa: BLE001 - a viewer that went away must not fail the replay
+            log.warning("flushing the Rerun recording failed: %s", exc)
+        rec.disconnect()  # closes the file (writes its footer) and the viewer connection
+        self._rec = None
