@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from .estimator.config import EkfConfig, FgoConfig
 from .gnss.config import GnssConfig
 from .gnss.nlos import NlosConfig
+from .lidar.config import LidarConfig
 
 
 class ConfigError(ValueError):
@@ -38,6 +39,7 @@ class RunConfig(BaseModel):
     method: Literal["wls", "ekf", "fgo"] = "fgo"
     gnss: GnssConfig = GnssConfig()
     nlos: NlosConfig = NlosConfig()
+    lidar: LidarConfig = LidarConfig()
     fgo: FgoConfig = FgoConfig()
     ekf: EkfConfig = EkfConfig()
     dataset: DatasetOptions = DatasetOptions()

@@ -19,6 +19,7 @@ from .config import RunConfig
 from .datasets.base import Dataset, DatasetError
 from .estimator.ekf import GnssEkf
 from .estimator.fgo import FactorGraphEstimator
+from .geodesy import ecef_to_lla, enu_rotation
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
 from .gnss.wls import first_fix, solve_wls
@@ -88,6 +89,24 @@ def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
     return NlosStage(cfg.nlos, bmap)
 
 
+def make_lidar_odometry(cfg: RunConfig, dataset: Dataset):
+    """(odometry, heading source) for the dataset: precomputed poses and, where no compass was
+    recorded (the TST drive), a compass simulated from the truth orientation plus noise."""
+    from .lidar.compass import SimulatedCompass
+    from .lidar.odometry import PrecomputedOdometry
+
+    folder = getattr(dataset, "path", None)
+    if getattr(dataset, "lidar_odometry", None) is None or folder is None:
+        raise DatasetError(f"{dataset.name}: LiDAR is enabled but the dataset has no lidar_odometry/ folder")
+    lc = cfg.lidar
+    odom = PrecomputedOdometry.from_urbannav(Path(folder), time_offset_s=lc.odometry_time_offset_s)
+    compass = SimulatedCompass.from_urbannav_truth(
+        Path(folder), time_offset_s=lc.odometry_time_offset_s, noise_deg=lc.compass_noise_deg,
+        bias_walk_deg_per_sqrt_s=lc.compass_bias_walk_deg_per_sqrt_s, seed=lc.compass_seed)
+    log.warning("heading: %s", compass.description)
+    return odom, compass
+
+
 def _clock_without_tag(fix_clock_m: dict[str, float], tag_offset_s: float) -> dict[str, float]:
     """WLS clocks contain the receiver's time-tag offset; the estimators hold the smooth part."""
     return {s: b - SPEED_OF_LIGHT * tag_offset_s for s, b in fix_clock_m.items()}
@@ -106,6 +125,7 @@ class Replay:
             log.info("dataset %s has no atmosphere in its pseudoranges: iono and tropo models off", dataset.name)
         self.frontend = GnssFrontEnd(gnss_cfg, dataset.iono_params)
         self.nlos = make_nlos_stage(cfg, dataset) if cfg.nlos.enabled else None
+        self.lidar = make_lidar_odometry(cfg, dataset) if cfg.lidar.enabled else None
         self._map_positions: dict | None = None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
 
     def run(self, progress: bool = False) -> ReplayResult:
@@ -208,12 +228,37 @@ class Replay:
                 return None, est
             if self.nlos is not None:
                 prs = self._map_stage(prs, rx, result.online[-1].sigma_enu_m if result.online else None, result)
-            estimate = est.step(prs) if method == "ekf" else est.add_epoch(prs)
+            if method == "ekf":
+                estimate = est.step(prs)
+            else:
+                estimate = est.add_epoch(prs, odometry=self._odometry(est.estimate().time, epoch.time, rx))
         if method == "ekf":
             result.estimates.append(estimate)
         result.online.append(estimate)
         self._emit(epoch, prs, estimate)
         return estimate, est
+
+    def _odometry(self, t0, t1, rx_ecef_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.
+
+        The odometry's translation is rotated to ENU with the heading at t0 (the paper's eq. 10)
+        and to ECEF at the receiver's latitude/longitude (eq. 11).
+        """
+        if self.lidar is None:
+            return None
+        from .lidar.odometry import odometry_delta_enu
+
+        odom, compass = self.lidar
+        if not odom.covers(t0, t1):
+            return None
+        lc = self.cfg.lidar
+        delta_enu, _ = odometry_delta_enu(odom, compass, t0, t1, mount_yaw_rad=np.radians(lc.mount_yaw_deg))
+        path_m = odom.delta(t0, t1)[2]
+        sh = float(np.hypot(lc.sigma_m, lc.sigma_fraction * path_m))
+        cov_enu = np.diag([sh**2, sh**2, max(lc.vertical_sigma_m, sh) ** 2])
+        lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
+        r = enu_rotation(float(lat), float(lon))  # ECEF -> ENU
+        return r.T @ delta_enu, r.T @ cov_enu @ r
 
     def _map_stage(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu: np.ndarray | None,
                    result: ReplayResult) -> PseudorangeSet:

@@ -62,6 +62,7 @@ class FgoConfig(BaseModel):
         "clock step (1 ms = 300 km): the clock chain is loosened for that epoch [m]")
     pseudorange_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
     doppler_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
+    odometry_kernel: KernelConfig = KernelConfig(kind="none")
     linear_motion: bool | None = Field(None, description="constant velocity as a linear container (None: only when GNC needs it)")
     isam2: Isam2Config = Isam2Config()
     batch: BatchConfig = BatchConfig()

@@ -96,12 +96,15 @@ class FactorGraphEstimator:
         init_pos_ecef_m: np.ndarray | None = None,
         init_clock_m: dict[str, float] | None = None,
         init_pos_cov: np.ndarray | None = None,
+        odometry: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> Estimate:
         """Add one epoch of corrected pseudoranges (and Doppler); returns its online estimate.
 
         The first epoch needs a first fix (``init_pos_ecef_m`` [m], ``init_clock_m`` c*bias per
         system [m], optional 3x3 ``init_pos_cov`` [m^2]); later epochs are predicted from the
         previous state by constant velocity.
+        ``odometry``: (translation [m], 3x3 covariance [m^2]) in ECEF from the previous epoch to
+        this one (LiDAR odometry rotated to ECEF): a ``BetweenFactorPoint3``, and the prediction.
         """
         import time as _time
 
@@ -119,7 +122,7 @@ class FactorGraphEstimator:
                 raise ValueError("the first epoch needs a first fix (init_pos_ecef_m)")
             self._init_first(prs, ep, np.asarray(init_pos_ecef_m, float), init_clock_m or {}, init_pos_cov, new_f, new_v)
         else:
-            self._predict(prs, ep, new_f, new_v, init_clock_m or {})
+            self._predict(prs, ep, new_f, new_v, init_clock_m or {}, odometry)
         self._add_gnss_factors(prs, ep, new_f, new_v)
         self._epochs.append(ep)
         self._update_isam(new_f, new_v, ep)
@@ -299,7 +302,7 @@ class FactorGraphEstimator:
             self._bias_systems.append(s)
         self._values.insert(new_v)
 
-    def _predict(self, prs, ep, new_f, new_v, clock_m) -> None:
+    def _predict(self, prs, ep, new_f, new_v, clock_m, odometry=None) -> None:
         """Initial values of epoch k by constant velocity, and the process-model factors.
 
         The new values go into ``new_v`` (for iSAM2) and into the running values at once.
@@ -311,7 +314,10 @@ class FactorGraphEstimator:
         x0 = self._values.atPoint3(F.X(k0))
         v0 = self._values.atPoint3(F.V(k0))
         d0 = self._values.atDouble(F.D(k0))
-        x = x0 + v0 * dt
+        x = x0 + v0 * dt if odometry is None else x0 + np.asarray(odometry[0], float)
+        if odometry is not None:
+            ok = cfg.odometry_kernel
+            new_f.add(F.between_point3(F.X(k0), F.X(k), odometry[0], odometry[1], ok.kind, ok.k))
         new_v.insert(F.X(k), x)
         new_v.insert(F.V(k), v0)
         new_v.insert(F.D(k), d0)
