@@ -1,0 +1,36 @@
+# GNSS factor graph (as gnss_fgo) plus LiDAR odometry between the GNSS epochs: each 1 s
+# odometry step, rotated to ENU with the heading and to ECEF, is a BetweenFactorPoint3.
+# On the UrbanNav TST drive the odometry is the real SiMpLE estimate from the drive's own
+# scans; the drive recorded no compass, so the heading is SIMULATED from the truth orientation
+# plus 1 deg noise and a slow random-walk bias (stated in the log and the reports).
+method: fgo
+gnss:
+  systems: [G, C, E, R]
+  elevation_mask_deg: 15.0
+  weighting: elevation_cn0
+  sigma0_m: 3.0
+  use_doppler: true
+  doppler_sigma_mps: 0.5
+lidar:
+  enabled: true
+  odometry: precomputed
+  compass: simulated_from_truth
+  compass_noise_deg: 1.0
+  compass_bias_walk_deg_per_sqrt_s: 0.05
+  mount_yaw_deg: 1.0
+  sigma_m: 0.05              # per-step floor [m]
+  sigma_fraction: 0.02       # + 2% of the step's path (about 1 deg of heading)
+  vertical_sigma_m: 0.2
+fgo:
+  accel_psd_m2s3: 1.0
+  clock_bias_psd_m2s: 1.0
+  clock_drift_psd_m2s3: 0.1
+  pseudorange_kernel: {kind: cauchy, k: 2.0}
+  doppler_kernel: {kind: cauchy, k: 2.0}
+  odometry_kernel: {kind: none}
+  batch:
+    every_n_epochs: 100
+    solver: lm
+    final_solver: gnc
+    final: true
+  output: smoothed

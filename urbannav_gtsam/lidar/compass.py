@@ -1,0 +1,114 @@
+"""SIMULATED heading source: the truth orientation plus a random-walk bias and white noise.
+
+The UrbanNav TST drive has no compass/heading sensor in this project; this class stands in for
+one, built from the SPAN-CPT truth orientation. It is NOT a measurement and must be reported as
+simulated wherever it is used (``SimulatedCompass.simulated is True``).
+
+Frames: ENU yaw = angle of the vehicle's forward (x) axis from East, counter-clockwise [rad].
+The truth file ``groundtruth/span_cpt_local_tum.txt`` is in a local frame rotated from ENU by
+``yaw_to_enu_rad`` about Up (ENU = Rz(yaw_to_enu) @ local, about +42 deg on TST), so
+``ENU yaw = local yaw (z rotation of the quaternion) + yaw_to_enu``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from urbannav_gtsam.lidar.odometry import (
+    OdometryFileError,
+    read_numeric_rows,
+    unix_to_gps,
+)
+from urbannav_gtsam.records import GpsTime
+
+
+class SimulatedCompass:
+    """Simulated heading = interpolated truth yaw + slow random-walk bias + white noise.
+
+    Noise is drawn once on the truth sample grid (deterministic per ``seed``) and linearly
+    interpolated, so repeated calls at the same time return the same value. Between grid samples
+    the interpolated white noise has a smaller spread than ``sigma_rad`` (at most 1/sqrt(2) lower,
+    midway); at grid samples it is exactly N(0, sigma_rad^2).
+
+    Attributes:
+      simulated: always True.
+      description: human-readable label with the noise settings.
+      sigma_rad: white noise 1-sigma [rad].
+      ref: reference GpsTime; t_s (N,) [s] truth sample times relative to it.
+      yaw_true_rad: (N,) [rad] unwrapped truth ENU yaw; bias_rad, noise_rad: (N,) [rad].
+    """
+
+    simulated: bool = True
+
+    def __init__(
+        self,
+        ref: GpsTime,
+        t_s: np.ndarray,
+        yaw_enu_rad: np.ndarray,
+        noise_deg: float = 1.0,
+        bias_walk_deg_per_sqrt_s: float = 0.05,
+        seed: int = 0,
+        source: str = "",
+    ) -> None:
+        self.ref = ref
+        self.t_s = np.asarray(t_s, float)
+        if len(self.t_s) < 2 or np.any(np.diff(self.t_s) <= 0.0):
+            raise ValueError(f"{source}: need >= 2 strictly increasing truth times")
+        self.yaw_true_rad = np.unwrap(np.asarray(yaw_enu_rad, float))
+        self.sigma_rad = math.radians(noise_deg)
+        rng = np.random.default_rng(seed)
+        walk = math.radians(bias_walk_deg_per_sqrt_s) * np.sqrt(np.diff(self.t_s)) * rng.standard_normal(len(self.t_s) - 1)
+        self.bias_rad = np.concatenate([[0.0], np.cumsum(walk)])
+        self.noise_rad = self.sigma_rad * rng.standard_normal(len(self.t_s))
+        self.simulated = True
+        self.description = (
+            f"SIMULATED compass from truth orientation ({source}): white noise {noise_deg} deg 1-sigma, "
+            f"bias random walk {bias_walk_deg_per_sqrt_s} deg/sqrt(s), seed {seed}"
+        )
+
+    @classmethod
+    def from_urbannav_truth(
+        cls,
+        folder: Path,
+        yaw_to_enu_rad: float = float(np.radians(42.0)),
+        time_offset_s: float = -2.75,
+        noise_deg: float = 1.0,
+        bias_walk_deg_per_sqrt_s: float = 0.05,
+        seed: int = 0,
+    ) -> SimulatedCompass:
+        """From ``folder/groundtruth/span_cpt_local_tum.txt`` (TUM: unix t, x y z, qx qy qz qw).
+
+        GPS time = unix - 315964800 + 18 + ``time_offset_s`` [s]; ENU yaw = quaternion yaw +
+        ``yaw_to_enu_rad`` [rad].
+        """
+        path = Path(folder) / "groundtruth" / "span_cpt_local_tum.txt"
+        rows = read_numeric_rows(path, 8, "TUM truth (t x y z qx qy qz qw)")
+        unix = np.array([v[0] for _, v in rows])
+        bad = np.flatnonzero(np.diff(unix) <= 0.0)
+        if bad.size:
+            raise OdometryFileError(f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
+        q = np.array([v[4:8] for _, v in rows])
+        qx, qy, qz, qw = q.T
+        yaw_local = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        ref = unix_to_gps(float(unix[0]), time_offset_s)
+        return cls(ref, unix - unix[0], yaw_local + yaw_to_enu_rad, noise_deg, bias_walk_deg_per_sqrt_s, seed, str(path))
+
+    def covers(self, t: GpsTime) -> bool:
+        """True if ``t`` is within the truth time span."""
+        s = t - self.ref
+        return bool(self.t_s[0] - 1e-9 <= s <= self.t_s[-1] + 1e-9)
+
+    def heading_enu(self, t: GpsTime) -> float:
+        """Simulated ENU yaw [rad, from East CCW, wrapped to [-pi, pi)] at ``t``; NaN outside the span."""
+        if not self.covers(t):
+            return math.nan
+        s = t - self.ref
+        value = np.interp(s, self.t_s, self.yaw_true_rad + self.bias_rad + self.noise_rad)
+        return float((value + math.pi) % (2.0 * math.pi) - math.pi)
+
+    def heading_north_rad(self, t: GpsTime) -> float:
+        """Simulated heading from North, clockwise [rad] in [0, 2pi): ``pi/2 - ENU yaw``; NaN outside."""
+        return float((math.pi / 2.0 - self.heading_enu(t)) % (2.0 * math.pi))
