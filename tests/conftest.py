@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import logging
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 
 
 @pytest.fixture(scope="session")
@@ -14,3 +20,36 @@ def shared_data() -> Path:
     if not path.is_dir():
         pytest.skip(f"shared real-data folder not found at {path}")
     return path
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """The CLI reconfigures the root logger (file handler in --out): undo it after each test."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+            h.close()
+    for h in handlers:
+        if h not in root.handlers:
+            root.addHandler(h)
+    root.setLevel(level)
+
+
+@pytest.fixture
+def box_building_file(tmp_path) -> Callable[..., Path]:
+    """A factory writing a GeoJSON with one box building given in ENU [m] at an ECEF origin."""
+
+    def make(origin_ecef_m: np.ndarray, e0: float, e1: float, n0: float, n1: float, height_m: float = 60.0) -> Path:
+        frame = LocalFrame(origin_ecef_m)
+        enu = np.array([[e0, n0, 0.0], [e1, n0, 0.0], [e1, n1, 0.0], [e0, n1, 0.0], [e0, n0, 0.0]])
+        lla = ecef_to_lla(frame.to_ecef(enu))
+        ring = np.column_stack([np.degrees(lla[:, 1]), np.degrees(lla[:, 0])]).tolist()
+        path = tmp_path / "city.geojson"
+        path.write_text(json.dumps({"type": "FeatureCollection", "features": [
+            {"type": "Feature", "properties": {"height": height_m}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
+        return path
+
+    return make

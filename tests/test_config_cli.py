@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 
 import pytest
 from typer.testing import CliRunner
@@ -20,22 +19,6 @@ from urbannav_gtsam.config import (
 METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
                "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions")
 OUTPUT_FILES = ("trajectory.csv", "trajectory_tum.txt", "metrics.json")
-
-
-@pytest.fixture(autouse=True)
-def _restore_logging():
-    """The CLI reconfigures the root logger (file handler in --out): undo it after each test."""
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    yield
-    for h in list(root.handlers):
-        if h not in handlers:
-            root.removeHandler(h)
-            h.close()
-    for h in handlers:
-        if h not in root.handlers:
-            root.addHandler(h)
-    root.setLevel(level)
 
 
 def _output(result) -> str:

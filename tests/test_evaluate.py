@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import shutil
 from pathlib import Path
 
@@ -20,17 +19,6 @@ from urbannav_gtsam.pipeline import Replay, write_outputs
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CONFIGS = ("gnss_wls", "gnss_fgo")
-
-
-@pytest.fixture(autouse=True)
-def _restore_logging():
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    yield
-    for h in list(root.handlers):
-        if h not in handlers:
-            root.removeHandler(h)
-    root.setLevel(level)
 
 
 @pytest.fixture(scope="module")

@@ -150,26 +150,14 @@ def test_majority_nlos_epochs_need_the_map() -> None:
     assert np.median(with_map) < 1.5 and np.max(with_map) < 3.0, with_map  # 0.7 m / 2.2 m (fewer satellites: weaker geometry)
 
 
-def test_replay_with_map_writes_labels(tmp_path) -> None:
+def test_replay_with_map_writes_labels(tmp_path, box_building_file) -> None:
     """The pipeline with a building file: labels in satellites.csv and counts in metrics.json."""
-    import json
-
     from urbannav_gtsam.config import load_config
     from urbannav_gtsam.datasets.synthetic import SyntheticDataset
     from urbannav_gtsam.pipeline import Replay, write_outputs
 
     ds = SyntheticDataset(n_epochs=20)
-    frame = LocalFrame(ds.origin_ecef_m)
-
-    def lonlat(e0, e1, n0, n1):
-        enu = np.array([[e0, n0, 0.0], [e1, n0, 0.0], [e1, n1, 0.0], [e0, n1, 0.0], [e0, n0, 0.0]])
-        lla = ecef_to_lla(frame.to_ecef(enu))
-        return np.column_stack([np.degrees(lla[:, 1]), np.degrees(lla[:, 0])]).tolist()
-
-    gj = {"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {"height": 60.0}, "geometry": {"type": "Polygon", "coordinates": [lonlat(60, 90, -40, 40)]}}]}
-    path = tmp_path / "city.geojson"
-    path.write_text(json.dumps(gj))
+    path = box_building_file(ds.origin_ecef_m, 60, 90, -40, 40)
     cfg = load_config("gnss_fgo_nlos")
     cfg.nlos.buildings, cfg.nlos.smoothed_passes = str(path), 0
     cfg.fgo.batch.executor = "inline"

@@ -3,19 +3,16 @@ CLI's ``--rerun-save`` writes one, and a live viewer that cannot be spawned is o
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import subprocess
 
-import numpy as np
 import pytest
 
 pytest.importorskip("rerun")
 
 from urbannav_gtsam.config import load_config
 from urbannav_gtsam.datasets.synthetic import SyntheticDataset
-from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 from urbannav_gtsam.pipeline import Replay
 from urbannav_gtsam.viz import RerunSink
 
@@ -56,19 +53,9 @@ def test_replay_records_a_valid_rrd(tmp_path) -> None:
     assert "world/buildings" not in text  # no map
 
 
-def test_replay_with_building_map_records_a_valid_rrd(tmp_path) -> None:
+def test_replay_with_building_map_records_a_valid_rrd(tmp_path, box_building_file) -> None:
     ds = SyntheticDataset(n_epochs=30)
-    frame = LocalFrame(ds.origin_ecef_m)
-
-    def lonlat(e0, e1, n0, n1):
-        enu = np.array([[e0, n0, 0.0], [e1, n0, 0.0], [e1, n1, 0.0], [e0, n1, 0.0], [e0, n0, 0.0]])
-        lla = ecef_to_lla(frame.to_ecef(enu))
-        return np.column_stack([np.degrees(lla[:, 1]), np.degrees(lla[:, 0])]).tolist()
-
-    gj = {"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {"height": 60.0}, "geometry": {"type": "Polygon", "coordinates": [lonlat(60, 90, -40, 40)]}}]}
-    city = tmp_path / "city.geojson"
-    city.write_text(json.dumps(gj))
+    city = box_building_file(ds.origin_ecef_m, 60, 90, -40, 40)
     cfg = _cfg()
     cfg.nlos.enabled, cfg.nlos.buildings, cfg.nlos.smoothed_passes = True, str(city), 0
     path = tmp_path / "map.rrd"
@@ -100,23 +87,7 @@ def test_unavailable_live_viewer_is_a_warning(tmp_path, monkeypatch, caplog) -> 
     assert len(Replay(SyntheticDataset(n_epochs=5), _cfg(), sinks=[sink]).run().estimates) == 5
 
 
-@pytest.fixture
-def _restore_logging():
-    """The CLI reconfigures the root logger (file handler in --out): undo it after the test."""
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    yield
-    for h in list(root.handlers):
-        if h not in handlers:
-            root.removeHandler(h)
-            h.close()
-    for h in handlers:
-        if h not in root.handlers:
-            root.addHandler(h)
-    root.setLevel(level)
-
-
-def test_cli_replay_rerun_save(tmp_path, _restore_logging) -> None:
+def test_cli_replay_rerun_save(tmp_path) -> None:
     from typer.testing import CliRunner
 
     from urbannav_gtsam.cli import app
