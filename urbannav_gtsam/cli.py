@@ -60,6 +60,9 @@ def replay(
             from .viz.rerun_sink import RerunSink  # imports rerun: only when asked for
 
             sinks.append(RerunSink(save_path=rerun_save, spawn=rerun))
+        from .outputs import LiveTrajectoryWriter
+
+        sinks.append(LiveTrajectoryWriter(out / "trajectory_online.csv"))  # survives a kill
         replay_ = Replay(dataset, cfg, sinks=sinks)
     except (ConfigError, DatasetError, TruthError, RinexError, BuildingFileError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -69,11 +72,15 @@ def replay(
         typer.echo(f"error: no epoch of {dataset.name} could be solved ({len(result.skipped)} skipped; see {out / 'replay.log'})", err=True)
         raise typer.Exit(1)
     metrics = write_outputs(result, dataset, cfg, out)
+    if result.interrupted:
+        typer.echo(f"interrupted: outputs in {out}/ cover the {len(result.estimates)} epochs processed", err=True)
     typer.echo(f"{dataset.name} with {cfg.name}: {len(result.estimates)} epochs in {result.runtime_s:.1f} s, "
                f"{len(result.skipped)} skipped -> {out}/")
     if metrics is not None:
         keys = ("epochs", "availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "realtime_factor")
         typer.echo(json.dumps({k: metrics.get(k) for k in keys}))
+    if result.interrupted:
+        raise typer.Exit(130)
 
 
 @app.command()

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
 import sys
 from datetime import UTC, datetime
@@ -37,25 +38,67 @@ def _prepare(path: Path) -> Path:
     return path
 
 
-def write_trajectory_csv(path: Path, estimates: list[Estimate]) -> Path:
-    """Write estimates as CSV (header :data:`CSV_HEADER`); creates parent folders."""
+def atomic_write_text(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically: a temporary file beside it, fsync, then rename.
+
+    A replay killed while writing leaves either the old file or the new one, never half of one.
+    """
     path = _prepare(path)
-    lines = [CSV_HEADER]
-    for est in estimates:
-        xyz = np.asarray(est.pos_ecef_m, float).reshape(3)
-        lat, lon, h = ecef_to_lla(xyz)
-        sig = np.asarray(est.sigma_enu_m, float).reshape(3)
-        lines.append(
-            f"{est.time.week:d},{est.time.tow:.6f},{xyz[0]:.3f},{xyz[1]:.3f},{xyz[2]:.3f},"
-            f"{np.degrees(lat):.9f},{np.degrees(lon):.9f},{h:.3f},{sig[0]:.3f},{sig[1]:.3f},{sig[2]:.3f}"
-        )
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with tmp.open("w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
     return path
 
 
+class LiveTrajectoryWriter:
+    """A sink that appends each online estimate to a CSV as soon as it exists (header
+    :data:`CSV_HEADER`), one complete line per write, flushed: a replay killed at any point
+    leaves a valid partial trajectory (at most the line being written is cut, and readers skip
+    a last line without its newline)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = _prepare(path)
+        self._f = self.path.open("w", encoding="utf-8")
+        self._f.write(CSV_HEADER + "\n")
+        self._f.flush()
+
+    def on_epoch(self, record) -> None:
+        self._f.write(_csv_line(record.estimate) + "\n")
+        self._f.flush()
+
+    def on_finish(self, result) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            os.fsync(self._f.fileno())
+            self._f.close()
+
+
+def write_trajectory_csv(path: Path, estimates: list[Estimate]) -> Path:
+    """Write estimates as CSV (header :data:`CSV_HEADER`); creates parent folders."""
+    path = _prepare(path)
+    return atomic_write_text(path, "\n".join([CSV_HEADER] + [_csv_line(e) for e in estimates]) + "\n")
+
+
+def _csv_line(est: Estimate) -> str:
+    xyz = np.asarray(est.pos_ecef_m, float).reshape(3)
+    lat, lon, h = ecef_to_lla(xyz)
+    sig = np.asarray(est.sigma_enu_m, float).reshape(3)
+    return (f"{est.time.week:d},{est.time.tow:.6f},{xyz[0]:.3f},{xyz[1]:.3f},{xyz[2]:.3f},"
+            f"{np.degrees(lat):.9f},{np.degrees(lon):.9f},{h:.3f},{sig[0]:.3f},{sig[1]:.3f},{sig[2]:.3f}")
+
+
 def read_trajectory_csv(path: Path) -> list[Estimate]:
-    """Read a CSV written by :func:`write_trajectory_csv` back (velocities unknown -> NaN)."""
-    lines = Path(path).read_text(encoding="utf-8").splitlines()
+    """Read a CSV written by :func:`write_trajectory_csv` or :class:`LiveTrajectoryWriter` back
+    (velocities unknown -> NaN); an unterminated last line is skipped."""
+    text = Path(path).read_text(encoding="utf-8")
+    lines = text.splitlines()
+    if lines and not text.endswith("\n"):
+        lines = lines[:-1]  # a line cut by a killed writer (see LiveTrajectoryWriter)
     if not lines or lines[0].strip() != CSV_HEADER:
         raise ValueError(f"{path}: not a trajectory CSV (expected header {CSV_HEADER!r})")
     out: list[Estimate] = []
@@ -83,7 +126,7 @@ def write_trajectory_tum(path: Path, estimates: list[Estimate], origin_ecef_m: n
         enu = frame.to_enu(np.asarray(est.pos_ecef_m, float).reshape(3))
         t = est.time.week * SECONDS_PER_WEEK + est.time.tow
         lines.append(f"{t:.3f} {enu[0]:.4f} {enu[1]:.4f} {enu[2]:.4f} 0 0 0 1")
-    path.write_text("\n".join(lines) + ("\n" if lines else ""), encoding="utf-8")
+    atomic_write_text(path, "\n".join(lines) + ("\n" if lines else ""))
     return path
 
 
@@ -105,7 +148,7 @@ def write_satellites_csv(path: Path, labels: list[SatelliteLabels]) -> Path:
                 f"{np.degrees(lab.elevation_rad[i]):.2f},{lab.cn0_dbhz[i]:.1f},{lab.residual_m[i]:.3f},{lab.weight[i]:.4f},"
                 f"{vis},{act}"
             )
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -149,7 +192,7 @@ def write_trajectory_kitti(path: Path, estimates: list[Estimate], origin_ecef_m:
     for est in _finite(estimates):
         e, n, u = frame.to_enu(np.asarray(est.pos_ecef_m, float).reshape(3))
         lines.append(f"1 0 0 {e:.4f} 0 1 0 {n:.4f} 0 0 1 {u:.4f}")
-    path.write_text("\n".join(lines) + ("\n" if lines else ""), encoding="utf-8")
+    atomic_write_text(path, "\n".join(lines) + ("\n" if lines else ""))
     return path
 
 
@@ -182,7 +225,7 @@ def write_trajectory_kml(path: Path, estimates: list[Estimate], name: str = "tra
         "  </Document>\n"
         "</kml>\n"
     )
-    path.write_text(text, encoding="utf-8")
+    atomic_write_text(path, text)
     return path
 
 
@@ -213,7 +256,7 @@ def write_trajectory_geojson(path: Path, estimates: list[Estimate]) -> Path:
     if len(lla):
         doc["bbox"] = [float(lla[:, 0].min()), float(lla[:, 1].min()), float(lla[:, 2].min()),
                        float(lla[:, 0].max()), float(lla[:, 1].max()), float(lla[:, 2].max())]
-    path.write_text(json.dumps(doc, allow_nan=False, separators=(",", ":")) + "\n", encoding="utf-8")
+    atomic_write_text(path, json.dumps(doc, allow_nan=False, separators=(",", ":")) + "\n")
     return path
 
 
@@ -356,5 +399,5 @@ def write_run_json(
         "run": extra or {},
     }
     doc = _jsonable(doc)
-    path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return doc

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -71,6 +72,8 @@ class ReplayResult:
     stats: dict = field(default_factory=dict)
     # (week, tow) -> (measurements before the map stage, their visibility labels)
     visibility: dict = field(default_factory=dict)
+    interrupted: bool = False  # stopped by Ctrl-C: the outputs cover the epochs processed
+    faults: dict = field(default_factory=dict)  # fault -> count, see fault_report()
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
@@ -140,6 +143,7 @@ class Replay:
                 sink.on_start(self)
         result = self._run_once(progress)
         passes = self.cfg.nlos.smoothed_passes if (self.nlos is not None and self.cfg.method == "fgo") else 0
+        passes = 0 if result.interrupted else passes
         for i in range(passes):
             self._map_positions = {(e.time.week, round(e.time.tow, 6)): (e.pos_ecef_m, e.sigma_enu_m)
                                    for e in result.estimates}
@@ -148,6 +152,7 @@ class Replay:
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
         result.runtime_s = time.perf_counter() - t0
+        result.faults = fault_report(result, self.frontend)
         for sink in self.sinks:
             if hasattr(sink, "on_finish"):
                 sink.on_finish(result)
@@ -157,6 +162,7 @@ class Replay:
         t0 = time.perf_counter()
         result = ReplayResult([], [])
         self._current_result = result
+        self.frontend.dropped.clear()  # counted per pass
         epochs = list(self.dataset)
         bar = None
         if progress:
@@ -164,8 +170,29 @@ class Replay:
 
             bar = tqdm(total=len(epochs), unit="epoch", desc=f"{self.cfg.name} on {self.dataset.name}")
         method = self.cfg.method
+        try:
+            est, last_time = self._loop(epochs, method, result, bar)
+        except KeyboardInterrupt:
+            est = self._interrupted_estimator
+            result.interrupted = True
+            log.warning("interrupted after %d epochs: finishing with what was processed", len(result.online))
+        if est is not None:
+            try:
+                self._finish(est, result)
+            except (RuntimeError, KeyboardInterrupt) as exc:
+                if not result.interrupted:
+                    raise
+                log.warning("final solve after the interrupt failed (%s): writing the online estimates", exc)
+                result.estimates = list(result.online)
+        if bar is not None:
+            bar.close()
+        result.runtime_s = time.perf_counter() - t0
+        return result
+
+    def _loop(self, epochs, method, result, bar):
         est = None
         last_time = None
+        self._interrupted_estimator = None
         for epoch in epochs:
             if bar is not None:
                 bar.update(1)
@@ -175,19 +202,16 @@ class Replay:
                 continue
             if last_time is not None and epoch.time - last_time > self.cfg.dataset.max_gap_s and est is not None:
                 log.warning("time jump of %.1f s before %s: estimator restarted", epoch.time - last_time, epoch.time)
+                result.stats["restarts_after_time_gap"] = result.stats.get("restarts_after_time_gap", 0) + 1
                 self._finish(est, result)
                 est = None
             self._step_t0 = time.perf_counter()
             estimate, est = self._step(method, est, epoch, result)
+            self._interrupted_estimator = est
             if estimate is None:
                 continue
             last_time = epoch.time
-        if est is not None:
-            self._finish(est, result)
-        if bar is not None:
-            bar.close()
-        result.runtime_s = time.perf_counter() - t0
-        return result
+        return est, last_time
 
     # ------------------------------------------------------------------
     def _step(self, method: str, est, epoch: GnssEpoch, result: ReplayResult):
@@ -319,6 +343,22 @@ def satellite_labels(result: ReplayResult) -> list[SatelliteLabels]:
     return out
 
 
+def fault_report(result: ReplayResult, frontend: GnssFrontEnd | None = None) -> dict[str, int]:
+    """Each fault met in the replay, once, with its count (for metrics.json ``faults``)."""
+    faults: Counter[str] = Counter()
+    for _, reason in result.skipped:
+        faults["skipped: " + reason] += 1
+    for e in result.estimators:
+        faults.update(e.faults)
+        faults["estimator recoveries"] += len(e.recoveries)
+    if frontend is not None:
+        faults.update({f"dropped: {k}": v for k, v in frontend.dropped.items()})
+    faults["restarts after a time gap"] += int(result.stats.get("restarts_after_time_gap", 0))
+    if result.interrupted:
+        faults["interrupted"] = 1
+    return {k: int(v) for k, v in sorted(faults.items()) if v}
+
+
 def run_stats(result: ReplayResult) -> dict:
     """Estimator statistics for metrics.json: iSAM2 timing, re-solves, iSAM2-vs-batch agreement."""
     upd = [t for e in result.estimators for t in e.update_times_s]
@@ -389,6 +429,7 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
                                      runtime_s=result.runtime_s, data_span_s=span)
             metrics["online"] = {k: online[k] for k in ("availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "max_2d_m")}
         metrics["stats"] = run_stats(result)
+        metrics["faults"] = result.faults
         write_metrics(out_dir / "metrics.json", metrics)
     write_run_json(out_dir / "run.json", config=cfg.model_dump(mode="json"), dataset=dataset, origin_ecef_m=origin,
                    start_time=datetime.now(UTC) - timedelta(seconds=result.runtime_s),
