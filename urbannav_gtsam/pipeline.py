@@ -153,6 +153,8 @@ class Replay:
             result = again
         result.runtime_s = time.perf_counter() - t0
         result.faults = fault_report(result, self.frontend)
+        if result.faults:
+            log.warning("faults in this replay: %s", ", ".join(f"{k} x{v}" for k, v in result.faults.items()))
         for sink in self.sinks:
             if hasattr(sink, "on_finish"):
                 sink.on_finish(result)
