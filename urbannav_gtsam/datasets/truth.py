@@ -37,6 +37,9 @@ GPS_UTC_LEAP_S = 18.0  # GPS - UTC since 2017-01-01 [s]
 _COMMENT_PREFIXES = ("#", "%", "//")
 
 
+MAX_GPS_WEEK = 10000  # GPS week 10000 is in the year 2171
+
+
 class TruthError(ValueError):
     """A truth file is empty or has a malformed line (message names file and line)."""
 
@@ -137,8 +140,12 @@ def _read_llh(path: Path, rows: list[tuple[int, list[str]]]) -> Truth:
         if len(tokens) != ncol:
             raise TruthError(f"{path}:{lineno}: {len(tokens)} columns, expected {ncol}")
         week, tow, lat, lon, h = _floats(path, lineno, tokens[:5])
-        if week != int(week) or week < 0:
-            raise TruthError(f"{path}:{lineno}: GPS week {tokens[0]!r} is not a non-negative integer")
+        if week != int(week) or not 0 <= week <= MAX_GPS_WEEK:
+            raise TruthError(f"{path}:{lineno}: GPS week {tokens[0]!r} is not an integer in [0, {MAX_GPS_WEEK}]")
+        if not 0.0 <= tow < SECONDS_PER_WEEK:
+            raise TruthError(f"{path}:{lineno}: time of week {tokens[1]!r} is outside [0, 604800) s")
+        if not -1000.0 <= h <= 100000.0:
+            raise TruthError(f"{path}:{lineno}: ellipsoidal height {tokens[4]!r} m is not physical")
         if not (-90.0 <= lat <= 90.0) or not (-180.0 <= lon <= 360.0):
             raise TruthError(f"{path}:{lineno}: latitude/longitude out of range ({lat}, {lon}) [deg]")
         times.append(GpsTime(int(week), tow))

@@ -158,9 +158,11 @@ def _check_obs_line(path: Path, line: str, lineno: int, start: int, nfields: int
             if len(value) < 14:
                 raise RinexError(path, "truncated observation field (line cut short)", lineno)
             try:
-                float(value)
+                number = float(value)
             except ValueError:
                 raise RinexError(path, f"non-numeric observation field {value.strip()!r}", lineno) from None
+            if not math.isfinite(number):
+                raise RinexError(path, f"non-finite observation field {value.strip()!r}", lineno)
         flags = line[a + 14 : a + 16]
         if flags.strip() and not flags.strip().isdigit():
             raise RinexError(path, f"bad LLI/SSI flags {flags!r}", lineno)
@@ -319,9 +321,11 @@ def _check_nav_fields(path: Path, line: str, lineno: int, starts: Sequence[int])
         if len(value) < 19:
             raise RinexError(path, "truncated navigation field (line cut short)", lineno)
         try:
-            float(value.replace("D", "E").replace("d", "e"))
+            number = float(value.replace("D", "E").replace("d", "e"))
         except ValueError:
             raise RinexError(path, f"non-numeric navigation field {value.strip()!r}", lineno) from None
+        if not math.isfinite(number):
+            raise RinexError(path, f"non-finite navigation field {value.strip()!r}", lineno)
 
 
 def _scan_nav(path: Path, lines: list[str], hdr: _Header) -> None:

@@ -127,9 +127,9 @@ class PrecomputedOdometry:
         rotations = np.asarray(rotations, float)
         n = len(t_s)
         if n < 2 or positions_m.shape != (n, 3) or rotations.shape != (n, 3, 3):
-            raise ValueError(f"{source}: need N>=2 times, (N,3) positions, (N,3,3) rotations")
+            raise OdometryFileError(f"{source}: need N>=2 times, (N,3) positions, (N,3,3) rotations")
         if not (np.all(np.isfinite(t_s)) and np.all(np.isfinite(positions_m)) and np.all(np.isfinite(rotations))):
-            raise ValueError(f"{source}: non-finite times or poses")
+            raise OdometryFileError(f"{source}: non-finite times or poses")
         bad = np.flatnonzero(np.diff(t_s) <= 0.0)
         if bad.size:
             raise OdometryFileError(f"{source}: pose times not increasing at row {bad[0] + 1} (0-based)")

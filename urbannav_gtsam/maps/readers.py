@@ -42,6 +42,7 @@ import defusedxml
 import defusedxml.ElementTree as DET
 import numpy as np
 import shapely
+import shapely.errors
 from pyproj import CRS, Transformer
 from shapely.geometry import Polygon, shape
 
@@ -233,7 +234,11 @@ def _to_lonlat(geoms: np.ndarray, crs: CRS | None, path: Path) -> np.ndarray:
         lon, lat = transformer.transform(xy[:, 0], xy[:, 1])
         return np.column_stack([lon, lat])
 
-    return shapely.transform(shapely.force_2d(geoms), _fn)
+    try:
+        out = shapely.transform(shapely.force_2d(geoms), _fn)
+    except shapely.errors.GEOSException as exc:
+        raise BuildingFileError(path, f"coordinates do not reproject from {crs.to_string()} to WGS84 ({exc})") from exc
+    return out
 
 
 # --------------------------------------------------------------------------- KML / KMZ
@@ -376,6 +381,8 @@ def _read_kml_bytes(path: Path, data: bytes, height_field: str | None) -> list[B
     except ParseError as exc:
         line, col = exc.position
         raise BuildingFileError(path, f"malformed XML: {exc}", where=f"line {line}, column {col}") from exc
+    except (LookupError, ValueError) as exc:  # e.g. an unknown encoding in the XML declaration
+        raise BuildingFileError(path, f"malformed XML: {exc}") from exc
     if _local(root.tag) != "kml":
         raise BuildingFileError(path, f"root element is <{_local(root.tag)}>, not <kml>")
 
@@ -389,7 +396,7 @@ def _read_kml_bytes(path: Path, data: bytes, height_field: str | None) -> list[B
         for geom in _kml_geometries(placemark):
             try:
                 polygon, top, mode = _kml_part(geom)
-            except ValueError as exc:
+            except (ValueError, shapely.errors.GEOSException) as exc:
                 logger.warning("%s: skipped a %s: %s", label, _local(geom.tag), exc)
                 continue
             if mode in ("absolute", "relativeToGround") and math.isfinite(top):

@@ -1,0 +1,837 @@
+#!/usr/bin/env python
+"""Mutation fuzzer for the project's file readers (RINEX, truth, buildings, config, odometry).
+
+Usage::
+
+    python scripts/fuzz_readers.py [--cases 10000] [--reader all|rinex|truth|buildings|config|odometry]
+                                   [--seed 0] [--timeout 10] [--out /tmp/fuzz_crashes]
+
+Each case takes a seed file (real UrbanNav data from ``../shared/data`` beside the project root,
+or a synthetic seed), applies 1-4 random mutations (byte flips, byte insert/delete, line
+delete/duplicate/swap, truncation, numbers replaced by NaN/inf/huge/negative values, random
+bytes, empty file), writes it to a temporary folder and calls the reader **in a worker
+process** (spawned once, reused; restarted after a crash or a hang), so a segfault in C code
+(pyrtklib, GEOS, PROJ) or a hang (> ``--timeout`` s) is detected and counted instead of killing
+the harness.
+
+A case passes when the reader returns a sane result (RINEX: epochs strictly time-ordered with
+finite pseudoranges and satellite positions; truth: finite positions, sorted times; buildings:
+finite heights in [0, 1000] m and non-empty finite footprints; odometry: >= 2 finite poses with
+increasing times) or raises its documented error type with a message naming the file. Anything
+else is a crash (saved with a traceback under ``--out``); a timeout is a hang.
+
+Determinism: case ``i`` of reader ``r`` uses ``random.Random(f"{seed}:{r}:{i}")``.
+The mutation helpers (:func:`mutate`, :func:`seeds_for`, :func:`make_case`, :class:`Worker`)
+are imported by ``tests/test_fuzz_readers.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import random
+import re
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+SCRIPTS_DIR = Path(__file__).resolve().parent
+PROJECT_ROOT = SCRIPTS_DIR.parent
+DATA_DIR = PROJECT_ROOT.parent / "shared" / "data"
+DRIVE = "urbannav_hk_tst_20190428"
+CONFIG_DIR = PROJECT_ROOT / "configs"
+READERS = ("rinex", "truth", "buildings", "config", "odometry")
+DEFAULT_CRASH_DIR = Path("/tmp/fuzz_crashes")
+
+# =============================================================================================
+# mutations
+# =============================================================================================
+
+_NUMBER_RE = re.compile(rb"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eEdD][-+]?\d+)?")
+SPECIAL_NUMBERS: tuple[bytes, ...] = (
+    b"nan", b"NaN", b"inf", b"-inf", b"Infinity", b"1e309", b"-1e309", b"1e300", b"-1e300",
+    b"1.7976931348623157e308", b"1e-320", b"-1", b"-0", b"0", b"-999999999", b"99999999999999999999",
+    b"4294967296", b"-2147483649", b"1e18", b".", b"-", b"",
+)
+
+
+def _lines(data: bytes) -> list[bytes]:
+    return data.splitlines(keepends=True)
+
+
+def _flip_byte(data: bytes, rng: random.Random) -> bytes:
+    if not data:
+        return bytes([rng.randrange(256)])
+    b = bytearray(data)
+    for _ in range(rng.randint(1, 8)):
+        k = rng.randrange(len(b))
+        b[k] = b[k] ^ (1 << rng.randrange(8)) if rng.random() < 0.7 else rng.randrange(256)
+    return bytes(b)
+
+
+def _insert_bytes(data: bytes, rng: random.Random) -> bytes:
+    k = rng.randint(0, len(data))
+    pool = (b"\x00", b"\n", b"\r", b" ", b",", b"-", b".", b"e", b"<", b">", b"{", b"}", b"[", b"]",
+            b"\"", b"'", b":", b"#", b"\t", b"\xff", b"\xc3", b"&", b"!", b"*")
+    if rng.random() < 0.5:
+        chunk = b"".join(rng.choice(pool) for _ in range(rng.randint(1, 6)))
+    else:
+        chunk = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
+    return data[:k] + chunk + data[k:]
+
+
+def _delete_bytes(data: bytes, rng: random.Random) -> bytes:
+    if not data:
+        return data
+    k = rng.randrange(len(data))
+    n = rng.randint(1, min(64, len(data) - k))
+    return data[:k] + data[k + n :]
+
+
+def _delete_line(data: bytes, rng: random.Random) -> bytes:
+    lines = _lines(data)
+    if not lines:
+        return data
+    for _ in range(rng.randint(1, 3)):
+        if lines:
+            del lines[rng.randrange(len(lines))]
+    return b"".join(lines)
+
+
+def _duplicate_line(data: bytes, rng: random.Random) -> bytes:
+    lines = _lines(data)
+    if not lines:
+        return data
+    k = rng.randrange(len(lines))
+    n = rng.randint(1, min(8, len(lines) - k))
+    block = lines[k : k + n]
+    if block and not block[-1].endswith(b"\n"):
+        block = block[:-1] + [block[-1] + b"\n"]
+    at = rng.randint(0, len(lines)) if rng.random() < 0.3 else k
+    return b"".join(lines[:at] + block + lines[at:])
+
+
+def _swap_lines(data: bytes, rng: random.Random) -> bytes:
+    lines = _lines(data)
+    if len(lines) < 2:
+        return data
+    i, j = rng.randrange(len(lines)), rng.randrange(len(lines))
+    lines[i], lines[j] = lines[j], lines[i]
+    return b"".join(lines)
+
+
+def _truncate(data: bytes, rng: random.Random) -> bytes:
+    return data[: rng.randint(0, len(data))] if data else data
+
+
+def _replace_number(data: bytes, rng: random.Random) -> bytes:
+    matches = list(_NUMBER_RE.finditer(data))
+    if not matches:
+        return data
+    out = data
+    # replace from the end so earlier offsets stay valid
+    for m in sorted(rng.sample(matches, min(len(matches), rng.randint(1, 4))), key=lambda m: -m.start()):
+        new = rng.choice(SPECIAL_NUMBERS)
+        if rng.random() < 0.5:  # keep fixed-width columns aligned (RINEX)
+            width = m.end() - m.start()
+            new = new[:width].rjust(width)
+        out = out[: m.start()] + new + out[m.end() :]
+    return out
+
+
+def _random_bytes(data: bytes, rng: random.Random) -> bytes:
+    n = rng.choice((1, 16, 256, 4096))
+    if rng.random() < 0.5:  # printable noise (passes "is it text" checks)
+        return bytes(rng.choice(b" \n0123456789.,-+eE:#>abcGCER") for _ in range(n))
+    return bytes(rng.randrange(256) for _ in range(n))
+
+
+def _empty(data: bytes, rng: random.Random) -> bytes:
+    return b"" if rng.random() < 0.7 else rng.choice((b"\n", b" \n\n", b"#\n", b"\x00"))
+
+
+MUTATORS = {
+    "flip": _flip_byte,
+    "insert": _insert_bytes,
+    "delete": _delete_bytes,
+    "del_line": _delete_line,
+    "dup_line": _duplicate_line,
+    "swap_lines": _swap_lines,
+    "truncate": _truncate,
+    "number": _replace_number,
+    "random": _random_bytes,
+    "empty": _empty,
+}
+#: relative weights: structure-preserving mutations dominate so the readers' deeper code runs
+_WEIGHTS = {"flip": 3, "insert": 2, "delete": 2, "del_line": 3, "dup_line": 3, "swap_lines": 2,
+            "truncate": 2, "number": 6, "random": 0.3, "empty": 0.2}
+
+
+def mutate(data: bytes, rng: random.Random) -> tuple[bytes, list[str]]:
+    """``data`` with 1-4 random mutations; returns (mutated bytes, names of the mutations applied)."""
+    names = list(_WEIGHTS)
+    weights = [_WEIGHTS[n] for n in names]
+    applied = []
+    for _ in range(rng.choice((1, 1, 1, 2, 2, 3, 4))):
+        name = rng.choices(names, weights)[0]
+        data = MUTATORS[name](data, rng)
+        applied.append(name)
+        if name in ("random", "empty"):
+            break
+    return data, applied
+
+
+# =============================================================================================
+# seeds
+# =============================================================================================
+
+
+@dataclass
+class Seed:
+    """One seed input: files (role -> (file name, bytes)) and how to call the reader."""
+
+    label: str
+    files: dict[str, tuple[str, bytes]]
+    call: str  # key of _CALLS
+    mutate_weights: dict[str, float] = field(default_factory=dict)  # role -> weight (default 1)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _head_lines(path: Path, n: int) -> bytes:
+    with path.open("rb") as fh:
+        return b"".join(fh.readline() for _ in range(n))
+
+
+def _rinex_seeds(data_dir: Path) -> list[Seed]:
+    gnss = data_dir / DRIVE / "gnss"
+    obs, nav_n, nav_b = gnss / "COM3_190428_124409.obs", gnss / "hksc1180.19n", gnss / "hksc1180.19b"
+    if not (obs.is_file() and nav_n.is_file() and nav_b.is_file()):
+        return []
+    lines = obs.read_bytes().splitlines(keepends=True)
+    starts = [i for i, line in enumerate(lines) if line.startswith(b">")]
+    head = b"".join(lines[: starts[30]] if len(starts) > 30 else lines)
+    files = {"obs": (obs.name, head), "nav_n": (nav_n.name, nav_n.read_bytes()), "nav_b": (nav_b.name, nav_b.read_bytes())}
+    return [Seed("COM3 obs (30 epochs) + hksc nav", files, "rinex", {"obs": 6, "nav_n": 2, "nav_b": 2})]
+
+
+def synthetic_llh_csv(n: int = 50) -> bytes:
+    rows = ["week,tow,lat_deg,lon_deg,h_m,region"]
+    for k in range(n):
+        rows.append(f"2051,{46701 + k},{22.30115538 + 1e-5 * k:.8f},{114.17900033 + 2e-5 * k:.8f},{6.6 + 0.01 * k:.4f},"
+                    f"{'open' if k < n // 2 else 'urban'}")
+    return ("\n".join(rows) + "\n").encode()
+
+
+def synthetic_tum(n: int = 50, dt: float = 1.0) -> bytes:
+    rows = ["# t x y z qx qy qz qw"]
+    for k in range(n):
+        yaw = 0.01 * k
+        rows.append(f"{1556456283.83376 + dt * k:.5f} {1.5 * k:.4f} {0.3 * k:.4f} {0.01 * k:.4f} 0 0 "
+                    f"{math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}")
+    return ("\n".join(rows) + "\n").encode()
+
+
+def synthetic_kitti(n: int = 50) -> bytes:
+    rows = []
+    for k in range(n):
+        c, s = math.cos(0.01 * k), math.sin(0.01 * k)
+        rows.append(f"{c:.6f} {-s:.6f} 0 {0.15 * k:.4f} {s:.6f} {c:.6f} 0 {0.03 * k:.4f} 0 0 1 0")
+    return ("\n".join(rows) + "\n").encode()
+
+
+#: ECEF [m] of the first UrbanNav TST truth sample (origin of the TUM truth's local frame)
+TST_ORIGIN_ECEF_M = (-2418178.111, 5385969.030, 2405301.811)
+
+
+def _truth_seeds(data_dir: Path | None) -> list[Seed]:
+    seeds = [
+        Seed("synthetic LLH CSV", {"truth": ("truth.csv", synthetic_llh_csv())}, "truth"),
+        Seed("synthetic TUM", {"truth": ("truth_tum.txt", synthetic_tum())}, "truth",
+             extra={"origin_ecef_m": TST_ORIGIN_ECEF_M}),
+    ]
+    if data_dir is not None:
+        gt = data_dir / DRIVE / "groundtruth"
+        if (gt / "span_cpt_llh.csv").is_file():
+            seeds.append(Seed("span_cpt_llh.csv (50 lines)", {"truth": ("span_cpt_llh.csv", _head_lines(gt / "span_cpt_llh.csv", 50))}, "truth"))
+        if (gt / "span_cpt_local_tum.txt").is_file():
+            seeds.append(Seed("span_cpt_local_tum.txt (50 lines)",
+                              {"truth": ("span_cpt_local_tum.txt", _head_lines(gt / "span_cpt_local_tum.txt", 50))},
+                              "truth", extra={"origin_ecef_m": TST_ORIGIN_ECEF_M}))
+    return seeds
+
+
+def synthetic_geojson() -> bytes:
+    lon0, lat0 = 114.1772, 22.2984
+    sq = lambda x, y, d: [[x, y], [x + d, y], [x + d, y + d], [x, y + d], [x, y]]  # noqa: E731
+    doc = {
+        "type": "FeatureCollection",
+        "features": [
+            {"type": "Feature", "properties": {"height": 60.0, "name": "a"},
+             "geometry": {"type": "Polygon", "coordinates": [sq(lon0, lat0, 4e-4), sq(lon0 + 1e-4, lat0 + 1e-4, 1e-4)]}},
+            {"type": "Feature", "properties": {"measuredHeight": "35.5 m"},
+             "geometry": {"type": "MultiPolygon", "coordinates": [[sq(lon0 + 1e-3, lat0, 2e-4)], [sq(lon0 + 2e-3, lat0, 2e-4)]]}},
+            {"type": "Feature", "properties": {"roof_altitude": 80},  # a bowtie: repaired by make_valid
+             "geometry": {"type": "Polygon", "coordinates": [[[lon0, lat0 + 1e-3], [lon0 + 3e-4, lat0 + 1.3e-3],
+                                                               [lon0 + 3e-4, lat0 + 1e-3], [lon0, lat0 + 1.3e-3], [lon0, lat0 + 1e-3]]]}},
+            {"type": "Feature", "properties": {"height": 12}, "geometry": {"type": "Point", "coordinates": [lon0, lat0]}},
+        ],
+    }
+    return json.dumps(doc, indent=1).encode()
+
+
+def synthetic_geojson_projected() -> bytes:
+    """HK1980 Grid (EPSG:2326) coordinates in a legacy ``crs`` member: exercises reprojection."""
+    e0, n0 = 836000.0, 818000.0
+    ring = [[e0, n0], [e0 + 40, n0], [e0 + 40, n0 + 30], [e0, n0 + 30], [e0, n0]]
+    doc = {"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": "EPSG:2326"}},
+           "features": [{"type": "Feature", "properties": {"HEIGHT": 45.0}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]}
+    return json.dumps(doc, indent=1).encode()
+
+
+def synthetic_kml() -> bytes:
+    return b"""<?xml version="1.0" encoding="UTF-8"?>
+<kml xmlns="http://www.opengis.net/kml/2.2">
+<Document>
+  <Placemark>
+    <name>roof</name>
+    <LineString><extrude>1</extrude><altitudeMode>absolute</altitudeMode>
+      <coordinates>114.1772,22.2984,58 114.1775,22.2981,58 114.1779,22.2985,58 114.1777,22.2988,58 114.1772,22.2984,58</coordinates>
+    </LineString>
+  </Placemark>
+  <Placemark>
+    <name>poly</name>
+    <ExtendedData><Data name="height"><value>30</value></Data></ExtendedData>
+    <MultiGeometry><Polygon>
+      <outerBoundaryIs><LinearRing><coordinates>114.178,22.299 114.1785,22.299 114.1785,22.2995 114.178,22.2995 114.178,22.299</coordinates></LinearRing></outerBoundaryIs>
+      <innerBoundaryIs><LinearRing><coordinates>114.1781,22.2991 114.1782,22.2991 114.1782,22.2992 114.1781,22.2991</coordinates></LinearRing></innerBoundaryIs>
+    </Polygon></MultiGeometry>
+  </Placemark>
+</Document>
+</kml>
+"""
+
+
+def _kml_head(path: Path, n_placemarks: int = 4) -> bytes:
+    """The KML with only its first ``n_placemarks`` Placemarks (styles and closing tags kept)."""
+    text = path.read_bytes()
+    count = 0
+
+    def keep(m: re.Match) -> bytes:
+        nonlocal count
+        count += 1
+        return m.group(0) if count <= n_placemarks else b""
+
+    return re.sub(rb"[ \t]*<Placemark>.*?</Placemark>\s*", keep, text, flags=re.S)
+
+
+def _building_seeds(data_dir: Path | None) -> list[Seed]:
+    seeds = [
+        Seed("synthetic GeoJSON", {"buildings": ("city.geojson", synthetic_geojson())}, "buildings"),
+        Seed("synthetic GeoJSON (EPSG:2326)", {"buildings": ("hk1980.geojson", synthetic_geojson_projected())}, "buildings"),
+        Seed("synthetic KML", {"buildings": ("city.kml", synthetic_kml())}, "buildings"),
+    ]
+    if data_dir is not None:
+        kml = data_dir / DRIVE / "buildings" / "tst_buildings.kml"
+        if kml.is_file():
+            seeds.append(Seed("tst_buildings.kml (4 Placemarks)", {"buildings": (kml.name, _kml_head(kml))}, "buildings"))
+    return seeds
+
+
+def _config_seeds() -> list[Seed]:
+    return [Seed(f"configs/{p.name}", {"config": (p.name, p.read_bytes())}, "config") for p in sorted(CONFIG_DIR.glob("*.yaml"))]
+
+
+def _odometry_seeds(data_dir: Path | None) -> list[Seed]:
+    seeds = [
+        Seed("synthetic TUM odometry", {"odom": ("odom_tum.txt", synthetic_tum(50, 1.0))}, "odom_tum"),
+        Seed("synthetic KITTI odometry", {"odom": ("odom_kitti.txt", synthetic_kitti(50))}, "odom_kitti"),
+    ]
+    if data_dir is not None:
+        lo = data_dir / DRIVE / "lidar_odometry"
+        if (lo / "simple_1hz_tum.txt").is_file():
+            seeds.append(Seed("simple_1hz_tum.txt (50 lines)", {"odom": ("simple_1hz_tum.txt", _head_lines(lo / "simple_1hz_tum.txt", 50))}, "odom_tum"))
+        if (lo / "simple_10hz_kitti.txt").is_file():
+            seeds.append(Seed("simple_10hz_kitti.txt (50 lines)", {"odom": ("simple_10hz_kitti.txt", _head_lines(lo / "simple_10hz_kitti.txt", 50))}, "odom_kitti"))
+    return seeds
+
+
+def seeds_for(reader: str, data_dir: Path | None = DATA_DIR, synthetic: bool = True) -> list[Seed]:
+    """Seeds of ``reader``; ``data_dir`` None (or missing) gives only the synthetic seeds.
+
+    ``synthetic=False`` keeps only the real-data seeds (config seeds are the repo's presets).
+    """
+    if data_dir is not None and not Path(data_dir).is_dir():
+        data_dir = None
+    if reader == "rinex":
+        return _rinex_seeds(data_dir) if data_dir is not None else []
+    if reader == "config":
+        return _config_seeds()
+    fn = {"truth": _truth_seeds, "buildings": _building_seeds, "odometry": _odometry_seeds}[reader]
+    seeds = fn(data_dir)
+    if not synthetic:
+        seeds = [s for s in seeds if not s.label.startswith("synthetic")]
+    return seeds
+
+
+# =============================================================================================
+# cases
+# =============================================================================================
+
+
+@dataclass
+class Case:
+    reader: str
+    index: int
+    seed: Seed
+    files: dict[str, tuple[str, bytes]]  # role -> (name, bytes) after mutation
+    mutated_role: str
+    mutations: list[str]
+    extra: dict[str, Any]
+
+
+def _count_data_lines(data: bytes) -> int:
+    return sum(1 for raw in data.decode("utf-8", "replace").splitlines() if raw.strip() and not raw.strip().startswith("#"))
+
+
+def make_case(reader: str, seeds: list[Seed], rng: random.Random, index: int = 0) -> Case:
+    """One fuzz case: a seed with one of its files mutated (or replaced by ``st.binary``-style noise)."""
+    seed = rng.choice(seeds)
+    roles = list(seed.files)
+    role = rng.choices(roles, [seed.mutate_weights.get(r, 1.0) for r in roles])[0]
+    name, data = seed.files[role]
+    new, applied = mutate(data, rng)
+    files = dict(seed.files)
+    files[role] = (name, new)
+    extra = dict(seed.extra)
+    if seed.call == "rinex":
+        extra["allow_truncated_tail"] = rng.random() < 0.3
+    if seed.call == "odom_kitti":
+        # GPS times, one per data line: usually as many as the mutated file has (so the parser
+        # goes past the count check), sometimes the seed's count or non-increasing times
+        n = _count_data_lines(new) if rng.random() < 0.85 else _count_data_lines(data)
+        dt = 0.1 if rng.random() < 0.95 else rng.choice((0.0, -0.1, 1e-12))
+        extra["times"] = [(2051, 46700.0 + dt * k) for k in range(n)]
+    return Case(reader, index, seed, files, role, applied, extra)
+
+
+# =============================================================================================
+# worker side: call the reader and judge the result
+# =============================================================================================
+
+
+def _finite(a: Any) -> bool:
+    import numpy as np
+
+    return bool(np.all(np.isfinite(np.asarray(a, float))))
+
+
+def _call_rinex(paths: dict[str, str], extra: dict[str, Any]):
+    from urbannav_gtsam.gnss.rinex import RinexError, read_rinex
+
+    try:
+        data = read_rinex([paths["obs"]], [paths["nav_n"], paths["nav_b"]], ("G", "C", "E", "R"),
+                          allow_truncated_tail=extra.get("allow_truncated_tail", False))
+    except RinexError as exc:
+        return "error", exc
+    problems = []
+    if not data.epochs:
+        problems.append("no epochs returned")
+    for a, b in zip(data.epochs, data.epochs[1:]):
+        if not (b.time - a.time) > 0.0:
+            problems.append(f"epochs not strictly time-ordered: {a.time} then {b.time}")
+            break
+    for e in data.epochs:
+        if not math.isfinite(e.time.tow):
+            problems.append(f"non-finite epoch time {e.time}")
+        if len(e.pseudorange_m) == 0 or not _finite(e.pseudorange_m):
+            problems.append(f"epoch {e.time}: empty or non-finite pseudoranges {e.pseudorange_m}")
+        if not _finite(e.sat_pos_ecef_m):
+            problems.append(f"epoch {e.time}: non-finite satellite positions")
+        if problems:
+            break
+    return "ok", problems
+
+
+def _call_truth(paths: dict[str, str], extra: dict[str, Any]):
+    import numpy as np
+
+    from urbannav_gtsam.datasets.truth import TruthError, read_truth
+
+    origin = extra.get("origin_ecef_m")
+    try:
+        truth = read_truth(Path(paths["truth"]), origin_ecef_m=None if origin is None else np.array(origin))
+    except TruthError as exc:
+        return "error", exc
+    problems = []
+    pos = np.asarray(truth.pos_ecef_m)
+    if pos.shape != (len(truth.times), 3) or len(truth.times) == 0:
+        problems.append(f"bad shape {pos.shape} for {len(truth.times)} times")
+    elif not _finite(pos):
+        problems.append(f"non-finite truth positions (first bad row {np.flatnonzero(~np.isfinite(pos).all(axis=1))[0]})")
+    if not all(math.isfinite(t.tow) for t in truth.times):
+        problems.append("non-finite truth times")
+    elif any((b - a) < 0 for a, b in zip(truth.times, truth.times[1:])):
+        problems.append("truth times not sorted")
+    return "ok", problems
+
+
+def _call_buildings(paths: dict[str, str], extra: dict[str, Any]):
+    from urbannav_gtsam.maps.readers import BuildingFileError, read_buildings
+
+    try:
+        buildings = read_buildings(paths["buildings"])
+    except BuildingFileError as exc:
+        return "error", exc
+    problems = []
+    if not buildings:
+        problems.append("empty building list returned")
+    for b in buildings:
+        if not (math.isfinite(b.top_m) and 0.0 <= b.top_m <= 1000.0):
+            problems.append(f"{b.source}: height {b.top_m!r}")
+        fp = b.footprint_lonlat
+        if fp.is_empty or not (fp.area > 0) or not _finite(fp.exterior.coords):
+            problems.append(f"{b.source}: empty/degenerate/non-finite footprint {fp.wkt[:80]}")
+        if problems:
+            break
+    return "ok", problems
+
+
+def _call_config(paths: dict[str, str], extra: dict[str, Any]):
+    from urbannav_gtsam.config import ConfigError, RunConfig, load_config
+
+    try:
+        cfg = load_config(paths["config"])
+    except ConfigError as exc:
+        return "error", exc
+    return "ok", [] if isinstance(cfg, RunConfig) else [f"returned {type(cfg).__name__}"]
+
+
+def _check_odometry(odom) -> list[str]:
+    import numpy as np
+
+    problems = []
+    if len(odom) < 2:
+        problems.append(f"{len(odom)} poses")
+    if not (_finite(odom.t_s) and _finite(odom.positions_m) and _finite(odom.rotations)):
+        problems.append("non-finite poses")
+    elif np.any(np.diff(odom.t_s) <= 0):
+        problems.append("pose times not increasing")
+    return problems
+
+
+def _call_odom_tum(paths: dict[str, str], extra: dict[str, Any]):
+    from urbannav_gtsam.lidar.odometry import OdometryFileError, PrecomputedOdometry
+
+    try:
+        odom = PrecomputedOdometry.from_tum(Path(paths["odom"]))
+    except OdometryFileError as exc:
+        return "error", exc
+    return "ok", _check_odometry(odom)
+
+
+def _call_odom_kitti(paths: dict[str, str], extra: dict[str, Any]):
+    from urbannav_gtsam.lidar.odometry import OdometryFileError, PrecomputedOdometry
+    from urbannav_gtsam.records import GpsTime
+
+    times = [GpsTime(w, t) for w, t in extra["times"]]
+    try:
+        odom = PrecomputedOdometry.from_kitti(Path(paths["odom"]), times)
+    except OdometryFileError as exc:
+        return "error", exc
+    return "ok", _check_odometry(odom)
+
+
+_CALLS = {
+    "rinex": _call_rinex,
+    "truth": _call_truth,
+    "buildings": _call_buildings,
+    "config": _call_config,
+    "odom_tum": _call_odom_tum,
+    "odom_kitti": _call_odom_kitti,
+}
+
+
+def run_case_inline(call: str, paths: dict[str, str], extra: dict[str, Any]) -> tuple[str, str, str]:
+    """(status, summary, traceback) of one reader call in this process.
+
+    status: ``ok`` (sane result), ``documented`` (documented error naming a file), ``crash``
+    (undocumented exception, or documented error not naming the file) or ``bad`` (insane result).
+    """
+    try:
+        kind, payload = _CALLS[call](paths, extra)
+    except BaseException as exc:  # noqa: BLE001 - everything else is a finding
+        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+            raise
+        tb = traceback.format_exc()
+        return "crash", f"{type(exc).__name__}: {str(exc)[:300]}", tb
+    if kind == "error":
+        msg = str(payload)
+        if not any(p in msg for p in paths.values()):
+            return "crash", f"{type(payload).__name__} does not name the file: {msg[:300]}", \
+                "".join(traceback.format_exception(payload))
+        return "documented", f"{type(payload).__name__}: {msg[:200]}", ""
+    if payload:
+        return "bad", "insane result: " + "; ".join(payload)[:400], ""
+    return "ok", "", ""
+
+
+def _worker_main(conn) -> None:
+    import logging
+    import warnings
+
+    logging.disable(logging.CRITICAL)
+    warnings.simplefilter("ignore")
+    # import the readers once (not per case)
+    import urbannav_gtsam.config  # noqa: F401
+    import urbannav_gtsam.datasets.truth  # noqa: F401
+    import urbannav_gtsam.gnss.rinex  # noqa: F401
+    import urbannav_gtsam.lidar.odometry  # noqa: F401
+    import urbannav_gtsam.maps.readers  # noqa: F401
+
+    conn.send("ready")
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        call, paths, extra = msg
+        conn.send(run_case_inline(call, paths, extra))
+
+
+class Worker:
+    """A reused reader process with a per-case timeout; restarted after a crash or hang."""
+
+    def __init__(self, timeout_s: float = 10.0) -> None:
+        self.timeout_s = timeout_s
+        self.proc: mp.process.BaseProcess | None = None
+        self.conn = None
+        self.restarts = 0
+
+    def start(self) -> None:
+        if str(SCRIPTS_DIR) not in sys.path:  # spawn children re-import this module by name
+            sys.path.insert(0, str(SCRIPTS_DIR))
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True)
+        self.proc.start()
+        child.close()
+        self.conn = parent
+        if not parent.poll(120) or parent.recv() != "ready":
+            raise RuntimeError("fuzz worker did not start")
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        try:
+            self.conn.send(None)
+        except (OSError, BrokenPipeError):
+            pass
+        self.proc.join(2)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(2)
+        self.conn.close()
+        self.proc = None
+
+    def _kill(self) -> None:
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.join(5)
+            self.conn.close()
+            self.proc = None
+        self.restarts += 1
+
+    def run(self, call: str, paths: dict[str, str], extra: dict[str, Any]) -> tuple[str, str, str]:
+        """Like :func:`run_case_inline`, plus ``hang`` (timeout) and ``crash`` for a dead worker."""
+        if self.proc is None:
+            self.start()
+        try:
+            self.conn.send((call, paths, extra))
+            if self.conn.poll(self.timeout_s):
+                return self.conn.recv()
+        except (EOFError, OSError, BrokenPipeError):
+            pass
+        else:  # timeout
+            if self.proc.is_alive():
+                self._kill()
+                return "hang", f"no result within {self.timeout_s:g} s", ""
+        self.proc.join(5)
+        code = self.proc.exitcode
+        self._kill()
+        sig = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        return "crash", f"worker process died ({sig})", f"worker died: {sig}"
+
+    def __enter__(self) -> Worker:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def write_case(case: Case, folder: Path) -> dict[str, str]:
+    """Write the case's files into ``folder``; returns role -> path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for role, (name, data) in case.files.items():
+        p = folder / name
+        p.write_bytes(data)
+        paths[role] = str(p)
+    return paths
+
+
+def run_one(worker: Worker, case: Case, tmp: Path) -> tuple[str, str, str, dict[str, str]]:
+    paths = write_case(case, tmp / f"{case.reader}_{case.index}")
+    status, summary, tb = worker.run(case.seed.call, paths, case.extra)
+    return status, summary, tb, paths
+
+
+def save_crash(case: Case, status: str, summary: str, tb: str, out_dir: Path) -> Path:
+    """Save the case's files plus a README (reader, seed, mutations, traceback) under ``out_dir``."""
+    folder = out_dir / f"{case.reader}_case{case.index:05d}_{status}"
+    if folder.exists():
+        shutil.rmtree(folder)
+    write_case(case, folder)
+    extra = {k: v for k, v in case.extra.items() if k != "times"}
+    if "times" in case.extra:
+        extra["times"] = f"{len(case.extra['times'])} GpsTime, first {case.extra['times'][:2]}"
+    (folder / "README.txt").write_text(
+        f"reader call: {case.seed.call}\nseed: {case.seed.label}\nmutated file: {case.files[case.mutated_role][0]}\n"
+        f"mutations: {case.mutations}\nextra: {extra}\nstatus: {status}\nsummary: {summary}\n\n{tb}\n"
+    )
+    return folder
+
+
+def signature(summary: str, tb: str) -> str:
+    """A crash signature: exception type + innermost project frame (or the summary head)."""
+    frames = re.findall(r'File "([^"]+)", line (\d+), in (\S+)', tb)
+    proj = [f for f in frames if "urbannav_gtsam" in f[0] or "factors" in f[0]]
+    where = f" @ {Path(proj[-1][0]).name}:{proj[-1][1]} {proj[-1][2]}" if proj else ""
+    if where:
+        return summary.split(":")[0] + where
+    # insane results: the kind of problem, without the numbers / arrays / times
+    text = re.sub(r"\[[^\]]*\]?|GpsTime\([^)]*\)|\(first bad row.*?\)", "", summary.split(";")[0])
+    return re.sub(r"\s+", " ", re.sub(r"[-+]?\d[\d.e+-]*", "#", text)).strip()[:120]
+
+
+# =============================================================================================
+# driver
+# =============================================================================================
+
+
+@dataclass
+class Stats:
+    reader: str
+    cases: int = 0
+    ok: int = 0
+    documented: int = 0
+    crashes: int = 0
+    bad: int = 0
+    hangs: int = 0
+    seconds: float = 0.0
+    findings: Counter = field(default_factory=Counter)
+    examples: dict[str, Path] = field(default_factory=dict)
+    messages: dict[str, str] = field(default_factory=dict)
+
+
+def fuzz_reader(reader: str, cases: int, seed: int, worker: Worker, out_dir: Path, tmp: Path,
+                data_dir: Path = DATA_DIR, max_saved_per_sig: int = 3, time_budget_s: float | None = None,
+                progress: bool = False) -> Stats | None:
+    seeds = seeds_for(reader, data_dir)
+    if not seeds:
+        return None
+    st = Stats(reader)
+    t0 = time.perf_counter()
+    saved: Counter = Counter()
+    for i in range(cases):
+        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+            break
+        case = make_case(reader, seeds, random.Random(f"{seed}:{reader}:{i}"), i)
+        status, summary, tb, paths = run_one(worker, case, tmp)
+        for p in paths.values():
+            Path(p).unlink(missing_ok=True)
+        st.cases += 1
+        if status == "ok":
+            st.ok += 1
+        elif status == "documented":
+            st.documented += 1
+        else:
+            if status == "hang":
+                st.hangs += 1
+            elif status == "bad":
+                st.bad += 1
+            else:
+                st.crashes += 1
+            sig = f"[{status}] " + signature(summary, tb)
+            st.findings[sig] += 1
+            if saved[sig] < max_saved_per_sig:
+                saved[sig] += 1
+                folder = save_crash(case, status, summary, tb, out_dir)
+                st.examples.setdefault(sig, folder)
+                st.messages.setdefault(sig, summary)
+        if progress and (i + 1) % 1000 == 0:
+            print(f"  {reader}: {i + 1} cases, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    st.seconds = time.perf_counter() - t0
+    return st
+
+
+def print_table(rows: list[Stats]) -> None:
+    head = ("reader", "cases", "returned ok", "documented errors", "crashes", "hangs", "wall time [s]")
+    body = [(r.reader, r.cases, r.ok, r.documented, r.crashes + r.bad, r.hangs, f"{r.seconds:.1f}") for r in rows]
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
+    fmt = " | ".join(f"{{:>{w}}}" if k else f"{{:<{w}}}" for k, w in enumerate(widths))
+    print(fmt.format(*head))
+    print("-+-".join("-" * w for w in widths))
+    for row in body:
+        print(fmt.format(*row))
+    print("(crashes = undocumented exceptions, worker deaths and insane results; hang = no result within the timeout)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", type=int, default=10000, help="cases per reader (default 10000)")
+    ap.add_argument("--reader", default="all", choices=("all", *READERS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--timeout", type=float, default=10.0, help="per-case timeout [s] (a hang)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_CRASH_DIR, help="folder for crashing inputs")
+    ap.add_argument("--time-budget", type=float, default=None, help="stop a reader after this many seconds")
+    ap.add_argument("--progress", action="store_true", help="progress every 1000 cases on stderr")
+    args = ap.parse_args(argv)
+
+    readers = READERS if args.reader == "all" else (args.reader,)
+    if not DATA_DIR.is_dir():
+        print(f"shared data folder {DATA_DIR} not found: only synthetic seeds / configs/ are used")
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows: list[Stats] = []
+    with tempfile.TemporaryDirectory(prefix="fuzz_readers_") as tmp, Worker(args.timeout) as worker:
+        for reader in readers:
+            st = fuzz_reader(reader, args.cases, args.seed, worker, args.out, Path(tmp),
+                             time_budget_s=args.time_budget, progress=args.progress)
+            if st is None:
+                print(f"{reader}: skipped, seed files not found under {DATA_DIR / DRIVE}")
+                continue
+            rows.append(st)
+    print()
+    print_table(rows)
+    any_finding = False
+    for st in rows:
+        for sig, n in st.findings.most_common():
+            any_finding = True
+            print(f"\n{st.reader}: {n} x {sig}\n    e.g. {st.messages[sig]}\n    saved: {st.examples[sig]}")
+    if not any_finding:
+        print("\nno crashes or hangs")
+    return 1 if any_finding else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

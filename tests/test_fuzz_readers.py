@@ -1,0 +1,172 @@
+"""Fuzz the file readers with mutated seed files (a short run of scripts/fuzz_readers.py).
+
+Each reader must return a sane result or raise its documented error naming the file. Readers
+run in a reused worker process (per-case timeout 10 s), so a segfault or hang in C code fails
+the test instead of killing pytest. Hypothesis drives the mutations (``st.randoms``,
+``st.binary``) with ``derandomize=True``: runs are deterministic.
+
+The crashes the first full run found (non-UTF-8 YAML, unknown XML encodings, NaN rings, one-pose
+odometry files, out-of-range times of week, 'inf' in RINEX fields) are fixed; these runs keep them so.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import random
+import sys
+from pathlib import Path
+
+import pytest
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "fuzz_readers.py"
+
+
+def _load_script():
+    if "fuzz_readers" in sys.modules:
+        return sys.modules["fuzz_readers"]
+    spec = importlib.util.spec_from_file_location("fuzz_readers", _SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["fuzz_readers"] = module  # dataclasses and the spawned worker look it up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+fz = _load_script()
+
+FUZZ = dict(deadline=None, derandomize=True, database=None,
+            suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+
+@pytest.fixture(scope="module")
+def worker():
+    with fz.Worker(timeout_s=10.0) as w:
+        yield w
+
+
+@pytest.fixture(scope="module")
+def case_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("fuzz")
+
+
+def _check(worker, case_dir: Path, case) -> None:
+    status, summary, tb, _ = fz.run_one(worker, case, case_dir)
+    if status not in ("ok", "documented"):
+        pytest.fail(f"{case.seed.call} on {case.seed.label} (mutated {case.mutated_role} with {case.mutations}): "
+                    f"{status}: {summary}\n{tb}")
+
+
+def _fuzz(reader: str, seeds, n: int):
+    """A hypothesis test body: ``n`` mutated cases of ``seeds``."""
+
+    @settings(max_examples=n, **FUZZ)
+    @given(rng=st.randoms(use_true_random=False))
+    def run(worker, case_dir, rng):
+        _check(worker, case_dir, fz.make_case(reader, seeds, rng))
+
+    return run
+
+
+# ------------------------------------------------------------------------------ mutators
+
+
+def test_mutate_is_deterministic_and_changes_input() -> None:
+    data = fz.synthetic_llh_csv()
+    a = [fz.mutate(data, random.Random(f"0:x:{i}")) for i in range(50)]
+    b = [fz.mutate(data, random.Random(f"0:x:{i}")) for i in range(50)]
+    assert a == b
+    assert sum(m != data for m, _ in a) >= 40
+    for name, fn in fz.MUTATORS.items():  # every mutator copes with empty and one-byte input
+        for seed_bytes in (b"", b"1", b"1,2\n3,4\n"):
+            assert isinstance(fn(seed_bytes, random.Random(name)), bytes)
+
+
+# ------------------------------------------------------------------------------ synthetic seeds
+
+
+def test_fuzz_truth_synthetic(worker, case_dir) -> None:
+    _fuzz("truth", fz.seeds_for("truth", None), 100)(worker, case_dir)
+
+
+def test_fuzz_odometry_synthetic(worker, case_dir) -> None:
+    _fuzz("odometry", fz.seeds_for("odometry", None), 100)(worker, case_dir)
+
+
+def test_fuzz_geojson_synthetic(worker, case_dir) -> None:
+    seeds = [s for s in fz.seeds_for("buildings", None) if "GeoJSON" in s.label]
+    _fuzz("buildings", seeds, 100)(worker, case_dir)
+
+
+def test_fuzz_kml_synthetic(worker, case_dir) -> None:
+    seeds = [s for s in fz.seeds_for("buildings", None) if "KML" in s.label]
+    _fuzz("buildings", seeds, 100)(worker, case_dir)
+
+
+def test_fuzz_config_presets(worker, case_dir) -> None:
+    _fuzz("config", fz.seeds_for("config", None), 100)(worker, case_dir)
+
+
+_BINARY_TARGETS = {
+    "truth_csv": ("truth", "truth", "noise.csv", "truth"),
+    "odom_tum": ("odometry", "odom", "noise_tum.txt", "odom_tum"),
+    "odom_kitti": ("odometry", "odom", "noise_kitti.txt", "odom_kitti"),
+    "geojson": ("buildings", "buildings", "noise.geojson", "buildings"),
+    "kml": ("buildings", "buildings", "noise.kml", "buildings"),
+    "config": ("config", "config", "noise.yaml", "config"),
+}
+
+
+@pytest.mark.parametrize(
+    "target",
+    list(_BINARY_TARGETS),
+)
+def test_fuzz_random_bytes(worker, case_dir, target: str) -> None:
+    """Arbitrary bytes (``st.binary``) as the whole file: documented error or a sane result."""
+    reader, role, name, call = _BINARY_TARGETS[target]
+
+    @settings(max_examples=40, **FUZZ)
+    @given(data=st.binary(max_size=2048))
+    def run(data: bytes) -> None:
+        seed = fz.Seed("st.binary", {role: (name, data)}, call)
+        extra = {"times": [(2051, 0.1 * k) for k in range(fz._count_data_lines(data))]} if call == "odom_kitti" else {}
+        if call == "truth":
+            extra["origin_ecef_m"] = fz.TST_ORIGIN_ECEF_M
+        _check(worker, case_dir, fz.Case(reader, 0, seed, dict(seed.files), role, ["binary"], extra))
+
+    run()
+
+
+# ------------------------------------------------------------------------------ real UrbanNav seeds
+
+
+def _real_seeds(reader: str, shared_data: Path, pick=None):
+    seeds = [s for s in fz.seeds_for(reader, shared_data, synthetic=False) if pick is None or pick(s)]
+    if not seeds:
+        pytest.skip(f"no {reader} seed files under {shared_data / fz.DRIVE}")
+    return seeds
+
+
+def test_fuzz_rinex_real(worker, case_dir, shared_data: Path) -> None:
+    _fuzz("rinex", _real_seeds("rinex", shared_data), 50)(worker, case_dir)
+
+
+def test_fuzz_truth_real(worker, case_dir, shared_data: Path) -> None:
+    _fuzz("truth", _real_seeds("truth", shared_data), 60)(worker, case_dir)
+
+
+def test_fuzz_kml_real(worker, case_dir, shared_data: Path) -> None:
+    _fuzz("buildings", _real_seeds("buildings", shared_data), 60)(worker, case_dir)
+
+
+def test_fuzz_odometry_real(worker, case_dir, shared_data: Path) -> None:
+    _fuzz("odometry", _real_seeds("odometry", shared_data), 60)(worker, case_dir)
+
+
+def test_fuzz_script_cli(tmp_path: Path, capsys) -> None:
+    """The script's CLI runs and prints its table (truth: synthetic seeds exist everywhere)."""
+    rc = fz.main(["--cases", "30", "--reader", "truth", "--seed", "1", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "returned ok" in out and "documented errors" in out and "truth" in out
+    assert rc in (0, 1)
