@@ -16,7 +16,8 @@ import numpy as np
 
 from urbannav_gtsam.config import load_config
 from urbannav_gtsam.datasets import open_dataset
-from urbannav_gtsam.pipeline import Replay, write_outputs
+from urbannav_gtsam.pipeline import Replay
+from urbannav_gtsam.results import write_outputs
 
 DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urbannav_hk_tst_20190428"
 

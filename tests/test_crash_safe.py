@@ -19,7 +19,8 @@ SCRIPT = textwrap.dedent("""
     from urbannav_gtsam.config import load_config
     from urbannav_gtsam.datasets.synthetic import SyntheticDataset
     from urbannav_gtsam.outputs import LiveTrajectoryWriter
-    from urbannav_gtsam.pipeline import Replay, write_outputs
+    from urbannav_gtsam.pipeline import Replay
+    from urbannav_gtsam.results import write_outputs
     out = Path(sys.argv[1])
     ds = SyntheticDataset(n_epochs=3000)
     cfg = load_config("gnss_fgo_lm")
@@ -36,7 +37,7 @@ def _start(tmp_path: Path) -> subprocess.Popen:
     assert proc.stdout.readline().strip() == "started"
     live = tmp_path / "trajectory_online.csv"
     deadline = time.time() + 60
-    while time.time() < deadline and (not live.exists() or live.read_text().count("\n") < 50):
+    while time.time() < deadline and (not live.exists() or live.read_text().count("\n") < 61):
         time.sleep(0.1)
     return proc
 

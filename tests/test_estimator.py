@@ -25,8 +25,9 @@ from urbannav_gtsam.geodesy import LocalFrame
 from urbannav_gtsam.gnss.config import GnssConfig
 from urbannav_gtsam.gnss.frontend import GnssFrontEnd
 from urbannav_gtsam.gnss.wls import first_fix
-from urbannav_gtsam.pipeline import Replay, _clock_without_tag, write_outputs
+from urbannav_gtsam.pipeline import Replay, _clock_without_tag
 from urbannav_gtsam.records import SPEED_OF_LIGHT, Estimate
+from urbannav_gtsam.results import write_outputs
 
 N_EPOCHS = 60
 METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",

@@ -15,7 +15,8 @@ from urbannav_gtsam.config import load_config
 from urbannav_gtsam.datasets.synthetic import SyntheticDataset
 from urbannav_gtsam.evaluate import EvaluationError, evaluate, load_run
 from urbannav_gtsam.metrics import epoch_errors_enu
-from urbannav_gtsam.pipeline import Replay, write_outputs
+from urbannav_gtsam.pipeline import Replay
+from urbannav_gtsam.results import write_outputs
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CONFIGS = ("gnss_wls", "gnss_fgo")

@@ -137,7 +137,8 @@ def test_tst_replay_with_lidar_odometry(shared_data, tmp_path):
     issue's bound is 2D RMSE <= 3 m at availability 1.0 (about 2.0 m measured)."""
     from urbannav_gtsam.config import load_config
     from urbannav_gtsam.datasets import open_dataset
-    from urbannav_gtsam.pipeline import Replay, write_outputs
+    from urbannav_gtsam.pipeline import Replay
+    from urbannav_gtsam.results import write_outputs
 
     ds = open_dataset(shared_data / "urbannav_hk_tst_20190428")
     cfg = load_config("lidar_gnss")

@@ -154,7 +154,8 @@ def test_replay_with_map_writes_labels(tmp_path, box_building_file) -> None:
     """The pipeline with a building file: labels in satellites.csv and counts in metrics.json."""
     from urbannav_gtsam.config import load_config
     from urbannav_gtsam.datasets.synthetic import SyntheticDataset
-    from urbannav_gtsam.pipeline import Replay, write_outputs
+    from urbannav_gtsam.pipeline import Replay
+    from urbannav_gtsam.results import write_outputs
 
     ds = SyntheticDataset(n_epochs=20)
     path = box_building_file(ds.origin_ecef_m, 60, 90, -40, 40)

@@ -167,7 +167,8 @@ def test_file_checksum_skips_large_files(tmp_path):
 def test_write_outputs_without_truth_writes_all_formats(tmp_path, track):
     from urbannav_gtsam.config import load_config
     from urbannav_gtsam.datasets.synthetic import SyntheticDataset
-    from urbannav_gtsam.pipeline import ReplayResult, write_outputs
+    from urbannav_gtsam.pipeline import ReplayResult
+    from urbannav_gtsam.results import write_outputs
 
     est, enu = track
     ds = SyntheticDataset(n_epochs=3)

@@ -48,7 +48,8 @@ def replay(
     from .datasets.truth import TruthError
     from .gnss.rinex import RinexError
     from .maps import BuildingFileError
-    from .pipeline import Replay, write_outputs
+    from .pipeline import Replay
+    from .results import write_outputs
 
     _setup_logging(verbose, out)
     try:

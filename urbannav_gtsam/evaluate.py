@@ -1,7 +1,7 @@
 """Compare finished runs: a Markdown metrics table, PNG plots and a self-contained HTML report.
 
 ``evaluate(run_dirs, out=None, dataset=None)`` reads each run folder written by
-:func:`urbannav_gtsam.pipeline.write_outputs` (``metrics.json``, ``trajectory.csv``,
+:func:`urbannav_gtsam.results.write_outputs` (``metrics.json``, ``trajectory.csv``,
 ``satellites.csv``, ``run.json``) and writes into ``out`` (default: the first run's parent /
 ``evaluation``):
 

@@ -29,7 +29,6 @@ from .records import (
     Estimate,
     GnssEpoch,
     PseudorangeSet,
-    SatelliteLabels,
 )
 
 log = logging.getLogger("urbannav_gtsam.pipeline")
@@ -323,28 +322,6 @@ class Replay:
             sink.on_epoch(rec)
 
 
-def satellite_labels(result: ReplayResult) -> list[SatelliteLabels]:
-    """Per epoch and satellite: the estimator's residual and weight joined with the building
-    map's visibility and action (excluded satellites appear with weight 0)."""
-    graph_labels = {(lab.time.week, round(lab.time.tow, 6)): lab for e in result.estimators for lab in e.satellite_labels()}
-    if not result.visibility:
-        return list(graph_labels.values())
-    out = []
-    for key, (prs, vis) in sorted(result.visibility.items()):
-        n = len(prs)
-        resid, weight = np.full(n, np.nan), np.full(n, np.nan)
-        glab = graph_labels.get(key)
-        if glab is not None:
-            where = {sid: i for i, sid in enumerate(glab.sat_id)}
-            for i, sid in enumerate(prs.sat_id):
-                if sid in where:
-                    resid[i], weight[i] = glab.residual_m[where[sid]], glab.weight[where[sid]]
-        weight[vis.action == "excluded"] = 0.0
-        out.append(SatelliteLabels(prs.time, np.asarray(prs.sat_id), np.asarray(prs.system), prs.elevation_rad,
-                                   prs.cn0_dbhz, resid, weight, vis.visibility, vis.action))
-    return out
-
-
 def fault_report(result: ReplayResult, frontend: GnssFrontEnd | None = None) -> dict[str, int]:
     """Each fault met in the replay, once, with its count (for metrics.json ``faults``)."""
     faults: Counter[str] = Counter()
@@ -359,82 +336,3 @@ def fault_report(result: ReplayResult, frontend: GnssFrontEnd | None = None) -> 
     if result.interrupted:
         faults["interrupted"] = 1
     return {k: int(v) for k, v in sorted(faults.items()) if v}
-
-
-def run_stats(result: ReplayResult) -> dict:
-    """Estimator statistics for metrics.json: iSAM2 timing, re-solves, iSAM2-vs-batch agreement."""
-    upd = [t for e in result.estimators for t in e.update_times_s]
-    batches = [b for e in result.estimators for b in e.batch_results]
-    stats: dict = {"skipped_epochs": len(result.skipped), **result.stats}
-    if upd:
-        stats["isam2_update_ms_p50"] = float(np.percentile(upd, 50) * 1e3)
-        stats["isam2_update_ms_p99"] = float(np.percentile(upd, 99) * 1e3)
-    if batches:
-        stats["batch_resolves"] = len(batches)
-        stats["batch_runtime_s_max"] = float(max(b.runtime_s for b in batches))
-    if result.estimators:
-        stats["recoveries"] = [r for e in result.estimators for r in e.recoveries]
-    if result.visibility:
-        vis = np.concatenate([lab.visibility for _, lab in result.visibility.values()])
-        act = np.concatenate([lab.action for _, lab in result.visibility.values()])
-        stats["satellites"] = {c: int(np.sum(vis == c)) for c in ("LOS", "NLOS", "EDGE", "UNKNOWN")}
-        stats["satellites"]["excluded"] = int(np.sum(act == "excluded"))
-        stats["satellites"]["deweighted"] = int(np.sum(act == "deweighted"))
-    # the final iSAM2 estimate of the whole graph against the full LM re-solve of the same graph
-    agree = [e.isam2_vs_batch_m for e in result.estimators if e.isam2_vs_batch_m is not None]
-    if agree:
-        d = np.concatenate(agree)
-        stats["isam2_vs_batch_m_median"] = float(np.median(d))
-        stats["isam2_vs_batch_m_p95"] = float(np.percentile(d, 95))
-        stats["isam2_vs_batch_m_max"] = float(np.max(d))
-        bcfg = result.estimators[0].cfg.batch
-        stats["final_solver"] = bcfg.final_solver or bcfg.solver  # gnc: a different cost, so not a check
-    return stats
-
-
-def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_dir: Path) -> dict | None:
-    """Write trajectory.csv, trajectory_tum.txt, trajectory_kitti.txt, trajectory.kml,
-    trajectory.geojson, satellites.csv (factor graph: per-satellite residuals and inlier weights),
-    run.json (provenance) and, with truth, metrics.json; return the metrics."""
-    from datetime import UTC, datetime, timedelta
-
-    from .metrics import compute_metrics, write_metrics
-    from .outputs import (
-        write_run_json,
-        write_satellites_csv,
-        write_trajectory_csv,
-        write_trajectory_geojson,
-        write_trajectory_kitti,
-        write_trajectory_kml,
-        write_trajectory_tum,
-    )
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_trajectory_csv(out_dir / "trajectory.csv", result.estimates)
-    origin = dataset.origin_ecef_m if dataset.origin_ecef_m is not None else (
-        result.estimates[0].pos_ecef_m if result.estimates else np.zeros(3))
-    write_trajectory_tum(out_dir / "trajectory_tum.txt", result.estimates, origin)
-    write_trajectory_kitti(out_dir / "trajectory_kitti.txt", result.estimates, origin)
-    write_trajectory_kml(out_dir / "trajectory.kml", result.estimates, name=f"{dataset.name} {cfg.name}")
-    write_trajectory_geojson(out_dir / "trajectory.geojson", result.estimates)
-    labels = satellite_labels(result)
-    if labels:
-        write_satellites_csv(out_dir / "satellites.csv", labels)
-    span = dataset.span_s
-    metrics = None
-    if dataset.truth is not None:
-        metrics = compute_metrics(result.estimates, dataset.truth, dataset=dataset.name, config=cfg.name,
-                                  runtime_s=result.runtime_s, data_span_s=span)
-        if result.online is not result.estimates and result.estimators:
-            online = compute_metrics(result.online, dataset.truth, dataset=dataset.name, config=cfg.name,
-                                     runtime_s=result.runtime_s, data_span_s=span)
-            metrics["online"] = {k: online[k] for k in ("availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "max_2d_m")}
-        metrics["stats"] = run_stats(result)
-        metrics["faults"] = result.faults
-        write_metrics(out_dir / "metrics.json", metrics)
-    write_run_json(out_dir / "run.json", config=cfg.model_dump(mode="json"), dataset=dataset, origin_ecef_m=origin,
-                   start_time=datetime.now(UTC) - timedelta(seconds=result.runtime_s),
-                   extra={"config": cfg.name, "runtime_s": result.runtime_s, "epochs": len(result.estimates),
-                          "skipped": len(result.skipped), "stats": run_stats(result)})
-    return metrics
