@@ -13,6 +13,7 @@ Only this class touches the graph, the values and iSAM2. Front-ends hand it
 from __future__ import annotations
 
 import logging
+import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
@@ -61,7 +62,7 @@ class FactorGraphEstimator:
     """GNSS factor-graph estimator (library API, no CLI needed).
 
     >>> est = FactorGraphEstimator(FgoConfig())
-    >>> est.add_epoch(prs, init_pos_ecef_m=fix.pos_ecef_m, init_clock_m=fix.clock_bias_m)  # doctest: +SKIP
+    >>> est.add_epoch(prs, init_pos_ecef_m=fix.pos_ecef_m, init_clock_m=clocks)  # doctest: +SKIP
     >>> est.estimate().pos_ecef_m                                                        # doctest: +SKIP
     """
 
@@ -106,9 +107,7 @@ class FactorGraphEstimator:
         ``odometry``: (translation [m], 3x3 covariance [m^2]) in ECEF from the previous epoch to
         this one (LiDAR odometry rotated to ECEF): a ``BetweenFactorPoint3``, and the prediction.
         """
-        import time as _time
-
-        t_start = _time.perf_counter()
+        t_start = time.perf_counter()
         k = len(self._epochs)
         t_s = 0.0 if k == 0 else prs.time - self._epochs[0].time
         if k > 0 and t_s <= self._epochs[-1].t_s:
@@ -129,7 +128,7 @@ class FactorGraphEstimator:
         self._last_new_values = new_v
         ep.online = self._current_estimate(k, len(prs))
         self._maybe_batch(k)
-        self.update_times_s.append(_time.perf_counter() - t_start)
+        self.update_times_s.append(time.perf_counter() - t_start)
         return ep.online
 
     def estimate(self, k: int | None = None) -> Estimate:
@@ -137,7 +136,7 @@ class FactorGraphEstimator:
         k = self.num_epochs - 1 if k is None else k
         if k < self.num_epochs - 1:
             self._refresh_values()
-        return self._estimate_from(self._values, k, sigma=False)
+        return self._estimate_from(self._values, k)
 
     def covariance(self, k: int | None = None) -> np.ndarray:
         """3x3 ECEF position covariance [m^2] of epoch k from iSAM2 (default: the latest)."""
@@ -160,7 +159,7 @@ class FactorGraphEstimator:
                 log.warning("marginals of the smoothed trajectory failed (%s); sigmas left NaN", exc)
         out = []
         for ep in self._epochs:
-            est = self._estimate_from(self._values, ep.k, sigma=False)
+            est = self._estimate_from(self._values, ep.k)
             if marg is not None:
                 est.sigma_enu_m = self._sigma_enu(np.asarray(marg.marginalCovariance(F.X(ep.k))), est.pos_ecef_m)
             out.append(est)
@@ -548,7 +547,7 @@ class FactorGraphEstimator:
         return float(np.median((prs.pseudorange_m[m] - rng) / SPEED_OF_LIGHT + prs.sat_clock_s[m]) - prs.clock_tag_offset_s)
 
     def _current_estimate(self, k: int, n_sats: int) -> Estimate:
-        est = self._estimate_from(self._values, k, sigma=False)
+        est = self._estimate_from(self._values, k)
         try:
             est.sigma_enu_m = self._sigma_enu(self.covariance(k), est.pos_ecef_m)
         except RuntimeError:
@@ -556,7 +555,7 @@ class FactorGraphEstimator:
         est.n_sats = n_sats
         return est
 
-    def _estimate_from(self, values: gtsam.Values, k: int, sigma: bool) -> Estimate:
+    def _estimate_from(self, values: gtsam.Values, k: int) -> Estimate:
         ep = self._epochs[k]
         clocks = {s: values.atDouble(F.B(s, k)) * SPEED_OF_LIGHT for s in self._bias_systems if values.exists(F.B(s, k))}
         return Estimate(ep.time, np.asarray(values.atPoint3(F.X(k))), np.asarray(values.atPoint3(F.V(k))),
