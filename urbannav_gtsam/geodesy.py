@@ -71,3 +71,10 @@ def elevation_azimuth(rx_ecef_m: np.ndarray, sat_ecef_m: np.ndarray) -> tuple[np
     el = np.arctan2(enu[:, 2], np.hypot(enu[:, 0], enu[:, 1]))
     az = np.mod(np.arctan2(enu[:, 0], enu[:, 1]), 2.0 * np.pi)
     return el, az
+
+
+def sigma_enu(cov_ecef: np.ndarray, pos_ecef_m: np.ndarray) -> np.ndarray:
+    """1-sigma [m] along East, North, Up of a 3x3 ECEF position covariance [m^2] at a position."""
+    lat, lon, _ = ecef_to_lla(np.asarray(pos_ecef_m, float))
+    r = enu_rotation(float(lat), float(lon))
+    return np.sqrt(np.clip(np.diag(r @ np.asarray(cov_ecef, float) @ r.T), 0.0, None))

@@ -20,7 +20,7 @@ from .config import RunConfig
 from .datasets.base import Dataset, DatasetError
 from .estimator.ekf import GnssEkf
 from .estimator.fgo import FactorGraphEstimator
-from .geodesy import ecef_to_lla, enu_rotation
+from .geodesy import ecef_to_lla, enu_rotation, sigma_enu
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
 from .gnss.wls import first_fix, solve_wls
@@ -226,13 +226,13 @@ class Replay:
                 result.skipped.append((str(epoch.time), "too few satellites"))
                 return None, est
             if self.nlos is not None:
-                fix_sigma = FactorGraphEstimator._sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
+                fix_sigma = sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
                 prs = self._map_stage(prs, fix.pos_ecef_m, fix_sigma, result)
                 refit = solve_wls(prs, x0=fix.pos_ecef_m) if method == "wls" else None
                 fix = refit if refit is not None else fix
             if method == "wls":
                 estimate = Estimate(epoch.time, fix.pos_ecef_m, np.zeros(3),
-                                    FactorGraphEstimator._sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
+                                    sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
                                     dict(fix.clock_bias_m), int(fix.n_sats))
                 result.estimates.append(estimate)
                 result.online.append(estimate)

@@ -12,7 +12,7 @@ import logging
 
 import numpy as np
 
-from ..geodesy import ecef_to_lla, enu_rotation
+from ..geodesy import sigma_enu
 from ..records import SPEED_OF_LIGHT, Estimate, PseudorangeSet
 from .config import EkfConfig
 from .fgo import OMEGA_E
@@ -75,9 +75,7 @@ class GnssEkf:
         if np.any(np.isfinite(prs.doppler_hz)):
             self._update_doppler(prs)
         pos = self.x[:3].copy()
-        lat, lon, _ = ecef_to_lla(pos)
-        r = enu_rotation(float(lat), float(lon))
-        sig = np.sqrt(np.clip(np.diag(r @ self.P[:3, :3] @ r.T), 0, None))
+        sig = sigma_enu(self.P[:3, :3], pos)
         clocks = {s: float(self.x[self._bias_index(s)]) for s in self.systems}
         return Estimate(prs.time, pos, self.x[3:6].copy(), sig, clocks, len(prs))
 

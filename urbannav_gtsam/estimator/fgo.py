@@ -22,7 +22,7 @@ import numpy as np
 
 import factors as F
 
-from ..geodesy import ecef_to_lla, enu_rotation
+from ..geodesy import sigma_enu
 from ..records import (
     SPEED_OF_LIGHT,
     SYSTEMS,
@@ -161,7 +161,7 @@ class FactorGraphEstimator:
         for ep in self._epochs:
             est = self._estimate_from(self._values, ep.k)
             if marg is not None:
-                est.sigma_enu_m = self._sigma_enu(np.asarray(marg.marginalCovariance(F.X(ep.k))), est.pos_ecef_m)
+                est.sigma_enu_m = sigma_enu(np.asarray(marg.marginalCovariance(F.X(ep.k))), est.pos_ecef_m)
             out.append(est)
         return out
 
@@ -549,7 +549,7 @@ class FactorGraphEstimator:
     def _current_estimate(self, k: int, n_sats: int) -> Estimate:
         est = self._estimate_from(self._values, k)
         try:
-            est.sigma_enu_m = self._sigma_enu(self.covariance(k), est.pos_ecef_m)
+            est.sigma_enu_m = sigma_enu(self.covariance(k), est.pos_ecef_m)
         except RuntimeError:
             pass
         est.n_sats = n_sats
@@ -561,11 +561,6 @@ class FactorGraphEstimator:
         return Estimate(ep.time, np.asarray(values.atPoint3(F.X(k))), np.asarray(values.atPoint3(F.V(k))),
                         clock_bias_m=clocks, n_sats=len(ep.sat_id))
 
-    @staticmethod
-    def _sigma_enu(cov_ecef: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        lat, lon, _ = ecef_to_lla(pos)
-        r = enu_rotation(float(lat), float(lon))
-        return np.sqrt(np.clip(np.diag(r @ cov_ecef @ r.T), 0.0, None))
 
 
 __all__ = ["FactorGraphEstimator", "solve"]
