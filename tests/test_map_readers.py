@@ -197,36 +197,24 @@ def test_truncated_kml(tmp_path: Path) -> None:
         read_buildings(path)
 
 
-def test_billion_laughs_refused(tmp_path: Path) -> None:
-    entities = '<!ENTITY lol "lol">' + "".join(
-        f'<!ENTITY lol{i} "{("&lol%s;" % (i - 1 if i > 1 else "")) * 10}">' for i in range(1, 10)
-    )
-    path = tmp_path / "bomb.kml"
-    path.write_text(
-        KML_HEAD
-        + f"<!DOCTYPE kml [{entities}]>"
-        + KML_OPEN
-        + "<name>&lol9;</name>"
-        + RUMS_PLACEMARK
-        + KML_CLOSE,
-        encoding="utf-8",
-    )
-    with pytest.raises(BuildingFileError, match=r"bomb\.kml.*refused for safety"):
-        read_buildings(path)
+_BILLION_LAUGHS = '<!ENTITY lol "lol">' + "".join(
+    f'<!ENTITY lol{i} "{("&lol%s;" % (i - 1 if i > 1 else "")) * 10}">' for i in range(1, 10)
+)
 
 
-def test_external_entity_refused(tmp_path: Path) -> None:
-    path = tmp_path / "xxe.kml"
+@pytest.mark.parametrize(
+    ("name", "entities", "use"),
+    [("bomb", _BILLION_LAUGHS, "&lol9;"), ("xxe", '<!ENTITY xxe SYSTEM "file:///etc/passwd">', "&xxe;")],
+    ids=["billion_laughs", "external_entity"],
+)
+def test_dtd_attacks_refused(tmp_path: Path, name: str, entities: str, use: str) -> None:
+    """An XML bomb and an external entity are both refused before any expansion."""
+    path = tmp_path / f"{name}.kml"
     path.write_text(
-        KML_HEAD
-        + '<!DOCTYPE kml [<!ENTITY xxe SYSTEM "file:///etc/passwd">]>'
-        + KML_OPEN
-        + "<name>&xxe;</name>"
-        + RUMS_PLACEMARK
-        + KML_CLOSE,
+        KML_HEAD + f"<!DOCTYPE kml [{entities}]>" + KML_OPEN + f"<name>{use}</name>" + RUMS_PLACEMARK + KML_CLOSE,
         encoding="utf-8",
     )
-    with pytest.raises(BuildingFileError, match=r"xxe\.kml.*refused for safety"):
+    with pytest.raises(BuildingFileError, match=rf"{name}\.kml.*refused for safety"):
         read_buildings(path)
 
 
