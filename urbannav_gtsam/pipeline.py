@@ -41,7 +41,8 @@ class EpochRecord:
 
     ``measurements``: what the estimator used (after the building map, if any);
     ``visibility``: (measurements before the map stage, their ``VisibilityLabels``) or None;
-    ``estimate``: the online estimate; ``step_time_s``: wall time of front-end + estimator [s].
+    ``estimate``: the online estimate; ``step_time_s``: wall time of front-end + estimator [s];
+    ``lidar``: what the LiDAR front-ends saw (``lidar.view.LidarView``), or None.
     """
 
     epoch: GnssEpoch
@@ -49,6 +50,7 @@ class EpochRecord:
     estimate: Estimate
     visibility: tuple | None
     step_time_s: float
+    lidar: Any = None
 
 
 class Sink(Protocol):
@@ -75,6 +77,7 @@ class ReplayResult:
     interrupted: bool = False  # stopped by Ctrl-C: the outputs cover the epochs processed
     lidar: Any = None  # the LidarInputs of the replay (for the point-cloud map), or None
     faults: dict = field(default_factory=dict)  # fault -> count, see fault_report()
+    building_map: Any = None  # the building map after the LiDAR wall updates (maps.BuildingMap), or None
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
