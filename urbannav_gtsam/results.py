@@ -79,21 +79,28 @@ def run_stats(result: ReplayResult) -> dict:
 
 
 def write_pointcloud_map(path: Path, result: ReplayResult, scans: Path, origin_ecef_m: np.ndarray) -> Path:
-    """The scans anchored at the final trajectory, as PLY (see ``lidar.pointcloud_map``)."""
-    from .lidar.pointcloud_map import build_map, write_ply
+    """The scans anchored at the final trajectory, as PLY at ``path`` and as LAS 1.4 beside it
+    (same name, ``.las``; same points, local ENU [m] at ``origin_ecef_m``, which the LAS header
+    records); see ``lidar.pointcloud_map``. Returns the PLY path."""
+    from .lidar.pointcloud_map import build_map, write_las, write_ply
     from .pipeline import open_scan_source
 
     li = result.lidar
     heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of the replay's order
     points = build_map(open_scan_source(Path(scans)), result.estimates, heading, origin_ecef_m,
                        mount_yaw_rad=li.mount_yaw_rad)
-    return write_ply(path, points)
+    points = points[np.all(np.isfinite(points), axis=1)]  # the LAS writer drops them too: keep both files equal
+    ply = write_ply(path, points)
+    write_las(Path(path).with_suffix(".las"), points, origin_ecef_m)
+    return ply
 
 
 def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_dir: Path) -> dict | None:
     """Write trajectory.csv, trajectory_tum.txt, trajectory_kitti.txt, trajectory.kml,
-    trajectory.geojson, pointcloud_map.ply (with raw LiDAR scans), satellites.csv (factor graph:
-    per-satellite residuals and inlier weights),
+    trajectory.geojson, pointcloud_map.ply and pointcloud_map.las (with raw LiDAR scans; local
+    ENU [m] at the origin, not a projected CRS), buildings_updated.geojson (when the result
+    carries a ``building_map``: the footprints plus the walls LiDAR added, lon/lat WGS84, see
+    ``maps.export``), satellites.csv (factor graph: per-satellite residuals and inlier weights),
     run.json (provenance) and, with truth, metrics.json; return the metrics."""
     from datetime import UTC, datetime, timedelta
 
@@ -123,6 +130,11 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     scans = getattr(dataset, "lidar_scans", None)
     if result.lidar is not None and scans is not None and result.estimates:
         write_pointcloud_map(out_dir / "pointcloud_map.ply", result, scans, origin)
+    bmap = getattr(result, "building_map", None)
+    if bmap is not None:
+        from .maps.export import write_building_map_geojson
+
+        write_building_map_geojson(bmap, out_dir / "buildings_updated.geojson")
     span = dataset.span_s
     metrics = None
     if dataset.truth is not None:

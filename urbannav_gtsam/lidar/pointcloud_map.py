@@ -4,7 +4,8 @@ Each scan used (one per ``every_s`` seconds) is placed at the estimated position
 turned by the heading (compass + mount yaw; the sensor is level), voxel-downsampled, merged and
 downsampled again. The result is what the LiDAR saw, where the estimator believes it was: walls
 that come out doubled or smeared show a trajectory or heading error at a glance. Written as a
-binary little-endian PLY (x, y, z float32, metres, ENU at the dataset origin).
+binary little-endian PLY (x, y, z float32, metres, ENU at the dataset origin) and as LAS 1.4
+(:func:`write_las`, same frame, millimetre resolution).
 """
 
 from __future__ import annotations
@@ -71,3 +72,63 @@ def write_ply(path: Path, points: np.ndarray) -> Path:
             f"dataset origin\nelement vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
             "end_header\n").encode("ascii")
     return atomic_write_bytes(Path(path), head + pts.tobytes())
+
+
+#: LAS coordinate resolution [m] (x, y, z).
+LAS_SCALE_M = 0.001
+#: ``user_id`` of the VLR that records the ENU frame (see :func:`write_las`).
+LAS_FRAME_VLR_USER_ID = "urbannav-gtsam"
+LAS_FRAME_VLR_RECORD_ID = 1
+
+
+def write_las(path: Path, points: np.ndarray, origin_ecef_m: np.ndarray | None = None) -> Path:
+    """LAS 1.4, point format 6, of (N,3) points [m], written atomically; returns ``path``.
+
+    Coordinates are in the same **local ENU frame** as :func:`write_ply` (x = east, y = north,
+    z = up, metres, at the dataset origin), *not* a projected CRS: the file carries no CRS
+    record, and GIS tools will show it at the wrong place unless told the frame. Stored as
+    integers with scale 0.001 m (so read-back coordinates are within 0.5 mm) and offsets at
+    the minimum (rounded to the millimetre). Rows with a NaN or infinite coordinate are dropped;
+    an empty array gives a valid file with no points. Every point has return 1 of 1.
+
+    ``origin_ecef_m``: the frame's ECEF origin [m]; when given it is recorded in a VLR
+    (``user_id`` :data:`LAS_FRAME_VLR_USER_ID`, ``record_id`` 1) whose data is UTF-8 JSON
+    ``{"frame": "ENU", "units": "m", "origin_ecef_m": [x, y, z], "origin_lat_deg": ...,
+    "origin_lon_deg": ..., "origin_h_m": ...}`` (WGS84, ellipsoidal height), and the header's
+    system identifier says ``local ENU [m]`` either way.
+    """
+    import io
+    import json
+
+    import laspy
+
+    from urbannav_gtsam.geodesy import ecef_to_lla
+    from urbannav_gtsam.outputs import atomic_write_bytes
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.full(3, LAS_SCALE_M)
+    lo = pts.min(axis=0) if len(pts) else np.zeros(3)
+    header.offsets = np.floor(lo / LAS_SCALE_M) * LAS_SCALE_M
+    if len(pts) and float(np.max(pts.max(axis=0) - header.offsets)) > 2.0e6:
+        raise ValueError("write_las: points span more than 2000 km: not a local ENU map")
+    header.system_identifier = "urbannav-gtsam local ENU [m]"
+    header.generating_software = "urbannav-gtsam"
+    if origin_ecef_m is not None:
+        origin = np.asarray(origin_ecef_m, float).reshape(3)
+        lat, lon, h = (float(v) for v in ecef_to_lla(origin))
+        doc = {"frame": "ENU", "units": "m", "origin_ecef_m": [round(float(v), 4) for v in origin],
+               "origin_lat_deg": round(math.degrees(lat), 10), "origin_lon_deg": round(math.degrees(lon), 10),
+               "origin_h_m": round(h, 4)}
+        header.vlrs.append(laspy.VLR(user_id=LAS_FRAME_VLR_USER_ID, record_id=LAS_FRAME_VLR_RECORD_ID,
+                                     description="local ENU frame origin",
+                                     record_data=json.dumps(doc, allow_nan=False).encode("utf-8")))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+    if len(pts):
+        las.return_number = np.ones(len(pts), np.uint8)
+        las.number_of_returns = np.ones(len(pts), np.uint8)
+    buf = io.BytesIO()
+    las.write(buf, do_compress=False)
+    return atomic_write_bytes(Path(path), buf.getvalue())

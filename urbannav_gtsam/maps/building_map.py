@@ -130,7 +130,9 @@ class BuildingMap:
       ``names``: (B,) building names;
       ``vertices`` (V, 3) float64 / ``triangles`` (T, 3) int: the mesh (walls + roofs + added walls);
       ``walls`` (K, 2, 2): 2D wall segments (E, N) of every footprint edge (holes included) and of
-      walls added with ``add_wall``; ``wall_heights`` (K, 2): bottom/top ENU z of each segment.
+      walls added with ``add_wall``; ``wall_heights`` (K, 2): bottom/top ENU z of each segment;
+      ``n_footprint_walls``: ``walls[:n_footprint_walls]`` are the footprint edges, the rest
+      (``walls[n_footprint_walls:]``) were added with ``add_wall``, in order.
     """
 
     def __init__(self, buildings: Sequence[Building], origin_ecef_m: np.ndarray, *,
@@ -265,6 +267,7 @@ class BuildingMap:
         self.triangles = np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
         self.walls = np.concatenate(segs) if segs else np.zeros((0, 2, 2))
         self.wall_heights = np.concatenate(seg_h) if seg_h else np.zeros((0, 2))
+        self.n_footprint_walls = len(self.walls)  # add_wall appends after these
         self._scene_dirty = True
 
     # ------------------------------------------------------------------ basic properties
@@ -570,6 +573,7 @@ class BuildingMap:
             m.triangles = np.array(z["triangles"], np.int64)
             m.walls = np.array(z["walls"], float)
             m.wall_heights = np.array(z["wall_heights"], float)
+            m.n_footprint_walls = len(m.walls)  # the cache is written before any add_wall (from_file)
         return m
 
 
