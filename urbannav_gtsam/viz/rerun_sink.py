@@ -12,13 +12,32 @@ map's frame when a map is used), under the ``world`` entity (view coordinates RI
   map: every satellite the estimator used) blue;
 * ``world/online``               LineStrips3D, the online trajectory so far;
 * ``world/smoothed``             static LineStrips3D, the final (smoothed) trajectory (blue);
-* ``plots/error_2d_m``, ``plots/satellites_used``, ``plots/nlos_count``, ``plots/step_time_ms``:
-  Scalars (the 2D error against the truth interpolated at the epoch; NLOS count only with a map).
+* ``world/lidar/scan``           Points3D, the epoch's LiDAR scan placed at the sensor (light cyan,
+  small; strided down to at most ``SCAN_MAX_POINTS`` points);
+* ``world/lidar/walls``          Points3D, the points of the fitted walls (orange, larger);
+* ``world/lidar/particles``      Points3D, the map-matching particles, colour and radius by weight
+  (relative to the epoch's largest: dark purple to bright yellow);
+* ``world/lidar/match``          Points3D, the accepted map match (a big magenta point), empty at
+  epochs without a match (so a stale match is not shown);
+* ``world/pointcloud_map``       static Points3D, at the end: the scans anchored at the final
+  trajectory (``lidar.pointcloud_map.build_map``, 1 m voxels, coloured by height), if the
+  replay used LiDAR and the dataset has raw scans;
+* ``plots/error_2d_m``, ``plots/satellites_used``, ``plots/nlos_count``, ``plots/step_time_ms``,
+  ``plots/wall_points``: Scalars (the 2D error against the truth interpolated at the epoch; NLOS
+  count only with a map; the number of wall points only at epochs with a wall fit).
+
+The LiDAR entities come from ``EpochRecord.lidar`` (a ``lidar.view.LidarView``: offsets from the
+sensor in ENU axes, added to the sensor's position in this frame); a missing field, an empty
+array or non-finite points just mean no points at that epoch. Once a view has been seen, an epoch
+without one logs empty point sets (nothing stale stays on screen).
 
 To keep the cost low (a few % of the replay), each epoch is only buffered as numpy arrays; every
-1 s of wall time (and at the end) the buffered receiver, sigma, rays and plots go out in
-columns (``send_columns``), with the online trajectory so far as one strip. A live viewer
-therefore lags the replay by at most about 1 s.
+1 s of wall time (and at the end) the buffered receiver, sigma, rays, LiDAR point sets and plots
+go out in columns (``send_columns``; the point sets partitioned per epoch, the fixed colours and
+radii of the scan, walls and match logged once, static), with the online trajectory so far as
+one strip. A live viewer therefore lags the replay by at most about 1 s. The LiDAR entities
+cost about 0.7 ms per epoch with 28,000-point scans (``scripts/bench_rerun.py --case
+lidar-stream``); the point-cloud map is built once, at the end.
 
 Timelines: ``gps_time`` is a *duration* timeline holding GPS seconds since the GPS epoch
 (week * 604800 + tow; a duration rather than a timestamp, which Rerun would show as a wrong
@@ -58,10 +77,25 @@ BLUE = (70, 150, 255)  # satellites without a class
 TRACK_BLUE = (30, 80, 255)  # the smoothed trajectory
 YELLOW = (255, 210, 0)  # the online trajectory
 WHITE = (255, 255, 255)
+LIGHT_CYAN = (150, 235, 255)  # LiDAR scan
+WALL_ORANGE = (255, 120, 20)  # fitted wall points
+MAGENTA = (255, 0, 255)  # the accepted map match
+# particle weight colormap, dark to bright (plasma-like anchors)
+WEIGHT_COLOURS = np.array([(13, 8, 135), (126, 3, 168), (204, 71, 120), (248, 149, 64), (240, 249, 33)], float)
+SCAN_MAX_POINTS = 4000  # scan points shown per epoch (a stride keeps the cost low)
+WALL_MAX_POINTS = 4000
+PARTICLE_MAX = 2000  # heaviest particles shown per epoch
+MAP_VOXEL_M = 1.0  # voxel of the final point-cloud map [m]
+LIDAR_STYLE = {  # entity -> (colour, radius [m]), logged static once
+    "world/lidar/scan": (LIGHT_CYAN, 0.06),
+    "world/lidar/walls": (WALL_ORANGE, 0.18),
+    "world/lidar/match": (MAGENTA, 1.2),
+}
 RAY_COLOURS = {"LOS": GREEN, "NLOS": RED, "EDGE": ORANGE, "UNKNOWN": BLUE}
 
 PLOTS = ("plots/error_2d_m", "plots/satellites_used", "plots/nlos_count", "plots/step_time_ms")
 PLOT_NAMES = ("2D error to truth [m]", "satellites used", "NLOS satellites", "step time [ms]")
+WALL_PLOT, WALL_PLOT_NAME = "plots/wall_points", "wall points"
 
 
 class RerunViewerError(RuntimeError):
@@ -94,6 +128,39 @@ def _split_at_gaps(times_s: np.ndarray, pts: np.ndarray, max_gap_s: float) -> li
         return []
     cuts = np.flatnonzero(np.diff(times_s) > max_gap_s) + 1
     return [p for p in np.split(pts, cuts) if len(p)]
+
+
+def _weight_colours(w: np.ndarray) -> np.ndarray:
+    """(n,3) uint8 colours of weights in [0, 1] along ``WEIGHT_COLOURS`` (dark to bright)."""
+    x = np.clip(w, 0.0, 1.0) * (len(WEIGHT_COLOURS) - 1)
+    i = np.minimum(x.astype(np.int64), len(WEIGHT_COLOURS) - 2)
+    f = (x - i)[:, None]
+    return (WEIGHT_COLOURS[i] * (1.0 - f) + WEIGHT_COLOURS[i + 1] * f).astype(np.uint8)
+
+
+def _height_colours(z: np.ndarray) -> np.ndarray:
+    """(n,3) uint8 colours by height (2nd to 98th percentile of ``z`` spread over the colormap)."""
+    if len(z) == 0:
+        return np.zeros((0, 3), np.uint8)
+    lo, hi = np.percentile(z, [2.0, 98.0])
+    return _weight_colours((z - lo) / max(float(hi - lo), 1e-6))
+
+
+def _points(a, base: np.ndarray, max_points: int | None = None) -> np.ndarray:
+    """(n,3) float32 of the offsets ``a`` (None, or anything of 3*n numbers) strided down to at
+    most ``max_points``, rows with a non-finite coordinate dropped, plus ``base`` (ENU [m])."""
+    if a is None:
+        return np.zeros((0, 3), np.float32)
+    a = np.asarray(a, np.float32)
+    if a.size == 0 or a.size % 3:
+        if a.size:
+            log.debug("LiDAR view: an array of %d numbers is not (n,3) points; not shown", a.size)
+        return np.zeros((0, 3), np.float32)
+    a = a.reshape(-1, 3)
+    if max_points is not None and len(a) > max_points:
+        a = a[:: -(-len(a) // max_points)]
+    ok = np.isfinite(a).all(axis=1)
+    return (a if ok.all() else a[ok]) + np.asarray(base, np.float32)
 
 
 def viewer_command(port: int = DEFAULT_PORT) -> list[str]:
@@ -129,6 +196,8 @@ class RerunSink:
     Without a live viewer the recording still goes to ``save_path``; a viewer that cannot be
     reached is reported as a warning, never as an error of the replay.
     ``sat_ray_length_m``: length of the satellite rays drawn from the receiver [m].
+    ``pointcloud_map``: log ``world/pointcloud_map`` at the end (when the replay can make one; it
+    reads every scan again: about 3.4 s, 5 % of the default simulated scenario's replay).
     ``cost_s`` accumulates the wall time spent in this sink [s].
     """
 
@@ -138,11 +207,12 @@ class RerunSink:
     FLUSH_INTERVAL_S = 1.0
 
     def __init__(self, save_path: Path | None = None, spawn: bool = False, connect: str | None = None,
-                 sat_ray_length_m: float = 60.0) -> None:
+                 sat_ray_length_m: float = 60.0, pointcloud_map: bool = True) -> None:
         self.save_path = None if save_path is None else Path(save_path)
         self.spawn = bool(spawn)
         self.connect = connect
         self.sat_ray_length_m = float(sat_ray_length_m)
+        self.pointcloud_map = bool(pointcloud_map)
         self.cost_s = 0.0
         self.live = False
         self._rec: rr.RecordingStream | None = None
@@ -153,7 +223,11 @@ class RerunSink:
         self._track = np.empty((0, 3))
         self._n_track = 0
         self._last_send_s = 0.0
+        self._scans = None  # the dataset's raw LiDAR scans (for the point-cloud map), if any
+        self._lidar_seen = False  # a LidarView arrived: from then on every epoch logs the LiDAR entities
+        self._wall_plot_named = False
         self._reset_scene_buffer()
+        self._reset_lidar_buffer()
         self._reset_plot_buffer()
 
     # ------------------------------------------------------------------ sink protocol
@@ -212,7 +286,7 @@ class RerunSink:
             sinks.append(rr.FileSink(str(self.save_path)))
         if not sinks:
             return  # nothing to log to: stay disabled (a bare stream would buffer everything)
-        rec.set_sinks(*sinks, default_blueprint=self._blueprint())
+        rec.set_sinks(*sinks, default_blueprint=self._blueprint(lidar=getattr(replay, "lidar", None) is not None))
         rec.send_recording_name(f"{ds.name} / {replay.cfg.name}")
         self._rec = rec
         self._last_send_s = time.perf_counter()
@@ -227,6 +301,7 @@ class RerunSink:
         # else: at the first estimate
         self._truth = ds.truth if (ds.truth is not None and len(ds.truth)) else None
         self._max_gap_s = float(getattr(replay.cfg.dataset, "max_gap_s", 5.0))
+        self._scans = getattr(ds, "lidar_scans", None)
 
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if bmap is not None and len(getattr(bmap, "triangles", ())):
@@ -243,11 +318,12 @@ class RerunSink:
         rec.log("world/receiver/satellites", rr.LineStrips3D.from_fields(show_labels=False), static=True)  # ids on hover
 
     @staticmethod
-    def _blueprint() -> rrb.Blueprint:
+    def _blueprint(lidar: bool = False) -> rrb.Blueprint:
+        plots = list(zip(PLOTS, PLOT_NAMES)) + ([(WALL_PLOT, WALL_PLOT_NAME)] if lidar else [])
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Spatial3DView(origin="world", name="ENU at the dataset origin"),
-                rrb.Vertical(*[rrb.TimeSeriesView(origin=p, name=n) for p, n in zip(PLOTS, PLOT_NAMES)]),
+                rrb.Vertical(*[rrb.TimeSeriesView(origin=p, name=n) for p, n in plots]),
                 column_shares=[3, 2],
             ),
             collapse_panels=True,
@@ -264,6 +340,15 @@ class RerunSink:
         self._s_cols: list[np.ndarray] = []  # (n, 3) uint8 per epoch
         self._s_ids: list[np.ndarray] = []
 
+    def _reset_lidar_buffer(self) -> None:
+        self._l_t: list[float] = []  # GPS seconds of the epochs with LiDAR rows
+        self._l_k: list[int] = []
+        self._l_scan: list[np.ndarray] = []  # (n,3) float32 ENU per epoch, the same below
+        self._l_walls: list[np.ndarray] = []
+        self._l_part: list[np.ndarray] = []
+        self._l_pw: list[np.ndarray] = []  # (n,) particle weight / the epoch's largest
+        self._l_best: list[np.ndarray] = []  # (0,3) or (1,3)
+
     def _reset_plot_buffer(self) -> None:
         self._b_times: list = []  # GpsTime
         self._b_k: list[int] = []
@@ -271,6 +356,7 @@ class RerunSink:
         self._b_used: list[int] = []
         self._b_nlos: list[float] = []  # NaN where no map labels
         self._b_step_ms: list[float] = []
+        self._b_walls: list[float] = []  # NaN where no wall fit
 
     def _epoch(self, record) -> None:
         """Buffer this epoch (numpy only); the buffers go out in columns every few epochs."""
@@ -324,11 +410,91 @@ class RerunSink:
         self._b_used.append(len(record.measurements))
         self._b_nlos.append(nlos)
         self._b_step_ms.append(1e3 * float(record.step_time_s))
+        self._b_walls.append(self._buffer_lidar(getattr(record, "lidar", None), p, t, k))
         now = time.perf_counter()
         if now - self._last_send_s >= self.FLUSH_INTERVAL_S:
             self._send_scene()
             self._send_plots()
             self._last_send_s = now
+
+    def _buffer_lidar(self, view, p_rx: np.ndarray, t: float, k: int) -> float:
+        """Buffer the LiDAR point sets of this epoch (empty ones without a view, once one was seen);
+        return the number of wall points (NaN without a wall fit)."""
+        if view is None and not self._lidar_seen:
+            return float("nan")
+        if not self._lidar_seen:
+            self._lidar_seen = True
+            for path, (colour, radius) in LIDAR_STYLE.items():
+                self._rec.log(path, rr.Points3D.from_fields(colors=colour, radii=radius), static=True)
+        empty = np.zeros((0, 3), np.float32)
+        scan = walls = parts = best = empty
+        pw = np.zeros(0, np.float32)
+        n_walls = float("nan")
+        if view is not None:
+            sensor = getattr(view, "sensor_ecef_m", None)
+            base = None
+            if sensor is not None:
+                sensor = np.asarray(sensor, float).reshape(-1)
+                if sensor.size == 3 and np.all(np.isfinite(sensor)):
+                    base = self._frame.to_enu(sensor)
+            if base is None:
+                base = p_rx  # no sensor position: the estimate it was taken from
+            scan = _points(getattr(view, "scan_enu_m", None), base, SCAN_MAX_POINTS)
+            wall_offsets = getattr(view, "wall_points_enu_m", None)
+            walls = _points(wall_offsets, base)
+            if wall_offsets is not None:
+                n_walls = float(len(walls))  # the finite ones; the display keeps a stride of them
+            if len(walls) > WALL_MAX_POINTS:
+                walls = walls[:: -(-len(walls) // WALL_MAX_POINTS)]
+            parts, pw = self._particles(view, base)
+            best = _points(getattr(view, "best_enu_m", None), base)[:1]
+        self._l_t.append(t)
+        self._l_k.append(k)
+        self._l_scan.append(scan)
+        self._l_walls.append(walls)
+        self._l_part.append(parts)
+        self._l_pw.append(pw)
+        self._l_best.append(best)
+        return n_walls
+
+    @staticmethod
+    def _particles(view, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,3) float32 ENU of the (heaviest ``PARTICLE_MAX``) finite particles and their weights
+        relative to the largest (uniform 1 when the weights are missing or do not match)."""
+        a = getattr(view, "particles_enu_m", None)
+        if a is None:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        a = np.asarray(a, np.float32)
+        if a.size == 0 or a.size % 3:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        a = a.reshape(-1, 3)
+        w = getattr(view, "particle_weights", None)
+        w = None if w is None else np.asarray(w, np.float32).reshape(-1)
+        if w is None or len(w) != len(a):
+            w = np.ones(len(a), np.float32)
+        ok = np.isfinite(a).all(axis=1) & np.isfinite(w)
+        a, w = a[ok], np.maximum(w[ok], 0.0)
+        if len(a) > PARTICLE_MAX:
+            keep = np.argpartition(w, len(w) - PARTICLE_MAX)[-PARTICLE_MAX:]
+            a, w = a[keep], w[keep]
+        top = float(w.max()) if len(w) else 0.0
+        return a + np.asarray(base, np.float32), (w / top if top > 0.0 else np.ones(len(w), np.float32))
+
+    def _send_lidar(self) -> None:
+        """The buffered LiDAR point sets, one ``send_columns`` per entity (partitioned per epoch)."""
+        if not self._l_k:
+            return
+        rec = self._rec
+        idx = self._index(np.asarray(self._l_t), np.asarray(self._l_k, np.int64))
+        for path, parts in (("world/lidar/scan", self._l_scan), ("world/lidar/walls", self._l_walls),
+                            ("world/lidar/match", self._l_best)):
+            rec.send_columns(path, indexes=idx, columns=rr.Points3D.columns(
+                positions=np.concatenate(parts)).partition([len(x) for x in parts]))
+        w = np.concatenate(self._l_pw)
+        rec.send_columns("world/lidar/particles", indexes=idx, columns=rr.Points3D.columns(
+            positions=np.concatenate(self._l_part), colors=_weight_colours(w),
+            radii=(0.15 + 0.45 * w).astype(np.float32)).partition([len(x) for x in self._l_part]))
+        self._reset_lidar_buffer()
 
     @staticmethod
     def _index(t: np.ndarray, k: np.ndarray) -> list:
@@ -362,6 +528,7 @@ class RerunSink:
         rec.set_time("epoch", sequence=int(k[-1]))
         rec.log("world/online", rr.LineStrips3D([self._track[: self._n_track]], colors=YELLOW, radii=0.15))
         self._reset_scene_buffer()
+        self._send_lidar()
 
     def _send_plots(self) -> None:
         """The buffered scalar series as columns (one ``send_columns`` per plot)."""
@@ -377,6 +544,12 @@ class RerunSink:
         }
         nlos = np.asarray(self._b_nlos, float)
         series["plots/nlos_count"] = (np.isfinite(nlos), nlos)
+        walls = np.asarray(self._b_walls, float)
+        if np.any(np.isfinite(walls)):
+            series[WALL_PLOT] = (np.isfinite(walls), walls)
+            if not self._wall_plot_named:
+                self._rec.log(WALL_PLOT, rr.SeriesLines(names=WALL_PLOT_NAME), static=True)
+                self._wall_plot_named = True
         if self._truth is not None:
             truth = truth_at(self._truth, self._b_times)
             d_enu = (np.asarray(self._b_pos) - truth) @ self._frame.rotation.T
@@ -399,9 +572,41 @@ class RerunSink:
             t = np.array([e.time.total_seconds for e in est])
             rec.log("world/smoothed", rr.LineStrips3D(_split_at_gaps(t, enu, self._max_gap_s), colors=TRACK_BLUE,
                                                       radii=0.2, labels="final trajectory"), static=True)
+        if self.pointcloud_map:
+            self._log_pointcloud_map(result)
         try:
             rec.flush(timeout_sec=30.0)
         except Exception as exc:  # noqa: BLE001 - a viewer that went away must not fail the replay
             log.warning("flushing the Rerun recording failed: %s", exc)
         rec.disconnect()  # closes the file (writes its footer) and the viewer connection
         self._rec = None
+
+    def _log_pointcloud_map(self, result) -> None:
+        """``world/pointcloud_map``: the scans anchored at the final trajectory, as the results'
+        ``pointcloud_map.ply`` (see ``results.write_pointcloud_map``) but in this sink's frame and
+        at 1 m voxels. Skipped (debug log) without LiDAR inputs, raw scans or estimates; a failure
+        is a warning, never an error of the replay."""
+        li = getattr(result, "lidar", None)
+        estimates = list(getattr(result, "estimates", None) or [])
+        missing = [what for what, ok in (("LiDAR inputs", li is not None), ("raw scans", self._scans is not None),
+                                         ("estimates", bool(estimates)), ("frame", self._frame is not None))
+                   if not ok]
+        if missing:
+            log.debug("no point-cloud map in the Rerun recording: no %s", ", ".join(missing))
+            return
+        try:
+            from urbannav_gtsam.lidar.pointcloud_map import build_map
+            from urbannav_gtsam.pipeline import open_scan_source
+
+            heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of the replay's order
+            pts = build_map(open_scan_source(Path(self._scans)), estimates, heading, self._frame.origin_ecef_m,
+                            mount_yaw_rad=float(getattr(li, "mount_yaw_rad", 0.0)), voxel_m=MAP_VOXEL_M)
+            pts = np.asarray(pts, np.float32).reshape(-1, 3)
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            if len(pts) == 0:
+                log.debug("no point-cloud map in the Rerun recording: no scan inside the trajectory")
+                return
+            self._rec.log("world/pointcloud_map", rr.Points3D(pts, colors=_height_colours(pts[:, 2]), radii=0.12),
+                          static=True)
+        except Exception as exc:  # noqa: BLE001 - the map is an extra: it must not fail the replay
+            log.warning("point-cloud map not logged to Rerun: %s", exc)
