@@ -7,7 +7,7 @@ nothing here knows of datasets, configs or the CLI.
 from .gnss import doppler, pseudorange
 from .keys import B, D, V, X, describe
 from .motion import clock, constant_velocity, wnoa_covariance
-from .priors import between_point3, prior_point3, prior_scalar
+from .priors import between_point3, position, prior_point3, prior_scalar
 from .robust import m_estimator, robust, robust_weight
 
 __all__ = [
@@ -21,6 +21,7 @@ __all__ = [
     "describe",
     "doppler",
     "m_estimator",
+    "position",
     "prior_point3",
     "prior_scalar",
     "pseudorange",

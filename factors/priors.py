@@ -18,6 +18,14 @@ def prior_scalar(key: int, value: float, sigma: float) -> gtsam.PriorFactorDoubl
     return gtsam.PriorFactorDouble(key, float(value), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma)))
 
 
+def position(key: int, value: np.ndarray, cov: np.ndarray, kernel: RobustKind = "none", kernel_k: float = 3.0
+             ) -> gtsam.PriorFactorPoint3:
+    """A measured ECEF position [m] of X(k) with a 3x3 covariance [m^2] (LiDAR map matching,
+    the paper's eq. 16), optionally under a robust kernel (a wrong match is an outlier)."""
+    noise = robust(kernel, gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float)), kernel_k)
+    return gtsam.PriorFactorPoint3(key, np.asarray(value, float), noise)
+
+
 def between_point3(
     k0: int, k1: int, delta: np.ndarray, cov: np.ndarray, kernel: RobustKind = "none", kernel_k: float = 1.345
 ) -> gtsam.BetweenFactorPoint3:

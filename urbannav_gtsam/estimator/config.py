@@ -63,6 +63,8 @@ class FgoConfig(BaseModel):
     pseudorange_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
     doppler_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
     odometry_kernel: KernelConfig = KernelConfig(kind="none")
+    map_match_kernel: KernelConfig = KernelConfig(kind="cauchy", k=3.0)
+    loop_closure_kernel: KernelConfig = KernelConfig(kind="cauchy", k=3.0)
     linear_motion: bool | None = Field(None, description="constant velocity as a linear container (None: only when GNC needs it)")
     isam2: Isam2Config = Isam2Config()
     batch: BatchConfig = BatchConfig()

@@ -84,6 +84,8 @@ class FactorGraphEstimator:
         self.recoveries: list[str] = []
         self.faults: dict[str, int] = {}  # fault name -> count (clock jumps, ...)
         self.update_times_s: list[float] = []
+        self.map_matches = 0  # position factors from map matching
+        self.loop_closures = 0  # loop-closure factors
         self.isam2_vs_batch_m: np.ndarray | None = None  # per epoch, set by finish()
 
     # ------------------------------------------------------------------ public API
@@ -98,6 +100,8 @@ class FactorGraphEstimator:
         init_clock_m: dict[str, float] | None = None,
         init_pos_cov: np.ndarray | None = None,
         odometry: tuple[np.ndarray, np.ndarray] | None = None,
+        position: tuple[np.ndarray, np.ndarray] | None = None,
+        loops: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
     ) -> Estimate:
         """Add one epoch of corrected pseudoranges (and Doppler); returns its online estimate.
 
@@ -106,6 +110,11 @@ class FactorGraphEstimator:
         previous state by constant velocity.
         ``odometry``: (translation [m], 3x3 covariance [m^2]) in ECEF from the previous epoch to
         this one (LiDAR odometry rotated to ECEF): a ``BetweenFactorPoint3``, and the prediction.
+        ``position``: (ECEF position [m], 3x3 covariance [m^2]) measured at this epoch (LiDAR map
+        matching, eq. 16): a ``PriorFactorPoint3`` with ``map_match_kernel``, which the final GNC
+        solve may reject like a pseudorange.
+        ``loops``: loop closures (earlier epoch j, ECEF delta X(k) - X(j) [m], 3x3 covariance
+        [m^2]): a ``BetweenFactorPoint3`` each, with ``loop_closure_kernel``.
         """
         t_start = time.perf_counter()
         k = len(self._epochs)
@@ -123,6 +132,18 @@ class FactorGraphEstimator:
         else:
             self._predict(prs, ep, new_f, new_v, init_clock_m or {}, odometry)
         self._add_gnss_factors(prs, ep, new_f, new_v)
+        if position is not None:
+            mk = self.cfg.map_match_kernel
+            self._robust_idx.append(self.graph.size() + new_f.size())
+            new_f.add(F.position(F.X(k), position[0], position[1], mk.kind, mk.k))
+            self.map_matches += 1
+        for j, delta, cov in loops or []:
+            if not 0 <= j < k:
+                raise ValueError(f"loop closure to epoch {j}: not an earlier epoch of this graph (k = {k})")
+            lk = self.cfg.loop_closure_kernel
+            self._robust_idx.append(self.graph.size() + new_f.size())
+            new_f.add(F.between_point3(F.X(j), F.X(k), delta, cov, lk.kind, lk.k))
+            self.loop_closures += 1
         self._epochs.append(ep)
         self._update_isam(new_f, new_v, ep)
         self._last_new_values = new_v
@@ -137,6 +158,12 @@ class FactorGraphEstimator:
         if k < self.num_epochs - 1:
             self._refresh_values()
         return self._estimate_from(self._values, k)
+
+    def positions(self, ks: list[int]) -> np.ndarray:
+        """(M, 3) current (smoothed-so-far) ECEF positions [m] of epochs ``ks`` (one iSAM2 estimate)."""
+        if any(k < self.num_epochs - 1 for k in ks):
+            self._refresh_values()
+        return np.array([np.asarray(self._values.atPoint3(F.X(k))) for k in ks]).reshape(-1, 3)
 
     def covariance(self, k: int | None = None) -> np.ndarray:
         """3x3 ECEF position covariance [m^2] of epoch k from iSAM2 (default: the latest)."""
