@@ -20,6 +20,7 @@ from urbannav_gtsam.config import (
 METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
                "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions")
 OUTPUT_FILES = ("trajectory.csv", "trajectory_tum.txt", "metrics.json")
+LIDAR_OUTPUT_FILES = ("pointcloud_map.ply", "pointcloud_map.las", "buildings_updated.geojson")
 
 
 def _output(result) -> str:
@@ -139,21 +140,29 @@ def test_cli_configs_lists_presets():
 
 def test_cli_replay_default_scenario(tmp_path, default_scenario):
     """The README's main command: no PATH replays the embedded simulated scenario with the best
-    preset (LiDAR odometry + building map), carries on through the GPS-denied stretch, and prints
-    the per-region table and the NLOS scores."""
+    preset (the full fusion: LiDAR odometry, NLOS exclusion, wall map matching, loop closure),
+    carries on through the GPS-denied stretch, and prints the per-region table, the NLOS scores,
+    the map matching and the loop closures. The issue's numbers: 3D RMSE <= 1.5 m, max 3D error
+    <= 3 m over the denied stretch, map matching median error <= 1 m where it fires, at least
+    one true loop closure and no false one."""
     out = tmp_path / "run"
     result = runner.invoke(app, ["replay", "--out", str(out), "--no-progress"])
     assert result.exit_code == 0, _output(result)
-    for name in OUTPUT_FILES:
+    for name in OUTPUT_FILES + LIDAR_OUTPUT_FILES:
         assert (out / name).is_file(), name
     metrics = json.loads((out / "metrics.json").read_text())
     assert not [k for k in METRIC_KEYS if k not in metrics]
-    assert metrics["dataset"] == "default_scenario" and metrics["config"] == "lidar_gnss_nlos"
+    assert metrics["dataset"] == "default_scenario" and metrics["config"] == "full"
     assert set(metrics["regions"]) == {"friendly", "challenged", "denied"}
     for region in metrics["regions"].values():
         assert region["availability"] == pytest.approx(1.0)
-        assert region["rmse_2d_m"] < 1.5
-    assert metrics["regions"]["denied"]["max_2d_m"] < 2.0
+        assert region["rmse_2d_m"] < 1.0
+    assert metrics["rmse_3d_m"] <= 1.5
+    assert metrics["regions"]["denied"]["max_3d_m"] <= 3.0
+    mm, lc = metrics["stats"]["map_matching"], metrics["stats"]["loop_closure"]
+    assert mm["accepted"] >= 200 and mm["median_error_2d_m"] <= 1.0
+    assert lc["true"] >= 1 and lc["false"] == 0
+    assert "Map matching:" in result.output and "Loop closure:" in result.output
     assert metrics["stats"]["odometry_only_epochs"] >= 60
     nc = metrics["nlos_classification"]
     assert nc["precision"] >= 0.95 and nc["recall"] >= 0.95  # the issue's goal

@@ -33,12 +33,20 @@ def _metrics_table(metrics: dict) -> str:
         return "-" if v is None else f"{v:.{nd}f}"
 
     rows = [("all", metrics)] + list((metrics.get("regions") or {}).items())
-    lines = ["| region | epochs | availability | 2D RMSE m | 3D RMSE m | median 2D m | p95 2D m | max 2D m |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| region | epochs | availability | 2D RMSE m | 3D RMSE m | median 2D m | p95 2D m | max 2D m | max 3D m |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, m in rows:
         lines.append(f"| {name} | {m.get('epochs')} | {cell(m.get('availability'), 3)} | {cell(m.get('rmse_2d_m'))} | "
                      f"{cell(m.get('rmse_3d_m'))} | {cell(m.get('median_2d_m'))} | {cell(m.get('p95_2d_m'))} | "
-                     f"{cell(m.get('max_2d_m'))} |")
+                     f"{cell(m.get('max_2d_m'))} | {cell(m.get('max_3d_m'))} |")
+    st = metrics.get("stats", {})
+    mm, lc = st.get("map_matching"), st.get("loop_closure")
+    if mm and mm.get("scored"):
+        lines.append(f"\nMap matching: {mm['accepted']} of {mm['tried']} epochs matched, median error "
+                     f"{cell(mm.get('median_error_2d_m'))} m, {cell(100 * mm.get('share_within_1m', 0), 0)} % within 1 m")
+    if lc:
+        lines.append(f"Loop closure: {lc.get('candidates', 0)} candidates, {lc.get('accepted', 0)} accepted "
+                     f"({lc.get('true', 0)} true, {lc.get('false', 0)} false against the truth)")
     nc = metrics.get("nlos_classification")
     if nc:
         lines.append(f"\nNLOS classification against the simulator's labels: precision {cell(nc.get('precision'), 3)}, "

@@ -122,12 +122,15 @@ def load_config(name_or_path: str | Path | None = None) -> RunConfig:
 
 
 def best_preset(dataset) -> str:
-    """The preset a replay uses when none is named: LiDAR odometry with the building map when the
-    dataset has a map, LiDAR (scans or poses) and its own compass (the simulator); the map alone
+    """The preset a replay uses when none is named: the full fusion when the dataset has a map, raw
+    scans and its own compass (the simulator); LiDAR odometry with the building map when it has a
+    map, LiDAR poses and its own compass; the map alone
     when it has a map (the TST drive, whose compass would only be simulated from the truth);
     else the GNSS factor graph."""
     has_map = getattr(dataset, "buildings", None) is not None
     has_lidar = getattr(dataset, "lidar_scans", None) is not None or getattr(dataset, "lidar_odometry", None) is not None
+    if has_map and getattr(dataset, "lidar_scans", None) is not None and getattr(dataset, "compass", None) is not None:
+        return "full"  # raw scans: odometry, map matching and loop closure
     if has_map and has_lidar and getattr(dataset, "compass", None) is not None:
         return "lidar_gnss_nlos"
     return "gnss_fgo_nlos" if has_map else "gnss_fgo"

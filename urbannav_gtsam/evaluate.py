@@ -205,7 +205,7 @@ def _fmt(v: Any, nd: int = 2) -> str:
 
 
 TABLE_COLUMNS = ("run", "region", "epochs", "availability", "RMSE 2D [m]", "RMSE 3D [m]", "mean 2D [m]",
-                 "median 2D [m]", "p95 2D [m]", "max 2D [m]")
+                 "median 2D [m]", "p95 2D [m]", "max 2D [m]", "max 3D [m]")
 
 
 def table_rows(runs: list[RunData]) -> list[list[str]]:

@@ -32,7 +32,7 @@ from urbannav_gtsam.datasets.truth import times_to_seconds
 from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
 from urbannav_gtsam.records import Estimate, Truth
 
-ACCURACY_KEYS = ("rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m", "p95_2d_m", "max_2d_m")
+ACCURACY_KEYS = ("rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m", "p95_2d_m", "max_2d_m", "max_3d_m")
 
 
 def estimates_at_truth(
@@ -105,6 +105,7 @@ def accuracy_stats(err_enu: np.ndarray) -> dict[str, Any]:
         median_2d_m=float(np.median(e2)),
         p95_2d_m=float(np.percentile(e2, 95.0)),
         max_2d_m=float(np.max(e2)),
+        max_3d_m=float(np.max(e3)),
     )
     return stats
 

@@ -78,6 +78,8 @@ class ReplayResult:
     lidar: Any = None  # the LidarInputs of the replay (for the point-cloud map), or None
     faults: dict = field(default_factory=dict)  # fault -> count, see fault_report()
     building_map: Any = None  # the building map after the LiDAR wall updates (maps.BuildingMap), or None
+    map_matches: list = field(default_factory=list)  # accepted LiDAR map matches: (GpsTime, ECEF [m])
+    loop_candidates: list = field(default_factory=list)  # every loop-closure attempt (lidar.loop_closure)
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
@@ -182,6 +184,41 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
     return LidarInputs(odom, compass, float(np.radians(mount)), level, vertical, kind)
 
 
+def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs):
+    """One levelled scan per second in ENU axes (``lidar.keyframes``) when map matching or loop
+    closure needs them, else None."""
+    lc = cfg.lidar
+    if not (lc.map_matching.enabled or lc.loop_closure.enabled):
+        return None
+    from .lidar.keyframes import KeyframeIndex, build_keyframes
+    from .sim.lidar import ScanFileError
+
+    scans = getattr(dataset, "lidar_scans", None)
+    if scans is None:
+        raise DatasetError(f"{dataset.name}: map matching and loop closure need raw LiDAR scans and the dataset has "
+                           "none")
+    heading = getattr(lidar.compass, "compass", lidar.compass)  # read once, in time order, at set-up
+    off = lc.map_matching.max_time_offset_s
+    try:
+        kfs = build_keyframes(open_scan_source(Path(scans)), heading, mount_yaw_rad=lidar.mount_yaw_rad,
+                              every_s=cfg.dataset.bridge_step_s, max_offset_s=off, voxel_m=lc.keyframe_voxel_m)
+    except ScanFileError as exc:
+        raise DatasetError(str(exc)) from exc
+    return KeyframeIndex(kfs, off)
+
+
+def make_map_frontend(cfg: RunConfig, dataset: Dataset, keyframes, nlos: NlosStage | None):
+    """The map-matching front-end over the keyframes and the building map (the NLOS stage's map
+    when there is one: walls it adds then serve both), or None when disabled."""
+    mc = cfg.lidar.map_matching
+    if not mc.enabled:
+        return None
+    from .lidar.map_frontend import MapMatchingFrontEnd
+
+    bmap = nlos.map if nlos is not None else make_nlos_stage(cfg.model_copy(deep=True), dataset).map
+    return MapMatchingFrontEnd(keyframes, bmap, mc)
+
+
 def _clock_without_tag(fix_clock_m: dict[str, float], tag_offset_s: float) -> dict[str, float]:
     """WLS clocks contain the receiver's time-tag offset; the estimators hold the smooth part."""
     return {s: b - SPEED_OF_LIGHT * tag_offset_s for s, b in fix_clock_m.items()}
@@ -202,10 +239,21 @@ class Replay:
         t0 = time.perf_counter()
         self.nlos = make_nlos_stage(cfg, dataset) if cfg.nlos.enabled else None
         self.lidar = make_lidar_odometry(cfg, dataset) if cfg.lidar.enabled else None
+        self.keyframes = make_keyframes(cfg, dataset, self.lidar) if self.lidar is not None else None
+        self.map_frontend = make_map_frontend(cfg, dataset, self.keyframes, self.nlos) if self.keyframes else None
+        self.loops = None
+        if self.keyframes is not None and cfg.lidar.loop_closure.enabled:
+            from .lidar.loop_closure import LoopCloser
+
+            self.loops = LoopCloser(self.keyframes, cfg.lidar.loop_closure)
         self.setup_s = time.perf_counter() - t0  # building map and LiDAR odometry (KISS-ICP runs here)
         self._map_positions: dict | None = None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
         self._diverged_run = 0  # consecutive epochs a clean fix disagreed with the estimate
         self._degenerate_steps = 0  # odometry steps with an axis ICP could not observe
+        self._gated_odometry = 0  # odometry steps dropped by the gate against clean fixes
+        self._last_fix = self._prev_fix = None  # (time, ECEF [m]) of the clean fixes of this / the last epoch
+        self._lidar_view = None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
+        self._frame = None  # local ENU frame of the loop closures, set on first use
 
     def run(self, progress: bool = False) -> ReplayResult:
         """Replay the dataset; with ``nlos.smoothed_passes`` > 0 (factor graph), replay again with
@@ -228,6 +276,8 @@ class Replay:
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
         result.lidar = self.lidar
+        if self.map_frontend is not None:
+            result.building_map = self.map_frontend.map
         result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the front-ends' setup is processing too
         result.stats["setup_s"] = self.setup_s
         result.faults = fault_report(result, self.frontend)
@@ -244,6 +294,12 @@ class Replay:
         self._current_result = result
         self.frontend.reset_counts()  # counted per pass
         self._degenerate_steps = 0
+        self._gated_odometry = 0
+        if self.map_frontend is not None:
+            self.map_frontend.reset()
+        if self.loops is not None:
+            self.loops.reset()
+            self.loops.stats.candidates.clear()
         if self.lidar is not None and hasattr(self.lidar.compass, "reset"):
             self.lidar.compass.reset()
         epochs = list(self.dataset)
@@ -254,7 +310,7 @@ class Replay:
             bar = tqdm(total=len(epochs), unit="epoch", desc=f"{self.cfg.name} on {self.dataset.name}")
         method = self.cfg.method
         try:
-            est, last_time = self._loop(epochs, method, result, bar)
+            est, _ = self._loop(epochs, method, result, bar)
         except KeyboardInterrupt:
             est = self._interrupted_estimator
             result.interrupted = True
@@ -271,6 +327,12 @@ class Replay:
             bar.close()
         if self.lidar is not None:
             result.stats["lidar_faults"] = self._lidar_faults()
+        if self.loops is not None:
+            result.stats["loop_closure"] = self.loops.stats.as_dict()
+            result.loop_candidates = list(self.loops.stats.candidates)
+        if self.map_frontend is not None:
+            result.stats["map_matching"] = self.map_frontend.stats.as_dict()
+            result.map_matches = list(self.map_frontend.stats.matches)
         result.runtime_s = time.perf_counter() - t0
         return result
 
@@ -283,6 +345,7 @@ class Replay:
             for reason, n in report.skipped.items():
                 out[f"lidar scans: {reason}"] = n
             out["lidar: degenerate steps (ICP blind along an axis)"] = self._degenerate_steps
+        out["lidar: odometry steps dropped (disagree with two clean fixes)"] = self._gated_odometry
         out["compass: readings rejected"] = getattr(li.compass, "rejected", 0)
         return {k: v for k, v in out.items() if v}
 
@@ -318,17 +381,26 @@ class Replay:
             last_time = epoch.time
         return est, last_time
 
+    def _clean_fix(self, epoch: GnssEpoch):
+        """This epoch's single-point fix if it is clean (``divergence``: at least ``min_satellites``,
+        residual RMS below ``max_fix_rms_m``), else None. Remembered with the previous one for the
+        odometry gate (``_gate_odometry``)."""
+        dc = self.cfg.divergence
+        self._prev_fix, fix = self._last_fix, None
+        if len(epoch) >= dc.min_satellites:
+            f = first_fix(epoch, self.frontend)
+            if (f is not None and f.n_sats >= dc.min_satellites
+                    and float(np.sqrt(np.mean(np.square(f.residuals_m)))) < dc.max_fix_rms_m):
+                fix = f
+        self._last_fix = (epoch.time, fix.pos_ecef_m) if fix is not None else None
+        return fix
+
     def _diverged(self, est, epoch: GnssEpoch) -> bool:
         """True once a clean single-point fix has disagreed with the predicted estimate by more
         than ``divergence.distance_m`` for ``divergence.epochs`` epochs in a row (see DivergenceCheck)."""
         dc = self.cfg.divergence
-        if not dc.enabled or len(epoch) < dc.min_satellites:
-            self._diverged_run = 0
-            return False
-        fix = first_fix(epoch, self.frontend)
-        clean = (fix is not None and fix.n_sats >= dc.min_satellites
-                 and float(np.sqrt(np.mean(np.square(fix.residuals_m)))) < dc.max_fix_rms_m)
-        if not clean:
+        fix = self._clean_fix(epoch) if (dc.enabled or self.lidar is not None) else None
+        if not dc.enabled or fix is None:
             self._diverged_run = 0
             return False
         far = float(np.linalg.norm(fix.pos_ecef_m - self._predicted_position(est, epoch))) > dc.distance_m
@@ -350,11 +422,13 @@ class Replay:
         added, coast = 0, 0.0
         t = last.add(step)
         while nxt - t > 0.5 * step:
-            odo = self._odometry(est.estimate().time, t, est.estimate().pos_ecef_m)
+            odo = self._gate_odometry(est, t, self._odometry(est.estimate().time, t, est.estimate().pos_ecef_m))
             coast = 0.0 if odo is not None else coast + step
             if coast > self.cfg.lidar.max_coast_s:  # no odometry either: stop and let the gap rule decide
                 break
-            estimate = est.add_epoch(PseudorangeSet.empty(t), odometry=odo)
+            self._lidar_view = None
+            estimate = est.add_epoch(PseudorangeSet.empty(t), odometry=odo, position=self._map_match(est, t, odo),
+                                     loops=self._loop_closure(est, t, odo))
             result.online.append(estimate)
             added += 1
             t = t.add(step)
@@ -365,6 +439,7 @@ class Replay:
 
     # ------------------------------------------------------------------
     def _step(self, method: str, est, epoch: GnssEpoch, result: ReplayResult):
+        self._lidar_view = None
         if est is None or method == "wls":
             fix = first_fix(epoch, self.frontend)
             if fix is None:
@@ -394,6 +469,9 @@ class Replay:
             else:
                 est = FactorGraphEstimator(self.cfg.fgo)
                 estimate = est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
+                if self.loops is not None:  # a new graph: loop closures start again with it
+                    self.loops.reset()
+                    self.loops.close(0, epoch.time, self._enu(fix.pos_ecef_m), None)
         else:
             rx = self._predicted_position(est, epoch)
             prs = self.frontend.measurements(epoch, rx, min_satellites=self.cfg.gnss.min_satellites_tracking)
@@ -407,12 +485,75 @@ class Replay:
             if method == "ekf":
                 estimate = est.step(prs)
             else:
-                estimate = est.add_epoch(prs, odometry=self._odometry(est.estimate().time, epoch.time, rx))
+                odo = self._gate_odometry(est, epoch.time, self._odometry(est.estimate().time, epoch.time, rx))
+                estimate = est.add_epoch(prs, odometry=odo, position=self._map_match(est, epoch.time, odo),
+                                         loops=self._loop_closure(est, epoch.time, odo))
         if method == "ekf":
             result.estimates.append(estimate)
         result.online.append(estimate)
         self._emit(epoch, prs, estimate)
         return estimate, est
+
+    def _map_match(self, est, t: GpsTime, odometry) -> tuple[np.ndarray, np.ndarray] | None:
+        """The map-matching position measurement at ``t`` (ECEF [m], 3x3 [m^2]), or None.
+
+        Searched around the last estimate moved on by the odometry (else by its velocity), with
+        its sigma grown by ``map_matching.matching.search_sigma_min_m``."""
+        if self.map_frontend is None:
+            return None
+        last = est.estimate()
+        step = odometry[0] if odometry is not None else last.vel_ecef_mps * (t - last.time)
+        sig = np.hypot(np.asarray(last.sigma_enu_m, float), self.cfg.lidar.map_matching.matching.search_sigma_min_m)
+        meas, self._lidar_view = self.map_frontend.match(t, last.pos_ecef_m + step, last.vel_ecef_mps, sig)
+        return meas
+
+    def _enu(self, pos_ecef_m: np.ndarray) -> np.ndarray:
+        """Local ENU [m] of the keyframes' map frame (the building map's, else the dataset origin's)."""
+        if self._frame is None:
+            from .geodesy import LocalFrame
+
+            origin = self.dataset.origin_ecef_m if self.dataset.origin_ecef_m is not None else pos_ecef_m
+            self._frame = self.nlos.map.frame if self.nlos is not None else LocalFrame(np.asarray(origin, float))
+        return self._frame.to_enu(np.asarray(pos_ecef_m, float))
+
+    def _loop_closure(self, est, t: GpsTime, odometry) -> list | None:
+        """Loop closures (earlier epoch, ECEF delta [m], ECEF covariance [m^2]) for the epoch at ``t``."""
+        if self.loops is None:
+            return None
+        last = est.estimate()
+        pred = last.pos_ecef_m + (odometry[0] if odometry is not None else last.vel_ecef_mps * (t - last.time))
+
+        def old_positions(ks: list[int]) -> np.ndarray:
+            return self._enu(est.positions(ks))
+
+        found = self.loops.close(est.num_epochs, t, self._enu(pred), old_positions)
+        if found is None:
+            return None
+        j, delta_enu, cov_enu = found
+        r = self._frame.rotation  # ECEF -> ENU
+        return [(j, r.T @ delta_enu, r.T @ cov_enu @ r)]
+
+    def _gate_odometry(self, est, t: GpsTime, odometry):
+        """The odometry step to ``t``, or None when two clean single-point fixes (the previous
+        epoch's and this one's, independent of the graph) moved differently: horizontally by more
+        than ``lidar.odometry_gate_m`` + ``odometry_gate_fraction`` of the fixes' motion (an ICP
+        stuck at no motion on far, sparse facades; a restart from rest)."""
+        if odometry is None or self.cfg.lidar.odometry_gate_m is None:
+            return odometry
+        prev, cur = self._prev_fix, self._last_fix
+        t0 = est.estimate().time
+        if prev is None or cur is None or abs(cur[0] - t) > 1e-3 or abs(prev[0] - t0) > 1e-3:
+            return odometry  # no clean pair of fixes over this step: nothing to check against
+        moved = cur[1] - prev[1]
+        miss = np.asarray(odometry[0], float) - moved
+        up = cur[1] / np.linalg.norm(cur[1])
+        miss_h = float(np.linalg.norm(miss - (miss @ up) * up))
+        moved_h = float(np.linalg.norm(moved - (moved @ up) * up))
+        if miss_h <= self.cfg.lidar.odometry_gate_m + self.cfg.lidar.odometry_gate_fraction * moved_h:
+            return odometry
+        self._gated_odometry += 1
+        log.info("odometry step to %s dropped: %.1f m from the motion of two clean fixes (%.1f m)", t, miss_h, moved_h)
+        return None
 
     def _odometry(self, t0, t1, rx_ecef_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.
@@ -479,7 +620,7 @@ class Replay:
         if not self.sinks or self._map_positions is not None:  # sinks see the online pass only
             return
         vis = self._current_result.visibility.get((prs.time.week, round(prs.time.tow, 6)))
-        rec = EpochRecord(epoch, prs, estimate, vis, time.perf_counter() - self._step_t0)
+        rec = EpochRecord(epoch, prs, estimate, vis, time.perf_counter() - self._step_t0, self._lidar_view)
         for sink in self.sinks:
             sink.on_epoch(rec)
 

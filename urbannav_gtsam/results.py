@@ -78,6 +78,50 @@ def run_stats(result: ReplayResult) -> dict:
     return stats
 
 
+def map_match_errors(matches: list, truth) -> dict:
+    """2D error [m] of the accepted LiDAR map matches against the truth at their times."""
+    from .datasets.truth import truth_at
+    from .geodesy import LocalFrame
+
+    times = [t for t, _ in matches]
+    ref = truth_at(truth, times)
+    ok = np.all(np.isfinite(ref), axis=1)
+    if not ok.any():
+        return {}
+    frame = LocalFrame(ref[ok][0])
+    pos = np.array([p for _, p in matches])[ok]
+    err = np.linalg.norm((frame.to_enu(pos) - frame.to_enu(ref[ok]))[:, :2], axis=1)
+    return {"scored": int(ok.sum()), "median_error_2d_m": float(np.median(err)),
+            "p95_error_2d_m": float(np.percentile(err, 95)), "max_error_2d_m": float(err.max()),
+            "share_within_1m": float(np.mean(err <= 1.0))}
+
+
+def loop_closure_errors(candidates: list, truth, true_within_m: float = 1.0) -> dict:
+    """Each accepted loop closure's error against the truth (the truth's position at the new time
+    minus at the old, ENU axes): true when within ``true_within_m`` [m] horizontally and within 3
+    of its own vertical sigmas vertically, else false."""
+    from .datasets.truth import truth_at
+    from .geodesy import LocalFrame
+
+    eh, ev, ok = [], [], []
+    for c in candidates:
+        if not c.accepted or c.delta_enu_m is None:
+            continue
+        ref = truth_at(truth, [c.t_old, c.t_new])
+        if not np.all(np.isfinite(ref)):
+            continue
+        d = c.delta_enu_m - LocalFrame(ref[0]).to_enu(ref[1])
+        sz = float(c.sigma_enu_m[2]) if c.sigma_enu_m is not None else 0.0
+        eh.append(float(np.hypot(d[0], d[1])))
+        ev.append(abs(float(d[2])))
+        ok.append(eh[-1] <= true_within_m and ev[-1] <= 3.0 * sz)
+    out = {"true": int(sum(ok)), "false": int(len(ok) - sum(ok))}
+    if eh:
+        out["max_error_2d_m"] = max(eh)
+        out["max_error_vertical_m"] = max(ev)
+    return out
+
+
 def write_pointcloud_map(path: Path, result: ReplayResult, scans: Path, origin_ecef_m: np.ndarray) -> Path:
     """The scans anchored at the final trajectory, as PLY at ``path`` and as LAS 1.4 beside it
     (same name, ``.las``; same points, local ENU [m] at ``origin_ecef_m``, which the LAS header
@@ -146,6 +190,12 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
             metrics["online"] = {k: online[k] for k in ("availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "max_2d_m")}
         metrics["stats"] = run_stats(result)
         metrics["faults"] = result.faults
+        if result.map_matches:
+            metrics.setdefault("stats", {}).setdefault("map_matching", {}).update(
+                map_match_errors(result.map_matches, dataset.truth))
+        if result.loop_candidates:
+            metrics.setdefault("stats", {}).setdefault("loop_closure", {}).update(
+                loop_closure_errors(result.loop_candidates, dataset.truth))
         sat_truth = getattr(dataset, "satellite_truth", None)
         if sat_truth and result.visibility:
             metrics["nlos_classification"] = nlos_classification(predicted_visibility(result), sat_truth)

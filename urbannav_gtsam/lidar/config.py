@@ -7,6 +7,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from urbannav_gtsam.lidar.icp_odometry import IcpConfig
+from urbannav_gtsam.lidar.loop_closure import LoopClosureConfig
+from urbannav_gtsam.lidar.map_frontend import MapFrontEndConfig
 
 
 class LidarConfig(BaseModel):
@@ -41,3 +43,15 @@ class LidarConfig(BaseModel):
     sigma_m: float = Field(0.05, gt=0, description="odometry translation sigma per step, floor [m]")
     sigma_fraction: float = Field(0.02, ge=0, description="plus this fraction of the step's path length (drift, heading)")
     vertical_sigma_m: float = Field(0.2, gt=0, description="vertical sigma per step [m] (the odometry's z drifts)")
+    map_matching: MapFrontEndConfig = Field(
+        default_factory=MapFrontEndConfig, description="walls fitted in the scans, matched by particles against the "
+        "building map (eq. 14): a position factor per accepted match; needs raw scans and a building map")
+    loop_closure: LoopClosureConfig = Field(
+        default_factory=LoopClosureConfig, description="ICP between keyframes of states that come back near each "
+        "other: a BetweenFactorPoint3 per accepted closure; needs raw scans")
+    keyframe_voxel_m: float = Field(0.5, gt=0, description="keyframe downsample (map matching, loop closure) [m]")
+    odometry_gate_m: float | None = Field(
+        2.0, gt=0, description="drop an odometry step whose horizontal translation misses the motion of two clean single-point "
+        "fixes (before and after the step) by more than this [m], plus odometry_gate_fraction of that motion; None: keep "
+        "every step")
+    odometry_gate_fraction: float = Field(0.2, ge=0)

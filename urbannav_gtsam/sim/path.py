@@ -7,7 +7,9 @@ counter-clockwise [rad], the direction of flight) and a region label per sample:
 
 The designed path (:func:`designed_path`) starts over the park at 40 m, flies the canyon at
 30 m, climbs to 50 m along the avenue, drops to 22 m through the covered alley (about 70 s
-under the deck, labelled denied from 15 m inside either end), climbs out over the park and flies back past its start (a loop closure).
+under the deck, labelled denied from 15 m inside either end), climbs out over the park, returns
+to the canyon's west entrance 10 m beside its outbound leg, where the LiDAR sees the same
+facades again (a loop closure), and flies home 10 m beside the outbound leg.
 Corners are rounded by a Gaussian smoothing of the densely sampled polyline (sigma 1.5 s).
 """
 
@@ -38,8 +40,8 @@ _WAYPOINTS: tuple[tuple[float, float, float, float, str], ...] = (
     (30.0, 240.0, 22.0, 5.0, FRIENDLY),
     (-10.0, 240.0, 40.0, 6.0, FRIENDLY),
     (-150.0, 240.0, 40.0, 6.0, FRIENDLY),
-    (-380.0, 60.0, 40.0, 6.0, FRIENDLY),
-    (-380.0, -60.0, 40.0, 0.0, FRIENDLY),
+    (-135.0, 10.0, 40.0, 6.0, FRIENDLY),
+    (-380.0, 10.0, 40.0, 0.0, FRIENDLY),
 )
 
 

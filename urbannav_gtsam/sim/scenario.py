@@ -60,7 +60,7 @@ log = logging.getLogger("urbannav_gtsam.sim")
 SCENARIO_FILE = "scenario.json"
 GENERATOR = "urbannav-gtsam simulator"
 #: Bumped when the simulator's output for a given seed changes (invalidates cached scenarios).
-SIM_VERSION = 2  # 2: facade recesses
+SIM_VERSION = 3  # 2: facade recesses; 3: the return leg passes the canyon entrance again (loop closure)
 UNIX_TO_GPS_EPOCH_S = 315964800.0
 LEAP_S = 18.0
 

@@ -1,0 +1,56 @@
+# The paper's fusion without loop closure (its fig. 16 ablation): LiDAR odometry between the
+# GNSS epochs and through GNSS gaps, satellites whose line of sight passes through a building
+# excluded, and walls fitted in the scans matched by particles against the building map (eq. 14):
+# a position factor per accepted match. Needs raw scans (the simulator's, or scans ray-cast
+# against the building model along the truth path for the TST drive) and a building map.
+method: fgo
+gnss:
+  systems: [G, C, E, R]
+  elevation_mask_deg: 15.0
+  weighting: elevation_cn0
+  sigma0_m: 3.0
+  use_doppler: true
+  doppler_sigma_mps: 0.5
+lidar:
+  enabled: true
+  odometry: auto             # precomputed poses if the dataset has them, else KISS-ICP on its scans
+  compass: auto              # the dataset's compass, else simulated from the truth (TST)
+  compass_noise_deg: 1.0
+  compass_bias_walk_deg_per_sqrt_s: 0.05
+  mount_yaw_deg: null        # the dataset's (TST +1 deg, measured against the truth; simulator 0)
+  sigma_m: 0.05              # per-step floor [m]
+  sigma_fraction: 0.02       # + 2% of the step's path (about 1 deg of heading)
+  vertical_sigma_m: 0.2       # precomputed odometry; KISS-ICP steps use lidar.icp.vertical_sigma_m (3 m)
+  map_matching:
+    enabled: true
+    gate_chi2: 18.4          # drop a match this far (chi2, 2 dof) from the estimate
+    update_map: true         # walls the map lacks (1.5 m from every mapped wall), seen 5 times, are added to it
+    new_wall_min_views: 5
+    walls: {threshold_m: 0.3, max_walls: 10, samples_per_wall: 15}
+    matching: {particles: 400, fine_particles: 120, seeds: 5, range_sigma_m: 0.5, min_inlier_fraction: 0.6,
+               sigma_floor_m: 0.5}
+nlos:
+  enabled: true
+  buildings: null            # the dataset's own building model
+  height_offset_m: -3.0      # TST KML heights are HK mean sea level (relative heights ignore it)
+  coverage_radius_m: 60.0
+  policy: exclude
+  nlos_sigma_scale: 5.0
+  sample_sigma: 1.0
+  multipath_gain: 1.0
+  min_satellites: 5
+  smoothed_passes: 1
+fgo:
+  accel_psd_m2s3: 1.0
+  clock_bias_psd_m2s: 1.0
+  clock_drift_psd_m2s3: 0.1
+  pseudorange_kernel: {kind: cauchy, k: 2.0}
+  doppler_kernel: {kind: cauchy, k: 2.0}
+  odometry_kernel: {kind: none}
+  map_match_kernel: {kind: cauchy, k: 3.0}
+  batch:
+    every_n_epochs: 100
+    solver: lm
+    final_solver: gnc
+    final: true
+  output: smoothed
