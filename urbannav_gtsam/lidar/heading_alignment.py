@@ -1,0 +1,344 @@
+"""A heading without a compass: the LiDAR odometry's own yaw, aligned to ENU online from GNSS fixes.
+
+Beyond the paper (issue 5). The odometry knows the sensor's yaw in its *world frame* (the frame of
+the segment's first scan, see :mod:`urbannav_gtsam.lidar.odometry`) but not how that frame is
+turned from ENU. That turn, the *offset* ``theta`` [rad, CCW about Up], is one constant per
+odometry segment (slowly drifting with the odometry's yaw drift), and it is observable from GNSS:
+the fixes, in local ENU, are the odometry positions of the same times turned by ``theta`` and
+shifted::
+
+    p_enu(t) ~= Rz(theta) @ q_world(t) + c        (horizontal; q levelled first with ``level``)
+
+Comparing the direction of a GNSS displacement with the odometry displacement between the same
+two times gives one measurement of ``theta`` with sigma ~ sqrt(2) * sigma_fix / baseline [rad].
+:class:`GnssAlignedHeading` uses all those pairs at once: each window of fixes (at most
+``max_window_s`` long, per segment) is fitted by a weighted 2D rigid alignment (Procrustes) whose
+angle is the baseline^2-weighted combination of every pair's angle difference, started from the
+median of the pair angles and with the translation from a median (so a wild fix cannot steer it),
+then refitted without the fixes more than 3.5 sigma off. Consecutive windows share no fix, so
+their estimates are independent; they feed a 1D Kalman filter with a small random walk
+(``offset_walk_deg_per_sqrt_s``, the odometry's yaw drift) that gates a window disagreeing by more
+than 3 sigma once it is confident (three such windows in a row restart it). The window still being
+filled is fused into the current estimate at each fix, so the heading becomes available as soon
+as the first ``min_baseline_m`` of driving with ``min_fixes`` fixes pins it down below
+``max_offset_sigma_deg``.
+
+Heading convention (drop-in for a compass in :func:`~urbannav_gtsam.lidar.odometry.odometry_delta_enu`):
+a compass gives the *vehicle* heading ``h`` [rad, ENU yaw: from East, CCW]; the LiDAR x axis is at
+``h + mount_yaw``, and eq. 10 turns a step by ``h(t0) + mount_yaw - odom_yaw(t0)``. So this class
+returns::
+
+    heading_enu(t) = odom_yaw(t) + theta(segment of t) - mount_yaw     (wrapped to [-pi, pi))
+
+with ``odom_yaw`` the odometry's interpolated yaw (``pose_at(t)[1]``, the yaw of the sensor's x
+axis projected on the world frame's horizontal, the same number eq. 10 subtracts): the step is
+then turned by exactly ``theta``. Before the offset of t's segment is known to
+``max_offset_sigma_deg`` (and outside every segment) ``covers(t)`` is False and ``heading_enu(t)``
+is NaN, as :class:`~urbannav_gtsam.lidar.compass.SampledHeading` outside its span: the replay then
+has no odometry step there, as with a compass without a reading.
+
+Units: positions [m] (local ENU for the fixes, odometry world frame for the poses), times
+:class:`~urbannav_gtsam.records.GpsTime`, angles [rad] unless the name says deg. Causal: the
+estimate at any moment uses only the fixes added so far; ``heading_enu`` always answers with the
+current estimate of the segment.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from urbannav_gtsam.lidar.odometry import rot_z, wrap_pi
+from urbannav_gtsam.records import GpsTime
+
+log = logging.getLogger("urbannav_gtsam.lidar")
+
+_RAYLEIGH_MEDIAN = math.sqrt(2.0 * math.log(2.0))  # median of |r|/sigma for a 2D N(0, sigma^2 I) residual
+_INLIER_NSIGMA = 3.5  # a fix further than this many (scaled) sigmas from the window's fit is an outlier
+_GATE_NSIGMA = 3.0  # a window this many sigmas from a confident estimate is rejected
+_RESTART_AFTER = 3  # ... and this many rejected in a row restart the segment's filter
+
+
+@dataclass
+class _Fix:
+    t: GpsTime
+    p: np.ndarray  # (2,) [m] E, N of the fix
+    sigma_m: float  # horizontal 1-sigma per axis [m]
+    q: np.ndarray  # (3,) [m] odometry position at t, segment world frame
+
+
+@dataclass
+class _Fit:
+    theta: float  # offset [rad]
+    sigma: float  # 1-sigma [rad]
+    n_inliers: int
+    n_outliers: int
+    t: GpsTime  # time of the window's last fix
+
+
+@dataclass
+class _Segment:
+    window: list[_Fix] = field(default_factory=list)  # the open window (fixes not yet in the filter)
+    x: float | None = None  # filter offset [rad] from the closed windows
+    var: float = math.inf  # its variance [rad^2]
+    t_filter: GpsTime | None = None  # time of its last update
+    estimate: tuple[float, float] | None = None  # current (offset, sigma) [rad], filter + open window
+    windows: int = 0  # closed windows used
+    rejected_windows: int = 0
+    rejected_in_row: int = 0
+    outlier_fixes: int = 0  # fixes left out of closed windows' fits
+
+
+class GnssAlignedHeading:
+    """Vehicle heading (ENU yaw) = odometry yaw + a per-segment offset learned from GNSS fixes.
+
+    Args:
+      odometry: a :class:`~urbannav_gtsam.lidar.odometry.PrecomputedOdometry` (one segment) or a
+        :class:`~urbannav_gtsam.lidar.icp_odometry.SegmentedOdometry` (``segments``: one offset each).
+      mount_yaw_rad: yaw of the LiDAR x axis relative to the vehicle heading [rad, CCW] (the one
+        passed to ``odometry_delta_enu``).
+      min_baseline_m: a window counts only once its odometry positions span this far horizontally [m].
+      max_window_s: a window of fixes is closed (fitted, fed to the filter) when it gets this long [s];
+        while the vehicle stands still, older fixes slide out instead.
+      min_fixes: fewest inlier fixes for a window's fit.
+      max_offset_sigma_deg: ``covers`` once the offset's 1-sigma is below this [deg].
+      level: take the odometry world frame's roll/pitch out first (as ``odometry_delta_enu(level=True)``;
+        KISS-ICP on a level sensor).
+      offset_walk_deg_per_sqrt_s: random walk of the offset between windows (odometry yaw drift)
+        [deg/sqrt(s)]. On UrbanNav TST the offset of the precomputed odometry wanders by about 3 deg
+        over the 490 s drive; with fixes = truth + 2 m noise, 0.05..0.1 gave a median heading
+        error of 0.35..0.38 deg over 8 noise seeds (0.02: 0.48, 0.2: 0.42), 0.1 with no window
+        rejected.
+
+    Attributes:
+      simulated: False (GNSS + odometry, no truth).
+      description: label for reports.
+      fixes_used, fixes_ignored: counts of ``add_fix`` calls taken / ignored (no odometry at that
+        time, not after the segment's last fix, non-finite).
+    """
+
+    simulated: bool = False
+
+    def __init__(
+        self,
+        odometry,
+        mount_yaw_rad: float = 0.0,
+        min_baseline_m: float = 15.0,
+        max_window_s: float = 30.0,
+        min_fixes: int = 5,
+        max_offset_sigma_deg: float = 3.0,
+        level: bool = False,
+        offset_walk_deg_per_sqrt_s: float = 0.1,
+    ) -> None:
+        if min_baseline_m <= 0 or max_window_s <= 0 or max_offset_sigma_deg <= 0 or offset_walk_deg_per_sqrt_s < 0:
+            raise ValueError("min_baseline_m, max_window_s, max_offset_sigma_deg must be > 0, the walk >= 0")
+        if min_fixes < 3:
+            raise ValueError("min_fixes must be >= 3 (a 2D rigid fit has 3 unknowns)")
+        self.odometry = odometry
+        self.segments = list(getattr(odometry, "segments", None) or [odometry])
+        self.mount_yaw_rad = float(mount_yaw_rad)
+        self.min_baseline_m = float(min_baseline_m)
+        self.max_window_s = float(max_window_s)
+        self.min_fixes = int(min_fixes)
+        self.max_offset_sigma_rad = math.radians(max_offset_sigma_deg)
+        self.level = bool(level)
+        self.walk_var_per_s = math.radians(offset_walk_deg_per_sqrt_s) ** 2
+        self.description = (
+            f"heading from the LiDAR odometry yaw aligned online to GNSS fixes (no compass): windows of at most "
+            f"{max_window_s:g} s spanning >= {min_baseline_m:g} m with >= {min_fixes} fixes, used once the offset "
+            f"sigma < {max_offset_sigma_deg:g} deg, offset walk {offset_walk_deg_per_sqrt_s:g} deg/sqrt(s)"
+        )
+        self.reset()
+
+    # ---- state --------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget every fix and offset (a new pass over the data)."""
+        self._state: dict[int, _Segment] = {}
+        self.fixes_used = 0
+        self.fixes_ignored = 0
+
+    def _segment_index(self, t: GpsTime) -> int | None:
+        return next((i for i, s in enumerate(self.segments) if s.covers(t, t)), None)
+
+    def _estimate(self, t: GpsTime) -> tuple[int, tuple[float, float]] | None:
+        i = self._segment_index(t)
+        if i is None or i not in self._state or self._state[i].estimate is None:
+            return None
+        return i, self._state[i].estimate
+
+    # ---- the heading interface ----------------------------------------------------------------
+    def covers(self, t: GpsTime) -> bool:
+        """True if ``t`` is in an odometry segment whose offset is known to ``max_offset_sigma_deg``."""
+        est = self._estimate(t)
+        return est is not None and est[1][1] < self.max_offset_sigma_rad
+
+    def heading_enu(self, t: GpsTime) -> float:
+        """Vehicle ENU yaw [rad, from East CCW, wrapped to [-pi, pi)] at ``t``: odometry yaw + the
+        segment's offset - mount yaw; NaN where not ``covers(t)``."""
+        if not self.covers(t):
+            return math.nan
+        i, (theta, _) = self._estimate(t)
+        yaw = self.segments[i].pose_at(t)[1]
+        return wrap_pi(yaw + theta - self.mount_yaw_rad) if math.isfinite(yaw) else math.nan
+
+    def offset_deg(self, t: GpsTime) -> float:
+        """Current offset ENU yaw - odometry world yaw of t's segment [deg, wrapped]; NaN if none yet."""
+        est = self._estimate(t)
+        return math.degrees(wrap_pi(est[1][0])) if est is not None else math.nan
+
+    def offset_sigma_deg(self, t: GpsTime) -> float:
+        """1-sigma of ``offset_deg(t)`` [deg]; NaN if no estimate yet."""
+        est = self._estimate(t)
+        return math.degrees(est[1][1]) if est is not None else math.nan
+
+    def report(self) -> dict[str, float]:
+        """Per-segment numbers for logs/metrics: offset and sigma [deg], windows used/rejected."""
+        out: dict[str, float] = {"fixes used": self.fixes_used, "fixes ignored": self.fixes_ignored}
+        for i, st in sorted(self._state.items()):
+            if st.estimate is not None:
+                out[f"segment {i + 1} offset_deg"] = round(math.degrees(wrap_pi(st.estimate[0])), 3)
+                out[f"segment {i + 1} sigma_deg"] = round(math.degrees(st.estimate[1]), 3)
+            out[f"segment {i + 1} windows"] = st.windows
+            out[f"segment {i + 1} windows rejected"] = st.rejected_windows
+            out[f"segment {i + 1} outlier fixes"] = st.outlier_fixes
+        return out
+
+    # ---- learning -----------------------------------------------------------------------------
+    def add_fix(self, t: GpsTime, pos_enu_m: np.ndarray, sigma_m: float) -> bool:
+        """Learn from one clean GNSS fix: time, local ENU position [m] (E, N[, U]; only E, N are
+        used), horizontal 1-sigma per axis [m]. Fixes must come in increasing time per segment.
+        Returns True if the fix was taken (False: no odometry at ``t``, not after the last one, or
+        non-finite)."""
+        p = np.asarray(pos_enu_m, float).reshape(-1)[:2]
+        i = self._segment_index(t)
+        if i is None or p.shape != (2,) or not np.all(np.isfinite(p)) or not (math.isfinite(sigma_m) and sigma_m > 0):
+            self.fixes_ignored += 1
+            return False
+        seg = self.segments[i]
+        st = self._state.setdefault(i, _Segment())
+        if st.window and t - st.window[-1].t <= 0.0:
+            self.fixes_ignored += 1
+            return False
+        q = np.asarray(seg.pose_at(t)[0], float)
+        if not np.all(np.isfinite(q)):
+            self.fixes_ignored += 1
+            return False
+        if st.window and t - st.window[0].t > self.max_window_s:
+            fit = self._fit(seg, st.window)
+            if fit is not None:  # close the window: it goes into the filter, the next one starts empty
+                self._update(st, fit)
+                st.outlier_fixes += fit.n_outliers
+                st.window = []
+            else:  # not enough motion in it (standing still): slide
+                st.window = [f for f in st.window if t - f.t <= self.max_window_s]
+        st.window.append(_Fix(t, p, max(float(sigma_m), 1e-3), q))
+        self.fixes_used += 1
+        st.estimate = self._current(st, self._fit(seg, st.window), t)
+        return True
+
+    def _predicted(self, st: _Segment, t: GpsTime) -> tuple[float, float] | None:
+        if st.x is None:
+            return None
+        return st.x, st.var + self.walk_var_per_s * max(t - st.t_filter, 0.0)
+
+    def _gate(self, prior: tuple[float, float], fit: _Fit) -> tuple[bool, float]:
+        """(accepted, innovation [rad]) of a window's fit against the filter's prediction."""
+        innov = wrap_pi(fit.theta - prior[0])
+        confident = math.sqrt(prior[1]) < self.max_offset_sigma_rad
+        return not (confident and abs(innov) > _GATE_NSIGMA * math.sqrt(prior[1] + fit.sigma**2)), innov
+
+    def _update(self, st: _Segment, fit: _Fit) -> None:
+        """Feed a closed window's fit to the segment's filter (gated, restarted after repeated rejections)."""
+        prior = self._predicted(st, fit.t)
+        if prior is None:
+            st.x, st.var = fit.theta, fit.sigma**2
+        else:
+            ok, innov = self._gate(prior, fit)
+            if not ok:
+                st.rejected_windows += 1
+                st.rejected_in_row += 1
+                log.info("GNSS heading alignment: window to %s rejected (offset %.2f deg, %.1f deg from %.2f)",
+                         fit.t, math.degrees(fit.theta), math.degrees(innov), math.degrees(prior[0]))
+                if st.rejected_in_row < _RESTART_AFTER:
+                    return
+                log.warning("GNSS heading alignment: %d windows in a row disagree, offset restarted at %.2f deg",
+                            st.rejected_in_row, math.degrees(fit.theta))
+                st.x, st.var = fit.theta, fit.sigma**2
+            else:
+                gain = prior[1] / (prior[1] + fit.sigma**2)
+                st.x, st.var = wrap_pi(prior[0] + gain * innov), (1.0 - gain) * prior[1]
+        st.rejected_in_row = 0
+        st.t_filter = fit.t
+        st.windows += 1
+
+    def _current(self, st: _Segment, fit: _Fit | None, t: GpsTime) -> tuple[float, float] | None:
+        """(offset, sigma) [rad] now: the filter's prediction fused with the open window's fit."""
+        prior = self._predicted(st, t)
+        if prior is None:
+            return (fit.theta, fit.sigma) if fit is not None else None
+        if fit is None or not self._gate(prior, fit)[0]:
+            return prior[0], math.sqrt(prior[1])
+        innov = wrap_pi(fit.theta - prior[0])
+        gain = prior[1] / (prior[1] + fit.sigma**2)
+        return wrap_pi(prior[0] + gain * innov), math.sqrt((1.0 - gain) * prior[1])
+
+    def _fit(self, seg, window: list[_Fix]) -> _Fit | None:
+        """Robust weighted 2D rigid fit fixes ~ Rz(theta) odometry + c over one window, or None
+        (too few fixes, too little motion)."""
+        n = len(window)
+        if n < self.min_fixes:
+            return None
+        p = np.array([f.p for f in window])
+        q = np.array([f.q for f in window])
+        if self.level:  # the world frame's roll/pitch at the window start out (see odometry_delta_enu)
+            r0 = seg.rotation_at(window[0].t)
+            q = (rot_z(math.atan2(r0[1, 0], r0[0, 0])) @ r0.T @ (q - q[0]).T).T
+        q = q[:, :2]
+        sig = np.array([f.sigma_m for f in window])
+        dq = q[None, :, :] - q[:, None, :]
+        dist = np.hypot(dq[..., 0], dq[..., 1])
+        ii, jj = np.nonzero(np.triu(dist >= self.min_baseline_m, 1))
+        if len(ii) == 0:
+            return None
+        # robust start: the median of the pair angle differences, the translation by medians
+        dp = p[jj] - p[ii]
+        ang = np.arctan2(dp[:, 1], dp[:, 0]) - np.arctan2(dq[ii, jj, 1], dq[ii, jj, 0])
+        ref = float(np.angle(np.sum(np.exp(1j * ang))))
+        theta = ref + float(np.median(np.angle(np.exp(1j * (ang - ref)))))
+        c = np.median(p - q @ rot_z(theta)[:2, :2].T, axis=0)
+        r = np.linalg.norm(p - q @ rot_z(theta)[:2, :2].T - c, axis=1) / sig
+        scale = max(1.0, float(np.median(r)) / _RAYLEIGH_MEDIAN)
+        inl = r < _INLIER_NSIGMA * scale
+        for _ in range(4):  # weighted Procrustes on the inliers, then re-select them
+            if inl.sum() < self.min_fixes:
+                return None
+            theta, info, r, scale = _procrustes(p, q, sig, inl)
+            new = r < _INLIER_NSIGMA * scale
+            if np.array_equal(new, inl):
+                break
+            inl = new
+        else:
+            if inl.sum() < self.min_fixes:
+                return None
+            theta, info, r, scale = _procrustes(p, q, sig, inl)
+        k = np.flatnonzero(inl)
+        if float(dist[np.ix_(k, k)].max()) < self.min_baseline_m:
+            return None
+        return _Fit(wrap_pi(theta), scale / math.sqrt(info), len(k), n - len(k), window[-1].t)
+
+
+def _procrustes(p: np.ndarray, q: np.ndarray, sig: np.ndarray, inl: np.ndarray) -> tuple[float, float, np.ndarray, float]:
+    """Weighted 2D rigid fit ``p ~ Rz(theta) q + c`` on the rows ``inl``: (theta [rad], angle
+    information sum w |q - q_mean|^2 [1/rad^2 at unit scale], normalised residuals |r|/sigma of
+    every row, residual scale sqrt(chi2 / dof) floored at 1)."""
+    w = 1.0 / sig[inl] ** 2
+    pc, qc = np.average(p[inl], axis=0, weights=w), np.average(q[inl], axis=0, weights=w)
+    a, b = q[inl] - qc, p[inl] - pc
+    theta = math.atan2(float(np.sum(w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))), float(np.sum(w * np.sum(a * b, axis=1))))
+    r = np.linalg.norm(p - (q - qc) @ rot_z(theta)[:2, :2].T - pc, axis=1) / sig
+    dof = 2 * int(inl.sum()) - 3
+    scale = max(1.0, math.sqrt(float(np.sum(r[inl] ** 2)) / dof))
+    return theta, float(np.sum(w * np.sum(a * a, axis=1))), r, scale
