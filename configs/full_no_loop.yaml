@@ -15,6 +15,8 @@ lidar:
   enabled: true
   odometry: auto             # precomputed poses if the dataset has them, else KISS-ICP on its scans
   compass: auto              # the dataset's compass, else simulated from the truth (TST)
+  scans: auto                # the dataset's raw scans, else SIMULATED: ray-cast against the map along the truth (TST)
+  raycast_rate_hz: 2.0
   compass_noise_deg: 1.0
   compass_bias_walk_deg_per_sqrt_s: 0.05
   mount_yaw_deg: null        # the dataset's (TST +1 deg, measured against the truth; simulator 0)

@@ -2,7 +2,11 @@
 """Time per scan of each LiDAR module on the default simulated scenario's city scans (2 cores).
 
 Modules: reading a scan (range image -> points), KISS-ICP registration, the degeneracy check
-(voxel normals and sum n n^T). Baseline, measured in the same run: one Open3D voxel downsample
+(voxel normals and sum n n^T), the keyframe (turn to ENU axes, 0.5 m voxels), wall and floor
+fitting (plumb-plane MSAC) with the sampling of Z_s, particle map matching (eq. 14, started 3 m
+off the truth) and a loop-closure ICP of the keyframe against the one 1 s earlier. The replay
+runs the last three once per second, KISS-ICP at 2 Hz; "all together" is every module on every
+scan, the worst case. Baseline, measured in the same run: one Open3D voxel downsample
 of the same scan (the cheapest operation any point-cloud pipeline does). Goal of issue 5: all
 modules together <= 100 ms per 30k-point scan (real time at 10 Hz).
 
@@ -26,34 +30,69 @@ def main() -> None:
 
     import open3d as o3d
 
+    from urbannav_gtsam.datasets import open_dataset
+    from urbannav_gtsam.datasets.truth import truth_at
+    from urbannav_gtsam.lidar.compass import CompassFile
     from urbannav_gtsam.lidar.icp_odometry import IcpConfig, _information, _new_icp
+    from urbannav_gtsam.lidar.keyframes import Keyframe, KeyframeIndex, voxel_downsample
+    from urbannav_gtsam.lidar.loop_closure import LoopClosureConfig, LoopCloser
+    from urbannav_gtsam.lidar.map_matching import ParticleMapMatcher
+    from urbannav_gtsam.lidar.walls import fit_planes, sample_floor_points, sample_wall_points
+    from urbannav_gtsam.maps import BuildingMap
+    from urbannav_gtsam.records import GpsTime
     from urbannav_gtsam.sim import ensure_default_scenario
     from urbannav_gtsam.sim.lidar import SimScanReader, ranges_to_points
 
     folder = args.dir or ensure_default_scenario()[0]
+    ds = open_dataset(folder)
+    bmap = BuildingMap.from_file(ds.buildings, ds.origin_ecef_m, ground_height_m=ds.building_ground_height_m)
+    compass = CompassFile(ds.compass)
     reader = SimScanReader(folder / "lidar")
+    times = reader.times
     first = 600  # t = 60 s: the canyon
     cfg = IcpConfig()
     icp = _new_icp(cfg)
-    t_read, t_icp, t_deg, t_base, n_pts = [], [], [], [], []
+    matcher = ParticleMapMatcher(bmap)
+    rng = np.random.default_rng(0)
+    names = ("read scan", "KISS-ICP", "degeneracy check", "keyframe", "walls + floors", "map matching",
+             "loop-closure ICP")
+    t_mod: dict[str, list[float]] = {n: [] for n in names}
+    t_base, n_pts, prev = [], [], None
     for i in range(first, first + args.scans):
-        t0 = time.perf_counter()
+        t = GpsTime(*times[i])
+        c0 = time.perf_counter()
         pts = ranges_to_points(reader.ranges(i), reader.model).astype(np.float64)
-        t1 = time.perf_counter()
+        c1 = time.perf_counter()
         icp.register_frame(pts, np.zeros(len(pts)))
-        t2 = time.perf_counter()
+        c2 = time.perf_counter()
         _information(pts, cfg.normals_voxel_m)
-        t3 = time.perf_counter()
+        c3 = time.perf_counter()
+        yaw = compass.heading_enu(t)
+        rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        kf = Keyframe(t, voxel_downsample(pts @ rz.T, 0.5).astype(np.float32))
+        c4 = time.perf_counter()
+        walls, floors = fit_planes(np.asarray(kf.points, float), rng=rng)
+        zs, fl = sample_wall_points(walls, 15, rng), sample_floor_points(floors, 15, rng)
+        c5 = time.perf_counter()
+        truth = bmap.frame.to_enu(truth_at(ds.truth, [t])[0])
+        matcher.match(zs, truth + [2.1, -2.1, 0.5], np.diag([9.0, 9.0, 4.0]), len(walls), fl)
+        c6 = time.perf_counter()
+        if prev is not None:  # a fresh closer: the clouds of both keyframes are built inside the timing
+            lc = LoopCloser(KeyframeIndex([prev, kf]), LoopClosureConfig(enabled=True, min_time_gap_s=0.05,
+                                                                          attempt_every_s=0.0))
+            lc.close(0, prev.time, np.zeros(3), None)
+            lc.close(1, t, np.zeros(3), lambda ks: np.zeros((len(ks), 3)))
+        c7 = time.perf_counter()
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(0.5)
-        t4 = time.perf_counter()
-        t_read.append(t1 - t0)
-        t_icp.append(t2 - t1)
-        t_deg.append(t3 - t2)
-        t_base.append(t4 - t3)
+        c8 = time.perf_counter()
+        for n, dt in zip(names, (c1 - c0, c2 - c1, c3 - c2, c4 - c3, c5 - c4, c6 - c5, c7 - c6), strict=True):
+            t_mod[n].append(dt)
+        t_base.append(c8 - c7)
         n_pts.append(len(pts))
+        prev = kf
     base = float(np.median(t_base))
-    rows = [("read scan", t_read), ("KISS-ICP", t_icp), ("degeneracy check", t_deg)]
-    total = np.array(t_read) + np.array(t_icp) + np.array(t_deg)
+    rows = [(n, t_mod[n]) for n in names]
+    total = np.sum([np.array(t_mod[n]) for n in names], axis=0)
     print(f"{args.scans} canyon scans of the default scenario, {np.mean(n_pts):.0f} points each on average")
     print(f"{'module':<18}{'median ms':>10}{'p95 ms':>9}{'x baseline':>12}")
     for name, t in [*rows, ("all together", total)]:

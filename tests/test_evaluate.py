@@ -65,7 +65,7 @@ def test_evaluate_function_table_plots_report(runs, tmp_path):
         row = _row(ev.table_md, name)
         assert row[2] == str(m["epochs"]) and row[3] == f"{m['availability']:.3f}"
         assert row[4:] == [f"{m[k]:.2f}" for k in ("rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
-                                                   "p95_2d_m", "max_2d_m")]
+                                                   "p95_2d_m", "max_2d_m", "max_3d_m")]
     assert ev.table_md in ev.markdown_path.read_text()
     _check_pngs(ev.out_dir)
     assert set(ev.plots) == {"top_view.png", "error_vs_time.png", "error_cdf.png"}  # no building map labels

@@ -27,7 +27,7 @@ from urbannav_gtsam.records import Estimate, Truth
 
 CONTRACT_KEYS = [
     "dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m",
-    "median_2d_m", "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions",
+    "median_2d_m", "p95_2d_m", "max_2d_m", "max_3d_m", "runtime_s", "realtime_factor", "regions",
 ]
 
 

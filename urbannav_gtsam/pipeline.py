@@ -119,6 +119,7 @@ class LidarInputs:
     level: bool
     vertical_sigma_m: float
     kind: str
+    scans: Path | None = None  # the raw scans used by map matching / loop closure (perhaps ray-cast)
 
 
 def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
@@ -184,19 +185,40 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
     return LidarInputs(odom, compass, float(np.radians(mount)), level, vertical, kind)
 
 
-def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs):
+def scan_folder(cfg: RunConfig, dataset: Dataset, nlos: NlosStage | None) -> Path:
+    """The raw scans for map matching and loop closure: the dataset's own, or (``lidar.scans``
+    'raycast_truth', or 'auto' when the dataset has none, e.g. the TST drive) scans SIMULATED by
+    ray casting against the building map along the truth path (cached; said in the log and the
+    metrics)."""
+    mode = cfg.lidar.scans
+    scans = getattr(dataset, "lidar_scans", None)
+    if scans is not None and mode in ("auto", "dataset"):
+        return Path(scans)
+    if mode == "dataset":
+        raise DatasetError(f"{dataset.name}: map matching and loop closure need raw LiDAR scans and the dataset has "
+                           "none (lidar.scans: auto or raycast_truth simulates them along the truth)")
+    if dataset.truth is None or not len(dataset.truth):
+        raise DatasetError(f"{dataset.name}: no raw LiDAR scans, and no truth path to ray-cast them along")
+    from .lidar.raycast_scans import raycast_truth_scans
+
+    bmap = nlos.map if nlos is not None else make_nlos_stage(cfg.model_copy(deep=True), dataset).map
+    folder = raycast_truth_scans(dataset, bmap, rate_hz=cfg.lidar.raycast_rate_hz)
+    log.warning("LiDAR scans: SIMULATED by ray casting against the building map along the truth path (%s); the "
+                "dataset has no raw scans", folder)
+    return folder
+
+
+def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: NlosStage | None = None):
     """One levelled scan per second in ENU axes (``lidar.keyframes``) when map matching or loop
-    closure needs them, else None."""
+    closure needs them, else None. Sets ``lidar.scans`` to the folder read."""
     lc = cfg.lidar
     if not (lc.map_matching.enabled or lc.loop_closure.enabled):
         return None
     from .lidar.keyframes import KeyframeIndex, build_keyframes
     from .sim.lidar import ScanFileError
 
-    scans = getattr(dataset, "lidar_scans", None)
-    if scans is None:
-        raise DatasetError(f"{dataset.name}: map matching and loop closure need raw LiDAR scans and the dataset has "
-                           "none")
+    scans = scan_folder(cfg, dataset, nlos)
+    lidar.scans = scans
     heading = getattr(lidar.compass, "compass", lidar.compass)  # read once, in time order, at set-up
     off = lc.map_matching.max_time_offset_s
     try:
@@ -239,7 +261,7 @@ class Replay:
         t0 = time.perf_counter()
         self.nlos = make_nlos_stage(cfg, dataset) if cfg.nlos.enabled else None
         self.lidar = make_lidar_odometry(cfg, dataset) if cfg.lidar.enabled else None
-        self.keyframes = make_keyframes(cfg, dataset, self.lidar) if self.lidar is not None else None
+        self.keyframes = make_keyframes(cfg, dataset, self.lidar, self.nlos) if self.lidar is not None else None
         self.map_frontend = make_map_frontend(cfg, dataset, self.keyframes, self.nlos) if self.keyframes else None
         self.loops = None
         if self.keyframes is not None and cfg.lidar.loop_closure.enabled:
@@ -386,13 +408,13 @@ class Replay:
         residual RMS below ``max_fix_rms_m``), else None. Remembered with the previous one for the
         odometry gate (``_gate_odometry``)."""
         dc = self.cfg.divergence
-        self._prev_fix, fix = self._last_fix, None
+        self._prev_fix, fix, rms = self._last_fix, None, np.inf
         if len(epoch) >= dc.min_satellites:
             f = first_fix(epoch, self.frontend)
-            if (f is not None and f.n_sats >= dc.min_satellites
-                    and float(np.sqrt(np.mean(np.square(f.residuals_m)))) < dc.max_fix_rms_m):
+            rms = float(np.sqrt(np.mean(np.square(f.residuals_m)))) if f is not None else np.inf
+            if f is not None and f.n_sats >= dc.min_satellites and rms < dc.max_fix_rms_m:
                 fix = f
-        self._last_fix = (epoch.time, fix.pos_ecef_m) if fix is not None else None
+        self._last_fix = (epoch.time, fix.pos_ecef_m, int(fix.n_sats), rms) if fix is not None else None
         return fix
 
     def _diverged(self, est, epoch: GnssEpoch) -> bool:
@@ -540,10 +562,13 @@ class Replay:
         stuck at no motion on far, sparse facades; a restart from rest)."""
         if odometry is None or self.cfg.lidar.odometry_gate_m is None:
             return odometry
+        lc = self.cfg.lidar
         prev, cur = self._prev_fix, self._last_fix
         t0 = est.estimate().time
         if prev is None or cur is None or abs(cur[0] - t) > 1e-3 or abs(prev[0] - t0) > 1e-3:
             return odometry  # no clean pair of fixes over this step: nothing to check against
+        if min(prev[2], cur[2]) < lc.odometry_gate_min_satellites or max(prev[3], cur[3]) > lc.odometry_gate_max_rms_m:
+            return odometry  # canyon fixes (NLOS) would drop good odometry: only open-sky fixes judge it
         moved = cur[1] - prev[1]
         miss = np.asarray(odometry[0], float) - moved
         up = cur[1] / np.linalg.norm(cur[1])

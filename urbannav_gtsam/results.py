@@ -171,7 +171,7 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     labels = satellite_labels(result)
     if labels:
         write_satellites_csv(out_dir / "satellites.csv", labels)
-    scans = getattr(dataset, "lidar_scans", None)
+    scans = getattr(result.lidar, "scans", None) or getattr(dataset, "lidar_scans", None)
     if result.lidar is not None and scans is not None and result.estimates:
         write_pointcloud_map(out_dir / "pointcloud_map.ply", result, scans, origin)
     bmap = getattr(result, "building_map", None)

@@ -55,3 +55,10 @@ class LidarConfig(BaseModel):
         "fixes (before and after the step) by more than this [m], plus odometry_gate_fraction of that motion; None: keep "
         "every step")
     odometry_gate_fraction: float = Field(0.2, ge=0)
+    odometry_gate_min_satellites: int = Field(12, ge=4, description="the gate's fixes use at least this many satellites")
+    odometry_gate_max_rms_m: float = Field(3.0, gt=0, description="the gate's fixes have residual RMS below this [m]")
+    scans: Literal["auto", "dataset", "raycast_truth"] = Field(
+        "dataset", description="raw scans for map matching and loop closure: the dataset's (dataset); scans SIMULATED "
+        "by ray casting against the building map along the truth path (raycast_truth; the TST drive has no raw scans); "
+        "auto: the dataset's, else ray-cast")
+    raycast_rate_hz: float = Field(2.0, gt=0, description="rate of ray-cast scans [Hz] (keyframes need one per second)")

@@ -197,16 +197,16 @@ def _point_to_plane(src, dst, transformation: np.ndarray, max_distance_m: float)
     import open3d as o3d
 
     pts = np.asarray(src.points) @ transformation[:3, :3].T + transformation[:3, 3]
-    tree = o3d.geometry.KDTreeFlann(dst)
     q, n = np.asarray(dst.points), np.asarray(dst.normals)
-    res, normals = [], []
-    for p in pts:
-        k, idx, d2 = tree.search_knn_vector_3d(p, 1)
-        if k and d2[0] <= max_distance_m**2 and len(n):
-            j = idx[0]
-            res.append(float(n[j] @ (p - q[j])))
-            normals.append(n[j])
-    if not res:
+    if len(pts) == 0 or len(q) == 0 or len(n) != len(q):
         return float("nan"), np.zeros((3, 3))
-    nn = np.asarray(normals)
-    return float(np.sqrt(np.mean(np.square(res)))), nn.T @ nn
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(q))
+    nns.knn_index()
+    idx, d2 = nns.knn_search(o3d.core.Tensor(pts), 1)
+    idx, d2 = idx.numpy()[:, 0], d2.numpy()[:, 0]
+    ok = d2 <= max_distance_m**2
+    if not ok.any():
+        return float("nan"), np.zeros((3, 3))
+    nn = n[idx[ok]]
+    res = np.einsum("ij,ij->i", nn, pts[ok] - q[idx[ok]])
+    return float(np.sqrt(np.mean(res**2))), nn.T @ nn

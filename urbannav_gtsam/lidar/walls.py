@@ -30,8 +30,9 @@ class WallConfig(BaseModel):
     max_range_m: float = Field(80.0, gt=0, description="points farther than this are left out [m]")
     min_height_m: float = Field(-60.0, description="points lower than this below the sensor are left out [m]")
     threshold_m: float = Field(0.3, gt=0, description="MSAC inlier threshold (point to plane) [m]")
-    iterations: int = Field(200, ge=10, description="2-point hypotheses per plane")
-    score_points: int = Field(1500, ge=100, description="points scoring each hypothesis (a random subset)")
+    iterations: int = Field(60, ge=10, description="2-point hypotheses per plane (a point and one of its neighbours)")
+    neighbours: int = Field(24, ge=2, description="nearest points the second point of a hypothesis is drawn from")
+    score_points: int = Field(1000, ge=100, description="points scoring each hypothesis (a random subset)")
     max_walls: int = Field(10, ge=1, description="planes extracted per scan")
     min_points: int = Field(40, ge=5, description="inliers a wall needs (after the downsample)")
     min_length_m: float = Field(4.0, gt=0, description="a wall shorter than this along its length is dropped [m]")
@@ -77,15 +78,12 @@ class Floor:
 
 
 def _downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Voxel-grid downsample (one centroid per occupied voxel), numpy only."""
+    """Voxel-grid downsample (one centroid per occupied voxel, Open3D)."""
     if len(points) == 0:
         return points
-    cells = np.floor(points / voxel_m).astype(np.int64)
-    _, inv, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inv, points)
-    return out / counts[:, None]
+    from urbannav_gtsam.lidar.keyframes import voxel_downsample
+
+    return voxel_downsample(points, voxel_m)
 
 
 def _refit(xy: np.ndarray) -> tuple[np.ndarray, float]:
@@ -114,7 +112,8 @@ def _split(points: np.ndarray, normal: np.ndarray, offset: float, cfg: WallConfi
         a = np.array([-n[1], n[0]])
         t = part[:, :2] @ a
         foot = -d * n  # the plane's point nearest the sensor
-        seg = np.stack([foot + a * np.percentile(t, 2), foot + a * np.percentile(t, 98)])
+        lo, hi = np.percentile(t, [2, 98])
+        seg = np.stack([foot + a * lo, foot + a * hi])
         r = part[:, :2] @ n + d
         walls.append(Wall(n, float(d), seg, float(part[:, 2].min()), float(part[:, 2].max()), part,
                           float(np.sqrt(np.mean(r**2)))))
@@ -145,12 +144,23 @@ def fit_planes(points_enu: np.ndarray, cfg: WallConfig | None = None, rng: np.ra
     p = _downsample(p, cfg.voxel_m)
     walls: list[Wall] = []
     t2 = cfg.threshold_m**2
+    knn = _Knn(p, cfg.neighbours)  # nearest points of the (original) downsampled cloud
+    alive = np.ones(len(p), bool)
+    index = np.arange(len(p))  # positions of the remaining points in the original array
     for _ in range(cfg.max_walls):
         if len(p) < cfg.min_points:
             break
         xy = p[:, :2]
         score_idx = rng.choice(len(p), size=min(cfg.score_points, len(p)), replace=False)
-        pairs = rng.integers(0, len(p), size=(cfg.iterations, 2))
+        # Local 2-point samples: a random point and one of its nearest neighbours still unexplained
+        # lie on the same surface far more often than two random points (a wall holds 5-20 %).
+        first = rng.integers(0, len(p), size=cfg.iterations)
+        near = knn(p[first])
+        cand = near[np.arange(len(first)), rng.integers(1, near.shape[1], size=cfg.iterations)]
+        pos = np.full(len(alive), -1)
+        pos[index] = np.arange(len(p))
+        second = np.where(alive[cand], pos[cand], rng.integers(0, len(p), size=cfg.iterations))
+        pairs = np.stack([first, second], axis=1)
         d = xy[pairs[:, 1]] - xy[pairs[:, 0]]
         length = np.linalg.norm(d, axis=1)
         ok = length > 2.0 * cfg.voxel_m
@@ -169,8 +179,26 @@ def fit_planes(points_enu: np.ndarray, cfg: WallConfig | None = None, rng: np.ra
         n, off = _refit(xy[inl])  # least squares on the inliers, then the inliers again
         inl = np.abs(xy @ n + off) < cfg.threshold_m
         walls.extend(_split(p[inl], n, off, cfg))
-        p = p[~inl]
+        alive[index[inl]] = False
+        p, index = p[~inl], index[~inl]
     return walls, _fit_floors(p, cfg, rng)
+
+
+class _Knn:
+    """The k nearest points (indices into ``p``, itself first) of query points: Open3D's KNN."""
+
+    def __init__(self, p: np.ndarray, k: int) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.k = max(2, min(k, len(p)))
+        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(p, np.float64)))
+        self._nns.knn_index()
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        idx, _ = self._nns.knn_search(self._o3d.core.Tensor(np.ascontiguousarray(q, np.float64)), self.k)
+        out = idx.numpy().astype(np.int64)
+        return out if out.shape[1] > 1 else np.repeat(out, 2, axis=1)
 
 
 def _fit_floors(p: np.ndarray, cfg: WallConfig, rng: np.random.Generator) -> list[Floor]:

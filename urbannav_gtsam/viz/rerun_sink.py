@@ -301,7 +301,7 @@ class RerunSink:
         # else: at the first estimate
         self._truth = ds.truth if (ds.truth is not None and len(ds.truth)) else None
         self._max_gap_s = float(getattr(replay.cfg.dataset, "max_gap_s", 5.0))
-        self._scans = getattr(ds, "lidar_scans", None)
+        self._scans = getattr(getattr(replay, "lidar", None), "scans", None) or getattr(ds, "lidar_scans", None)
 
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if bmap is not None and len(getattr(bmap, "triangles", ())):
