@@ -255,3 +255,29 @@ def test_tst_real_odometry_aligned_to_noisy_truth_fixes(shared_data: Path) -> No
     assert first is not None and first < 60.0
     assert len(d) > 0.85 * len(enu)
     assert np.median(d) < 2.0
+
+
+def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None:
+    """The real TST drive with LiDAR odometry and NO compass (lidar.compass gnss_aligned): the
+    replay learns the heading from its own clean fixes, stays available, and beats GNSS alone
+    (gnss_fgo, 3.4 m); the compass-free heading cannot build keyframes for map matching, which is
+    refused with a clear error."""
+    folder = shared_data / TST
+    if not (folder / "lidar_odometry" / "simple_10hz_kitti.txt").is_file():
+        pytest.skip(f"{folder} (UrbanNav TST with lidar_odometry/) not found: real-data check skipped")
+    from urbannav_gtsam.config import load_config
+    from urbannav_gtsam.datasets import DatasetError, open_dataset
+    from urbannav_gtsam.pipeline import Replay
+    from urbannav_gtsam.results import write_outputs
+
+    ds = open_dataset(folder)
+    cfg = load_config("lidar_gnss")
+    cfg = cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"compass": "gnss_aligned"})})
+    result = Replay(ds, cfg).run()
+    assert result.lidar.compass.offset_sigma_deg(result.estimates[len(result.estimates) // 2].time) < 3.0
+    metrics = write_outputs(result, ds, cfg, tmp_path)
+    assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 3.4
+    full = load_config("full")
+    full = full.model_copy(update={"lidar": full.lidar.model_copy(update={"compass": "gnss_aligned"})})
+    with pytest.raises(DatasetError, match="gnss_aligned"):
+        Replay(ds, full)

@@ -163,6 +163,15 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
     ckind = lc.compass
     if ckind == "auto":
         ckind = "dataset" if compass_file is not None else "simulated_from_truth"
+    mount = lc.mount_yaw_deg if lc.mount_yaw_deg is not None else getattr(dataset, "lidar_mount_yaw_deg", 0.0)
+    level = lc.odometry_frame == "level" or (lc.odometry_frame == "auto" and kind == "kiss_icp")
+    vertical = lc.icp.vertical_sigma_m if kind == "kiss_icp" else lc.vertical_sigma_m
+    if ckind == "gnss_aligned":  # no compass: the odometry's yaw, aligned online to clean GNSS fixes
+        from .lidar.heading_alignment import GnssAlignedHeading
+
+        heading = GnssAlignedHeading(odom, mount_yaw_rad=float(np.radians(mount)), level=level)
+        log.info("heading: %s", heading.description)
+        return LidarInputs(odom, heading, float(np.radians(mount)), level, vertical, kind)
     if ckind == "dataset":
         if compass_file is None:
             raise DatasetError(f"{dataset.name}: compass 'dataset' but the dataset has no compass file")
@@ -179,9 +188,6 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         from .lidar.compass import HeadingMonitor
 
         compass = HeadingMonitor(compass, odom, lc.compass_check_deg)
-    mount = lc.mount_yaw_deg if lc.mount_yaw_deg is not None else getattr(dataset, "lidar_mount_yaw_deg", 0.0)
-    level = lc.odometry_frame == "level" or (lc.odometry_frame == "auto" and kind == "kiss_icp")
-    vertical = lc.icp.vertical_sigma_m if kind == "kiss_icp" else lc.vertical_sigma_m
     return LidarInputs(odom, compass, float(np.radians(mount)), level, vertical, kind)
 
 
@@ -217,6 +223,9 @@ def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: N
     from .lidar.keyframes import KeyframeIndex, build_keyframes
     from .sim.lidar import ScanFileError
 
+    if not hasattr(lidar.compass, "covers") or getattr(lidar.compass, "add_fix", None) is not None:
+        raise DatasetError(f"{dataset.name}: map matching and loop closure turn the scans by a compass at set-up; "
+                           "lidar.compass 'gnss_aligned' only aligns the odometry (use a compass, or disable them)")
     scans = scan_folder(cfg, dataset, nlos)
     lidar.scans = scans
     heading = getattr(lidar.compass, "compass", lidar.compass)  # read once, in time order, at set-up
@@ -415,6 +424,10 @@ class Replay:
             if f is not None and f.n_sats >= dc.min_satellites and rms < dc.max_fix_rms_m:
                 fix = f
         self._last_fix = (epoch.time, fix.pos_ecef_m, int(fix.n_sats), rms) if fix is not None else None
+        add_fix = getattr(self.lidar.compass, "add_fix", None) if self.lidar is not None else None
+        if fix is not None and add_fix is not None:  # the online heading alignment learns from clean fixes
+            sig = sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
+            add_fix(epoch.time, self._enu(fix.pos_ecef_m), float(np.mean(sig[:2])))
         return fix
 
     def _diverged(self, est, epoch: GnssEpoch) -> bool:

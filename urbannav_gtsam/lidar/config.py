@@ -21,9 +21,10 @@ class LidarConfig(BaseModel):
         "auto: precomputed when the dataset has them, else KISS-ICP on its scans")
     odometry_time_offset_s: float = Field(-2.75, description="added to the precomputed odometry's GPS-converted "
                                           "stamps [s] (UrbanNav TST)")
-    compass: Literal["auto", "dataset", "simulated_from_truth"] = Field(
+    compass: Literal["auto", "dataset", "simulated_from_truth", "gnss_aligned"] = Field(
         "auto", description="the dataset's compass file, or one simulated from the truth orientation plus noise and a "
-        "slow bias (the TST drive recorded no compass; stated in every report); auto: the dataset's when it has one")
+        "slow bias (the TST drive recorded no compass; stated in every report), or none: the odometry's own yaw aligned "
+        "online to clean GNSS fixes (gnss_aligned; odometry only); auto: the dataset's when it has one")
     icp: IcpConfig = Field(default_factory=IcpConfig)
     odometry_frame: Literal["auto", "world", "level"] = Field(
         "auto", description="rotate each step to ENU from the odometry's world frame by the heading offset at its "
