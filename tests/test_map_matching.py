@@ -219,3 +219,19 @@ def test_estimator_position_and_loop_factors() -> None:
     assert np.linalg.norm(e.pos_ecef_m - target) < 0.5 and est.map_matches == 1
     with pytest.raises(ValueError, match="not an earlier epoch"):
         est.add_epoch(PseudorangeSet.empty(T0.add(2.0)), loops=[(5, np.zeros(3), np.eye(3))])
+
+
+def test_walls_in_a_real_hong_kong_street_frame(shared_data) -> None:
+    """A real HDL-32E frame from a Hong Kong street (UrbanNav, 64,672 points): the plumb-plane
+    MSAC finds several facades, each a thin plane, and the road as a horizontal surface about
+    2 m below the roof-mounted sensor."""
+    path = shared_data / "lidar_scans" / "urbannav_frame" / "hk_street_hdl32.pcd"
+    if not path.is_file():
+        pytest.skip(f"{path} not found: real-frame wall check skipped")
+    from urbannav_gtsam.lidar.scan_files import read_scan_file
+
+    walls, floors = fit_planes(read_scan_file(path).astype(float))
+    assert len(walls) >= 6
+    assert all(w.rmse_m < 0.2 and w.top_m - w.bottom_m >= 2.0 for w in walls)
+    assert sum(w.length_m for w in walls) > 100.0
+    assert any(-2.5 < f.height_m < -1.5 for f in floors)

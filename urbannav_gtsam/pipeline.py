@@ -223,7 +223,7 @@ def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: N
     from .lidar.keyframes import KeyframeIndex, build_keyframes
     from .sim.lidar import ScanFileError
 
-    if not hasattr(lidar.compass, "covers") or getattr(lidar.compass, "add_fix", None) is not None:
+    if getattr(lidar.compass, "add_fix", None) is not None:
         raise DatasetError(f"{dataset.name}: map matching and loop closure turn the scans by a compass at set-up; "
                            "lidar.compass 'gnss_aligned' only aligns the odometry (use a compass, or disable them)")
     scans = scan_folder(cfg, dataset, nlos)
