@@ -37,7 +37,8 @@ def label_map_coverage(ds, radius_m: float = 60.0) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", nargs="?", type=Path, default=DEFAULT)
-    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo_lm,gnss_fgo,gnss_fgo_nlos,lidar_gnss")
+    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo_lm,gnss_fgo,gnss_fgo_nlos,lidar_gnss,"
+                    "lidar_gnss_nlos,full_no_loop,full")
     ap.add_argument("--out", type=Path, default=Path("results/compare"))
     args = ap.parse_args(argv)
     if not args.dataset.exists():

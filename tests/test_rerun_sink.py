@@ -53,7 +53,8 @@ def test_replay_records_a_valid_rrd(tmp_path) -> None:
     _verify(path)
     text = _entities(path)
     for entity in ("world/truth", "world/receiver", "world/receiver/sigma", "world/receiver/satellites",
-                   "world/online", "world/smoothed", "plots/error_2d_m", "plots/satellites_used", "plots/step_time_ms"):
+                   "world/online", "world/gnss_only", "world/smoothed", "plots/error_2d_m", "plots/satellites_used",
+                   "plots/step_time_ms"):
         assert entity in text, entity
     assert "world/buildings" not in text  # no map
     assert "world/lidar" not in text and "world/pointcloud_map" not in text  # no LiDAR

@@ -42,7 +42,8 @@ class EpochRecord:
     ``measurements``: what the estimator used (after the building map, if any);
     ``visibility``: (measurements before the map stage, their ``VisibilityLabels``) or None;
     ``estimate``: the online estimate; ``step_time_s``: wall time of front-end + estimator [s];
-    ``lidar``: what the LiDAR front-ends saw (``lidar.view.LidarView``), or None.
+    ``lidar``: what the LiDAR front-ends saw (``lidar.view.LidarView``), or None;
+    ``spp_ecef_m``: the epoch's GPS-only single-point fix, the viewer's baseline, or None.
     """
 
     epoch: GnssEpoch
@@ -51,6 +52,7 @@ class EpochRecord:
     visibility: tuple | None
     step_time_s: float
     lidar: Any = None
+    spp_ecef_m: np.ndarray | None = None  # the epoch's GPS-only single-point fix (ECEF [m]), if computed
 
 
 class Sink(Protocol):
@@ -283,6 +285,7 @@ class Replay:
         self._degenerate_steps = 0  # odometry steps with an axis ICP could not observe
         self._gated_odometry = 0  # odometry steps dropped by the gate against clean fixes
         self._last_fix = self._prev_fix = None  # (time, ECEF [m]) of the clean fixes of this / the last epoch
+        self._spp = None  # (time, ECEF [m]) of this epoch's single-point fix, clean or not (the viewer's baseline)
         self._lidar_view = None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
         self._frame = None  # local ENU frame of the loop closures, set on first use
 
@@ -420,6 +423,7 @@ class Replay:
         self._prev_fix, fix, rms = self._last_fix, None, np.inf
         if len(epoch) >= dc.min_satellites:
             f = first_fix(epoch, self.frontend)
+            self._spp = (epoch.time, f.pos_ecef_m) if f is not None else None
             rms = float(np.sqrt(np.mean(np.square(f.residuals_m)))) if f is not None else np.inf
             if f is not None and f.n_sats >= dc.min_satellites and rms < dc.max_fix_rms_m:
                 fix = f
@@ -658,7 +662,8 @@ class Replay:
         if not self.sinks or self._map_positions is not None:  # sinks see the online pass only
             return
         vis = self._current_result.visibility.get((prs.time.week, round(prs.time.tow, 6)))
-        rec = EpochRecord(epoch, prs, estimate, vis, time.perf_counter() - self._step_t0, self._lidar_view)
+        spp = self._spp[1] if self._spp is not None and abs(self._spp[0] - epoch.time) < 1e-6 else None
+        rec = EpochRecord(epoch, prs, estimate, vis, time.perf_counter() - self._step_t0, self._lidar_view, spp)
         for sink in self.sinks:
             sink.on_epoch(rec)
 

@@ -10,6 +10,8 @@ map's frame when a map is used), under the ``world`` entity (view coordinates RI
 * ``world/receiver/satellites``  LineStrips3D, rays towards each satellite coloured by the
   building map's class: LOS green, NLOS red, EDGE orange, excluded dark red, UNKNOWN (or no
   map: every satellite the estimator used) blue;
+* ``world/gnss_only``            Points3D, the epoch's GPS-only single-point fix (the baseline the
+  fusion is measured against; pink), where the pipeline computed one;
 * ``world/online``               LineStrips3D, the online trajectory so far;
 * ``world/smoothed``             static LineStrips3D, the final (smoothed) trajectory (blue);
 * ``world/lidar/scan``           Points3D, the epoch's LiDAR scan placed at the sensor (light cyan,
@@ -77,6 +79,7 @@ BLUE = (70, 150, 255)  # satellites without a class
 TRACK_BLUE = (30, 80, 255)  # the smoothed trajectory
 YELLOW = (255, 210, 0)  # the online trajectory
 WHITE = (255, 255, 255)
+PINK = (255, 105, 180)  # the GPS-only single-point fixes
 LIGHT_CYAN = (150, 235, 255)  # LiDAR scan
 WALL_ORANGE = (255, 120, 20)  # fitted wall points
 MAGENTA = (255, 0, 255)  # the accepted map match
@@ -334,6 +337,7 @@ class RerunSink:
         self._s_t: list[float] = []  # GPS seconds
         self._s_k: list[int] = []
         self._s_p: list[np.ndarray] = []  # receiver ENU
+        self._s_spp: list[np.ndarray] = []  # the GPS-only single-point fix ENU (NaN where none)
         self._s_sig: list[np.ndarray] = []  # sigma ENU (may hold NaN)
         self._s_nrays: list[int] = []
         self._s_rays: list[np.ndarray] = []  # (n, 2, 3) per epoch
@@ -393,6 +397,8 @@ class RerunSink:
         self._s_t.append(t)
         self._s_k.append(k)
         self._s_p.append(p)
+        spp = getattr(record, "spp_ecef_m", None)
+        self._s_spp.append(frame.to_enu(np.asarray(spp, float)) if spp is not None else np.full(3, np.nan))
         self._s_sig.append(np.asarray(est.sigma_enu_m, float))
         self._s_nrays.append(len(rays))
         self._s_rays.append(rays)
@@ -511,6 +517,13 @@ class RerunSink:
         p = np.asarray(self._s_p)
         rec.send_columns("world/receiver", indexes=self._index(t, k),
                          columns=rr.Points3D.columns(positions=p, colors=np.tile(WHITE, (n, 1)), radii=np.full(n, 0.8)))
+        spp = np.asarray(self._s_spp).reshape(-1, 3)
+        has = np.all(np.isfinite(spp), axis=1)
+        if np.any(has):
+            m = int(has.sum())
+            rec.send_columns("world/gnss_only", indexes=self._index(t[has], k[has]),
+                             columns=rr.Points3D.columns(positions=spp[has], colors=np.tile(PINK, (m, 1)),
+                                                         radii=np.full(m, 0.6)))
         sig = np.asarray(self._s_sig)
         ok = np.all(np.isfinite(sig), axis=1)
         if np.any(ok):
