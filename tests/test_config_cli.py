@@ -20,7 +20,7 @@ from urbannav_gtsam.config import (
 METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
                "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions")
 OUTPUT_FILES = ("trajectory.csv", "trajectory_tum.txt", "metrics.json")
-LIDAR_OUTPUT_FILES = ("pointcloud_map.ply", "pointcloud_map.las", "buildings_updated.geojson")
+LIDAR_OUTPUT_FILES = ("pointcloud_map.ply", "pointcloud_map.las", "buildings_updated.geojson", "loop_closures.csv")
 
 
 def _output(result) -> str:
@@ -162,6 +162,8 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
     mm, lc = metrics["stats"]["map_matching"], metrics["stats"]["loop_closure"]
     assert mm["accepted"] >= 200 and mm["median_error_2d_m"] <= 1.0
     assert lc["true"] >= 1 and lc["false"] == 0
+    rows = (out / "loop_closures.csv").read_text().splitlines()
+    assert len(rows) == lc["candidates"] + 1 and sum(r.split(",")[13] == "1" for r in rows[1:]) == lc["accepted"]
     assert "Map matching:" in result.output and "Loop closure:" in result.output
     assert metrics["stats"]["odometry_only_epochs"] >= 60
     nc = metrics["nlos_classification"]

@@ -260,13 +260,13 @@ def test_tst_real_odometry_aligned_to_noisy_truth_fixes(shared_data: Path) -> No
 def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None:
     """The real TST drive with LiDAR odometry and NO compass (lidar.compass gnss_aligned): the
     replay learns the heading from its own clean fixes, stays available, and beats GNSS alone
-    (gnss_fgo, 3.4 m); the compass-free heading cannot build keyframes for map matching, which is
-    refused with a clear error."""
+    (gnss_fgo, 3.4 m). The full fusion takes the same heading: its keyframes are turned to ENU at
+    use, by the heading learned by then (on TST `full` without a compass scores 3.0 m)."""
     folder = shared_data / TST
     if not (folder / "lidar_odometry" / "simple_10hz_kitti.txt").is_file():
         pytest.skip(f"{folder} (UrbanNav TST with lidar_odometry/) not found: real-data check skipped")
     from urbannav_gtsam.config import load_config
-    from urbannav_gtsam.datasets import DatasetError, open_dataset
+    from urbannav_gtsam.datasets import open_dataset
     from urbannav_gtsam.pipeline import Replay
     from urbannav_gtsam.results import write_outputs
 
@@ -279,5 +279,6 @@ def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 3.4
     full = load_config("full")
     full = full.model_copy(update={"lidar": full.lidar.model_copy(update={"compass": "gnss_aligned"})})
-    with pytest.raises(DatasetError, match="gnss_aligned"):
-        Replay(ds, full)
+    replay = Replay(ds, full)
+    assert replay.keyframes.heading is replay.lidar.compass and len(replay.keyframes) > 400
+    assert not replay.keyframes.heading.covers(replay.keyframes.keyframes[0].time)  # nothing learned yet

@@ -141,3 +141,25 @@ def test_degenerate_corridor(tmp_path):
     metrics, _ = _replay(ds, load_config("lidar_gnss"), tmp_path / "run")
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 3.0
     assert metrics["faults"]["lidar: degenerate steps (ICP blind along an axis)"] > 30
+
+
+def test_full_fusion_survives_empty_scans_and_a_lidar_dropout(default_scenario, tmp_path, monkeypatch):
+    """The full fusion in the canyon with every third scan empty and no LiDAR at all for 10 s:
+    the keyframes at the empty scans and in the gap are missing, map matching skips those epochs
+    (no scan to match), the rest still match, and the estimate stays at the full fusion's level
+    (far better than lidar_gnss's 3.6 m here)."""
+    def fault(rel, scan):
+        if 90 <= rel < 100:
+            return None
+        if round(rel * 10) % 3 == 0:
+            return _Scan(scan.week, scan.tow, np.zeros((0, 3), np.float32))
+        return scan
+
+    ds, _ = _window(default_scenario, 40.0, 150.0)
+    monkeypatch.setattr(pipeline, "open_scan_source", _scans(40.0, 150.0, fault))
+    cfg = load_config("full")
+    metrics, _ = _replay(ds, cfg, tmp_path)
+    mm = metrics["stats"]["map_matching"]
+    assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 1.5
+    assert mm["accepted"] >= 50 and mm["tried"] < 100  # 110 epochs, 10 s without scans, a third of the rest empty
+    assert metrics["faults"]["lidar scans: too few points"] > 50

@@ -15,7 +15,7 @@ import pytest
 from shapely.geometry import Polygon
 
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, lla_to_ecef
-from urbannav_gtsam.lidar.keyframes import Keyframe, KeyframeIndex
+from urbannav_gtsam.lidar.keyframes import Keyframe, KeyframeIndex, rot_z
 from urbannav_gtsam.lidar.loop_closure import LoopCloser, LoopClosureConfig
 from urbannav_gtsam.lidar.map_frontend import MapFrontEndConfig, MapMatchingFrontEnd
 from urbannav_gtsam.lidar.map_matching import MapMatchConfig, ParticleMapMatcher
@@ -174,6 +174,38 @@ def test_frontend_adds_a_wall_the_map_lacks(city_a: BuildingMap) -> None:
     mid = added.mean(axis=1)
     assert np.any((mid[:, 0] > -9.0) & (mid[:, 0] < -2.0) & (mid[:, 1] > 29.0) & (mid[:, 1] < 61.0))
     assert np.array_equal(bmap.walls[:n0], city_a.walls)
+
+
+def test_keyframes_are_turned_by_the_heading_at_use(city_a: BuildingMap) -> None:
+    """Keyframes kept in the level body frame and turned by a heading when used give the same
+    match as ENU keyframes; before the heading covers a keyframe, it is skipped."""
+    class Heading:
+        def __init__(self, yaw: float, start: GpsTime) -> None:
+            self.yaw, self.start = yaw, start
+
+        def covers(self, t: GpsTime) -> bool:
+            return t - self.start >= 0.0
+
+        def heading_enu(self, t: GpsTime) -> float:
+            return self.yaw if self.covers(t) else float("nan")
+
+    yaw = 1.1
+    poses = [np.array([2.0, y, 12.0]) for y in (-6.0, -4.0, 5.0)]
+    enu = _keyframes(city_a, poses)
+    body = KeyframeIndex([Keyframe(k.time, (k.points.astype(float) @ rot_z(-yaw).T).astype(np.float32))
+                          for k in enu.keyframes], heading=Heading(yaw, T0.add(1.0)))
+    cfg = MapFrontEndConfig(enabled=True, update_map=False)
+    fe_enu, fe_body = MapMatchingFrontEnd(enu, city_a, cfg), MapMatchingFrontEnd(body, city_a, cfg)
+    for i, p in enumerate(poses):
+        t, x = T0.add(float(i)), FRAME.to_ecef(p + [0.6, -0.5, 0.0])
+        a, _ = fe_enu.match(t, x, np.zeros(3), np.full(3, 2.0))
+        b, view = fe_body.match(t, x, np.zeros(3), np.full(3, 2.0))
+        if i == 0:
+            assert b is None and view is None and fe_body.stats.rejected["no heading yet"] == 1
+            continue
+        assert a is not None and b is not None  # the same walls (up to MSAC's draws): the same place
+        assert np.linalg.norm(FRAME.to_enu(a[0])[:2] - FRAME.to_enu(b[0])[:2]) < 0.15
+        assert np.linalg.norm(FRAME.to_enu(b[0])[:2] - p[:2]) < 0.3
 
 
 def test_loop_closure_accepts_a_true_loop_and_rejects_the_rest(city_a: BuildingMap, city_b: BuildingMap) -> None:

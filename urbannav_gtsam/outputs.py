@@ -164,6 +164,26 @@ def write_satellites_csv(path: Path, labels: list[SatelliteLabels]) -> Path:
     return path
 
 
+LOOP_CLOSURES_HEADER = ("week_new,tow_new,week_old,tow_old,epoch_new,epoch_old,distance_m,fitness,rmse_m,"
+                        "correction_m,delta_e_m,delta_n_m,delta_u_m,accepted,reason")
+
+
+def write_loop_closures_csv(path: Path, candidates: list) -> Path:
+    """Every loop-closure candidate (``lidar.loop_closure.LoopCandidate``): times and epochs of
+    both states, their 2D distance [m] at the estimate, the ICP fitness, point-to-plane RMSE [m],
+    correction [m] and delta ENU [m] (new minus old), whether it was accepted and why not."""
+    path = _prepare(path)
+    lines = [LOOP_CLOSURES_HEADER]
+    for c in candidates:
+        d = c.delta_enu_m if c.delta_enu_m is not None else np.full(3, np.nan)
+        reason = c.reason.replace(",", ";")
+        lines.append(f"{c.t_new.week:d},{c.t_new.tow:.6f},{c.t_old.week:d},{c.t_old.tow:.6f},{c.k_new},{c.k_old},"
+                     f"{c.distance_m:.3f},{c.fitness:.3f},{c.rmse_m:.3f},{c.correction_m:.3f},{d[0]:.3f},{d[1]:.3f},"
+                     f"{d[2]:.3f},{int(c.accepted)},{reason}")
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
 # ---------------------------------------------------------------------------------------------
 # Standard exchange formats (KITTI, KML, GeoJSON) and run provenance (run.json)
 # ---------------------------------------------------------------------------------------------

@@ -225,19 +225,16 @@ def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: N
     from .lidar.keyframes import KeyframeIndex, build_keyframes
     from .sim.lidar import ScanFileError
 
-    if getattr(lidar.compass, "add_fix", None) is not None:
-        raise DatasetError(f"{dataset.name}: map matching and loop closure turn the scans by a compass at set-up; "
-                           "lidar.compass 'gnss_aligned' only aligns the odometry (use a compass, or disable them)")
     scans = scan_folder(cfg, dataset, nlos)
     lidar.scans = scans
-    heading = getattr(lidar.compass, "compass", lidar.compass)  # read once, in time order, at set-up
+    heading = getattr(lidar.compass, "compass", lidar.compass)  # the raw compass, or the online alignment
     off = lc.map_matching.max_time_offset_s
     try:
-        kfs = build_keyframes(open_scan_source(Path(scans)), heading, mount_yaw_rad=lidar.mount_yaw_rad,
+        kfs = build_keyframes(open_scan_source(Path(scans)), mount_yaw_rad=lidar.mount_yaw_rad,
                               every_s=cfg.dataset.bridge_step_s, max_offset_s=off, voxel_m=lc.keyframe_voxel_m)
     except ScanFileError as exc:
         raise DatasetError(str(exc)) from exc
-    return KeyframeIndex(kfs, off)
+    return KeyframeIndex(kfs, off, heading)
 
 
 def make_map_frontend(cfg: RunConfig, dataset: Dataset, keyframes, nlos: NlosStage | None):

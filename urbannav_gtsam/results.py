@@ -144,8 +144,9 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     trajectory.geojson, pointcloud_map.ply and pointcloud_map.las (with raw LiDAR scans; local
     ENU [m] at the origin, not a projected CRS), buildings_updated.geojson (when the result
     carries a ``building_map``: the footprints plus the walls LiDAR added, lon/lat WGS84, see
-    ``maps.export``), satellites.csv (factor graph: per-satellite residuals and inlier weights),
-    run.json (provenance) and, with truth, metrics.json; return the metrics."""
+    ``maps.export``), loop_closures.csv (every loop-closure candidate, see
+    ``outputs.write_loop_closures_csv``), satellites.csv (factor graph: per-satellite residuals
+    and inlier weights), run.json (provenance) and, with truth, metrics.json; return the metrics."""
     from datetime import UTC, datetime, timedelta
 
     from .metrics import compute_metrics, nlos_classification, write_metrics
@@ -171,6 +172,10 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     labels = satellite_labels(result)
     if labels:
         write_satellites_csv(out_dir / "satellites.csv", labels)
+    if result.loop_candidates:
+        from .outputs import write_loop_closures_csv
+
+        write_loop_closures_csv(out_dir / "loop_closures.csv", result.loop_candidates)
     scans = getattr(result.lidar, "scans", None) or getattr(dataset, "lidar_scans", None)
     if result.lidar is not None and scans is not None and result.estimates:
         write_pointcloud_map(out_dir / "pointcloud_map.ply", result, scans, origin)

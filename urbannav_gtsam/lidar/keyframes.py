@@ -1,10 +1,13 @@
 """Keyframes: one levelled scan per GNSS-rate step, in ENU axes, for map matching and loop closure.
 
 The scans are read once, in time order. A scan within ``max_offset_s`` of the ``every_s``
-grid of GPS time (where the 1 Hz epochs and the odometry-only bridge epochs fall) is turned to
-ENU axes by the heading (compass + mount yaw; the sensor is level), voxel-downsampled and kept
-as OFFSETS [m] from the sensor (x East, y North, z Up). A keyframe carries no position: it is
-anchored at the state of its epoch, so every re-solve of the graph re-anchors it.
+grid of GPS time (where the 1 Hz epochs and the odometry-only bridge epochs fall) is turned by
+the mount yaw into the level body frame (x along the heading, y left, z up; the sensor is
+level), voxel-downsampled and kept as OFFSETS [m] from the sensor. The heading that turns it
+into ENU axes is asked for only when the keyframe is used (``KeyframeIndex.points_enu``), so a
+heading learned online (``heading_alignment``) serves as well as a compass. A keyframe carries
+no position: it is anchored at the state of its epoch, so every re-solve of the graph
+re-anchors it.
 """
 
 from __future__ import annotations
@@ -23,7 +26,8 @@ log = logging.getLogger("urbannav_gtsam.lidar")
 
 @dataclass
 class Keyframe:
-    """One scan: its GPS ``time`` and ``points`` (N, 3) float32 offsets [m] from the sensor, ENU axes."""
+    """One scan: its GPS ``time`` and ``points`` (N, 3) float32 offsets [m] from the sensor in the
+    level body frame (ENU axes when its index has no heading)."""
 
     time: GpsTime
     points: np.ndarray
@@ -39,39 +43,59 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return np.asarray(pc.voxel_down_sample(float(voxel_m)).points)
 
 
-def build_keyframes(scans: Iterable, heading, *, mount_yaw_rad: float = 0.0, every_s: float = 1.0,
+def rot_z(yaw_rad: float) -> np.ndarray:
+    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def build_keyframes(scans: Iterable, *, mount_yaw_rad: float = 0.0, every_s: float = 1.0,
                     max_offset_s: float = 0.06, voxel_m: float = 0.5, max_range_m: float = 100.0) -> list[Keyframe]:
-    """Keyframes from ``scans`` (``week``, ``tow``, sensor-frame ``points``) and ``heading``
-    (``covers(t)``, ``heading_enu(t)`` [rad]); see the module docstring. Scans without a heading,
-    or with no finite point in range, are left out."""
+    """Keyframes from ``scans`` (``week``, ``tow``, sensor-frame ``points``), see the module
+    docstring. Scans with no finite point in range are left out."""
     out: list[Keyframe] = []
     last = -math.inf
+    turn = rot_z(mount_yaw_rad)
     for scan in scans:
         t = GpsTime(int(scan.week), float(scan.tow))
         s = t.total_seconds
         if abs(s - every_s * round(s / every_s)) > max_offset_s or s - last < every_s - max_offset_s:
             continue
-        yaw = heading.heading_enu(t) if heading.covers(t) else math.nan
         pts = np.asarray(scan.points, float).reshape(-1, 3)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         pts = pts[np.linalg.norm(pts, axis=1) <= max_range_m]
-        if not math.isfinite(yaw) or len(pts) == 0:
+        if len(pts) == 0:
             continue
         last = s
-        c, sn = math.cos(yaw + mount_yaw_rad), math.sin(yaw + mount_yaw_rad)
-        enu = pts @ np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]]).T
-        out.append(Keyframe(t, voxel_downsample(enu, voxel_m).astype(np.float32)))
+        out.append(Keyframe(t, voxel_downsample(pts @ turn.T, voxel_m).astype(np.float32)))
     log.info("LiDAR keyframes: %d (one per %.1f s)", len(out), every_s)
     return out
 
 
 class KeyframeIndex:
-    """Keyframes by time: ``at(t)`` is the keyframe within ``max_offset_s`` of ``t``, or None."""
+    """Keyframes by time: ``at(t)`` is the keyframe within ``max_offset_s`` of ``t``, or None;
+    ``yaw(kf)`` [rad, CCW from East] and ``points_enu(kf)`` turn a keyframe to ENU axes with
+    ``heading`` (``covers``/``heading_enu``), asked at use time. Without a heading the points are
+    taken as ENU already (yaw 0)."""
 
-    def __init__(self, keyframes: list[Keyframe], max_offset_s: float = 0.06) -> None:
+    def __init__(self, keyframes: list[Keyframe], max_offset_s: float = 0.06, heading=None) -> None:
         self.keyframes = keyframes
         self.max_offset_s = max_offset_s
+        self.heading = heading
         self._t = np.array([k.time.total_seconds for k in keyframes])
+
+    def yaw(self, kf: Keyframe) -> float:
+        """The heading [rad] at the keyframe's time; NaN when the heading does not cover it."""
+        h = self.heading
+        if h is None:
+            return 0.0
+        return float(h.heading_enu(kf.time)) if h.covers(kf.time) else math.nan
+
+    def points_enu(self, kf: Keyframe) -> np.ndarray | None:
+        """(N, 3) offsets [m] in ENU axes, or None without a heading at its time."""
+        yaw = self.yaw(kf)
+        if not math.isfinite(yaw):
+            return None
+        return kf.points if yaw == 0.0 and self.heading is None else (kf.points @ rot_z(yaw).T.astype(np.float32))
 
     def __len__(self) -> int:
         return len(self.keyframes)

@@ -109,7 +109,8 @@ class LoopCloser:
         import open3d as o3d
 
         if k not in self._clouds:
-            pts = voxel_downsample(kf.points, self.cfg.voxel_m)
+            enu = self.keyframes.points_enu(kf)  # turned by the heading now (None: none known yet)
+            pts = voxel_downsample(enu, self.cfg.voxel_m) if enu is not None else np.zeros((0, 3))
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
             if len(pts) >= 3:
                 pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * self.cfg.voxel_m, max_nn=20))

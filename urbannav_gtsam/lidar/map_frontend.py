@@ -1,7 +1,8 @@
 """The LiDAR map-matching front-end: walls in the scans, matched against the building map.
 
-At set-up the walls of every keyframe (one levelled scan per second in ENU axes, see
-``keyframes``) are fitted and the points Z_s sampled (``walls``). At each epoch of the replay the wall points of the scan at that time are
+At set-up the walls of every keyframe (one levelled scan per second, see ``keyframes``) are
+fitted in its level body frame (a plumb wall stays plumb under a turn about the vertical) and
+the points Z_s sampled (``walls``); at use they are turned to ENU by the heading at that time. At each epoch of the replay the wall points of the scan at that time are
 matched by the particle filter (``map_matching``) around the estimate the front-end is handed,
 and an accepted match comes back as a position measurement in ECEF for the factor graph (the
 paper's eqs. 15-16). A match far outside what the estimate and the match together allow (the
@@ -22,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from urbannav_gtsam.lidar.keyframes import KeyframeIndex
+from urbannav_gtsam.lidar.keyframes import KeyframeIndex, rot_z
 from urbannav_gtsam.lidar.map_matching import (
     MapMatch,
     MapMatchConfig,
@@ -109,19 +110,19 @@ class MapMatchingFrontEnd:
         self.matcher = ParticleMapMatcher(building_map, cfg.matching)
         self.stats = MapMatchStats()
         self._new_walls: list[_NewWall] = []
-        self._scans: list[_ScanWalls] = []
+        self._keyframes = keyframes
+        self._scans: dict[int, _ScanWalls] = {}  # id(keyframe) -> its walls
         rng = np.random.default_rng(cfg.matching.seed)
         for kf in keyframes.keyframes:
-            enu = np.asarray(kf.points, float)
-            walls, floors = fit_planes(enu, cfg.walls, rng)
-            step = max(1, len(enu) // max(cfg.view_points, 1))
+            body = np.asarray(kf.points, float)
+            walls, floors = fit_planes(body, cfg.walls, rng)
+            step = max(1, len(body) // max(cfg.view_points, 1))
             zs = sample_wall_points(walls, cfg.walls.samples_per_wall, rng)
             floor_pts = sample_floor_points(floors, cfg.walls.samples_per_wall, rng) if cfg.match_height else None
-            self._scans.append(_ScanWalls(kf.time, walls, zs, floor_pts, kf.points[::step]))
-        self._times = np.array([sw.time.total_seconds for sw in self._scans])
+            self._scans[id(kf)] = _ScanWalls(kf.time, walls, zs, floor_pts, kf.points[::step])
         self.stats.scans = len(self._scans)
         log.info("map matching: %d scans fitted, %d with at least %d walls", len(self._scans),
-                 sum(len(s.walls) >= cfg.matching.min_walls for s in self._scans), cfg.matching.min_walls)
+                 sum(len(s.walls) >= cfg.matching.min_walls for s in self._scans.values()), cfg.matching.min_walls)
 
     def reset(self) -> None:
         """Start a new pass: counts and the particle generator from the start (walls added to the map stay)."""
@@ -131,12 +132,26 @@ class MapMatchingFrontEnd:
         self.matcher = ParticleMapMatcher(self.map, self.cfg.matching)
 
     def _scan_at(self, t: GpsTime) -> _ScanWalls | None:
-        if len(self._times) == 0:
+        """The keyframe's walls at ``t`` turned to ENU axes by the heading then, or None."""
+        kf = self._keyframes.at(t)
+        sw = None if kf is None else self._scans.get(id(kf))
+        if sw is None:
             return None
-        s = t.total_seconds
-        i = int(np.searchsorted(self._times, s))
-        j = min((j for j in (i - 1, i) if 0 <= j < len(self._times)), key=lambda j: abs(self._times[j] - s))
-        return self._scans[j] if abs(self._times[j] - s) <= self.cfg.max_time_offset_s else None
+        yaw = self._keyframes.yaw(kf)
+        if not np.isfinite(yaw):
+            self.stats.rejected["no heading yet"] = self.stats.rejected.get("no heading yet", 0) + 1
+            return None
+        if yaw == 0.0 and self._keyframes.heading is None:
+            return sw
+        r3 = rot_z(yaw)
+        r2 = r3[:2, :2]
+
+        def turn(p):
+            return None if p is None else np.asarray(p, float) @ r3.T
+
+        walls = [Wall(r2 @ w.normal, w.offset_m, w.segment @ r2.T, w.bottom_m, w.top_m, w.points @ r3.T, w.rmse_m)
+                 for w in sw.walls]
+        return _ScanWalls(sw.time, walls, turn(sw.points), turn(sw.floor_points), turn(sw.scan).astype(np.float32))
 
     def match(self, t: GpsTime, pos_ecef_m: np.ndarray, vel_ecef_mps: np.ndarray, sigma_enu_m: np.ndarray | None
               ) -> tuple[tuple[np.ndarray, np.ndarray] | None, LidarView | None]:

@@ -42,7 +42,6 @@ block; see ``raycast_truth_scans`` for the whole drive.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
@@ -66,6 +65,7 @@ from urbannav_gtsam.sim.lidar import (
     ScanWriter,
     SimScanReader,
     Vlp16Model,
+    _atomic_write,
 )
 
 log = logging.getLogger("urbannav_gtsam.lidar")
@@ -110,16 +110,7 @@ def _as_times(times: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    _atomic_write(path, text.encode("utf-8"))
 
 
 def raycast_scans(
