@@ -224,7 +224,7 @@ def test_lidar_points_are_placed_at_the_sensor_strided_and_finite(tmp_path) -> N
     sink.on_epoch(r0)
     sensor = sink._frame.to_enu(r0.estimate.pos_ecef_m)
     got = sink._l_scan[0]
-    assert 0 < len(got) <= 4000 and np.isfinite(got).all()
+    assert 0 < len(got) <= 2500 and np.isfinite(got).all()
     finite = scan[np.isfinite(scan).all(axis=1)]
     d = np.min(np.linalg.norm((got[:20, None, :] - sensor) - finite[None, :, :], axis=2), axis=1)
     assert np.all(d < 1e-3)  # each shown point is a scan point moved to the sensor

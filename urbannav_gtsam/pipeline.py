@@ -82,6 +82,7 @@ class ReplayResult:
     building_map: Any = None  # the building map after the LiDAR wall updates (maps.BuildingMap), or None
     map_matches: list = field(default_factory=list)  # accepted LiDAR map matches: (GpsTime, ECEF [m])
     loop_candidates: list = field(default_factory=list)  # every loop-closure attempt (lidar.loop_closure)
+    keyframes: Any = None  # the replay's LiDAR keyframes (lidar.keyframes.KeyframeIndex), or None
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
@@ -307,6 +308,7 @@ class Replay:
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
         result.lidar = self.lidar
+        result.keyframes = self.keyframes
         if self.map_frontend is not None:
             result.building_map = self.map_frontend.map
         result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the front-ends' setup is processing too

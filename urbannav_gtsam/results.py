@@ -126,13 +126,22 @@ def write_pointcloud_map(path: Path, result: ReplayResult, scans: Path, origin_e
     """The scans anchored at the final trajectory, as PLY at ``path`` and as LAS 1.4 beside it
     (same name, ``.las``; same points, local ENU [m] at ``origin_ecef_m``, which the LAS header
     records); see ``lidar.pointcloud_map``. Returns the PLY path."""
-    from .lidar.pointcloud_map import build_map, write_las, write_ply
+    from .lidar.pointcloud_map import (
+        build_map,
+        build_map_from_keyframes,
+        write_las,
+        write_ply,
+    )
     from .pipeline import open_scan_source
 
     li = result.lidar
-    heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of the replay's order
-    points = build_map(open_scan_source(Path(scans)), result.estimates, heading, origin_ecef_m,
-                       mount_yaw_rad=li.mount_yaw_rad)
+    kfs = getattr(result, "keyframes", None)
+    if kfs is not None and len(kfs):  # already read, levelled and downsampled
+        points = build_map_from_keyframes(kfs, result.estimates, origin_ecef_m)
+    else:
+        heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of the replay's order
+        points = build_map(open_scan_source(Path(scans)), result.estimates, heading, origin_ecef_m,
+                           mount_yaw_rad=li.mount_yaw_rad)
     points = points[np.all(np.isfinite(points), axis=1)]  # the LAS writer drops them too: keep both files equal
     ply = write_ply(path, points)
     write_las(Path(path).with_suffix(".las"), points, origin_ecef_m)

@@ -63,6 +63,36 @@ def build_map(scans: Iterable, estimates: Sequence[Estimate], heading, origin_ec
     return np.asarray(merged.voxel_down_sample(voxel_m).points, np.float32)
 
 
+def build_map_from_keyframes(keyframes, estimates: Sequence[Estimate], origin_ecef_m: np.ndarray, *,
+                             voxel_m: float = 0.5, max_range_m: float = 60.0) -> np.ndarray:
+    """(N,3) float32 ENU points [m] of the map from the replay's keyframes (``lidar.keyframes.
+    KeyframeIndex``: one levelled scan per second, already downsampled, turned by its heading),
+    each placed at the estimated position at its time: the same map as ``build_map`` without
+    reading the scans again."""
+    import open3d as o3d
+
+    if not estimates or keyframes is None or len(keyframes) == 0:
+        return np.zeros((0, 3), np.float32)
+    frame = LocalFrame(origin_ecef_m)
+    ref = estimates[0].time
+    t_est = np.array([e.time - ref for e in estimates])
+    enu = frame.to_enu(np.array([e.pos_ecef_m for e in estimates]))
+    parts = []
+    for kf in keyframes.keyframes:
+        s = kf.time - ref
+        pts = keyframes.points_enu(kf)
+        if s < t_est[0] or s > t_est[-1] or pts is None:
+            continue
+        pts = np.asarray(pts, float)
+        pts = pts[np.linalg.norm(pts, axis=1) <= max_range_m]
+        pos = np.array([np.interp(s, t_est, enu[:, k]) for k in range(3)])
+        parts.append(pts + pos)
+    if not parts:
+        return np.zeros((0, 3), np.float32)
+    merged = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(parts)))
+    return np.asarray(merged.voxel_down_sample(voxel_m).points, np.float32)
+
+
 def write_ply(path: Path, points: np.ndarray) -> Path:
     """Binary little-endian PLY of (N,3) points (x, y, z float32 [m]), written atomically."""
     from urbannav_gtsam.outputs import atomic_write_bytes

@@ -85,7 +85,7 @@ WALL_ORANGE = (255, 120, 20)  # fitted wall points
 MAGENTA = (255, 0, 255)  # the accepted map match
 # particle weight colormap, dark to bright (plasma-like anchors)
 WEIGHT_COLOURS = np.array([(13, 8, 135), (126, 3, 168), (204, 71, 120), (248, 149, 64), (240, 249, 33)], float)
-SCAN_MAX_POINTS = 4000  # scan points shown per epoch (a stride keeps the cost low)
+SCAN_MAX_POINTS = 2500  # scan points shown per epoch (a stride keeps the cost low)
 WALL_MAX_POINTS = 4000
 PARTICLE_MAX = 2000  # heaviest particles shown per epoch
 MAP_VOXEL_M = 1.0  # voxel of the final point-cloud map [m]
@@ -608,12 +608,19 @@ class RerunSink:
             log.debug("no point-cloud map in the Rerun recording: no %s", ", ".join(missing))
             return
         try:
-            from urbannav_gtsam.lidar.pointcloud_map import build_map
+            from urbannav_gtsam.lidar.pointcloud_map import (
+                build_map,
+                build_map_from_keyframes,
+            )
             from urbannav_gtsam.pipeline import open_scan_source
 
-            heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of the replay's order
-            pts = build_map(open_scan_source(Path(self._scans)), estimates, heading, self._frame.origin_ecef_m,
-                            mount_yaw_rad=float(getattr(li, "mount_yaw_rad", 0.0)), voxel_m=MAP_VOXEL_M)
+            kfs = getattr(result, "keyframes", None)
+            if kfs is not None and len(kfs):  # the replay's keyframes: no second read of the scans
+                pts = build_map_from_keyframes(kfs, estimates, self._frame.origin_ecef_m, voxel_m=MAP_VOXEL_M)
+            else:
+                heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of order
+                pts = build_map(open_scan_source(Path(self._scans)), estimates, heading, self._frame.origin_ecef_m,
+                                mount_yaw_rad=float(getattr(li, "mount_yaw_rad", 0.0)), voxel_m=MAP_VOXEL_M)
             pts = np.asarray(pts, np.float32).reshape(-1, 3)
             pts = pts[np.isfinite(pts).all(axis=1)]
             if len(pts) == 0:
