@@ -35,7 +35,7 @@ lidar:
   map_matching:
     enabled: true
     gate_chi2: 18.4          # drop a match this far (chi2, 2 dof) from the estimate
-    update_map: true         # walls the map lacks (1.5 m from every mapped wall), seen 5 times, are added to it
+    update_map: false        # true: walls the map lacks (1.5 m from every mapped wall), seen 5 times, are added
     new_wall_min_views: 5
     walls: {threshold_m: 0.3, max_walls: 10, samples_per_wall: 15}
     matching: {particles: 400, fine_particles: 120, seeds: 5, range_sigma_m: 0.5, min_inlier_fraction: 0.6,

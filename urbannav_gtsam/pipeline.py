@@ -282,6 +282,7 @@ class Replay:
         self._diverged_run = 0  # consecutive epochs a clean fix disagreed with the estimate
         self._degenerate_steps = 0  # odometry steps with an axis ICP could not observe
         self._gated_odometry = 0  # odometry steps dropped by the gate against clean fixes
+        self._segment_agreed: dict[int, int] = {}  # restarted odometry segment -> steps in a row that agreed
         self._last_fix = self._prev_fix = None  # (time, ECEF [m]) of the clean fixes of this / the last epoch
         self._spp = None  # (time, ECEF [m]) of this epoch's single-point fix, clean or not (the viewer's baseline)
         self._lidar_view = None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
@@ -328,6 +329,7 @@ class Replay:
         self.frontend.reset_counts()  # counted per pass
         self._degenerate_steps = 0
         self._gated_odometry = 0
+        self._segment_agreed = {}
         if self.map_frontend is not None:
             self.map_frontend.reset()
         if self.loops is not None:
@@ -378,7 +380,7 @@ class Replay:
             for reason, n in report.skipped.items():
                 out[f"lidar scans: {reason}"] = n
             out["lidar: degenerate steps (ICP blind along an axis)"] = self._degenerate_steps
-        out["lidar: odometry steps dropped (disagree with two clean fixes)"] = self._gated_odometry
+        out["lidar: odometry steps dropped (disagree with clean fixes or the map match)"] = self._gated_odometry
         out["compass: readings rejected"] = getattr(li.compass, "rejected", 0)
         return {k: v for k, v in out.items() if v}
 
@@ -465,7 +467,9 @@ class Replay:
             if coast > self.cfg.lidar.max_coast_s:  # no odometry either: stop and let the gap rule decide
                 break
             self._lidar_view = None
-            estimate = est.add_epoch(PseudorangeSet.empty(t), odometry=odo, position=self._map_match(est, t, odo),
+            pos = self._map_match(est, t, odo)
+            odo = self._odometry_against_match(est, t, odo, pos)
+            estimate = est.add_epoch(PseudorangeSet.empty(t), odometry=odo, position=pos,
                                      loops=self._loop_closure(est, t, odo))
             result.online.append(estimate)
             added += 1
@@ -524,8 +528,9 @@ class Replay:
                 estimate = est.step(prs)
             else:
                 odo = self._gate_odometry(est, epoch.time, self._odometry(est.estimate().time, epoch.time, rx))
-                estimate = est.add_epoch(prs, odometry=odo, position=self._map_match(est, epoch.time, odo),
-                                         loops=self._loop_closure(est, epoch.time, odo))
+                pos = self._map_match(est, epoch.time, odo)
+                odo = self._odometry_against_match(est, epoch.time, odo, pos)
+                estimate = est.add_epoch(prs, odometry=odo, position=pos, loops=self._loop_closure(est, epoch.time, odo))
         if method == "ekf":
             result.estimates.append(estimate)
         result.online.append(estimate)
@@ -581,6 +586,22 @@ class Replay:
         lc = self.cfg.lidar
         prev, cur = self._prev_fix, self._last_fix
         t0 = est.estimate().time
+        seg = getattr(self.lidar.odometry, "segment_index", lambda _t: 0)(t0)
+        if seg >= 1 and self._segment_agreed.get(seg, 0) < lc.restart_agree_steps:
+            # KISS-ICP restarted after a gap (on far, sparse facades it can report no motion for
+            # long): its steps must agree with the estimate's own velocity until a few in a row do
+            last = est.estimate()
+            moved = last.vel_ecef_mps * (t - last.time)
+            miss, up = np.asarray(odometry[0], float) - moved, last.pos_ecef_m / np.linalg.norm(last.pos_ecef_m)
+            miss_h = float(np.linalg.norm(miss - (miss @ up) * up))
+            moved_h = float(np.linalg.norm(moved - (moved @ up) * up))
+            if miss_h > lc.odometry_gate_m + lc.odometry_gate_fraction * moved_h:
+                self._segment_agreed[seg] = 0
+                self._gated_odometry += 1
+                log.info("odometry step to %s dropped: KISS-ICP restarted and its step is %.1f m from the motion "
+                         "model (%.1f m)", t, miss_h, moved_h)
+                return None
+            self._segment_agreed[seg] = self._segment_agreed.get(seg, 0) + 1
         if prev is None or cur is None or abs(cur[0] - t) > 1e-3 or abs(prev[0] - t0) > 1e-3:
             return odometry  # no clean pair of fixes over this step: nothing to check against
         if min(prev[2], cur[2]) < lc.odometry_gate_min_satellites or max(prev[3], cur[3]) > lc.odometry_gate_max_rms_m:
@@ -595,6 +616,36 @@ class Replay:
         self._gated_odometry += 1
         log.info("odometry step to %s dropped: %.1f m from the motion of two clean fixes (%.1f m)", t, miss_h, moved_h)
         return None
+
+    def _odometry_against_match(self, est, t: GpsTime, odometry, match):
+        """The odometry step, or None when this epoch's map match (independent of the odometry)
+        puts the sensor where the odometry's prediction cannot be (chi2 2D > ``map_matching.
+        gate_chi2`` with the match's covariance plus 1 m) but the constant-velocity prediction
+        can: an ICP that restarted wrong after a gap, which would otherwise drag the graph (its
+        tight sigma wins over the robust map-match factor) until a divergence restart."""
+        if odometry is None or match is None or self.cfg.lidar.map_matching.gate_chi2 is None:
+            return odometry
+        last = est.estimate()
+        r = self._frame_for(last.pos_ecef_m).rotation  # ECEF -> ENU
+        cov = (r @ match[1] @ r.T)[:2, :2] + np.eye(2)
+
+        def chi2(pred: np.ndarray) -> float:
+            d = (r @ (match[0] - pred))[:2]
+            return float(d @ np.linalg.solve(cov, d))
+
+        d_odo = chi2(last.pos_ecef_m + np.asarray(odometry[0], float))
+        d_cv = chi2(last.pos_ecef_m + last.vel_ecef_mps * (t - last.time))
+        if d_odo <= self.cfg.lidar.map_matching.gate_chi2 or d_cv >= 0.25 * d_odo:
+            return odometry
+        self._gated_odometry += 1
+        log.info("odometry step to %s dropped: the map match disagrees with it (chi2 %.0f, motion model %.0f)", t,
+                 d_odo, d_cv)
+        return None
+
+    def _frame_for(self, pos_ecef_m: np.ndarray):
+        from .geodesy import LocalFrame
+
+        return self._frame if self._frame is not None else LocalFrame(np.asarray(pos_ecef_m, float))
 
     def _odometry(self, t0, t1, rx_ecef_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.

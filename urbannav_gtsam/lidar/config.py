@@ -56,6 +56,10 @@ class LidarConfig(BaseModel):
         "fixes (before and after the step) by more than this [m], plus odometry_gate_fraction of that motion; None: keep "
         "every step")
     odometry_gate_fraction: float = Field(0.2, ge=0)
+    restart_agree_steps: int = Field(
+        3, ge=0, description="after KISS-ICP restarts (a new segment after a scan gap) its steps must also agree with "
+        "the estimate's own velocity (same gate) until this many in a row do: a restart on far, sparse facades can "
+        "report no motion for long")
     odometry_gate_min_satellites: int = Field(12, ge=4, description="the gate's fixes use at least this many satellites")
     odometry_gate_max_rms_m: float = Field(3.0, gt=0, description="the gate's fixes have residual RMS below this [m]")
     scans: Literal["auto", "dataset", "raycast_truth"] = Field(

@@ -203,6 +203,11 @@ class SegmentedOdometry:
     def covers(self, t0: GpsTime, t1: GpsTime) -> bool:
         return self._segment(t0, t1) is not None
 
+    def segment_index(self, t: GpsTime) -> int:
+        """Index of the segment holding ``t`` (0: the first; later ones follow a KISS-ICP restart
+        after a scan gap), or -1 outside every segment."""
+        return next((i for i, seg in enumerate(self.segments) if seg.covers(t, t)), -1)
+
     def delta(self, t0: GpsTime, t1: GpsTime):
         seg = self._segment(t0, t1)
         return seg.delta(t0, t1) if seg is not None else (np.full(3, np.nan), float("nan"), float("nan"))
