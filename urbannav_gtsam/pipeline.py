@@ -218,8 +218,8 @@ def scan_folder(cfg: RunConfig, dataset: Dataset, nlos: NlosStage | None) -> Pat
 
 
 def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: NlosStage | None = None):
-    """One levelled scan per second in ENU axes (``lidar.keyframes``) when map matching or loop
-    closure needs them, else None. Sets ``lidar.scans`` to the folder read."""
+    """One levelled scan per second (``lidar.keyframes``, turned to ENU by the heading at use) when
+    map matching or loop closure needs them, else None. Sets ``lidar.scans`` to the folder read."""
     lc = cfg.lidar
     if not (lc.map_matching.enabled or lc.loop_closure.enabled):
         return None
@@ -248,6 +248,16 @@ def make_map_frontend(cfg: RunConfig, dataset: Dataset, keyframes, nlos: NlosSta
 
     bmap = nlos.map if nlos is not None else make_nlos_stage(cfg.model_copy(deep=True), dataset).map
     return MapMatchingFrontEnd(keyframes, bmap, mc)
+
+
+def _horizontal_miss(step_ecef_m: np.ndarray, reference_ecef_m: np.ndarray, at_ecef_m: np.ndarray
+                     ) -> tuple[float, float]:
+    """Horizontal length [m] of ``step - reference`` and of ``reference`` (ECEF vectors), the
+    vertical taken as the geocentric direction of ``at`` (ample for a gate of metres)."""
+    up = np.asarray(at_ecef_m, float) / np.linalg.norm(at_ecef_m)
+    miss = np.asarray(step_ecef_m, float) - np.asarray(reference_ecef_m, float)
+    ref = np.asarray(reference_ecef_m, float)
+    return float(np.linalg.norm(miss - (miss @ up) * up)), float(np.linalg.norm(ref - (ref @ up) * up))
 
 
 def _clock_without_tag(fix_clock_m: dict[str, float], tag_offset_s: float) -> dict[str, float]:
@@ -380,7 +390,8 @@ class Replay:
             for reason, n in report.skipped.items():
                 out[f"lidar scans: {reason}"] = n
             out["lidar: degenerate steps (ICP blind along an axis)"] = self._degenerate_steps
-        out["lidar: odometry steps dropped (disagree with clean fixes or the map match)"] = self._gated_odometry
+        out["lidar: odometry steps dropped (disagree with clean fixes or, after a restart, the motion model)"] = (
+            self._gated_odometry)
         out["compass: readings rejected"] = getattr(li.compass, "rejected", 0)
         return {k: v for k, v in out.items() if v}
 
@@ -467,9 +478,7 @@ class Replay:
             if coast > self.cfg.lidar.max_coast_s:  # no odometry either: stop and let the gap rule decide
                 break
             self._lidar_view = None
-            pos = self._map_match(est, t, odo)
-            odo = self._odometry_against_match(est, t, odo, pos)
-            estimate = est.add_epoch(PseudorangeSet.empty(t), odometry=odo, position=pos,
+            estimate = est.add_epoch(PseudorangeSet.empty(t), odometry=odo, position=self._map_match(est, t, odo),
                                      loops=self._loop_closure(est, t, odo))
             result.online.append(estimate)
             added += 1
@@ -528,9 +537,8 @@ class Replay:
                 estimate = est.step(prs)
             else:
                 odo = self._gate_odometry(est, epoch.time, self._odometry(est.estimate().time, epoch.time, rx))
-                pos = self._map_match(est, epoch.time, odo)
-                odo = self._odometry_against_match(est, epoch.time, odo, pos)
-                estimate = est.add_epoch(prs, odometry=odo, position=pos, loops=self._loop_closure(est, epoch.time, odo))
+                estimate = est.add_epoch(prs, odometry=odo, position=self._map_match(est, epoch.time, odo),
+                                         loops=self._loop_closure(est, epoch.time, odo))
         if method == "ekf":
             result.estimates.append(estimate)
         result.online.append(estimate)
@@ -591,10 +599,7 @@ class Replay:
             # KISS-ICP restarted after a gap (on far, sparse facades it can report no motion for
             # long): its steps must agree with the estimate's own velocity until a few in a row do
             last = est.estimate()
-            moved = last.vel_ecef_mps * (t - last.time)
-            miss, up = np.asarray(odometry[0], float) - moved, last.pos_ecef_m / np.linalg.norm(last.pos_ecef_m)
-            miss_h = float(np.linalg.norm(miss - (miss @ up) * up))
-            moved_h = float(np.linalg.norm(moved - (moved @ up) * up))
+            miss_h, moved_h = _horizontal_miss(odometry[0], last.vel_ecef_mps * (t - last.time), last.pos_ecef_m)
             if miss_h > lc.odometry_gate_m + lc.odometry_gate_fraction * moved_h:
                 self._segment_agreed[seg] = 0
                 self._gated_odometry += 1
@@ -606,46 +611,12 @@ class Replay:
             return odometry  # no clean pair of fixes over this step: nothing to check against
         if min(prev[2], cur[2]) < lc.odometry_gate_min_satellites or max(prev[3], cur[3]) > lc.odometry_gate_max_rms_m:
             return odometry  # canyon fixes (NLOS) would drop good odometry: only open-sky fixes judge it
-        moved = cur[1] - prev[1]
-        miss = np.asarray(odometry[0], float) - moved
-        up = cur[1] / np.linalg.norm(cur[1])
-        miss_h = float(np.linalg.norm(miss - (miss @ up) * up))
-        moved_h = float(np.linalg.norm(moved - (moved @ up) * up))
-        if miss_h <= self.cfg.lidar.odometry_gate_m + self.cfg.lidar.odometry_gate_fraction * moved_h:
+        miss_h, moved_h = _horizontal_miss(odometry[0], cur[1] - prev[1], cur[1])
+        if miss_h <= lc.odometry_gate_m + lc.odometry_gate_fraction * moved_h:
             return odometry
         self._gated_odometry += 1
         log.info("odometry step to %s dropped: %.1f m from the motion of two clean fixes (%.1f m)", t, miss_h, moved_h)
         return None
-
-    def _odometry_against_match(self, est, t: GpsTime, odometry, match):
-        """The odometry step, or None when this epoch's map match (independent of the odometry)
-        puts the sensor where the odometry's prediction cannot be (chi2 2D > ``map_matching.
-        gate_chi2`` with the match's covariance plus 1 m) but the constant-velocity prediction
-        can: an ICP that restarted wrong after a gap, which would otherwise drag the graph (its
-        tight sigma wins over the robust map-match factor) until a divergence restart."""
-        if odometry is None or match is None or self.cfg.lidar.map_matching.gate_chi2 is None:
-            return odometry
-        last = est.estimate()
-        r = self._frame_for(last.pos_ecef_m).rotation  # ECEF -> ENU
-        cov = (r @ match[1] @ r.T)[:2, :2] + np.eye(2)
-
-        def chi2(pred: np.ndarray) -> float:
-            d = (r @ (match[0] - pred))[:2]
-            return float(d @ np.linalg.solve(cov, d))
-
-        d_odo = chi2(last.pos_ecef_m + np.asarray(odometry[0], float))
-        d_cv = chi2(last.pos_ecef_m + last.vel_ecef_mps * (t - last.time))
-        if d_odo <= self.cfg.lidar.map_matching.gate_chi2 or d_cv >= 0.25 * d_odo:
-            return odometry
-        self._gated_odometry += 1
-        log.info("odometry step to %s dropped: the map match disagrees with it (chi2 %.0f, motion model %.0f)", t,
-                 d_odo, d_cv)
-        return None
-
-    def _frame_for(self, pos_ecef_m: np.ndarray):
-        from .geodesy import LocalFrame
-
-        return self._frame if self._frame is not None else LocalFrame(np.asarray(pos_ecef_m, float))
 
     def _odometry(self, t0, t1, rx_ecef_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.
