@@ -243,3 +243,11 @@ def test_covers(city: BuildingMap) -> None:
     assert city.covers(np.array([300.0, 0.0, 1.5]), 60.0) is False
     assert city.covers(np.array([[0.0, 0.0], [69.0, 0.0], [71.0, 0.0]]), 40.0).tolist() == [True, True, False]
     assert BuildingMap([], ORIGIN).covers(RX, 1e4) is False
+
+
+def test_distance_to_walls(city: BuildingMap) -> None:
+    """2D distance to the nearest wall: the street's facades stand at E = -10 and +10."""
+    d = city.distance_to_walls(np.array([[0.0, 0.0], [-9.0, 5.0], [9.5, -20.0]]))
+    np.testing.assert_allclose(d, [10.0, 1.0, 0.5], atol=1e-9)
+    assert np.isinf(city.distance_to_walls(np.array([[500.0, 0.0]]))).all()
+    assert city.distance_to_walls(np.zeros((0, 2))).shape == (0,)

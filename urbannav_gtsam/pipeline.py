@@ -549,7 +549,8 @@ class Replay:
         """The map-matching position measurement at ``t`` (ECEF [m], 3x3 [m^2]), or None.
 
         Searched around the last estimate moved on by the odometry (else by its velocity), with
-        its sigma grown by ``map_matching.matching.search_sigma_min_m``."""
+        its sigma grown by ``map_matching.matching.search_sigma_min_m``; the online iSAM2 estimate
+        carries no sigma (NaN), and then the search spreads to ``search_sigma_max_m``."""
         if self.map_frontend is None:
             return None
         last = est.estimate()

@@ -198,17 +198,6 @@ class MapMatchingFrontEnd:
                          m.weights if len(m.weights) else None, best, m.reason)
 
     # ------------------------------------------------------------------ map update
-    def _distance_to_map_walls(self, xy: np.ndarray, radius_m: float = 30.0) -> np.ndarray:
-        """(N,) 2D distance [m] of points (E, N) to the nearest wall of the map (inf: none near)."""
-        idx = self.map.walls_within(xy.mean(axis=0), radius_m + float(np.ptp(xy, axis=0).max()))
-        if len(idx) == 0:
-            return np.full(len(xy), np.inf)
-        a, b = self.map.walls[idx, 0], self.map.walls[idx, 1]  # (K, 2)
-        ab = b - a
-        t = np.einsum("nkj,kj->nk", xy[:, None, :] - a[None], ab) / np.maximum(np.einsum("kj,kj->k", ab, ab), 1e-12)
-        foot = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-        return np.linalg.norm(xy[:, None, :] - foot, axis=2).min(axis=1)
-
     def _track_new_walls(self, sw: _ScanWalls, m: MapMatch) -> None:
         """Walls the map cannot explain from the accepted match, accumulated until seen enough."""
         cfg = self.cfg
@@ -217,7 +206,7 @@ class MapMatchingFrontEnd:
             pts = w.points[np.linalg.norm(w.points[:, :2], axis=1) <= cfg.new_wall_max_range_m]
             if len(pts) < 5:
                 continue
-            if np.median(self._distance_to_map_walls(pts[:, :2] + pos[:2])) <= cfg.new_wall_residual_m:
+            if np.median(self.map.distance_to_walls(pts[:, :2] + pos[:2])) <= cfg.new_wall_residual_m:
                 continue  # the map has this wall
             p0, p1 = w.segment[0] + pos[:2], w.segment[1] + pos[:2]
             bottom, top = w.bottom_m + pos[2], w.top_m + pos[2]

@@ -120,6 +120,15 @@ def _box_mesh(p0: np.ndarray, p1: np.ndarray, bottom: float, top: float, thickne
     return v, np.asarray(t, np.int64)
 
 
+def _segment_distances(xy: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """(N, K) 2D distances [m] of points ``xy`` (N, 2) to segments (K, 2, 2)."""
+    a, b = segments[:, 0], segments[:, 1]
+    ab = b - a
+    t = np.einsum("nkj,kj->nk", xy[:, None, :] - a[None], ab) / np.maximum(np.einsum("kj,kj->k", ab, ab), 1e-18)
+    foot = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.linalg.norm(xy[:, None, :] - foot, axis=2)
+
+
 class BuildingMap:
     """Extruded building footprints in a local ENU frame [m], with Open3D ray casting.
 
@@ -343,13 +352,19 @@ class BuildingMap:
         """Indices into ``walls`` of segments within ``radius_m`` [m] (2D) of ``point_enu`` (E, N[, U])."""
         if len(self.walls) == 0:
             return np.zeros(0, np.int64)
-        q = np.asarray(point_enu, float).reshape(-1)[:2]
-        a, b = self.walls[:, 0], self.walls[:, 1]
-        ab = b - a
-        t = np.clip(np.einsum("ij,ij->i", q - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18),
-                    0.0, 1.0)
-        d = np.linalg.norm(a + t[:, None] * ab - q, axis=1)
+        d = _segment_distances(np.asarray(point_enu, float).reshape(1, -1)[:, :2], self.walls)[0]
         return np.flatnonzero(d <= radius_m)
+
+    def distance_to_walls(self, points_enu: np.ndarray, radius_m: float = 30.0) -> np.ndarray:
+        """(N,) 2D distance [m] of points (E, N[, U]) to the nearest wall segment (footprint edges
+        and added walls); inf where no wall lies within ``radius_m`` [m] of the points' extent."""
+        xy = np.atleast_2d(np.asarray(points_enu, float))[:, :2]
+        if len(xy) == 0:
+            return np.zeros(0)
+        idx = self.walls_within(xy.mean(axis=0), radius_m + float(np.ptp(xy, axis=0).max()))
+        if len(idx) == 0:
+            return np.full(len(xy), np.inf)
+        return _segment_distances(xy, self.walls[idx]).min(axis=1)
 
     # ------------------------------------------------------------------ ray casting
     @property
