@@ -267,3 +267,19 @@ def test_walls_in_a_real_hong_kong_street_frame(shared_data) -> None:
     assert all(w.rmse_m < 0.2 and w.top_m - w.bottom_m >= 2.0 for w in walls)
     assert sum(w.length_m for w in walls) > 100.0
     assert any(-2.5 < f.height_m < -1.5 for f in floors)
+
+
+def test_full_fusion_without_scans_is_a_clear_error(shared_data) -> None:
+    """The TST drive has no raw scans: with ``lidar.scans: dataset`` the full preset refuses with
+    an error naming the dataset and the way out (``auto`` ray-casts them, SIMULATED)."""
+    folder = shared_data / "urbannav_hk_tst_20190428"
+    if not (folder / "lidar_odometry").is_dir():
+        pytest.skip(f"{folder} (UrbanNav TST) not found: the no-scans check needs a dataset without scans")
+    from urbannav_gtsam.config import load_config
+    from urbannav_gtsam.datasets import DatasetError, open_dataset
+    from urbannav_gtsam.pipeline import Replay
+
+    cfg = load_config("full")
+    cfg = cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"scans": "dataset"})})
+    with pytest.raises(DatasetError, match=r"urbannav_hk_tst_20190428: .*raw LiDAR scans.*raycast_truth"):
+        Replay(open_dataset(folder), cfg)
