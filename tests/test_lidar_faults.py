@@ -66,6 +66,16 @@ def _scans(t0: float, t1: float, fault=None):
     return source
 
 
+def _lidar_gnss():
+    """``lidar_gnss`` with the Doppler check off. These tests measure how each scan or compass
+    fault is handled against one fault-free baseline (3.6 m on this window); the check would
+    move that baseline (4.5 m here: without the map, the canyon's NLOS-biased Doppler widens
+    good steps) and mix its own effect into every fault's. It has its own tests
+    (test_doppler_check.py, and the default-scenario CLI test with ``full``)."""
+    cfg = load_config("lidar_gnss")
+    return cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"doppler_check": False})})
+
+
 def _replay(ds, cfg, tmp_path):
     result = pipeline.Replay(ds, cfg).run()
     return write_outputs(result, ds, cfg, tmp_path), result
@@ -76,7 +86,7 @@ def test_lidar_dropout_of_10s_in_the_canyon(default_scenario, tmp_path, monkeypa
     gap; the estimate stays available and close to the fault-free 3.6 m."""
     ds, _ = _window(default_scenario, 40.0, 150.0)
     monkeypatch.setattr(pipeline, "open_scan_source", _scans(40.0, 150.0, lambda rel, s: None if 90 <= rel < 100 else s))
-    metrics, _ = _replay(ds, load_config("lidar_gnss"), tmp_path)
+    metrics, _ = _replay(ds, _lidar_gnss(), tmp_path)
     assert metrics["availability"] == pytest.approx(1.0)
     assert metrics["rmse_2d_m"] < 4.5 and metrics["max_2d_m"] < 6.0
     assert metrics["faults"]["lidar scans: gap: new segment"] == 1
@@ -94,7 +104,7 @@ def test_empty_and_nan_scans_are_skipped(default_scenario, tmp_path, monkeypatch
 
     ds, _ = _window(default_scenario, 40.0, 150.0)
     monkeypatch.setattr(pipeline, "open_scan_source", _scans(40.0, 150.0, fault))
-    metrics, _ = _replay(ds, load_config("lidar_gnss"), tmp_path)
+    metrics, _ = _replay(ds, _lidar_gnss(), tmp_path)
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 4.5
     assert metrics["faults"]["lidar scans: too few points"] > 50
 
@@ -114,10 +124,10 @@ def test_compass_spike_is_rejected(default_scenario, tmp_path, monkeypatch):
 
     monkeypatch.setattr(compass_mod, "CompassFile", Spiked)
     ds, _ = _window(default_scenario, 40.0, 150.0)
-    metrics, _ = _replay(ds, load_config("lidar_gnss"), tmp_path / "checked")
+    metrics, _ = _replay(ds, _lidar_gnss(), tmp_path / "checked")
     assert metrics["faults"]["compass: readings rejected"] >= 3
     assert metrics["rmse_2d_m"] < 4.5
-    cfg = load_config("lidar_gnss")
+    cfg = _lidar_gnss()
     cfg = cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"compass_check_deg": None})})
     unchecked, _ = _replay(copy.deepcopy(ds), cfg, tmp_path / "unchecked")
     assert unchecked["max_2d_m"] > metrics["max_2d_m"]

@@ -23,8 +23,9 @@ from .estimator.fgo import FactorGraphEstimator
 from .geodesy import ecef_to_lla, enu_rotation, sigma_enu
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
-from .gnss.wls import first_fix, solve_wls
+from .gnss.wls import first_fix, solve_wls, wls_velocity
 from .records import (
+    SECONDS_PER_WEEK,
     SPEED_OF_LIGHT,
     Estimate,
     GnssEpoch,
@@ -288,6 +289,12 @@ class Replay:
 
             self.loops = LoopCloser(self.keyframes, cfg.lidar.loop_closure)
         self.setup_s = time.perf_counter() - t0  # building map and LiDAR odometry (KISS-ICP runs here)
+        self._doppler_check = None  # odometry covariance matched to the Doppler velocity (lidar.doppler_check)
+        check = cfg.lidar.doppler_check
+        if self.lidar is not None and (check or (check is None and self.lidar.kind == "kiss_icp")):
+            from .lidar.doppler_check import DopplerConsistency
+
+            self._doppler_check = DopplerConsistency(cfg.lidar.doppler_check_memory_s, cfg.lidar.doppler_check_sigmas)
         self._map_positions: dict | None = None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
         self._diverged_run = 0  # consecutive epochs a clean fix disagreed with the estimate
         self._degenerate_steps = 0  # odometry steps with an axis ICP could not observe
@@ -340,6 +347,9 @@ class Replay:
         self._degenerate_steps = 0
         self._gated_odometry = 0
         self._segment_agreed = {}
+        self._doppler = None  # (time, DopplerVelocity or None) of the last GNSS epoch
+        if self._doppler_check is not None:
+            self._doppler_check.reset()
         if self.map_frontend is not None:
             self.map_frontend.reset()
         if self.loops is not None:
@@ -393,6 +403,8 @@ class Replay:
         out["lidar: odometry steps dropped (disagree with clean fixes or, after a restart, the motion model)"] = (
             self._gated_odometry)
         out["compass: readings rejected"] = getattr(li.compass, "rejected", 0)
+        out["lidar: odometry steps widened to match the Doppler velocity"] = (
+            self._doppler_check.widened_steps if self._doppler_check is not None else 0)
         return {k: v for k, v in out.items() if v}
 
     def _loop(self, epochs, method, result, bar):
@@ -536,7 +548,9 @@ class Replay:
             if method == "ekf":
                 estimate = est.step(prs)
             else:
-                odo = self._gate_odometry(est, epoch.time, self._odometry(est.estimate().time, epoch.time, rx))
+                t0 = est.estimate().time
+                doppler = self._doppler_velocity(prs, rx, t0)
+                odo = self._gate_odometry(est, epoch.time, self._odometry(t0, epoch.time, rx, doppler))
                 estimate = est.add_epoch(prs, odometry=odo, position=self._map_match(est, epoch.time, odo),
                                          loops=self._loop_closure(est, epoch.time, odo))
         if method == "ekf":
@@ -619,11 +633,33 @@ class Replay:
         log.info("odometry step to %s dropped: %.1f m from the motion of two clean fixes (%.1f m)", t, miss_h, moved_h)
         return None
 
-    def _odometry(self, t0, t1, rx_ecef_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _doppler_velocity(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, step_start: GpsTime):
+        """This epoch's Doppler velocity in ENU (``lidar.doppler_check``), averaged with the previous
+        GNSS epoch's when that one is at ``step_start``: the odometry's step is a mean over the step."""
+        if self._doppler_check is None:
+            return None
+        from .lidar.doppler_check import DopplerVelocity, doppler_velocity_enu
+
+        dk = self.cfg.fgo.doppler_kernel  # the graph's own kernel: an NLOS range rate weighs as little here
+        fix = wls_velocity(prs, rx_ecef_m, cauchy_k=dk.k if dk.kind != "none" else None)
+        cur = None
+        if fix is not None:
+            lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
+            cur = doppler_velocity_enu(fix.vel_ecef_mps, fix.covariance, fix.residuals_mps, fix.sigmas_mps,
+                                       enu_rotation(float(lat), float(lon)))
+        prev, self._doppler = self._doppler, (prs.time, cur)
+        if cur is None or prev is None or prev[1] is None or abs(step_start - prev[0]) > 1e-3:
+            return cur
+        return DopplerVelocity(0.5 * (cur.vel_enu_mps + prev[1].vel_enu_mps), 0.25 * (cur.cov_enu + prev[1].cov_enu))
+
+    def _odometry(self, t0, t1, rx_ecef_m: np.ndarray, doppler=None) -> tuple[np.ndarray, np.ndarray] | None:
         """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.
 
         The odometry's translation is rotated to ENU with the heading at t0 (the paper's eq. 10)
-        and to ECEF at the receiver's latitude/longitude (eq. 11).
+        and to ECEF at the receiver's latitude/longitude (eq. 11). With the Doppler check on
+        (``lidar.doppler_check``), the step's covariance is matched to the Doppler velocity: a step
+        that disagrees with it by more than both claim gets the excess as variance along the
+        disagreement (see ``lidar/doppler_check.py``).
         """
         if self.lidar is None:
             return None
@@ -648,6 +684,8 @@ class Replay:
                     u = rot_z(yaw_offset) @ a
                     cov_enu = cov_enu + lc.icp.degenerate_sigma_m**2 * np.outer(u, u)
                 self._degenerate_steps += 1
+        if self._doppler_check is not None:
+            cov_enu = self._doppler_check.widen(t1.week * SECONDS_PER_WEEK + t1.tow, delta_enu, cov_enu, t1 - t0, doppler)
         lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
         r = enu_rotation(float(lat), float(lon))  # ECEF -> ENU
         return r.T @ delta_enu, r.T @ cov_enu @ r

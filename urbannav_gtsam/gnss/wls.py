@@ -57,13 +57,16 @@ class WlsSolution:
 @dataclass
 class WlsVelocity:
     """Doppler velocity fix: vel_ecef_mps (3,) [m/s], clock_drift_mps [m/s] (c * d(dt_rx)/dt),
-    covariance (3,3) [m^2/s^2], residuals_mps [m/s] per used satellite, n_sats."""
+    covariance (3,3) [m^2/s^2], residuals_mps [m/s] per used satellite, n_sats, and sigmas_mps
+    [m/s] per used satellite as weighted in the fit (the range-rate sigma over the square root of
+    its robust weight; the plain sigma without a kernel)."""
 
     vel_ecef_mps: np.ndarray
     clock_drift_mps: float
     covariance: np.ndarray
     residuals_mps: np.ndarray
     n_sats: int
+    sigmas_mps: np.ndarray | None = None
 
 
 def predicted_pseudorange_m(
@@ -178,12 +181,16 @@ def first_fix(
     return sol
 
 
-def wls_velocity(prs: PseudorangeSet, rx_ecef_m: np.ndarray) -> WlsVelocity | None:
+def wls_velocity(prs: PseudorangeSet, rx_ecef_m: np.ndarray, cauchy_k: float | None = None,
+                 iterations: int = 8) -> WlsVelocity | None:
     """Receiver velocity [m/s ECEF] and clock drift [m/s] from Doppler at a known position [m].
 
     Range rate = -lambda * D [m/s] = e.(v_sat - v_rx) + Sagnac rate + drift_rx - c*drift_sat,
     with e the unit vector receiver -> satellite (RTKLIB ``estvel`` model). One clock drift for
     all systems (same oscillator). Satellites with NaN Doppler are skipped; None if < 4 remain.
+    With ``cauchy_k`` [sigmas], iteratively reweighted by the Cauchy kernel (an NLOS range rate
+    is down-weighted, as the graph's Doppler factors are); the covariance is that of the final
+    weights.
     """
     ok = np.isfinite(prs.doppler_hz) & np.isfinite(prs.doppler_sigma_mps)
     if ok.sum() < 4:
@@ -200,17 +207,23 @@ def wls_velocity(prs: PseudorangeSet, rx_ecef_m: np.ndarray) -> WlsVelocity | No
     H[:, 0] += -OMEGA_E / SPEED_OF_LIGHT * s[:, 1]
     H[:, 1] += OMEGA_E / SPEED_OF_LIGHT * s[:, 0]
     H[:, 3] = 1.0
-    w = 1.0 / prs.doppler_sigma_mps[ok] ** 2
-    N = H.T @ (w[:, None] * H)
-    try:
-        cov = np.linalg.inv(N)
-    except np.linalg.LinAlgError:
-        return None
-    x = cov @ (H.T @ (w * (meas - base)))
+    sigma = prs.doppler_sigma_mps[ok]
+    robust = np.ones(len(sigma))
+    for _ in range(max(1, iterations) if cauchy_k is not None else 1):
+        w = robust / sigma**2
+        N = H.T @ (w[:, None] * H)
+        try:
+            cov = np.linalg.inv(N)
+        except np.linalg.LinAlgError:
+            return None
+        x = cov @ (H.T @ (w * (meas - base)))
+        if cauchy_k is not None:
+            robust = 1.0 / (1.0 + ((meas - base - H @ x) / (cauchy_k * sigma)) ** 2)
     return WlsVelocity(
         vel_ecef_mps=x[:3],
         clock_drift_mps=float(x[3]),
         covariance=cov[:3, :3],
         residuals_mps=meas - base - H @ x,
         n_sats=int(ok.sum()),
+        sigmas_mps=sigma / np.sqrt(w * sigma**2),
     )

@@ -44,6 +44,18 @@ class LidarConfig(BaseModel):
     sigma_m: float = Field(0.05, gt=0, description="odometry translation sigma per step, floor [m]")
     sigma_fraction: float = Field(0.02, ge=0, description="plus this fraction of the step's path length (drift, heading)")
     vertical_sigma_m: float = Field(0.2, gt=0, description="vertical sigma per step [m] (the odometry's z drifts)")
+    doppler_check: bool | None = Field(
+        None, description="match each odometry step's covariance to the GNSS Doppler velocity over the step: the part "
+        "of their disagreement that neither sigma explains becomes odometry variance along it (KISS-ICP can misread a "
+        "corridor's motion by half while claiming centimetres); no Doppler, no change. None (auto): on for KISS-ICP "
+        "odometry, off for precomputed poses (on TST's real odometry the canyon Doppler's NLOS tails widened good "
+        "steps: 2D RMSE 1.97 -> 2.56 m)")
+    doppler_check_sigmas: float = Field(
+        3.0, gt=0, description="the Doppler check widens a step only by the disagreement beyond this many sigmas of what "
+        "odometry and Doppler claim together: an ordinary NLOS tail in the Doppler leaves a good step alone")
+    doppler_check_memory_s: float = Field(
+        10.0, ge=0, description="the Doppler check's last unexplained variance fades with this time constant [s]: ICP's "
+        "misreading lasts as long as the scene, past the point where the sky closes and the Doppler thins out")
     map_matching: MapFrontEndConfig = Field(
         default_factory=MapFrontEndConfig, description="walls fitted in the scans, matched by particles against the "
         "building map (eq. 14): a position factor per accepted match; needs raw scans and a building map")
