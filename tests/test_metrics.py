@@ -13,6 +13,7 @@ from urbannav_gtsam.datasets import make_open_sky_scenario
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, enu_rotation
 from urbannav_gtsam.metrics import (
     ACCURACY_KEYS,
+    beyond_sigma_share,
     compute_metrics,
     epoch_errors_enu,
     write_metrics,
@@ -27,7 +28,7 @@ from urbannav_gtsam.records import Estimate, Truth
 
 CONTRACT_KEYS = [
     "dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m",
-    "median_2d_m", "p95_2d_m", "max_2d_m", "max_3d_m", "runtime_s", "realtime_factor", "regions",
+    "median_2d_m", "p95_2d_m", "max_2d_m", "max_3d_m", "beyond_3sigma", "runtime_s", "realtime_factor", "regions",
 ]
 
 
@@ -166,3 +167,13 @@ def test_trajectory_tum(tmp_path: Path, truth: Truth) -> None:
     np.testing.assert_allclose(rows[:, 1:4], LocalFrame(origin).to_enu(truth.pos_ecef_m), atol=1e-4)
     np.testing.assert_allclose(rows[:, 4:], np.tile([0, 0, 0, 1], (40, 1)))
     assert path.read_text().splitlines()[1].split()[0].endswith(f"{truth.times[1].tow % 1:.3f}"[1:])
+
+
+def test_beyond_3sigma_counts_any_axis_over_its_sigma(truth: Truth) -> None:
+    """Sigmas (1, 2, 3) m: a 2.5 m east offset is within 3 sigma, a 3.5 m one is beyond on E only."""
+    assert _metrics(_estimates(truth, offset_enu=(2.5, 0.0, 0.0)), truth)["beyond_3sigma"] == 0.0
+    assert _metrics(_estimates(truth, offset_enu=(3.5, 0.0, 0.0)), truth)["beyond_3sigma"] == 1.0
+    err = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 0.0], [np.nan] * 3, [1.0, 1.0, 1.0]])
+    sig = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0] * 3, [np.nan, 1.0, 1.0]])
+    assert beyond_sigma_share(err, sig) == 0.5  # the unavailable and the sigma-less epochs claim nothing
+    assert beyond_sigma_share(err[2:3], sig[2:3]) is None

@@ -12,11 +12,13 @@ the truth point; 2D error = horizontal (E, N) norm, 3D = full norm. All distance
 ``metrics.json`` contract (``None`` -> JSON ``null`` where a value cannot be computed)::
 
     dataset, config, epochs, availability, rmse_2d_m, rmse_3d_m, mean_2d_m, median_2d_m,
-    p95_2d_m, max_2d_m, runtime_s, realtime_factor, regions
+    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, runtime_s, realtime_factor, regions
 
 ``epochs`` = number of truth epochs evaluated, ``availability`` = fraction of them with an
-estimate, ``realtime_factor`` = data span / runtime, ``regions`` = {label: {epochs, availability,
-rmse_2d_m, ..., max_2d_m}} when the truth has region labels, else {}.
+estimate, ``beyond_3sigma`` = share of the scored epochs whose E, N or U error exceeds 3 reported
+sigmas (:func:`beyond_sigma_share`; ``None`` without sigmas), ``realtime_factor`` = data span /
+runtime, ``regions`` = {label: {epochs, availability, rmse_2d_m, ..., max_3d_m, beyond_3sigma}}
+when the truth has region labels, else {}.
 """
 
 from __future__ import annotations
@@ -42,6 +44,19 @@ def estimates_at_truth(
 
     Matching rule in the module docstring; ``match_tol_s`` and ``interp_max_gap_s`` in seconds.
     """
+    return _at_truth(estimates, truth, lambda e: e.pos_ecef_m, match_tol_s, interp_max_gap_s)
+
+
+def sigmas_at_truth(
+    estimates: list[Estimate], truth: Truth, match_tol_s: float = 0.5, interp_max_gap_s: float = 1.5
+) -> np.ndarray:
+    """Reported 1-sigma ENU [m] at each truth epoch, (N,3), matched and interpolated like the
+    positions (:func:`estimates_at_truth`); NaN where unavailable or not reported."""
+    return _at_truth(estimates, truth, lambda e: e.sigma_enu_m, match_tol_s, interp_max_gap_s)
+
+
+def _at_truth(estimates: list[Estimate], truth: Truth, value, match_tol_s: float, interp_max_gap_s: float) -> np.ndarray:
+    """``value(estimate)`` (a 3-vector) at each truth epoch by the matching rule of the module docstring."""
     out = np.full((len(truth), 3), np.nan)
     good = [e for e in estimates if np.all(np.isfinite(np.asarray(e.pos_ecef_m, float)))]
     if not good or len(truth) == 0:
@@ -49,7 +64,7 @@ def estimates_at_truth(
     good.sort(key=lambda e: e.time)
     ref = truth.times[0]
     te = times_to_seconds([e.time for e in good], ref)
-    pe = np.array([np.asarray(e.pos_ecef_m, float).reshape(3) for e in good])
+    pe = np.array([np.asarray(value(e), float).reshape(3) for e in good])
     tt = times_to_seconds(truth.times, ref)
     idx = np.searchsorted(te, tt, side="left")  # te[idx-1] < t <= te[idx]
     n = len(te)
@@ -68,6 +83,22 @@ def estimates_at_truth(
         else:
             out[k] = pe[left] if dl <= dr else pe[right]
     return out
+
+
+def beyond_sigma_share(err_enu: np.ndarray, sigma_enu: np.ndarray, k: float = 3.0) -> float | None:
+    """Share of the epochs whose E, N or U error exceeds ``k`` times its reported sigma.
+
+    ``err_enu`` and ``sigma_enu``: (N,3) [m] at the truth epochs (NaN = unavailable). Epochs
+    without an estimate or without a finite sigma on every axis are left out (they claim
+    nothing); ``None`` when no epoch is left. Honest sigmas give about 0.8 % at k = 3 for
+    Gaussian errors (1 - 0.9973^3).
+    """
+    err = np.asarray(err_enu, float).reshape(-1, 3)
+    sig = np.asarray(sigma_enu, float).reshape(-1, 3)
+    ok = np.all(np.isfinite(err), axis=1) & np.all(np.isfinite(sig), axis=1)
+    if not ok.any():
+        return None
+    return float(np.mean(np.any(np.abs(err[ok]) > k * sig[ok], axis=1)))
 
 
 def epoch_errors_enu(
@@ -123,12 +154,14 @@ def compute_metrics(
 ) -> dict[str, Any]:
     """The ``metrics.json`` dictionary (see the module docstring); runtime and span in seconds."""
     err = epoch_errors_enu(estimates, truth, match_tol_s, interp_max_gap_s)
+    sig = sigmas_at_truth(estimates, truth, match_tol_s, interp_max_gap_s)
     stats = accuracy_stats(err)
     regions: dict[str, Any] = {}
     if truth.region is not None and len(truth.region) == len(truth):
         labels = np.asarray(truth.region).astype(str)
         for label in dict.fromkeys(labels.tolist()):
-            regions[label] = accuracy_stats(err[labels == label])
+            here = labels == label
+            regions[label] = {**accuracy_stats(err[here]), "beyond_3sigma": beyond_sigma_share(err[here], sig[here])}
     rtf = (float(data_span_s) / float(runtime_s)) if runtime_s and runtime_s > 0 else None
     metrics: dict[str, Any] = {
         "dataset": dataset,
@@ -136,6 +169,7 @@ def compute_metrics(
         "epochs": stats["epochs"],
         "availability": stats["availability"],
         **{key: stats[key] for key in ACCURACY_KEYS},
+        "beyond_3sigma": beyond_sigma_share(err, sig),
         "runtime_s": float(runtime_s),
         "realtime_factor": rtf,
         "regions": regions,
