@@ -75,3 +75,26 @@ def box_building_file(tmp_path) -> Callable[..., Path]:
         return path
 
     return make
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """One local Ray session (2 CPUs, no dashboard) shared by every test that needs Ray."""
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING,
+                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}})
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def short_flight(tmp_path_factory) -> Path:
+    """A 30 s simulated flight of the procedural city without LiDAR (about 1 s to make)."""
+    from urbannav_gtsam.sim import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("short_flight") / "flight"
+    cfg = SimConfig(seed=0, duration_s=30.0)
+    cfg.lidar.enabled = False
+    simulate(out, cfg)
+    return out

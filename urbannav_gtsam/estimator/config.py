@@ -43,7 +43,11 @@ class BatchConfig(BaseModel):
         10, ge=1, description="merge a background re-solve this many epochs after submitting it (waits if not done): "
         "reproducible replays; None merges whenever it is done")
     merge: bool = Field(True, description="merge background results back into iSAM2 (with GNC: drop its outliers)")
-    executor: Literal["thread", "inline"] = "thread"
+    executor: Literal["thread", "inline", "ray"] = Field(
+        "thread", description="where the periodic re-solve runs: a local thread, inline, or a Ray task")
+    ray_address: str | None = Field(
+        None, description="executor ray: the cluster to join ('auto', 'ray://host:port'); None = the running "
+        "Ray session, else a local one")
 
 
 class FgoConfig(BaseModel):

@@ -3,7 +3,8 @@
 A ``BatchJob`` is self-contained (graph, initial values, solver settings); a ``BatchExecutor``
 turns it into a ``concurrent.futures.Future`` of a ``BatchResult``. The local thread executor
 is the paper's "cloud offload" done on this machine; ``InlineExecutor`` runs in the caller
-(deterministic, for tests and the final solve).
+(deterministic, for tests and the final solve); ``remote.RayExecutor`` sends it to a Ray worker
+(local or on a cluster).
 """
 
 from __future__ import annotations
@@ -103,9 +104,15 @@ class InlineExecutor:
         pass
 
 
-def make_executor(kind: str) -> BatchExecutor:
+def make_executor(kind: str, ray_address: str | None = None) -> BatchExecutor:
+    """``thread`` | ``inline`` | ``ray`` (a Ray task per re-solve; ``ray_address`` as in
+    ``ray.init``: None = the running session or a new local one)."""
     if kind == "thread":
         return ThreadExecutor()
     if kind == "inline":
         return InlineExecutor()
-    raise ValueError(f"unknown batch executor {kind!r}; expected 'thread' or 'inline'")
+    if kind == "ray":
+        from .remote import RayExecutor  # imports Ray: only when asked for
+
+        return RayExecutor(ray_address)
+    raise ValueError(f"unknown batch executor {kind!r}; expected 'thread', 'inline' or 'ray'")

@@ -68,7 +68,7 @@ class FactorGraphEstimator:
 
     def __init__(self, cfg: FgoConfig | None = None, executor: BatchExecutor | None = None) -> None:
         self.cfg = cfg or FgoConfig()
-        self._executor = executor or make_executor(self.cfg.batch.executor)
+        self._executor = executor or make_executor(self.cfg.batch.executor, self.cfg.batch.ray_address)
         self.graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()  # latest estimate of every key
         self._isam = self._new_isam(self.cfg.isam2.factorization)

@@ -1,0 +1,228 @@
+"""The full re-solve as a Ray task: a ``BatchJob`` made into plain bytes, solved on a worker.
+
+What GTSAM's Python wrapper (4.3) can carry, checked on the estimator's graphs:
+
+* ``NonlinearFactorGraph.serialize()`` / ``deserialize()`` (and pickling, which uses them) work
+  for ``PseudorangeFactor``, ``DopplerFactor``, ``PriorFactorPoint3`` / ``PriorFactorDouble``,
+  ``BetweenFactorPoint3`` with Gaussian, isotropic and robust (Cauchy, Huber, ...) noise models.
+* They fail ("unregistered class") for a ``Values`` holding ``double`` (the clock keys), hence
+  for every ``LinearContainerFactor`` (its linearisation point holds the clock doubles), and for
+  ``WnoaMotionFactorPoint3`` (not registered, and no accessor for its parameters).
+
+So values travel as plain arrays (``Point3`` and ``double`` keys, exact float64), and the two
+linear factor kinds travel as their linearisation at the job's initial values (a
+``JacobianFactor`` / ``HessianFactor``, which serialise), rebuilt on the worker as a
+``LinearContainerFactor`` anchored at the same values. For a linear factor that is the same
+factor: its error agrees to rounding (1e-12 relative), so a re-solve on Ray matches the thread
+executor's to far below a millimetre, not bit for bit. Any other factor type that does not
+serialise raises :class:`RemoteSolveError` at submission, and :class:`RayExecutor` then solves
+that job in its local thread and says so in the log (never silently).
+
+Ray is imported only here and only when a ``RayExecutor`` is made (``fgo.batch.executor: ray``).
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, fields
+
+import gtsam
+import numpy as np
+
+from .executor import BatchJob, BatchResult, solve
+
+log = logging.getLogger("urbannav_gtsam.estimator")
+
+#: Single-threaded numeric libraries in a Ray worker (one task = one CPU).
+SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                     "TBB_NUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
+
+_LINEAR_KINDS = ("LinearContainerFactor", "WnoaMotionFactorPoint3")
+
+
+class RemoteSolveError(RuntimeError):
+    """A job that cannot be sent to a Ray worker (a factor type that does not serialise)."""
+
+
+# ---------------------------------------------------------------------- codec
+def encode_values(values: gtsam.Values) -> dict:
+    """``Values`` of ``Point3`` and ``double`` keys as arrays (exact float64)."""
+    p_keys, p_vals, d_keys, d_vals = [], [], [], []
+    for key in values.keys():  # noqa: SIM118 - gtsam.Values is not iterable
+        point_first = chr(gtsam.Symbol(key).chr()) in "xv"  # positions, velocities (factors.keys)
+        for is_point in ((True, False) if point_first else (False, True)):
+            try:
+                if is_point:
+                    p_vals.append(values.atPoint3(key))
+                    p_keys.append(key)
+                else:
+                    d_vals.append(values.atDouble(key))
+                    d_keys.append(key)
+                break
+            except RuntimeError:
+                continue
+        else:
+            raise RemoteSolveError(f"value {gtsam.Symbol(key).string()} is neither a Point3 nor a double")
+    return {"p_keys": np.array(p_keys, np.uint64), "p_vals": np.array(p_vals, float).reshape(-1, 3),
+            "d_keys": np.array(d_keys, np.uint64), "d_vals": np.array(d_vals, float)}
+
+
+def decode_values(data: dict) -> gtsam.Values:
+    out = gtsam.Values()
+    for key, v in zip(data["p_keys"].tolist(), data["p_vals"]):
+        out.insert(int(key), np.array(v))
+    for key, v in zip(data["d_keys"].tolist(), data["d_vals"].tolist()):
+        out.insert(int(key), float(v))
+    return out
+
+
+def encode_graph(graph: gtsam.NonlinearFactorGraph, at: gtsam.Values) -> dict:
+    """The graph as serialised text: the factors that serialise as one graph, the linear ones
+    (see the module docstring) as their Gaussian factors linearised ``at`` the given values."""
+    plain = gtsam.NonlinearFactorGraph()
+    order: list[tuple[str, int]] = []  # ("p", index in plain) | ("j"/"h", index in linear)
+    jac, hes = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if type(f).__name__ in _LINEAR_KINDS:
+            g = f.linearize(at)
+            if isinstance(g, gtsam.JacobianFactor):
+                order.append(("j", jac.size()))
+                jac.add(g)
+            else:
+                order.append(("h", hes.size()))
+                hes.add(g)
+        else:
+            order.append(("p", plain.size()))
+            plain.add(f)
+    try:
+        text = plain.serialize()
+    except RuntimeError as exc:
+        kinds = sorted({type(plain.at(i)).__name__ for i in range(plain.size())} - _serialisable_kinds(plain))
+        raise RemoteSolveError(f"factor types that do not serialise: {', '.join(kinds) or 'unknown'} ({exc})") from exc
+    return {"plain": text, "jacobian": jac.serialize() if jac.size() else "",
+            "hessian": hes.serialize() if hes.size() else "", "order": order}
+
+
+def _serialisable_kinds(graph: gtsam.NonlinearFactorGraph) -> set[str]:
+    ok, bad = set(), set()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        name = type(f).__name__
+        if name in ok or name in bad:
+            continue
+        one = gtsam.NonlinearFactorGraph()
+        one.add(f)
+        try:
+            one.serialize()
+            ok.add(name)
+        except RuntimeError:
+            bad.add(name)
+    return ok
+
+
+def decode_graph(data: dict, at: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+    plain = gtsam.NonlinearFactorGraph()
+    plain.deserialize(data["plain"])
+    linear = {}
+    for kind, name in (("j", "jacobian"), ("h", "hessian")):
+        g = gtsam.GaussianFactorGraph()
+        if data[name]:
+            g.deserialize(data[name])
+        linear[kind] = g
+    out = gtsam.NonlinearFactorGraph()
+    for kind, i in data["order"]:
+        if kind == "p":
+            out.add(plain.at(i))
+        else:
+            gf = linear[kind].at(i)
+            out.add(gtsam.LinearContainerFactor(gf, at))  # keeps only the factor's keys of ``at``
+    return out
+
+
+def encode_job(job: BatchJob) -> dict:
+    settings = {f.name: getattr(job, f.name) for f in fields(job) if f.name not in ("graph", "initial")}
+    return {"graph": encode_graph(job.graph, job.initial), "initial": encode_values(job.initial), "settings": settings}
+
+
+def decode_job(data: dict) -> BatchJob:
+    initial = decode_values(data["initial"])
+    return BatchJob(graph=decode_graph(data["graph"], initial), initial=initial, **data["settings"])
+
+
+def encode_result(r: BatchResult) -> dict:
+    return {"values": encode_values(r.values), "last_epoch": r.last_epoch, "runtime_s": r.runtime_s,
+            "error_before": r.error_before, "error_after": r.error_after, "iterations": r.iterations,
+            "weights": r.weights}
+
+
+def decode_result(data: dict) -> BatchResult:
+    return BatchResult(decode_values(data["values"]), data["last_epoch"], data["runtime_s"], data["error_before"],
+                       data["error_after"], data["iterations"], data["weights"])
+
+
+def solve_encoded(data: dict) -> dict:
+    """What the Ray task runs: decode, solve (``executor.solve``), encode."""
+    return encode_result(solve(decode_job(data)))
+
+
+# ---------------------------------------------------------------------- Ray
+def ensure_ray(address: str | None = None) -> None:
+    """Join Ray: the running session if there is one, else ``address`` (``auto``,
+    ``ray://host:port``), else a new local Ray on this machine."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING,
+                 runtime_env={"env_vars": dict(SINGLE_THREAD_ENV)})
+
+
+@dataclass
+class _Remote:
+    fn: object = None
+
+
+_REMOTE = _Remote()
+
+
+def _remote_solve():
+    if _REMOTE.fn is None:
+        import ray
+
+        _REMOTE.fn = ray.remote(num_cpus=1, max_retries=0)(solve_encoded)
+    return _REMOTE.fn
+
+
+class RayExecutor:
+    """Each re-solve is one Ray task (``num_cpus=1``); a local thread waits for it and decodes
+    the result, so the estimator sees the same ``Future`` of a ``BatchResult`` as with
+    ``ThreadExecutor``."""
+
+    def __init__(self, address: str | None = None) -> None:
+        ensure_ray(address)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ray-resolve")
+        self._warned = False
+
+    def submit(self, job: BatchJob) -> Future:
+        try:
+            payload = encode_job(job)
+        except RemoteSolveError as exc:
+            if not self._warned:
+                log.warning("re-solve not sent to Ray (%s): solved in a local thread instead", exc)
+                self._warned = True
+            return self._pool.submit(solve, job)
+        ref = _remote_solve().remote(payload)
+        return self._pool.submit(self._wait, ref)
+
+    @staticmethod
+    def _wait(ref) -> BatchResult:
+        import ray
+
+        try:
+            return decode_result(ray.get(ref))
+        except ray.exceptions.RayError as exc:  # the estimator logs it and keeps its iSAM2 estimate
+            raise RuntimeError(f"Ray re-solve failed: {exc}") from exc
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True)
