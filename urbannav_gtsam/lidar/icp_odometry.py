@@ -48,6 +48,7 @@ class IcpConfig(BaseModel):
     max_speed_mps: float = Field(25.0, gt=0, description="a faster step between used scans is a failed registration")
     max_iterations: int = Field(50, ge=5, description="ICP iterations per scan (KISS-ICP's default is 500)")
     max_points_per_voxel: int = Field(20, ge=1)
+    max_threads: int = Field(0, ge=0, description="KISS-ICP registration threads; 0 = every core (a sweep job sets 1)")
     vertical_sigma_m: float = Field(
         3.0, gt=0, description="vertical sigma per odometry step [m]: a level VLP-16 at 30 m sees no ground, and "
         "KISS-ICP's vertical steps on the simulator are poor (0.4-1.7 m RMS per 1 s) whatever the scan's vertical "
@@ -99,6 +100,7 @@ def _new_icp(cfg: IcpConfig):
     kc.mapping.voxel_size = cfg.voxel_size_m
     kc.mapping.max_points_per_voxel = cfg.max_points_per_voxel
     kc.registration.max_num_iterations = cfg.max_iterations
+    kc.registration.max_num_threads = cfg.max_threads
     return KissICP(kc)
 
 
