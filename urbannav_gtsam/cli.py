@@ -1,10 +1,12 @@
-"""Command line: ``urbannav replay``, ``urbannav simulate``, ``urbannav evaluate``, ``urbannav configs``."""
+"""Command line: ``urbannav replay``, ``urbannav simulate``, ``urbannav evaluate``, ``urbannav batch``,
+``urbannav configs``."""
 
 from __future__ import annotations
 
 import logging
 import sys
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -185,6 +187,46 @@ def evaluate(
     for note in ev.notes:
         typer.echo(f"note: {note}", err=True)
     typer.echo(f"wrote {ev.markdown_path}, {ev.html_path} and {', '.join(ev.plots)} in {ev.out_dir}/")
+
+
+@app.command()
+def batch(
+    spec: Annotated[Path, typer.Argument(help="sweep spec (YAML): datasets (paths, or simulate entries with "
+                                         "seeds) x configs")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="batch folder: jobs/<id>/, datasets/, batch.csv, "
+                                      "summary.md")],
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster to join ('auto', "
+                                                "'ray://host:port'); default: a local Ray on this machine")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", min=1, help="jobs at once (a local Ray gets this "
+                                                "many CPUs; default: all)")] = None,
+    job_timeout_s: Annotated[float | None, typer.Option("--job-timeout-s", min=0.0,
+                                                        help="cancel a job running longer than this [s]")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+) -> None:
+    """Run a sweep of replays on Ray; exit 0 when every job is ok, 1 when some failed or timed out."""
+    from .batch import SpecError, load_spec
+    from .batch.runner import run_batch
+
+    _setup_logging(False, None)
+    try:
+        loaded = load_spec(spec)
+    except SpecError as exc:
+        for line in str(exc).splitlines():
+            typer.echo(f"error: {line}", err=True)
+        raise typer.Exit(2) from exc
+    try:
+        outcome = run_batch(loaded, out, address=address, workers=workers, job_timeout_s=job_timeout_s,
+                            progress=progress)
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted: finished jobs are in {out}/; run the same command again to resume", err=True)
+        raise typer.Exit(130) from None
+    n = len(outcome.jobs)
+    typer.echo(f"{n} jobs ({outcome.skipped} already done): {outcome.count('ok')} ok, {outcome.count('failed')} failed, "
+               f"{outcome.count('timeout')} timeout -> {outcome.csv_path}, {outcome.summary_path}")
+    for note in outcome.notes:
+        typer.echo(f"note: {note}", err=True)
+    if not outcome.all_ok:
+        raise typer.Exit(1)
 
 
 @app.command()
