@@ -135,17 +135,17 @@ def _line_of(root: yaml.Node | None, loc: tuple) -> int | None:
     """The 1-based line of the YAML node at pydantic error location ``loc`` (the deepest that exists)."""
     node, line = root, (root.start_mark.line + 1) if root is not None else None
     for part in loc:
-        nxt = None
+        nxt = at = None
         if isinstance(node, yaml.MappingNode):
             for k, v in node.value:
                 if isinstance(k, yaml.ScalarNode) and k.value == str(part):
-                    nxt = v
+                    nxt, at = v, k  # the key's line: a block mapping's value starts on the next one
                     break
         elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
-            nxt = node.value[part]
+            nxt = at = node.value[part]
         if nxt is None:
             break
-        node, line = nxt, nxt.start_mark.line + 1
+        node, line = nxt, at.start_mark.line + 1
     return line
 
 
