@@ -88,14 +88,14 @@ def main() -> None:
 
     import ray
 
-    from urbannav_gtsam.batch.runner import _ensure_ray
+    from urbannav_gtsam.estimator.remote import ensure_ray
 
     with tempfile.TemporaryDirectory(prefix="bench_batch_") as tmp:
         root = Path(tmp)
         t0 = time.perf_counter()
         data = _simulate(root / "data", list(range(8)), args.duration_s)
         print(f"simulated 8 flights of {args.duration_s:.0f} s (no LiDAR) in {time.perf_counter() - t0:.1f} s")
-        _ensure_ray(None, 2)  # one local Ray with 2 CPUs for every measurement below
+        ensure_ray(None, 2)  # one local Ray with 2 CPUs for every measurement below
         _sweep(_spec(root, "warmup", data[:2]), root / "warmup", 2)  # start both workers, import the package
         t1, rt1 = _sweep(_spec(root, "one", data), root / "w1", 1)
         t2, rt2 = _sweep(_spec(root, "two", data), root / "w2", 2)

@@ -82,8 +82,9 @@ def ray_local():
     """One local Ray session (2 CPUs, no dashboard) shared by every test that needs Ray."""
     ray = pytest.importorskip("ray")
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING,
-                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}})
+        from urbannav_gtsam.estimator.remote import ensure_ray
+
+        ensure_ray(None, num_cpus=2)  # local, no dashboard, single-threaded workers
     yield ray
     ray.shutdown()
 

@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
-from ..estimator.remote import SINGLE_THREAD_ENV
+from ..estimator.remote import ensure_ray
 from ..outputs import atomic_write_text
 from .jobs import (
     JOB_FILE,
@@ -71,22 +70,6 @@ def _record(job: Job, out: Path, status: str, error: str | None = None, **extra)
     return json.loads(json.dumps(rec, default=str))
 
 
-def _ensure_ray(address: str | None, workers: int | None):
-    import ray
-
-    if ray.is_initialized():
-        return ray, False
-    env = dict(SINGLE_THREAD_ENV)
-    kwargs: dict = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": False}
-    if address is None:
-        # local workers import this very package (a source checkout need not be installed)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
-        kwargs["num_cpus"] = workers or os.cpu_count() or 1
-    ray.init(address=address, runtime_env={"env_vars": env}, **kwargs)
-    return ray, True
-
-
 def run_batch(spec: LoadedSpec, out: Path, *, address: str | None = None, workers: int | None = None,
               job_timeout_s: float | None = None, progress: bool = True, plots: bool = True) -> BatchOutcome:
     """Run every job of ``spec`` not already done into ``out``; write batch.csv and summary.md."""
@@ -116,7 +99,9 @@ def run_batch(spec: LoadedSpec, out: Path, *, address: str | None = None, worker
 
 
 def _run(pending: deque[Job], out: Path, outcome: BatchOutcome, address, workers, job_timeout_s, progress, tqdm) -> None:
-    ray, started = _ensure_ray(address, workers)
+    import ray
+
+    started = ensure_ray(address, workers)
     records = outcome.records
     try:
         sim_task = ray.remote(num_cpus=1, max_retries=0)(make_dataset)

@@ -24,8 +24,10 @@ Ray is imported only here and only when a ``RayExecutor`` is made (``fgo.batch.e
 from __future__ import annotations
 
 import logging
+import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -168,14 +170,25 @@ def solve_encoded(data: dict) -> dict:
 
 
 # ---------------------------------------------------------------------- Ray
-def ensure_ray(address: str | None = None) -> None:
-    """Join Ray: the running session if there is one, else ``address`` (``auto``,
-    ``ray://host:port``), else a new local Ray on this machine."""
+def ensure_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
+    """Join Ray: the session this process already has, else ``address`` (``auto``: the cluster
+    of ``ray start`` on this machine, ``ray://host:port``: a remote one), else a new local Ray
+    with ``num_cpus`` CPUs (default all). Workers run single-threaded numeric libraries; local
+    ones import this very package (a source checkout need not be installed). Returns whether
+    Ray was started or joined here (then the caller shuts it down)."""
     import ray
 
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING,
-                 runtime_env={"env_vars": dict(SINGLE_THREAD_ENV)})
+    if ray.is_initialized():
+        return False
+    env = dict(SINGLE_THREAD_ENV)
+    kwargs: dict = {}
+    if address is None:
+        root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
+        kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
+    ray.init(address=address or "local", runtime_env={"env_vars": env}, include_dashboard=False,
+             logging_level=logging.WARNING, log_to_driver=False, **kwargs)
+    return True
 
 
 @dataclass
