@@ -13,6 +13,7 @@ Run: ``python scripts/bench_batch.py [--duration-s 90] [--repeats 5]``.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
@@ -77,7 +78,15 @@ def _resolve_latency(dataset: Path, repeats: int) -> tuple[float, float, int]:
         ex.shutdown()
         return statistics.median(times[1:])  # the first warms the worker up
 
-    return latency(ThreadExecutor()), latency(RayExecutor()), est.graph.size()
+    from urbannav_gtsam.estimator.remote import decode_job, encode_job
+
+    j = job()
+    t0 = time.perf_counter()
+    payload = encode_job(j)
+    t1 = time.perf_counter()
+    decode_job(payload)
+    codec = (t1 - t0, time.perf_counter() - t1)
+    return latency(ThreadExecutor()), latency(RayExecutor()), est.graph.size(), codec
 
 
 def main() -> None:
@@ -113,9 +122,12 @@ def main() -> None:
         print(f"Ray per-task overhead (no-op round trip): {rt * 1e3:.2f} ms = {rt / statistics.mean(rt1):.4f} of a "
               f"mean job")
 
-        thread_s, ray_s, factors = _resolve_latency(data[0], args.repeats)
+        thread_s, ray_s, factors, (enc, dec) = _resolve_latency(data[0], args.repeats)
         print(f"re-solve of a {factors}-factor graph: thread {thread_s * 1e3:.1f} ms, ray {ray_s * 1e3:.1f} ms; "
-              f"ray / thread latency = {ray_s / thread_s:.2f}x")
+              f"ray / thread latency = {ray_s / thread_s:.2f}x (of it: encode {enc * 1e3:.1f} ms, decode on the "
+              f"worker {dec * 1e3:.1f} ms)")
+        print(f"load average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+              "(other processes share the cores: the speed-up is only meaningful on an idle machine)")
         ray.shutdown()
 
 
