@@ -49,6 +49,9 @@ def test_spec_errors_name_file_and_line(tmp_path: Path) -> None:
     p = _spec(tmp_path, "datasets:\n  - path: x\nconfigs:\n  - gnss_fgo\n  - no_such_preset\n")
     with pytest.raises(SpecError, match=r"spec.yaml:5: configs.1: config 'no_such_preset' not found"):
         load_spec(p)
+    p = _spec(tmp_path, "datasets:\n  - path: x\n  - path: y\n  - path: x\nconfigs: [gnss_fgo]\n")
+    with pytest.raises(SpecError, match=r"spec.yaml:4: datasets.2: the same entry as datasets.0"):
+        load_spec(p)
     p = _spec(tmp_path, "datasets: [\n")
     with pytest.raises(SpecError, match=r"spec.yaml:2: not valid YAML"):
         load_spec(p)

@@ -194,4 +194,10 @@ def load_spec(path: Path) -> LoadedSpec:
             msg = e["msg"].removeprefix("Value error, ")
             problems.append((_line_of(root, loc), f"{where}: {msg}" if where else msg))
         raise SpecError(path, problems) from exc
+    seen: dict[str, int] = {}
+    for i, entry in enumerate(spec.datasets):
+        dump = entry.model_dump_json()
+        if dump in seen:  # the same jobs twice would share one job folder
+            raise SpecError(path, [(_line_of(root, ("datasets", i)), f"datasets.{i}: the same entry as datasets.{seen[dump]}")])
+        seen[dump] = i
     return LoadedSpec(path, spec, _load_configs(path, spec, root))
