@@ -57,3 +57,29 @@ def test_replay_with_ray_executor_matches_thread(short_flight, ray_local, caplog
     for a, b in zip(thread.online, ray_.online):
         assert np.linalg.norm(a.pos_ecef_m - b.pos_ecef_m) < 1e-6
     assert not ray_.estimators[0].recoveries  # no re-solve failed over to the iSAM2 estimate
+
+
+def test_a_factor_that_does_not_round_trip_is_solved_locally(ray_local, caplog) -> None:
+    """GTSAM's Tukey kernel comes back from serialisation with another threshold: the Ray
+    executor refuses to send it, solves that job in its local thread and says so."""
+    from urbannav_gtsam.estimator.remote import (
+        RayExecutor,
+        RemoteSolveError,
+        encode_job,
+    )
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(F.position(F.X(0), np.zeros(3), np.eye(3)))
+    graph.add(F.between_point3(F.X(0), F.X(1), np.ones(3), np.eye(3) * 0.1, kernel="tukey", kernel_k=3.0))
+    values = gtsam.Values()
+    values.insert(F.X(0), np.full(3, 0.5))
+    values.insert(F.X(1), np.array([2.0, 0.0, 1.0]))
+    job = BatchJob(graph, values, 1)
+    with pytest.raises(RemoteSolveError, match="Tukey"):
+        encode_job(job)
+    ex = RayExecutor()
+    got = ex.submit(job).result()
+    ex.shutdown()
+    want = solve(BatchJob(graph, gtsam.Values(values), 1))
+    assert "solved in a local thread" in caplog.text
+    np.testing.assert_allclose(got.values.atPoint3(F.X(1)), want.values.atPoint3(F.X(1)), atol=1e-9)

@@ -9,14 +9,18 @@ What GTSAM's Python wrapper (4.3) can carry, checked on the estimator's graphs:
   for every ``LinearContainerFactor`` (its linearisation point holds the clock doubles), and for
   ``WnoaMotionFactorPoint3`` (not registered, and no accessor for its parameters).
 
+* The ``Tukey`` M-estimator serialises but comes back with another threshold (a different
+  error); Cauchy, Huber and DCS come back exact.
+
 So values travel as plain arrays (``Point3`` and ``double`` keys, exact float64), and the two
 linear factor kinds travel as their linearisation at the job's initial values (a
 ``JacobianFactor`` / ``HessianFactor``, which serialise), rebuilt on the worker as a
 ``LinearContainerFactor`` anchored at the same values. For a linear factor that is the same
-factor: its error agrees to rounding (1e-12 relative), so a re-solve on Ray matches the thread
-executor's to far below a millimetre, not bit for bit. Any other factor type that does not
-serialise raises :class:`RemoteSolveError` at submission, and :class:`RayExecutor` then solves
-that job in its local thread and says so in the log (never silently).
+factor (its error agrees to rounding); on the simulator's GNSS graphs the LM re-solve on Ray
+came out identical to the thread's. The first factor of every other kind (class, noise model,
+M-estimator) is checked once per process: serialised alone and its error compared. A kind
+that fails raises :class:`RemoteSolveError` at submission, and :class:`RayExecutor` then
+solves that job in its local thread and says so in the log (never silently).
 
 Ray is imported only here and only when a ``RayExecutor`` is made (``fgo.batch.executor: ray``).
 """
@@ -96,32 +100,41 @@ def encode_graph(graph: gtsam.NonlinearFactorGraph, at: gtsam.Values) -> dict:
                 order.append(("h", hes.size()))
                 hes.add(g)
         else:
+            _check_round_trip(f, at)
             order.append(("p", plain.size()))
             plain.add(f)
-    try:
-        text = plain.serialize()
-    except RuntimeError as exc:
-        kinds = sorted({type(plain.at(i)).__name__ for i in range(plain.size())} - _serialisable_kinds(plain))
-        raise RemoteSolveError(f"factor types that do not serialise: {', '.join(kinds) or 'unknown'} ({exc})") from exc
-    return {"plain": text, "jacobian": jac.serialize() if jac.size() else "",
+    return {"plain": plain.serialize(), "jacobian": jac.serialize() if jac.size() else "",
             "hessian": hes.serialize() if hes.size() else "", "order": order}
 
 
-def _serialisable_kinds(graph: gtsam.NonlinearFactorGraph) -> set[str]:
-    ok, bad = set(), set()
-    for i in range(graph.size()):
-        f = graph.at(i)
-        name = type(f).__name__
-        if name in ok or name in bad:
-            continue
+#: factor kind (class, noise model, M-estimator) -> None if it round-trips, else why not
+_ROUND_TRIP: dict[tuple[str, str | None, str | None], str | None] = {}
+
+
+def _signature(f) -> tuple[str, str | None, str | None]:
+    nm = f.noiseModel() if hasattr(f, "noiseModel") else None
+    est = type(nm.robust()).__name__ if isinstance(nm, gtsam.noiseModel.Robust) else None
+    return type(f).__name__, (type(nm).__name__ if nm is not None else None), est
+
+
+def _check_round_trip(f, at: gtsam.Values) -> None:
+    """The first factor of each kind is serialised alone and its error compared at ``at``: a
+    kind that does not serialise, or comes back different, raises :class:`RemoteSolveError`
+    (found so: GTSAM 4.3's ``Tukey`` M-estimator comes back with another threshold)."""
+    sig = _signature(f)
+    if sig not in _ROUND_TRIP:
         one = gtsam.NonlinearFactorGraph()
         one.add(f)
         try:
-            one.serialize()
-            ok.add(name)
-        except RuntimeError:
-            bad.add(name)
-    return ok
+            back = gtsam.NonlinearFactorGraph()
+            back.deserialize(one.serialize())
+            e0, e1 = f.error(at), back.at(0).error(at)
+            _ROUND_TRIP[sig] = None if abs(e0 - e1) <= 1e-9 * max(1.0, abs(e0)) else f"error {e0:g} comes back as {e1:g}"
+        except RuntimeError as exc:
+            _ROUND_TRIP[sig] = str(exc)
+    why = _ROUND_TRIP[sig]
+    if why is not None:
+        raise RemoteSolveError(f"{' / '.join(x for x in sig if x)} does not serialise faithfully: {why}")
 
 
 def decode_graph(data: dict, at: gtsam.Values) -> gtsam.NonlinearFactorGraph:
