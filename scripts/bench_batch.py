@@ -40,7 +40,7 @@ def _spec(root: Path, name: str, paths: list[Path]) -> Path:
     return p
 
 
-def _sweep(spec: Path, out: Path, workers: int) -> tuple[float, list[float]]:
+def _sweep(spec: Path, out: Path, workers: int) -> tuple[float, list[float], float]:
     from urbannav_gtsam.batch import load_spec
     from urbannav_gtsam.batch.runner import run_batch
 
@@ -50,7 +50,8 @@ def _sweep(spec: Path, out: Path, workers: int) -> tuple[float, list[float]]:
     bad = [j.id for j in res.jobs if res.records[j.id]["status"] != "ok"]
     if bad:
         raise SystemExit(f"jobs failed: {bad}")
-    return wall, [res.records[j.id]["runtime_s"] for j in res.jobs]
+    return (wall, [res.records[j.id]["runtime_s"] for j in res.jobs],
+            sum(res.records[j.id]["cpu_s"] for j in res.jobs))
 
 
 def _resolve_latency(dataset: Path, repeats: int) -> tuple[float, float, int]:
@@ -106,11 +107,13 @@ def main() -> None:
         print(f"simulated 8 flights of {args.duration_s:.0f} s (no LiDAR) in {time.perf_counter() - t0:.1f} s")
         ensure_ray(None, 2)  # one local Ray with 2 CPUs for every measurement below
         _sweep(_spec(root, "warmup", data[:2]), root / "warmup", 2)  # start both workers, import the package
-        t1, rt1 = _sweep(_spec(root, "one", data), root / "w1", 1)
-        t2, rt2 = _sweep(_spec(root, "two", data), root / "w2", 2)
+        t1, rt1, cpu1 = _sweep(_spec(root, "one", data), root / "w1", 1)
+        t2, rt2, cpu2 = _sweep(_spec(root, "two", data), root / "w2", 2)
         print(f"8 jobs, 1 worker: {t1:.2f} s (mean job {statistics.mean(rt1):.2f} s); "
               f"2 workers: {t2:.2f} s (mean job {statistics.mean(rt2):.2f} s)")
         print(f"speed-up 2 vs 1 worker: {t1 / t2:.2f}x (target >= 1.7)")
+        print(f"CPU the jobs got per second of the sweep: {cpu1 / t1:.2f} cores with 1 worker, {cpu2 / t2:.2f} with 2 "
+              f"(job CPU time {cpu1:.1f} s vs {cpu2:.1f} s)")
 
         noop = ray.remote(num_cpus=1)(lambda: None)
         ray.get(noop.remote())

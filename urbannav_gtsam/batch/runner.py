@@ -148,7 +148,7 @@ def _run(pending: deque[Job], out: Path, outcome: BatchOutcome, address, workers
                         rs = replay_status(j.dir(out))
                         if rs != "complete":
                             status, error = "failed", f"the replay's run.json status is {rs!r}"
-                    finish(j, status, error, t0, runtime_s=res.get("runtime_s"))
+                    finish(j, status, error, t0, runtime_s=res.get("runtime_s"), cpu_s=res.get("cpu_s"))
                 now = time.monotonic()
                 for ref, item in list(inflight.items()):
                     j, dep, t0 = item

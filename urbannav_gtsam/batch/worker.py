@@ -58,9 +58,10 @@ def make_dataset(source: DatasetSource) -> dict:
 
 def run_job(job: Job, out: Path, dataset: dict | None = None) -> dict:
     """Replay ``job`` into ``out/jobs/<id>``; ``dataset``: the result of :func:`make_dataset`
-    for a simulated dataset. Returns ``{"status": "ok" | "failed", "error", "runtime_s"}``
-    (runtime: the job's wall time on the worker [s], from opening the data to the last file)."""
-    t0 = time.perf_counter()
+    for a simulated dataset. Returns ``{"status": "ok" | "failed", "error", "runtime_s", "cpu_s"}``
+    (runtime: the job's wall time on the worker [s], from opening the data to the last file;
+    cpu: the worker process's CPU time over it [s])."""
+    t0, c0 = time.perf_counter(), time.process_time()
     job_dir = job.dir(out)
     job_dir.mkdir(parents=True, exist_ok=True)
     if dataset is not None and not dataset["ok"]:
@@ -72,7 +73,7 @@ def run_job(job: Job, out: Path, dataset: dict | None = None) -> dict:
     root.addHandler(handler)
     root.setLevel(logging.INFO)
     try:
-        return {**_replay(job, job_dir), "runtime_s": time.perf_counter() - t0}
+        return {**_replay(job, job_dir), "runtime_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
     except Exception as exc:  # noqa: BLE001 - a failing job is a row, the sweep goes on
         logging.getLogger("urbannav_gtsam.batch").error("job %s failed:\n%s", job.id, traceback.format_exc())
         return {"status": "failed", "error": _message(exc), "runtime_s": time.perf_counter() - t0}
