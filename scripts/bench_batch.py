@@ -2,12 +2,13 @@
 
 1. Speed-up: the same 8 short jobs (simulated flights without LiDAR, gnss_fgo) through
    ``run_batch`` with 1 and with 2 workers on one local Ray (each task ``num_cpus=1``,
-   single-threaded); speed-up = time(1 worker) / time(2 workers). Target >= 1.7 on 2 cores.
+   single-threaded), interleaved ``--rounds`` times; speed-up = best time(1 worker) / best
+   time(2 workers). Target >= 1.7 on 2 idle cores.
 2. Ray's per-task overhead: the round trip of a no-op task, against the mean job time.
 3. The periodic re-solve through ``RayExecutor`` (serialise, task, decode) against
    ``ThreadExecutor`` on the same graph: latency ratio, submit to result.
 
-Run: ``python scripts/bench_batch.py [--duration-s 90] [--repeats 5]``.
+Run: ``python scripts/bench_batch.py [--duration-s 90] [--repeats 5] [--rounds 2]``.
 """
 
 from __future__ import annotations
@@ -94,6 +95,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration-s", type=float, default=90.0, help="flight length per job [s]")
     ap.add_argument("--repeats", type=int, default=5, help="re-solves per executor")
+    ap.add_argument("--rounds", type=int, default=2, help="1- and 2-worker sweeps, interleaved; the best of each")
     args = ap.parse_args()
 
     import ray
@@ -107,8 +109,11 @@ def main() -> None:
         print(f"simulated 8 flights of {args.duration_s:.0f} s (no LiDAR) in {time.perf_counter() - t0:.1f} s")
         ensure_ray(None, 2)  # one local Ray with 2 CPUs for every measurement below
         _sweep(_spec(root, "warmup", data[:2]), root / "warmup", 2)  # start both workers, import the package
-        t1, rt1, cpu1 = _sweep(_spec(root, "one", data), root / "w1", 1)
-        t2, rt2, cpu2 = _sweep(_spec(root, "two", data), root / "w2", 2)
+        runs: dict[int, list] = {1: [], 2: []}
+        for r in range(args.rounds):  # interleaved, best of each: the machine's other load drifts
+            for w in (1, 2):
+                runs[w].append(_sweep(_spec(root, f"w{w}", data), root / f"w{w}-{r}", w))
+        (t1, rt1, cpu1), (t2, rt2, cpu2) = min(runs[1]), min(runs[2])
         print(f"8 jobs, 1 worker: {t1:.2f} s (mean job {statistics.mean(rt1):.2f} s); "
               f"2 workers: {t2:.2f} s (mean job {statistics.mean(rt2):.2f} s)")
         print(f"speed-up 2 vs 1 worker: {t1 / t2:.2f}x (target >= 1.7)")
