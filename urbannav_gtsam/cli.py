@@ -206,6 +206,7 @@ def batch(
     """Run a sweep of replays on Ray; exit 0 when every job is ok, 1 when some failed or timed out."""
     from .batch import SpecError, load_spec
     from .batch.runner import run_batch
+    from .estimator.remote import RayUnavailableError
 
     _setup_logging(False, None)
     try:
@@ -217,6 +218,9 @@ def batch(
     try:
         outcome = run_batch(loaded, out, address=address, workers=workers, job_timeout_s=job_timeout_s,
                             progress=progress)
+    except RayUnavailableError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
     except KeyboardInterrupt:
         typer.echo(f"interrupted: finished jobs are in {out}/; run the same command again to resume", err=True)
         raise typer.Exit(130) from None

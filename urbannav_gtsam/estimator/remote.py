@@ -47,6 +47,10 @@ SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_N
 _LINEAR_KINDS = ("LinearContainerFactor", "WnoaMotionFactorPoint3")
 
 
+class RayUnavailableError(RuntimeError):
+    """Ray could not be started or the cluster at the given address could not be joined."""
+
+
 class RemoteSolveError(RuntimeError):
     """A job that cannot be sent to a Ray worker (a factor type that does not serialise)."""
 
@@ -199,8 +203,12 @@ def ensure_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
         kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
-    ray.init(address=address or "local", runtime_env={"env_vars": env}, include_dashboard=False,
-             logging_level=logging.WARNING, log_to_driver=False, **kwargs)
+    try:
+        ray.init(address=address or "local", runtime_env={"env_vars": env}, include_dashboard=False,
+                 logging_level=logging.WARNING, log_to_driver=False, **kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise RayUnavailableError(f"cannot {'join Ray at ' + repr(address) if address else 'start a local Ray'}: "
+                                  f"{' '.join(str(exc).split())}") from exc
     return True
 
 
