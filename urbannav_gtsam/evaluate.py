@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from urbannav_gtsam.datasets.base import Dataset
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.geodesy import LocalFrame
 from urbannav_gtsam.metrics import ACCURACY_KEYS, accuracy_stats, epoch_errors_enu
 from urbannav_gtsam.outputs import SATELLITES_HEADER, read_trajectory_csv
@@ -53,7 +54,7 @@ PLOT_FILES = ("top_view.png", "error_vs_time.png", "error_cdf.png", "satellites.
 _REGION_COLOURS = ("#fde0c5", "#c9e4f5", "#d5efcf", "#eadcf2", "#f9f3c2", "#f6d0d9")
 
 
-class EvaluationError(ValueError):
+class EvaluationError(UrbanNavError):
     """A run folder that is missing or is no run output, or a dataset that cannot be opened."""
 
 
@@ -86,10 +87,19 @@ class Evaluation:
 
 # ------------------------------------------------------------------------------------ reading
 def _read_json(path: Path) -> dict:
+    """A JSON object from ``path``; :class:`EvaluationError` for unreadable, non-UTF-8 or
+    non-JSON files and for JSON that is not an object (a list, a string)."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise EvaluationError(f"{path}: not UTF-8 text (binary? byte {exc.start}): not a file written by "
+                              "`urbannav replay`") from exc
     except (OSError, json.JSONDecodeError) as exc:
         raise EvaluationError(f"{path}: cannot read JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise EvaluationError(f"{path}: expected a JSON object as `urbannav replay` writes, got a "
+                              f"{type(doc).__name__}")
+    return doc
 
 
 def read_satellites_csv(path: Path) -> dict[str, np.ndarray]:
@@ -557,6 +567,11 @@ def evaluate(run_dirs: list[Path | str], out: Path | str | None = None,
     runs = [load_run(p) for p in run_dirs]
     _unique_names(runs)
     notes: list[str] = []
+    for r in runs:  # run.json status (written "running" first, then complete / interrupted / failed)
+        status = (r.run_info or {}).get("status")
+        if status is not None and status != "complete":
+            notes.append(f"{r.name} ({r.path}): run.json status is {status!r}, not 'complete': its outputs may be "
+                         "partial")
     ds = _open_dataset(dataset, runs, notes)
     truth = ds.truth if ds is not None and ds.truth is not None and len(ds.truth) else None
     regions = _truth_regions(truth, runs) if truth is not None else None

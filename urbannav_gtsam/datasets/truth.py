@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.geodesy import LocalFrame, lla_to_ecef
 from urbannav_gtsam.records import SECONDS_PER_WEEK, GpsTime, Truth
 
@@ -40,7 +41,7 @@ _COMMENT_PREFIXES = ("#", "%", "//")
 MAX_GPS_WEEK = 10000  # GPS week 10000 is in the year 2171
 
 
-class TruthError(ValueError):
+class TruthError(UrbanNavError):
     """A truth file is empty or has a malformed line (message names file and line)."""
 
 

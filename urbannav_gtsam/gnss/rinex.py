@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pyrtklib as rtk
 
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.records import SPEED_OF_LIGHT, GnssEpoch, GpsTime
 
 logger = logging.getLogger("urbannav_gtsam.gnss")
@@ -42,18 +43,16 @@ _OBS_SYSTEMS = "GRECJSI"
 MAX_VAR_EPH_M2 = 300.0**2
 
 
-class RinexError(ValueError):
+class RinexError(UrbanNavError):
     """A RINEX file is missing, not RINEX, truncated or garbled.
 
     ``path`` is the offending file and ``line`` the 1-based line number where known.
     """
 
     def __init__(self, path: Path | str, reason: str, line: int | None = None) -> None:
-        self.path = Path(path)
-        self.line = line
         self.reason = reason
-        where = f"{self.path}" + (f", line {line}" if line is not None else "")
-        super().__init__(f"{where}: {reason}")
+        where = f"{Path(path)}" + (f":{line}" if line is not None else "")
+        super().__init__(f"{where}: {reason}", path=path, line=line)
 
 
 @dataclass

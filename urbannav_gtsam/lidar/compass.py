@@ -20,6 +20,7 @@ import numpy as np
 from urbannav_gtsam.lidar.odometry import (
     OdometryFileError,
     read_numeric_rows,
+    unit_quaternions,
     unix_to_gps,
 )
 from urbannav_gtsam.records import GpsTime
@@ -77,7 +78,7 @@ class SimulatedCompass(SampledHeading):
         self.ref = ref
         self.t_s = np.asarray(t_s, float)
         if len(self.t_s) < 2 or np.any(np.diff(self.t_s) <= 0.0):
-            raise ValueError(f"{source}: need >= 2 strictly increasing truth times")
+            raise OdometryFileError(f"{source}: need >= 2 strictly increasing truth times")
         self.yaw_true_rad = np.unwrap(np.asarray(yaw_enu_rad, float))
         self.sigma_rad = math.radians(noise_deg)
         rng = np.random.default_rng(seed)
@@ -112,7 +113,7 @@ class SimulatedCompass(SampledHeading):
         bad = np.flatnonzero(np.diff(unix) <= 0.0)
         if bad.size:
             raise OdometryFileError(f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
-        q = np.array([v[4:8] for _, v in rows])
+        q = unit_quaternions(path, rows, 4)
         qx, qy, qz, qw = q.T
         yaw_local = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         ref = unix_to_gps(float(unix[0]), time_offset_s)

@@ -27,12 +27,13 @@ from typing import Protocol
 import numpy as np
 
 from urbannav_gtsam.datasets.truth import GPS_UTC_LEAP_S, UNIX_TO_GPS_EPOCH_S
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.records import SECONDS_PER_WEEK, GpsTime
 
 SCAN_PERIOD_S = 0.1  # UrbanNav HDL-32E scan period [s] (10 Hz)
 
 
-class OdometryFileError(ValueError):
+class OdometryFileError(UrbanNavError):
     """An odometry file (or its times) is malformed; the message names the file and line."""
 
 
@@ -78,6 +79,24 @@ def read_numeric_rows(path: Path, ncol: int, what: str) -> list[tuple[int, list[
     if not rows:
         raise OdometryFileError(f"{path}: {what} file has no data rows")
     return rows
+
+
+#: A quaternion whose norm is further than this from 1 is degenerate (all zeros, a scale error).
+QUATERNION_NORM_TOLERANCE = 0.1
+
+
+def unit_quaternions(path: Path, rows: list[tuple[int, list[float]]], start: int) -> np.ndarray:
+    """(N, 4) quaternions ``qx qy qz qw`` from columns ``start..start+3`` of ``rows`` (line
+    number, values), normalised; an :class:`OdometryFileError` naming the file and line for the
+    first degenerate one (norm off 1 by more than :data:`QUATERNION_NORM_TOLERANCE`, e.g. all zeros)."""
+    q = np.array([v[start : start + 4] for _, v in rows], float).reshape(-1, 4)
+    n = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(np.abs(n - 1.0) > QUATERNION_NORM_TOLERANCE)
+    if bad.size:
+        lineno = rows[int(bad[0])][0]
+        raise OdometryFileError(f"{path}:{lineno}: degenerate orientation quaternion (norm {n[bad[0]]:.3g}, "
+                                f"{bad.size} such rows): expected unit quaternions qx qy qz qw")
+    return q / n[:, None]
 
 
 def quat_to_rot(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
@@ -183,10 +202,7 @@ class PrecomputedOdometry:
             raise OdometryFileError(f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
         ref = unix_to_gps(float(unix[0]), time_offset_s)
         pos = np.array([v[1:4] for _, v in rows])
-        try:
-            rot = np.array([quat_to_rot(*v[4:8]) for _, v in rows])
-        except ValueError:
-            raise OdometryFileError(f"{path}: zero quaternion") from None
+        rot = np.array([quat_to_rot(*q) for q in unit_quaternions(path, rows, 4)])
         return cls(ref, unix - unix[0], pos, rot, source=str(path))
 
     @classmethod

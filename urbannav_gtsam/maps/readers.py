@@ -46,6 +46,7 @@ import shapely.errors
 from pyproj import CRS, Transformer
 from shapely.geometry import Polygon, shape
 
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.maps.building import Building
 
 logger = logging.getLogger("urbannav_gtsam.maps")
@@ -77,7 +78,7 @@ BASE_FIELDS: tuple[str, ...] = ("min_height", "base_height")
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
-class BuildingFileError(ValueError):
+class BuildingFileError(UrbanNavError):
     """A building file could not be read; the message names the file (and line/feature)."""
 
     def __init__(self, path: Path | str, message: str, where: str | None = None) -> None:

@@ -36,6 +36,7 @@ import numpy as np
 import pyrtklib as rtk
 from pydantic import BaseModel, ConfigDict, Field
 
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.geodesy import LocalFrame, elevation_azimuth
 from urbannav_gtsam.gnss.corrections import klobuchar_delay_m, saastamoinen_delay_m
 from urbannav_gtsam.records import SPEED_OF_LIGHT, GpsTime
@@ -51,7 +52,7 @@ _PRN_RANGE = {"G": range(1, 33), "E": range(1, 37), "C": range(1, 64)}
 LOS, NLOS, BLOCKED = "los", "nlos", "blocked"
 
 
-class SimulationError(ValueError):
+class SimulationError(UrbanNavError):
     """The simulation inputs cannot give a usable scenario (named file and reason)."""
 
 

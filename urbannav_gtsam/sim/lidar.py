@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from urbannav_gtsam.errors import UrbanNavError
+
 SECONDS_PER_WEEK = 604800.0
 MAX_COORD_M = 1.0e5  # largest |ENU coordinate| [m] accepted (float32 ray casting)
 RANGE_UNIT_M = 0.002  # storage unit of ``ranges_2mm`` [m]
@@ -127,7 +129,7 @@ class LidarScan:
     points: np.ndarray
 
 
-class ScanFileError(ValueError):
+class ScanFileError(UrbanNavError):
     """A scan folder is missing or malformed; the message names the file (and scan index)."""
 
 

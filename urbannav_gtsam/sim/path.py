@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.geodesy import LocalFrame
 from urbannav_gtsam.records import GpsTime
 
@@ -45,7 +46,7 @@ _WAYPOINTS: tuple[tuple[float, float, float, float, str], ...] = (
 )
 
 
-class PathError(ValueError):
+class PathError(UrbanNavError):
     """A flight path file is unreadable or the path does not fit the city."""
 
 
