@@ -2,15 +2,106 @@
 
 from __future__ import annotations
 
+import functools
 import logging
+import signal
 import sys
+import tempfile
+import traceback
+from collections import Counter
 from pathlib import Path
 
+import click
 import typer
+
+from .errors import UrbanNavError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="urbannav-gtsam: GNSS/LiDAR/building-map factor-graph navigation in cities.")
 log = logging.getLogger("urbannav_gtsam")
+
+#: Exit codes: bad input, and a run stopped by Ctrl-C / SIGTERM (128 + signal number).
+EXIT_BAD_INPUT = 2
+EXIT_SIGINT, EXIT_SIGTERM = 130, 143
+
+
+def _crash_log(exc: BaseException) -> Path:
+    """Write the full traceback of an unexpected exception to the run's log file (the
+    ``replay.log`` a file handler writes) or, without one, to a temporary file; return its path."""
+    text = "".join(traceback.format_exception(exc))
+    for h in logging.getLogger().handlers:
+        if getattr(h, "urbannav_run_log", False) and isinstance(h, logging.FileHandler):
+            h.flush()
+            path = Path(h.baseFilename)
+            with path.open("a", encoding="utf-8") as f:
+                f.write(f"UNEXPECTED ERROR\n{text}")
+            return path
+    fd, name = tempfile.mkstemp(prefix="urbannav-error-", suffix=".log")
+    with open(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    return Path(name)
+
+
+def clean_errors(command):
+    """Run a CLI command with the project's one error path: an :class:`UrbanNavError` (bad input)
+    or an ``OSError`` (a file that cannot be read or written) prints ``error: FILE[:LINE]: what``
+    and exits 2; any other exception prints one line and the path of a log with the full
+    traceback, and exits 1. No raw traceback reaches the terminal."""
+
+    @functools.wraps(command)
+    def run(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except (typer.Exit, typer.Abort, click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
+            raise
+        except UrbanNavError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(EXIT_BAD_INPUT) from None
+        except OSError as exc:
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            typer.echo(f"error: {where}{exc.strerror or exc}", err=True)
+            raise typer.Exit(EXIT_BAD_INPUT) from None
+        except Exception as exc:  # noqa: BLE001 - the one place that turns a bug into a clean message
+            path = _crash_log(exc)
+            typer.echo(f"error: unexpected {type(exc).__name__}: {str(exc)[:300]} (a bug, or an input the checks "
+                       f"missed; full traceback in {path})", err=True)
+            raise typer.Exit(1) from None
+
+    return run
+
+
+class _Signals:
+    """SIGTERM handled like Ctrl-C while a replay runs: the pipeline stops at the next epoch,
+    outputs are written for the epochs processed, and the exit code says which signal came."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._old = None
+
+    def _raise(self, signum, frame) -> None:
+        self.received = signum
+        raise KeyboardInterrupt
+
+    def _note(self, signum, frame) -> None:  # while the outputs are written: finish them first
+        self.received = self.received or signum
+
+    def __enter__(self) -> _Signals:  # noqa: PYI034
+        try:
+            self._old = signal.signal(signal.SIGTERM, self._raise)
+        except ValueError:  # not the main thread: leave signals alone
+            self._old = None
+        return self
+
+    def writing(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._note)
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+
+    def exit_code(self) -> int:
+        return EXIT_SIGTERM if self.received == signal.SIGTERM else EXIT_SIGINT
 
 
 def _setup_logging(verbose: bool, out: Path | None) -> None:
@@ -22,6 +113,7 @@ def _setup_logging(verbose: bool, out: Path | None) -> None:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         fh = logging.FileHandler(out / "replay.log", mode="w")
+        fh.urbannav_run_log = True  # where an unexpected error's traceback goes (_crash_log)
         fh.setLevel(level)
         handlers.append(fh)
     logging.basicConfig(level=level, handlers=handlers, format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
@@ -55,13 +147,17 @@ def _metrics_table(metrics: dict) -> str:
 
 
 @app.command()
+@clean_errors
 def replay(
     path: Path | None = typer.Argument(None, help="dataset folder or RINEX obs file; omit for the embedded default "
                                        "scenario (simulated on first use and cached)"),
     config: str | None = typer.Option(None, "--config", "-c", help="preset name or YAML file (default: the best the "
                                       "dataset allows: lidar_gnss_nlos with a map, LiDAR and a compass; gnss_fgo_nlos "
                                       "with a map; else gnss_fgo)"),
-    out: Path = typer.Option(Path("results"), "--out", "-o", help="output folder"),
+    out: Path = typer.Option(Path("results"), "--out", "-o", help="output folder: new, empty, or an earlier replay's "
+                             "(its outputs are replaced)"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty --out that is not an earlier replay's "
+                               "(only files of the replay's own names are replaced)"),
     truth: Path | None = typer.Option(None, "--truth", help="truth file (week,tow,lat,lon,h CSV or TUM)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
@@ -70,47 +166,67 @@ def replay(
     rerun_save: Path | None = typer.Option(None, "--rerun-save", help="record the replay to this Rerun .rrd file",
                                            metavar="FILE.rrd"),
 ) -> None:
-    """Replay a dataset through the estimator; write trajectory.csv, trajectory_tum.txt, metrics.json."""
-    from .config import ConfigError, best_preset, load_config
+    """Replay a dataset through the estimator; write trajectory.csv, trajectory_tum.txt, metrics.json.
+
+    run.json is written first with status "running" and last with "complete", "interrupted"
+    (Ctrl-C: exit 130, SIGTERM: exit 143; outputs cover the epochs processed) or "failed"."""
+    from .output_folder import claim_output_folder
+    from .outputs import write_run_status
+
+    claim_output_folder(out, "replay", force=force)  # before anything is written there
+    _setup_logging(verbose, out)
+    write_run_status(out / "run.json", "running")
+    with _Signals() as signals:
+        try:
+            code = _replay(path, config, out, truth, progress, rerun, rerun_save, signals)
+        except KeyboardInterrupt:
+            write_run_status(out / "run.json", "interrupted", error="interrupted before any epoch was processed")
+            typer.echo("interrupted before any epoch was processed", err=True)
+            raise typer.Exit(signals.exit_code()) from None
+        except BaseException as exc:
+            write_run_status(out / "run.json", "failed", error=str(exc)[:2000], error_type=type(exc).__name__)
+            raise
+    if code:
+        raise typer.Exit(code)
+
+
+def _replay(path, config, out: Path, truth, progress: bool, rerun: bool, rerun_save, signals: _Signals) -> int:
+    """The replay command once the output folder is claimed; returns the exit code."""
+    from .config import best_preset, load_config
     from .datasets import open_dataset
-    from .datasets.base import DatasetError
-    from .datasets.truth import TruthError
-    from .gnss.rinex import RinexError
-    from .maps import BuildingFileError
+    from .outputs import write_run_status
     from .pipeline import Replay
     from .results import write_outputs
-    from .sim.gnss import SimulationError
-    from .sim.path import PathError
 
-    _setup_logging(verbose, out)
-    try:
-        if path is None:
-            from .sim import ensure_default_scenario
+    if path is None:
+        from .sim import ensure_default_scenario
 
-            path, made = ensure_default_scenario()
-            if made is not None:
-                typer.echo(f"simulated the default scenario in {made.runtime_s:.1f} s -> {path}", err=True)
-        cfg = load_config(config or "gnss_fgo")
-        dataset = open_dataset(path, truth=truth, systems=tuple(cfg.gnss.systems),
-                               clip_to_truth=cfg.dataset.clip_to_truth, truth_margin_s=cfg.dataset.truth_margin_s)
-        if config is None and best_preset(dataset) != cfg.name:
-            cfg = load_config(best_preset(dataset))
-        sinks = []
-        if rerun or rerun_save is not None:
-            from .viz.rerun_sink import RerunSink  # imports rerun: only when asked for
+        path, made = ensure_default_scenario()
+        if made is not None:
+            typer.echo(f"simulated the default scenario in {made.runtime_s:.1f} s -> {path}", err=True)
+    cfg = load_config(config or "gnss_fgo")
+    dataset = open_dataset(path, truth=truth, systems=tuple(cfg.gnss.systems),
+                           clip_to_truth=cfg.dataset.clip_to_truth, truth_margin_s=cfg.dataset.truth_margin_s)
+    if config is None and best_preset(dataset) != cfg.name:
+        cfg = load_config(best_preset(dataset))
+    sinks = []
+    if rerun or rerun_save is not None:
+        from .viz.rerun_sink import RerunSink  # imports rerun: only when asked for
 
-            sinks.append(RerunSink(save_path=rerun_save, spawn=rerun))
-        from .outputs import LiveTrajectoryWriter
+        sinks.append(RerunSink(save_path=rerun_save, spawn=rerun))
+    from .outputs import LiveTrajectoryWriter
 
-        sinks.append(LiveTrajectoryWriter(out / "trajectory_online.csv"))  # survives a kill
-        replay_ = Replay(dataset, cfg, sinks=sinks)
-    except (ConfigError, DatasetError, TruthError, RinexError, BuildingFileError, SimulationError, PathError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from exc
+    replay_ = Replay(dataset, cfg, sinks=sinks)  # the front-ends' setup (odometry, maps) may fail first
+    replay_.sinks.append(LiveTrajectoryWriter(out / "trajectory_online.csv"))  # survives a kill
     result = replay_.run(progress=progress)
+    signals.writing()
     if not result.estimates:
-        typer.echo(f"error: no epoch of {dataset.name} could be solved ({len(result.skipped)} skipped; see {out / 'replay.log'})", err=True)
-        raise typer.Exit(1)
+        why = ", ".join(f"{n} {reason}" for reason, n in Counter(r for _, r in result.skipped).most_common(3))
+        msg = (f"no epoch of {dataset.name} could be solved or passed the integrity checks ({len(result.skipped)} "
+               f"skipped: {why}; see {out / 'replay.log'})")
+        write_run_status(out / "run.json", "interrupted" if result.interrupted else "failed", error=msg)
+        typer.echo(f"error: {msg}", err=True)
+        return signals.exit_code() if result.interrupted else 1
     metrics = write_outputs(result, dataset, cfg, out)
     if result.interrupted:
         typer.echo(f"interrupted: outputs in {out}/ cover the {len(result.estimates)} epochs processed", err=True)
@@ -118,13 +234,16 @@ def replay(
                f"{len(result.skipped)} skipped -> {out}/")
     if metrics is not None:
         typer.echo(_metrics_table(metrics))
-    if result.interrupted:
-        raise typer.Exit(130)
+    return signals.exit_code() if result.interrupted else 0
 
 
 @app.command()
+@clean_errors
 def simulate(
-    out: Path = typer.Option(..., "--out", "-o", help="output dataset folder"),
+    out: Path = typer.Option(..., "--out", "-o", help="output dataset folder: new, empty, or an earlier "
+                             "simulation's (its files are replaced)"),
+    force: bool = typer.Option(False, "--force", help="write into a non-empty --out that is not an earlier "
+                               "simulation's (only files of the simulator's own names are replaced)"),
     city: str = typer.Option("procedural", "--city", help="'procedural' or a building file (KML/GeoJSON/GeoPackage)"),
     path: Path | None = typer.Option(None, "--path", help="flight path file: week,tow,lat,lon,h CSV or TUM (ENU at "
                                      "the map origin); required with a building file"),
@@ -138,24 +257,25 @@ def simulate(
     lidar: bool = typer.Option(True, "--lidar/--no-lidar", help="simulate the VLP-16 scans (10 Hz)"),
 ) -> None:
     """Simulate a UAV flight through a city: RINEX obs/nav, truth, LiDAR scans, compass (a dataset folder)."""
-    from .maps import BuildingFileError
-    from .sim import PathError, SimConfig, SimulationError
+    from pydantic import ValidationError
+
+    from .sim import SimConfig
     from .sim import simulate as run_simulation
 
     _setup_logging(False, None)
+    update: dict = {"seed": seed, "duration_s": duration}
+    if ground_height is not None:
+        update["ground_height_m"] = ground_height
     try:
-        update: dict = {"seed": seed, "duration_s": duration}
-        if ground_height is not None:
-            update["ground_height_m"] = ground_height
         cfg = SimConfig(**update)
         cfg.gnss.systems = [c for c in systems.upper() if not c.isspace() and c != ","]
         cfg.lidar.enabled = lidar
-        summary = run_simulation(out, SimConfig.model_validate(cfg.model_dump()),
-                                 city="procedural" if city == "procedural" else Path(city), path=path,
-                                 nav=list(nav) if nav else None)
-    except (SimulationError, PathError, BuildingFileError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from exc
+        cfg = SimConfig.model_validate(cfg.model_dump())
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise UrbanNavError(f"invalid simulation settings: {problems}") from exc
+    summary = run_simulation(out, cfg, city="procedural" if city == "procedural" else Path(city), path=path,
+                             nav=list(nav) if nav else None, force=force)
     typer.echo(f"simulated {summary.duration_s:.0f} s ({summary.epochs} GNSS epochs, {summary.scans} LiDAR scans, "
                f"{summary.mean_points_per_scan:.0f} points per scan on average) in {summary.runtime_s:.1f} s -> {out}/")
     typer.echo("| region | epochs | satellites (mean / min) | epochs < 4 | NLOS share | blocked share |")
@@ -166,6 +286,7 @@ def simulate(
 
 
 @app.command()
+@clean_errors
 def evaluate(
     run_dirs: list[Path] = typer.Argument(..., help="run folders written by `urbannav replay --out`"),
     out: Path | None = typer.Option(None, "--out", "-o", help="report folder (default: FIRST_RUN/../evaluation)"),
@@ -173,14 +294,9 @@ def evaluate(
                                         help="dataset for truth and buildings (default: the path in run.json)"),
 ) -> None:
     """Compare runs: Markdown table, PNG plots and report.html (evaluation.md in --out)."""
-    from .evaluate import EvaluationError
     from .evaluate import evaluate as run_evaluation
 
-    try:
-        ev = run_evaluation(run_dirs, out=out, dataset=dataset)
-    except EvaluationError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from exc
+    ev = run_evaluation(run_dirs, out=out, dataset=dataset)
     typer.echo(ev.table_md)
     for note in ev.notes:
         typer.echo(f"note: {note}", err=True)

@@ -359,6 +359,35 @@ def package_versions(names=RUN_PACKAGES) -> dict[str, str | None]:
     return out
 
 
+#: The values of run.json's top-level ``"status"``: "running" (written first, when the run starts;
+#: still there after a kill), then "complete", "interrupted" (Ctrl-C / SIGTERM: outputs cover the
+#: epochs processed) or "failed" (with ``"error"``). Only "complete" outputs are a whole run.
+RUN_STATUSES = ("running", "complete", "interrupted", "failed")
+
+
+def write_run_status(path: Path, status: str, **fields) -> dict:
+    """Set run.json's top-level ``"status"`` (and ``fields``, e.g. ``error``) at ``path``, keeping
+    what an earlier write of this run put there; atomic. Returns the document."""
+    if status not in RUN_STATUSES:
+        raise ValueError(f"run status {status!r} not one of {RUN_STATUSES}")
+    path = Path(path)
+    doc: dict = {}
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+        doc = old if isinstance(old, dict) else {}
+    except (OSError, ValueError):
+        pass
+    doc = {"schema": 1, **doc, "status": status, **fields}
+    if status == "running":
+        doc.setdefault("command", list(sys.argv))
+        doc.setdefault("start_time_utc", datetime.now(UTC).isoformat(timespec="seconds"))
+    else:
+        doc["end_time_utc"] = datetime.now(UTC).isoformat(timespec="seconds")
+    doc = _jsonable(doc)
+    atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    return doc
+
+
 def _jsonable(value):
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
@@ -386,6 +415,7 @@ def write_run_json(
     start_time: datetime | None = None,
     argv: list[str] | None = None,
     extra: dict | None = None,
+    status: str = "complete",
 ) -> dict:
     """Write the provenance of a run to ``path`` and return it.
 
@@ -395,9 +425,11 @@ def write_run_json(
     truth region segments, synthetic scenario parameters); ``origin_ecef_m``: the ENU anchor the
     TUM/KITTI files use (ECEF [m]; default the dataset's); ``start_time``: when the run started
     (default now, UTC); ``argv``: the command line (default ``sys.argv``); ``extra``: run results
-    (runtime, epochs, estimator stats) stored under ``"run"``. Also records the Python and package
-    versions. NaN -> null.
+    (runtime, epochs, estimator stats) stored under ``"run"``; ``status``: the top-level
+    ``"status"`` (see :data:`RUN_STATUSES`). Also records the Python and package versions. NaN -> null.
     """
+    if status not in RUN_STATUSES:
+        raise ValueError(f"run status {status!r} not one of {RUN_STATUSES}")
     path = _prepare(path)
     origin = origin_ecef_m if origin_ecef_m is not None else getattr(dataset, "origin_ecef_m", None)
     ds_path = getattr(dataset, "path", None)
@@ -424,6 +456,7 @@ def write_run_json(
     start = start_time or datetime.now(UTC)
     doc = {
         "schema": 1,
+        "status": status,
         "config": config,
         "dataset": info,
         "packages": package_versions(),
@@ -431,6 +464,7 @@ def write_run_json(
         "platform": platform.platform(),
         "command": list(sys.argv if argv is None else argv),
         "start_time_utc": start.astimezone(UTC).isoformat(timespec="seconds"),
+        "end_time_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "run": extra or {},
     }
     doc = _jsonable(doc)

@@ -253,25 +253,31 @@ def region_stats(epochs: list[SimEpoch], regions: np.ndarray) -> dict:
 
 def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["procedural"] | Path = "procedural",
              path: Path | None = None, nav: Path | Sequence[Path] | None = None, progress: bool = False,
-             name: str | None = None) -> SimSummary:
+             name: str | None = None, force: bool = False) -> SimSummary:
     """Simulate a scenario into ``out_dir`` (layout in the module docstring).
 
     ``city``: "procedural" or a building file (KML/GeoJSON/GeoPackage); ``path``: a trajectory file
     (required with a building file); ``nav``: RINEX navigation file(s) for the orbits (default: the
     built-in nominal constellation); ``name``: the dataset name (default: the folder name). Raises :class:`SimulationError`, :class:`PathError` or
     :class:`~urbannav_gtsam.maps.BuildingFileError` with the offending file named.
+
+    ``out_dir`` must be new, empty or an earlier simulation (``output_folder.claim_output_folder``:
+    else :class:`~urbannav_gtsam.output_folder.OutputFolderError` and nothing is touched, unless
+    ``force``); only the simulator's own files of an earlier run are removed.
     """
     from urbannav_gtsam.maps import BuildingMap
+    from urbannav_gtsam.output_folder import claim_output_folder, record_files
 
     t_wall = time.perf_counter()
     cfg = cfg or SimConfig()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     rngs = _rngs(cfg.seed)
     if city != "procedural" and path is None:
         raise PathError(f"{city}: a building file needs --path (the designed path fits only the procedural city)")
+    claim_output_folder(out, "simulate", force=force)
 
     bfile, origin = _city(city, cfg.seed, cfg.ground_height_m, out)
+    record_files(out, "simulate", [bfile])
     frame = LocalFrame(origin)
     bmap = BuildingMap.from_file(bfile, origin, ground_height_m=cfg.ground_height_m, crop_radius_m=None,
                                  use_cache=False)
@@ -286,8 +292,6 @@ def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["proc
     # orbits: the given nav file, or the built-in constellation written as one
     gdir = out / "gnss"
     gdir.mkdir(parents=True, exist_ok=True)
-    for old in gdir.iterdir():
-        old.unlink()
     if nav is None:
         start = path_start or GpsTime(cfg.start_week, cfg.start_tow_s)
         end = start.add(fp.duration_s)
@@ -302,6 +306,7 @@ def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["proc
             if not src.is_file():
                 raise SimulationError(f"{src}: navigation file does not exist")
         orbits = SatelliteOrbits(navs, cfg.gnss.systems)  # validated where the user put them
+        record_files(out, "simulate", [gdir / src.name for src in navs])
         for src in navs:
             shutil.copyfile(src, gdir / src.name)
         start = path_start or _start_time(orbits)
@@ -382,9 +387,7 @@ def _simulate_lidar(out: Path, fp: FlightPath, start: GpsTime, bmap, cfg: LidarS
     lsim = LidarSimulator(bmap.vertices, bmap.triangles, 0.0, model)
     t = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / cfg.rate_hz)
     pos, _, yaw = fp.at(t)
-    ldir = out / "lidar"
-    if ldir.exists():
-        shutil.rmtree(ldir)
+    ldir = out / "lidar"  # an earlier simulation's scans were removed by claim_output_folder
     writer = ScanWriter(ldir, model)
     points = np.zeros(len(t), int)
     chunk = writer.scans_per_file
