@@ -14,13 +14,15 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from .errors import UrbanNavError
 from .estimator.config import EkfConfig, FgoConfig
 from .gnss.config import GnssConfig
 from .gnss.nlos import NlosConfig
+from .integrity import IntegrityConfig
 from .lidar.config import LidarConfig
 
 
-class ConfigError(ValueError):
+class ConfigError(UrbanNavError):
     """A config file that is missing, not YAML, or fails validation (message names the file)."""
 
 
@@ -63,6 +65,7 @@ class RunConfig(BaseModel):
     ekf: EkfConfig = EkfConfig()
     dataset: DatasetOptions = DatasetOptions()
     divergence: DivergenceCheck = DivergenceCheck()
+    integrity: IntegrityConfig = IntegrityConfig()
 
 
 def _preset_dirs() -> list[Path]:

@@ -24,6 +24,7 @@ from .geodesy import ecef_to_lla, enu_rotation, sigma_enu
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
 from .gnss.wls import first_fix, solve_wls
+from .integrity import SOLVER, Failure, IntegrityGate
 from .records import (
     SPEED_OF_LIGHT,
     Estimate,
@@ -83,6 +84,8 @@ class ReplayResult:
     map_matches: list = field(default_factory=list)  # accepted LiDAR map matches: (GpsTime, ECEF [m])
     loop_candidates: list = field(default_factory=list)  # every loop-closure attempt (lidar.loop_closure)
     keyframes: Any = None  # the replay's LiDAR keyframes (lidar.keyframes.KeyframeIndex), or None
+    failures: list = field(default_factory=list)  # epochs not published (integrity.Failure), in time order
+    warnings: list[str] = field(default_factory=list)  # results silently degraded (metrics.json "warnings")
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
@@ -99,6 +102,9 @@ def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
                                  ground_height_m=getattr(dataset, "building_ground_height_m", None),
                                  crop_radius_m=cfg.nlos.crop_radius_m)
     log.info("building map %s: %d buildings around the origin", path, len(bmap))
+    if len(bmap) == 0:
+        log.warning("building map %s: no building within %s m of the dataset's origin: NLOS handling will change "
+                    "nothing (is it the map of another place?)", path, cfg.nlos.crop_radius_m)
     return NlosStage(cfg.nlos, bmap)
 
 
@@ -297,6 +303,8 @@ class Replay:
         self._spp = None  # (time, ECEF [m]) of this epoch's single-point fix, clean or not (the viewer's baseline)
         self._lidar_view = None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
         self._frame = None  # local ENU frame of the loop closures, set on first use
+        self.gate = IntegrityGate(cfg.integrity, getattr(dataset, "platform", None))  # before publication
+        self._failed: set[tuple[int, float]] = set()  # (week, tow) of the epochs that failed the gate
 
     def run(self, progress: bool = False) -> ReplayResult:
         """Replay the dataset; with ``nlos.smoothed_passes`` > 0 (factor graph), replay again with
@@ -325,6 +333,9 @@ class Replay:
         result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the front-ends' setup is processing too
         result.stats["setup_s"] = self.setup_s
         result.faults = fault_report(result, self.frontend)
+        result.warnings.extend(self._degradation_warnings(result))
+        for w in result.warnings:
+            log.warning("%s", w)
         if result.faults:
             log.warning("faults in this replay: %s", ", ".join(f"{k} x{v}" for k, v in result.faults.items()))
         for sink in self.sinks:
@@ -337,6 +348,8 @@ class Replay:
         result = ReplayResult([], [])
         self._current_result = result
         self.frontend.reset_counts()  # counted per pass
+        self.gate.reset()
+        self._failed = set()
         self._degenerate_steps = 0
         self._gated_odometry = 0
         self._segment_agreed = {}
@@ -381,6 +394,18 @@ class Replay:
         result.runtime_s = time.perf_counter() - t0
         return result
 
+    def _degradation_warnings(self, result: ReplayResult) -> list[str]:
+        """What made this replay silently weaker than its config says (for the log and metrics.json)."""
+        out = []
+        if self.nlos is not None and result.visibility:
+            known = sum(int(np.sum(lab.visibility != "UNKNOWN")) for _, lab in result.visibility.values())
+            if known == 0:
+                path = self.cfg.nlos.buildings or self.dataset.buildings
+                out.append(f"{path}: no mapped building within {self.cfg.nlos.coverage_radius_m:g} m of the trajectory "
+                           f"at any epoch: the building map changed nothing ({self.cfg.name} ran as without a map); is "
+                           "it the map of another place?")
+        return out
+
     def _lidar_faults(self) -> dict[str, int]:
         """LiDAR and compass faults of this pass (counts; see ``fault_report``)."""
         li = self.lidar
@@ -420,7 +445,12 @@ class Replay:
                 result.stats["restarts_after_divergence"] = result.stats.get("restarts_after_divergence", 0) + 1
                 self._finish(est, result)
                 est = None
-            estimate, est = self._step(method, est, epoch, result)
+            try:
+                estimate, est = self._step(method, est, epoch, result)
+            except RuntimeError as exc:  # gtsam's IndeterminantLinearSystem and kin: restart, do not crash
+                self._fail(epoch.time, SOLVER, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}", result)
+                self._finish(est, result)
+                estimate, est = None, None
             self._interrupted_estimator = est
             if estimate is None:
                 continue
@@ -509,6 +539,8 @@ class Replay:
                 estimate = Estimate(epoch.time, fix.pos_ecef_m, np.zeros(3),
                                     sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
                                     dict(fix.clock_bias_m), int(fix.n_sats))
+                if not self._passes(estimate, fix.residuals_m, result):
+                    return None, est
                 result.estimates.append(estimate)
                 result.online.append(estimate)
                 self._emit(epoch, prs, estimate)
@@ -523,6 +555,7 @@ class Replay:
                 if self.loops is not None:  # a new graph: loop closures start again with it
                     self.loops.reset()
                     self.loops.close(0, epoch.time, self._enu(fix.pos_ecef_m), None)
+            self.gate.reset()  # a new estimator: its first fix may jump from the last one
         else:
             rx = self._predicted_position(est, epoch)
             prs = self.frontend.measurements(epoch, rx, min_satellites=self.cfg.gnss.min_satellites_tracking)
@@ -539,11 +572,34 @@ class Replay:
                 odo = self._gate_odometry(est, epoch.time, self._odometry(est.estimate().time, epoch.time, rx))
                 estimate = est.add_epoch(prs, odometry=odo, position=self._map_match(est, epoch.time, odo),
                                          loops=self._loop_closure(est, epoch.time, odo))
+        residuals = est.residuals_m() if isinstance(est, FactorGraphEstimator) else None
+        if not self._passes(estimate, residuals, result):
+            self._finish(est, result)  # keep its earlier epochs; the failed one is left out of them
+            return None, None  # the next epoch restarts from a fresh single-point fix
         if method == "ekf":
             result.estimates.append(estimate)
         result.online.append(estimate)
         self._emit(epoch, prs, estimate)
         return estimate, est
+
+    def _passes(self, estimate: Estimate, residuals_m, result: ReplayResult) -> bool:
+        """True if the estimate may be published (``integrity.IntegrityGate``); else the epoch is
+        recorded as failed with its reason."""
+        failed = self.gate.check(estimate, residuals_m)
+        if failed is None:
+            return True
+        self._fail(estimate.time, *failed, result)
+        return False
+
+    def _fail(self, t: GpsTime, reason: str, detail: str, result: ReplayResult) -> None:
+        """Record an epoch that is not published: counted under ``reason`` in the faults."""
+        key = (t.week, round(t.tow, 6))
+        if key in self._failed:
+            return
+        self._failed.add(key)
+        result.failures.append(Failure(t, reason, detail))
+        result.skipped.append((str(t), reason))
+        log.warning("epoch %s not published: %s (%s)", t, reason, detail)
 
     def _map_match(self, est, t: GpsTime, odometry) -> tuple[np.ndarray, np.ndarray] | None:
         """The map-matching position measurement at ``t`` (ECEF [m], 3x3 [m^2]), or None.
@@ -672,13 +728,30 @@ class Replay:
         return last.pos_ecef_m + last.vel_ecef_mps * (epoch.time - last.time)
 
     def _finish(self, est, result: ReplayResult) -> None:
-        if isinstance(est, FactorGraphEstimator):
+        """Final solve of a factor graph; its trajectory, checked again by the integrity gate
+        (the smoothed solution is a new claim), joins the result. A final solve that fails keeps
+        the epochs published online."""
+        if not isinstance(est, FactorGraphEstimator):
+            return
+        result.estimators.append(est)
+        try:
             est.finish()
-            result.estimators.append(est)
-            if self.cfg.fgo.output == "smoothed":
-                result.estimates.extend(est.smoothed_trajectory())
-            else:
-                result.estimates.extend(est.online_trajectory())
+            traj = est.smoothed_trajectory() if self.cfg.fgo.output == "smoothed" else est.online_trajectory()
+            labels = {(lab.time.week, round(lab.time.tow, 6)): lab.residual_m for lab in est.satellite_labels()}
+        except RuntimeError as exc:
+            log.warning("final solve failed (%s): keeping the epochs published online", str(exc).splitlines()[0])
+            result.stats["final_solve_failures"] = result.stats.get("final_solve_failures", 0) + 1
+            traj, labels = est.online_trajectory(), {}
+        gate = IntegrityGate(self.cfg.integrity, getattr(self.dataset, "platform", None))
+        for e in traj:
+            key = (e.time.week, round(e.time.tow, 6))
+            if key in self._failed:
+                continue
+            failed = gate.check(e, labels.get(key))
+            if failed is not None:
+                self._fail(e.time, *failed, result)
+                continue
+            result.estimates.append(e)
 
     def _emit(self, epoch: GnssEpoch, prs: PseudorangeSet, estimate: Estimate) -> None:
         if not self.sinks or self._map_positions is not None:  # sinks see the online pass only
@@ -715,6 +788,7 @@ def fault_report(result: ReplayResult, frontend: GnssFrontEnd | None = None) -> 
         faults.update({f"dropped: {k}": v for k, v in frontend.dropped.items()})
     faults["restarts after a time gap"] += int(result.stats.get("restarts_after_time_gap", 0))
     faults["restarts after divergence"] += int(result.stats.get("restarts_after_divergence", 0))
+    faults["final solve failed (the online estimates kept)"] += int(result.stats.get("final_solve_failures", 0))
     faults.update(result.stats.get("lidar_faults", {}))
     faults["epochs with fewer than 4 satellites (motion model carries them)"] += int(
         result.stats.get("epochs_below_4_satellites", 0))

@@ -6,6 +6,7 @@ The pipeline produces a ``ReplayResult``; this module turns it into the files a 
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,8 @@ from .config import RunConfig
 from .datasets.base import Dataset
 from .pipeline import ReplayResult
 from .records import SatelliteLabels
+
+log = logging.getLogger("urbannav_gtsam.results")
 
 
 def satellite_labels(result: ReplayResult) -> list[SatelliteLabels]:
@@ -76,6 +79,44 @@ def run_stats(result: ReplayResult) -> dict:
         bcfg = result.estimators[0].cfg.batch
         stats["final_solver"] = bcfg.final_solver or bcfg.solver  # gnc: a different cost, so not a check
     return stats
+
+
+#: A truth whose median distance to the solutions exceeds this is of another place or frame [m].
+TRUTH_FAR_M = 10_000.0
+
+
+def truth_mismatch(estimates: list, truth, far_m: float = TRUTH_FAR_M) -> list[str]:
+    """Warnings when the truth cannot score these solutions: no time overlap (saying whether it
+    is another GPS week), or a median distance above ``far_m`` [m] (another place or frame)."""
+    from .metrics import epoch_errors_enu
+
+    if truth is None or not len(truth) or not estimates:
+        return []
+    src = truth.source or "the truth"
+    t0, t1 = min(truth.times), max(truth.times)
+    e0, e1 = estimates[0].time, estimates[-1].time
+    if (e1 - t0) < 0 or (e0 - t1) > 0:
+        weeks = "" if {t0.week, t1.week} == {e0.week, e1.week} else (
+            f" (another GPS week: truth week {t0.week}, solutions week {e0.week})")
+        return [f"{src}: covers {t0} .. {t1} and the solutions {e0} .. {e1}: no time overlap{weeks}, nothing scored"]
+    err = epoch_errors_enu(estimates, truth, 0.5, 1.5)
+    d = np.linalg.norm(err, axis=1) if err.ndim == 2 else np.asarray(err, float)
+    d = d[np.isfinite(d)]
+    if len(d) and float(np.median(d)) > far_m:
+        return [(f"{src}: {np.median(d) / 1e3:.0f} km from the solutions (median): the truth of another place or "
+                 "frame? The errors in metrics.json measure that distance, not the navigation")]
+    return []
+
+
+#: At most this many failed epochs are listed in metrics.json (all are counted in ``faults``).
+MAX_FAILED_LISTED = 1000
+
+
+def failed_epochs(result: ReplayResult) -> list[dict]:
+    """The epochs the integrity gate did not publish: GPS week, tow [s], reason (the fault
+    name counted in ``faults``) and detail, in time order (at most :data:`MAX_FAILED_LISTED`)."""
+    return [{"gps_week": int(f.time.week), "tow_s": round(float(f.time.tow), 6), "reason": f.reason,
+             "detail": f.detail} for f in result.failures[:MAX_FAILED_LISTED]]
 
 
 def map_match_errors(matches: list, truth) -> dict:
@@ -155,7 +196,8 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     carries a ``building_map``: the footprints plus the walls LiDAR added, lon/lat WGS84, see
     ``maps.export``), loop_closures.csv (every loop-closure candidate, see
     ``outputs.write_loop_closures_csv``), satellites.csv (factor graph: per-satellite residuals
-    and inlier weights), run.json (provenance) and, with truth, metrics.json; return the metrics."""
+    and inlier weights), run.json (provenance, written last: its ``"status"`` is "complete", or
+    "interrupted" for a replay stopped early) and, with truth, metrics.json; return the metrics."""
     from datetime import UTC, datetime, timedelta
 
     from .metrics import compute_metrics, nlos_classification, write_metrics
@@ -204,6 +246,11 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
             metrics["online"] = {k: online[k] for k in ("availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "max_2d_m")}
         metrics["stats"] = run_stats(result)
         metrics["faults"] = result.faults
+        metrics["failed_epochs"] = failed_epochs(result)
+        warnings = list(result.warnings) + truth_mismatch(result.estimates, dataset.truth)
+        for w in warnings[len(result.warnings):]:
+            log.warning("%s", w)
+        metrics["warnings"] = warnings
         if result.map_matches:
             metrics.setdefault("stats", {}).setdefault("map_matching", {}).update(
                 map_match_errors(result.map_matches, dataset.truth))
@@ -216,6 +263,8 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
         write_metrics(out_dir / "metrics.json", metrics)
     write_run_json(out_dir / "run.json", config=cfg.model_dump(mode="json"), dataset=dataset, origin_ecef_m=origin,
                    start_time=datetime.now(UTC) - timedelta(seconds=result.runtime_s),
+                   status="interrupted" if result.interrupted else "complete",
                    extra={"config": cfg.name, "runtime_s": result.runtime_s, "epochs": len(result.estimates),
-                          "skipped": len(result.skipped), "stats": run_stats(result)})
+                          "skipped": len(result.skipped),
+                          "failed_epochs": len(result.failures), "stats": run_stats(result)})
     return metrics

@@ -18,6 +18,7 @@ A dataset is a time-ordered stream of records plus the static context a run need
 * ``lidar_scans``: folder of raw scans (the simulator's ``lidar/``), or ``None``.
 * ``compass``: heading file (``week,tow,heading_deg,sigma_deg``), or ``None``.
 * ``lidar_mount_yaw_deg``: yaw of the LiDAR x axis relative to the compass heading [deg].
+* ``platform``: 'car', 'uav' or None (unknown): the speed limits of the integrity gate.
 """
 
 from __future__ import annotations
@@ -27,10 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.records import GnssEpoch, Truth
 
 
-class DatasetError(ValueError):
+class DatasetError(UrbanNavError):
     """A path is missing or does not match any known dataset layout, or files are missing."""
 
 
@@ -50,6 +52,7 @@ class Dataset:
     lidar_scans: Path | None = None
     compass: Path | None = None
     lidar_mount_yaw_deg: float = 0.0
+    platform: str | None = None
     iono_params: np.ndarray | None = None
     atmosphere_free: bool = False
     gnss_epochs: list[GnssEpoch]

@@ -129,6 +129,14 @@ def load_gnss(dataset: Dataset, obs: list[Path], nav: list[Path], systems: Seque
     dataset.systems = tuple(systems)
     epochs, dataset.iono_params = load_rinex_epochs(obs, nav, dataset.systems, where)
     dataset.gnss_epochs = clip_epochs_to_truth(epochs, dataset.truth, truth_margin_s) if clip_to_truth else epochs
+    if epochs and not dataset.gnss_epochs:
+        t0, t1 = min(dataset.truth.times), max(dataset.truth.times)
+        weeks = {t0.week, t1.week} - {epochs[0].time.week, epochs[-1].time.week}
+        other = (f" (another GPS week: truth week {t0.week}, observations week {epochs[0].time.week})" if weeks
+                 else "")
+        raise DatasetError(f"{dataset.truth.source or 'the truth'}: covers {t0} .. {t1} and the observations in {where} "
+                           f"{epochs[0].time} .. {epochs[-1].time}: no overlap{other}; give the truth of this "
+                           "recording (--truth) or set dataset.clip_to_truth: false")
     dataset.origin_ecef_m = read_approx_position(obs[0])
     dataset._origin_from_truth()
 

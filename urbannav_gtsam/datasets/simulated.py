@@ -88,6 +88,7 @@ class SimulatedDataset(Dataset):
             raise DatasetError(f"{path / SCENARIO_FILE}: missing or bad origin_ecef_m / ground_height_m ({exc})") from exc
         self.scenario_meta = meta
         self.name = str(meta.get("name") or path.name)
+        self.platform = "uav"  # the simulator flies a UAV
         self.path = path
         truth_path = Path(truth) if truth is not None else path / "groundtruth" / "truth_llh.csv"
         if not truth_path.is_file():

@@ -78,4 +78,5 @@ class UrbanNavDataset(Dataset):
         # LiDAR x axis vs the SPAN-CPT heading on TST: +1 deg (1 s odometry steps against the truth,
         # see lidar.odometry.odometry_delta_enu)
         self.lidar_mount_yaw_deg = 1.0
+        self.platform = "car"  # UrbanNav HK drives
         load_gnss(self, obs, nav, systems, gnss, clip_to_truth, truth_margin_s)

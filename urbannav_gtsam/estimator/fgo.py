@@ -192,6 +192,12 @@ class FactorGraphEstimator:
             out.append(est)
         return out
 
+    def residuals_m(self, k: int | None = None) -> np.ndarray:
+        """Pseudorange residuals [m] (measured minus predicted) of epoch k (default: the latest)
+        at the current values."""
+        k = self.num_epochs - 1 if k is None else k
+        return self._pseudorange_residuals(self._epochs[k])[0]
+
     def satellite_labels(self) -> list[SatelliteLabels]:
         """Per epoch: each pseudorange's residual at the current estimate and its inlier weight
         (GNC's weight where a GNC re-solve covered the epoch, else the robust kernel's)."""
