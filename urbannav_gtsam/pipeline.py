@@ -266,6 +266,33 @@ def _horizontal_miss(step_ecef_m: np.ndarray, reference_ecef_m: np.ndarray, at_e
     return float(np.linalg.norm(miss - (miss @ up) * up)), float(np.linalg.norm(ref - (ref @ up) * up))
 
 
+def calibration_warnings(cfg: RunConfig, dataset: Dataset) -> list[str]:
+    """The dataset's ``calibration/extrinsic.yaml`` is validated and, since the replay does not use
+    it, said to be ignored (a warning when LiDAR is on). A broken one is an error naming the file
+    with LiDAR on, a warning without."""
+    folder = getattr(dataset, "calibration", None)
+    if folder is None:
+        return []
+    from .datasets.calibration import EXTRINSIC_FILE, read_extrinsics
+
+    path = Path(folder) / EXTRINSIC_FILE
+    if not path.is_file():
+        return []
+    try:
+        names = ", ".join(read_extrinsics(path))
+    except DatasetError as exc:
+        if cfg.lidar.enabled:  # the LiDAR setup of a dataset whose calibration is broken is suspect
+            raise
+        return [f"{exc} (ignored: this replay uses no LiDAR)"]
+    mount = cfg.lidar.mount_yaw_deg if cfg.lidar.mount_yaw_deg is not None else dataset.lidar_mount_yaw_deg
+    msg = (f"{path}: valid ({names}) but not used: the LiDAR is turned to ENU by the heading and "
+           f"lidar.mount_yaw_deg ({mount:g} deg), and no camera or IMU is fused")
+    if not cfg.lidar.enabled:
+        log.info("%s", msg)
+        return []
+    return [msg]
+
+
 def _clock_without_tag(fix_clock_m: dict[str, float], tag_offset_s: float) -> dict[str, float]:
     """WLS clocks contain the receiver's time-tag offset; the estimators hold the smooth part."""
     return {s: b - SPEED_OF_LIGHT * tag_offset_s for s, b in fix_clock_m.items()}
@@ -304,6 +331,7 @@ class Replay:
         self._lidar_view = None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
         self._frame = None  # local ENU frame of the loop closures, set on first use
         self.gate = IntegrityGate(cfg.integrity, getattr(dataset, "platform", None))  # before publication
+        self._setup_warnings = calibration_warnings(cfg, dataset)
         self._failed: set[tuple[int, float]] = set()  # (week, tow) of the epochs that failed the gate
 
     def run(self, progress: bool = False) -> ReplayResult:
@@ -333,7 +361,7 @@ class Replay:
         result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the front-ends' setup is processing too
         result.stats["setup_s"] = self.setup_s
         result.faults = fault_report(result, self.frontend)
-        result.warnings.extend(self._degradation_warnings(result))
+        result.warnings.extend(self._setup_warnings + self._degradation_warnings(result))
         for w in result.warnings:
             log.warning("%s", w)
         if result.faults:

@@ -34,7 +34,7 @@ def rinex_type(path: Path) -> str:
     """The RINEX file-type letter of the first header line (column 21; '' if unreadable)."""
     try:
         with open(path, encoding="ascii", errors="replace") as fh:
-            first = fh.readline()
+            first = fh.readline(200)  # bounded: a huge file without newlines is not read whole
     except OSError:
         return ""
     return first[20:21].upper() if "RINEX VERSION" in first.upper() else ""
@@ -72,7 +72,7 @@ def read_approx_position(obs_path: Path) -> np.ndarray | None:
     """ECEF [m] of the obs header's ``APPROX POSITION XYZ``, or None if absent or zero."""
     try:
         with open(obs_path, encoding="ascii", errors="replace") as fh:
-            for line in fh:
+            for line in iter(lambda: fh.readline(4096), ""):  # bounded lines; the header only
                 label = line[60:].strip().upper()
                 if label == "APPROX POSITION XYZ":
                     try:

@@ -19,6 +19,7 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -83,22 +84,100 @@ class _Header:
     system: str  # RINEX 3 satellite system letter (col 41), or 'G'/'R'/... for RINEX 2 nav
     end_line: int  # 0-based index of the END OF HEADER line
     obs_types: dict[str, int]  # RINEX 3: system -> number of obs types; RINEX 2: {'*': n}
+    first_epoch: tuple | None = None  # (year, month, day, hour, minute, second) of the first / last
+    last_epoch: tuple | None = None  # observation epoch (observation files; see _epoch_key)
 
 
-def _read_lines(path: Path) -> list[str]:
-    if not path.exists():
-        raise RinexError(path, "file does not exist")
-    if not path.is_file():
-        raise RinexError(path, "not a regular file")
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise RinexError(path, f"cannot read file: {exc}") from exc
-    if not raw.strip():
-        raise RinexError(path, "file is empty")
-    if b"\x00" in raw[:65536]:
-        raise RinexError(path, "binary content: not a RINEX text file (compressed?)")
-    return raw.decode("latin-1").splitlines()
+#: Largest RINEX file read [bytes]: pyrtklib holds a whole file in memory (about 3x its size), so a
+#: bigger one is refused before it is opened (24 h of 1 Hz multi-GNSS is about 100 MB).
+MAX_RINEX_FILE_BYTES = 512 * 1024**2
+#: Longest line accepted [characters] (RINEX 3 observation lines of 40 types are 643).
+MAX_LINE_CHARS = 4096
+
+
+class _LineStream:
+    """The lines of a text file, read one at a time (memory bounded by :data:`MAX_LINE_CHARS`).
+
+    ``lineno`` is the 1-based number of the last line handed out; ``at_eof()`` peeks."""
+
+    def __init__(self, path: Path, max_bytes: int) -> None:
+        if not path.exists():
+            raise RinexError(path, "file does not exist")
+        if not path.is_file():
+            raise RinexError(path, "not a regular file")
+        size = path.stat().st_size
+        if size > max_bytes:
+            raise RinexError(path, f"file of {size / 2**20:.0f} MB is larger than the {max_bytes / 2**20:.0f} MB a "
+                                   "replay reads: split it by time (e.g. gfzrnx or RTKLIB convbin/rnx2rtkp -ts/-te) "
+                                   "or pass a larger max_file_bytes")
+        try:
+            self._f = path.open("rb")
+        except OSError as exc:
+            raise RinexError(path, f"cannot read file: {exc}") from exc
+        self.path = path
+        self.lineno = 0
+        self._next: str | None = None
+        head = self._f.read(65536)
+        if not head.strip() and size <= len(head):
+            self.close()
+            raise RinexError(path, "file is empty")
+        if b"\x00" in head:
+            self.close()
+            raise RinexError(path, "binary content: not a RINEX text file (compressed?)")
+        self._f.seek(0)
+
+    def _read(self) -> str | None:
+        raw = self._f.readline(MAX_LINE_CHARS + 2)
+        if not raw:
+            return None
+        if not raw.endswith(b"\n") and len(raw) > MAX_LINE_CHARS:
+            raise RinexError(self.path, f"line longer than {MAX_LINE_CHARS} characters: not a RINEX text file",
+                             self.lineno + 1 + (self._next is not None))
+        return raw.decode("latin-1").rstrip("\r\n")
+
+    def next(self) -> str | None:
+        """The next line (without its end of line), or None at the end of the file."""
+        line, self._next = (self._next, None) if self._next is not None else (self._read(), None)
+        if line is not None:
+            self.lineno += 1
+        return line
+
+    def take(self, n: int) -> list[str]:
+        """Up to ``n`` next lines (fewer at the end of the file)."""
+        out = []
+        for _ in range(n):
+            line = self.next()
+            if line is None:
+                break
+            out.append(line)
+        return out
+
+    def at_eof(self) -> bool:
+        if self._next is None:
+            self._next = self._read()
+        return self._next is None
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> _LineStream:  # noqa: PYI034
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _header_lines(stream: _LineStream) -> list[str]:
+    """The header lines (through END OF HEADER, at most 5001), read from the stream."""
+    lines: list[str] = []
+    while len(lines) <= 5001:
+        line = stream.next()
+        if line is None:
+            break
+        lines.append(line)
+        if line[60:].strip() == "END OF HEADER":
+            break
+    return lines
 
 
 def _parse_header(path: Path, lines: list[str]) -> _Header:
@@ -185,17 +264,14 @@ def _truncated(path: Path, lineno: int, what: str, allow: bool) -> None:
     logger.warning("%s, line %d: file truncated (%s): dropping the final epoch", path, lineno, what)
 
 
-def _scan_obs_v3(path: Path, lines: list[str], hdr: _Header, allow_tail: bool) -> list[float]:
-    """Validate RINEX 3 epochs; returns the seconds of day of a dropped truncated final epoch."""
+def _scan_obs_v3(path: Path, lines: _LineStream, hdr: _Header, allow_tail: bool) -> list[float]:
+    """Validate RINEX 3 epochs, streamed; returns the seconds of day of a dropped truncated final epoch."""
     dropped: list[float] = []
-    i, n = hdr.end_line + 1, len(lines)
     nepochs = 0
-    while i < n:
-        line = lines[i]
+    while (line := lines.next()) is not None:
         if not line.strip():
-            i += 1
             continue
-        lineno = i + 1
+        lineno = lines.lineno
         if not line.startswith(">"):
             raise RinexError(path, f"expected an epoch record starting with '>', got {line[:20]!r}", lineno)
         fields = line[1:].split()
@@ -206,17 +282,19 @@ def _scan_obs_v3(path: Path, lines: list[str], hdr: _Header, allow_tail: bool) -
             raise RinexError(path, "garbled epoch record (flag / number of satellites)", lineno) from None
         if flag <= 1 or flag == 6:
             _check_epoch_time(path, fields, lineno)
-        body = lines[i + 1 : i + 1 + nsat]
+            _note_epoch(hdr, fields)
+        body = lines.take(nsat)
         if len(body) < nsat:
             _truncated(path, lineno, f"epoch announces {nsat} records, {len(body)} follow", allow_tail)
             dropped.append(_sod(fields))
             break
         if flag <= 1 or flag == 6:
             for k, obs_line in enumerate(body):
-                ln = i + 2 + k
+                ln = lineno + 1 + k
+                last = k == nsat - 1 and lines.at_eof()
                 sys_ = obs_line[0:1].upper()
                 if sys_ not in _OBS_SYSTEMS or not obs_line[1:3].strip().isdigit():
-                    if k == nsat - 1 and ln == n and allow_tail:
+                    if last and allow_tail:
                         _truncated(path, ln, "last satellite record garbled", allow_tail)
                         dropped.append(_sod(fields))
                         break
@@ -226,16 +304,35 @@ def _scan_obs_v3(path: Path, lines: list[str], hdr: _Header, allow_tail: bool) -
                 try:
                     _check_obs_line(path, obs_line, ln, 3, hdr.obs_types[sys_])
                 except RinexError:
-                    if ln == n and allow_tail:
+                    if last and allow_tail:
                         _truncated(path, ln, "last line cut short", allow_tail)
                         dropped.append(_sod(fields))
                         break
                     raise
         nepochs += 1
-        i += 1 + nsat
     if nepochs == 0 and not dropped:
         raise RinexError(path, "no epoch records after the header")
     return dropped
+
+
+def _epoch_key(fields: list[str]) -> tuple | None:
+    """(year, month, day, hour, minute, second) of an epoch record's time fields, comparable
+    (two-digit RINEX 2 years made four-digit), or None if garbled."""
+    try:
+        y, mo, d, h, mi = (int(f) for f in fields[:5])
+        sec = float(fields[5])
+    except (ValueError, IndexError):
+        return None
+    if y < 100:
+        y += 2000 if y < 80 else 1900
+    return (y, mo, d, h, mi, sec)
+
+
+def _note_epoch(hdr: _Header, fields: list[str]) -> None:
+    key = _epoch_key(fields)
+    if key is not None:
+        hdr.first_epoch = hdr.first_epoch or key
+        hdr.last_epoch = key
 
 
 def _sod(fields: list[str]) -> float:
@@ -246,21 +343,18 @@ def _sod(fields: list[str]) -> float:
         return math.nan
 
 
-def _scan_obs_v2(path: Path, lines: list[str], hdr: _Header, allow_tail: bool) -> list[float]:
-    """Validate RINEX 2 epochs (epoch line + satellite list continuation + 5 fields per line)."""
+def _scan_obs_v2(path: Path, lines: _LineStream, hdr: _Header, allow_tail: bool) -> list[float]:
+    """Validate RINEX 2 epochs (epoch line + satellite list continuation + 5 fields per line), streamed."""
     if "*" not in hdr.obs_types:
         raise RinexError(path, "no '# / TYPES OF OBSERV' header line")
     ntypes = hdr.obs_types["*"]
     lines_per_sat = max(1, math.ceil(ntypes / 5))
     dropped: list[float] = []
-    i, n = hdr.end_line + 1, len(lines)
     nepochs = 0
-    while i < n:
-        line = lines[i]
+    while (line := lines.next()) is not None:
         if not line.strip():
-            i += 1
             continue
-        lineno = i + 1
+        lineno = lines.lineno
         fields = line[:26].split()
         try:
             flag = int(line[28:29] or "0")
@@ -268,14 +362,14 @@ def _scan_obs_v2(path: Path, lines: list[str], hdr: _Header, allow_tail: bool) -
         except ValueError:
             raise RinexError(path, f"garbled epoch record {line[:32]!r}", lineno) from None
         if flag in (2, 3, 4, 5):
-            if len(lines) < i + 1 + nsat:
+            if len(lines.take(nsat)) < nsat:
                 _truncated(path, lineno, "event record incomplete", allow_tail)
                 break
-            i += 1 + nsat
             continue
         _check_epoch_time(path, fields, lineno)
+        _note_epoch(hdr, fields)
         nlist = max(1, math.ceil(nsat / 12))
-        sat_lines = lines[i : i + nlist]
+        sat_lines = [line] + lines.take(nlist - 1)
         if len(sat_lines) < nlist:
             _truncated(path, lineno, "satellite list incomplete", allow_tail)
             dropped.append(_sod(fields))
@@ -285,26 +379,25 @@ def _scan_obs_v2(path: Path, lines: list[str], hdr: _Header, allow_tail: bool) -
             sid = sats[3 * k : 3 * k + 3]
             if not sid[1:].strip().isdigit() or (sid[0] not in " " + _OBS_SYSTEMS):
                 raise RinexError(path, f"garbled satellite list entry {sid!r}", lineno)
-        start = i + nlist
+        start = lineno + nlist  # 1-based line number of the first data line
         need = nsat * lines_per_sat
-        body = lines[start : start + need]
+        body = lines.take(need)
         if len(body) < need:
             _truncated(path, lineno, f"epoch announces {nsat} satellites, data incomplete", allow_tail)
             dropped.append(_sod(fields))
             break
         for k, obs_line in enumerate(body):
-            ln = start + k + 1
+            ln = start + k
             nf = min(5, ntypes - 5 * (k % lines_per_sat))
             try:
                 _check_obs_line(path, obs_line, ln, 0, nf)
             except RinexError:
-                if ln == n and allow_tail:
+                if k == need - 1 and lines.at_eof() and allow_tail:
                     _truncated(path, ln, "last line cut short", allow_tail)
                     dropped.append(_sod(fields))
                     break
                 raise
         nepochs += 1
-        i = start + need
     if nepochs == 0 and not dropped:
         raise RinexError(path, "no epoch records after the header")
     return dropped
@@ -327,20 +420,17 @@ def _check_nav_fields(path: Path, line: str, lineno: int, starts: Sequence[int])
             raise RinexError(path, f"non-finite navigation field {value.strip()!r}", lineno)
 
 
-def _scan_nav(path: Path, lines: list[str], hdr: _Header) -> None:
-    """Validate navigation records: record starts, line counts per system, numeric fields."""
+def _scan_nav(path: Path, lines: _LineStream, hdr: _Header) -> None:
+    """Validate navigation records, streamed: record starts, line counts per system, numeric fields."""
     if hdr.file_type not in ("N", "G", "H", "L", "J", "E"):
         raise RinexError(path, f"not a RINEX navigation file (type {hdr.file_type!r})", 1)
     v3 = hdr.version >= 3.0
     off = 4 if v3 else 3
-    i, n = hdr.end_line + 1, len(lines)
     nrec = 0
-    while i < n:
-        line = lines[i]
+    while (line := lines.next()) is not None:
         if not line.strip():
-            i += 1
             continue
-        lineno = i + 1
+        lineno = lines.lineno
         if v3:
             sys_ = line[0:1].upper()
             if sys_ not in _OBS_SYSTEMS or not line[1:3].strip().isdigit():
@@ -355,36 +445,39 @@ def _scan_nav(path: Path, lines: list[str], hdr: _Header) -> None:
             ncont = 7
         _check_epoch_time(path, (line[3:23] if v3 else line[2:22]).split(), lineno)
         _check_nav_fields(path, line, lineno, [off + 19, off + 38, off + 57])
-        body = lines[i + 1 : i + 1 + ncont]
+        body = lines.take(ncont)
         if len(body) < ncont:
             raise RinexError(path, f"file truncated: navigation record has {len(body) + 1} of {ncont + 1} lines", lineno)
         for k, cont in enumerate(body):
-            ln = i + 2 + k
+            ln = lineno + 1 + k
             if cont[:off].strip():
                 raise RinexError(path, "navigation record continuation line expected", ln)
             _check_nav_fields(path, cont, ln, [off, off + 19, off + 38, off + 57])
         nrec += 1
-        i += 1 + ncont
     if nrec == 0:
         raise RinexError(path, "no navigation records after the header")
 
 
-def _validate(path: Path, kind: str, allow_tail: bool) -> tuple[_Header, list[float]]:
-    """Pre-scan one file; ``kind`` is 'obs' or 'nav'. Returns its header and dropped epoch times."""
-    lines = _read_lines(path)
-    hdr = _parse_header(path, lines)
-    if kind == "obs":
-        if hdr.file_type != "O":
-            raise RinexError(path, f"not a RINEX observation file (type {hdr.file_type!r})", 1)
-        if hdr.version >= 3.0:
-            if not hdr.obs_types:
-                raise RinexError(path, "no 'SYS / # / OBS TYPES' header lines")
-            return hdr, _scan_obs_v3(path, lines, hdr, allow_tail)
-        return hdr, _scan_obs_v2(path, lines, hdr, allow_tail)
-    if hdr.file_type == "O":
-        raise RinexError(path, "an observation file was given as navigation file", 1)
-    _scan_nav(path, lines, hdr)
-    return hdr, []
+def _validate(path: Path, kind: str, allow_tail: bool,
+              max_bytes: int = MAX_RINEX_FILE_BYTES) -> tuple[_Header, list[float]]:
+    """Pre-scan one file as a stream (memory bounded, stops at the first bad line); ``kind`` is
+    'obs' or 'nav'. A file above ``max_bytes`` is refused unread. Returns its header and dropped
+    epoch times."""
+    with _LineStream(path, max_bytes) as lines:
+        head = _header_lines(lines)
+        hdr = _parse_header(path, head)
+        if kind == "obs":
+            if hdr.file_type != "O":
+                raise RinexError(path, f"not a RINEX observation file (type {hdr.file_type!r})", 1)
+            if hdr.version >= 3.0:
+                if not hdr.obs_types:
+                    raise RinexError(path, "no 'SYS / # / OBS TYPES' header lines")
+                return hdr, _scan_obs_v3(path, lines, hdr, allow_tail)
+            return hdr, _scan_obs_v2(path, lines, hdr, allow_tail)
+        if hdr.file_type == "O":
+            raise RinexError(path, "an observation file was given as navigation file", 1)
+        _scan_nav(path, lines, hdr)
+        return hdr, []
 
 
 # ----------------------------------------------------------------------------------------------
@@ -499,9 +592,13 @@ def read_rinex(
         raise RinexError(obs_list[0], "no navigation files given: broadcast ephemeris is required")
 
     dropped_tags: list[float] = []
+    spans: list[tuple[tuple, tuple, Path]] = []
     for p in obs_list:
-        _, dropped = _validate(p, "obs", allow_truncated_tail)
+        hdr, dropped = _validate(p, "obs", allow_truncated_tail)
         dropped_tags.extend(dropped)
+        if hdr.first_epoch is not None:
+            spans.append((hdr.first_epoch, hdr.last_epoch, p))
+    _check_no_overlap(spans)
     for p in nav_list:
         _validate(p, "nav", False)
 
@@ -533,6 +630,21 @@ def read_rinex(
             f"(or no observations of those systems in {obs_list[0].name})",
         )
     return RinexData(epochs, iono, obs_list, nav_list, iono_bds)
+
+
+def _check_no_overlap(spans: list[tuple[tuple, tuple, Path]]) -> None:
+    """Observation files whose epoch spans overlap are an error: merged, the epochs of one would
+    silently win over the other's (two receivers, or a file copied twice)."""
+    spans = sorted(spans, key=lambda s: s[0])
+
+    def fmt(t: tuple) -> str:
+        return f"{t[0]:04d}-{t[1]:02d}-{t[2]:02d} {t[3]:02d}:{t[4]:02d}:{t[5]:06.3f}"
+
+    for (a0, a1, pa), (b0, b1, pb) in pairwise(spans):
+        if b0 <= a1:
+            raise RinexError(pb, f"its epochs {fmt(b0)} .. {fmt(b1)} overlap those of {pa.name} ({fmt(a0)} .. "
+                                 f"{fmt(a1)}): two receivers, or the same data twice? Keep one observation file in "
+                                 "the folder, or replay one file (urbannav replay FILE.obs)")
 
 
 def _build_epochs(
