@@ -9,7 +9,14 @@ import pytest
 from urbannav_gtsam.config import RunConfig, load_config
 from urbannav_gtsam.datasets.synthetic import SyntheticDataset
 from urbannav_gtsam.geodesy import ecef_to_lla, lla_to_ecef
-from urbannav_gtsam.integrity import HEIGHT, RESIDUALS, SOLVER, SPEED_H, IntegrityConfig, IntegrityGate
+from urbannav_gtsam.integrity import (
+    HEIGHT,
+    RESIDUALS,
+    SOLVER,
+    SPEED_H,
+    IntegrityConfig,
+    IntegrityGate,
+)
 from urbannav_gtsam.pipeline import Replay
 from urbannav_gtsam.records import Estimate, GpsTime
 from urbannav_gtsam.results import write_outputs

@@ -16,7 +16,12 @@ import pytest
 from typer.testing import CliRunner
 
 from urbannav_gtsam.cli import app
-from urbannav_gtsam.output_folder import MARKER_NAME, OutputFolderError, claim_output_folder, read_marker
+from urbannav_gtsam.output_folder import (
+    MARKER_NAME,
+    OutputFolderError,
+    claim_output_folder,
+    read_marker,
+)
 from urbannav_gtsam.outputs import read_trajectory_csv, write_run_status
 
 runner = CliRunner()
@@ -132,7 +137,7 @@ def test_sigterm_mid_replay_writes_outputs_and_exits_143(tmp_path, default_scena
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
-    stdout, stderr = proc.communicate(timeout=120)
+    _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 143, stderr
     assert "Traceback" not in stderr and "interrupted" in stderr
     metrics = json.loads((out / "metrics.json").read_text())
