@@ -50,7 +50,8 @@ PROJECT_ROOT = SCRIPTS_DIR.parent
 DATA_DIR = PROJECT_ROOT.parent / "shared" / "data"
 DRIVE = "urbannav_hk_tst_20190428"
 CONFIG_DIR = PROJECT_ROOT / "configs"
-READERS = ("rinex", "truth", "buildings", "config", "odometry", "scan_pcd", "scan_ply", "scan_bin", "scan_bag")
+READERS = ("rinex", "truth", "buildings", "config", "odometry", "scan_pcd", "scan_ply", "scan_bin", "scan_bag",
+           "orientation", "calibration", "metrics")
 DEFAULT_CRASH_DIR = Path("/tmp/fuzz_crashes")
 
 # =============================================================================================
@@ -383,6 +384,52 @@ def _odometry_seeds(data_dir: Path | None) -> list[Seed]:
     return seeds
 
 
+def synthetic_orientation(n: int = 30) -> bytes:
+    """A TUM orientation file (unix t, x y z, qx qy qz qw) turning slowly; a few rows of zero
+    quaternions are among the mutations' targets (issue 16: they silently gave yaw 0)."""
+    rows = []
+    for k in range(n):
+        yaw = 0.02 * k
+        rows.append(f"{1556456283.8 + k:.4f} {k * 0.5:.3f} 0 0 0 0 {math.sin(yaw / 2):.6f} {math.cos(yaw / 2):.6f}\n")
+    return "".join(rows).encode()
+
+
+def synthetic_extrinsics() -> bytes:
+    """An OpenCV ``extrinsic.yaml`` as UrbanNav ships it (two 4x4 transforms)."""
+    m = "   rows: 4\n   cols: 4\n   dt: d\n   data: [ {} ]\n"
+    lidar = "2.67949e-08, -1, 0, 0, 1, 2.67949e-08, 0, 0, 0, 0, 1, -0.28, 0., 0., 0., 1"
+    ident = "1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1"
+    return ("%YAML:1.0\n\n# extrinsics\nbody_T_LiDAR: !!opencv-matrix\n" + m.format(lidar)
+            + "\nbody_T_SPAN: !!opencv-matrix\n" + m.format(ident)).encode()
+
+
+def synthetic_metrics_json() -> bytes:
+    """A metrics.json as ``urbannav replay`` writes it (the keys evaluate reads)."""
+    doc = {"dataset": "d", "config": "gnss_fgo", "epochs": 10, "availability": 1.0, "rmse_2d_m": 1.5,
+           "rmse_3d_m": 2.0, "median_2d_m": 1.2, "p95_2d_m": 3.0, "max_2d_m": 4.0, "regions": {},
+           "faults": {"skipped: no single-point fix": 1}, "warnings": []}
+    return json.dumps(doc, indent=2).encode()
+
+
+def _extra_seeds(reader: str, data_dir: Path | None) -> list[Seed]:
+    """Seeds of the readers issue 16 added: orientation (zero quaternions), calibration, metrics.json."""
+    if reader == "orientation":
+        seeds = [Seed("synthetic TUM orientation", {"ori": ("orientation_tum.txt", synthetic_orientation())},
+                      "orientation")]
+        tum = None if data_dir is None else data_dir / DRIVE / "groundtruth" / "span_cpt_local_tum.txt"
+        if tum is not None and tum.is_file():
+            seeds.append(Seed("span_cpt_local_tum.txt (40 lines)", {"ori": (tum.name, _head_lines(tum, 40))},
+                              "orientation"))
+        return seeds
+    if reader == "calibration":
+        seeds = [Seed("synthetic extrinsic.yaml", {"cal": ("extrinsic.yaml", synthetic_extrinsics())}, "calibration")]
+        cal = None if data_dir is None else data_dir / DRIVE / "calibration" / "extrinsic.yaml"
+        if cal is not None and cal.is_file():
+            seeds.append(Seed("extrinsic.yaml (TST)", {"cal": (cal.name, cal.read_bytes())}, "calibration"))
+        return seeds
+    return [Seed("synthetic metrics.json", {"metrics": ("metrics.json", synthetic_metrics_json())}, "metrics")]
+
+
 def _scan_points(n: int = 60) -> Any:
     """(n,3) float32 points [m] of a small synthetic scan (a ring of walls), one NaN row."""
     import numpy as np
@@ -510,6 +557,9 @@ def seeds_for(reader: str, data_dir: Path | None = DATA_DIR, synthetic: bool = T
         return _rinex_seeds(data_dir) if data_dir is not None else []
     if reader == "config":
         return _config_seeds()
+    if reader in ("orientation", "calibration", "metrics"):
+        seeds = _extra_seeds(reader, data_dir)
+        return seeds if synthetic else [s for s in seeds if not s.label.startswith("synthetic")]
     if reader.startswith("scan_"):
         seeds = _scan_seeds(reader, data_dir)
         return seeds if synthetic else [s for s in seeds if not s.label.startswith("synthetic")]
@@ -718,6 +768,46 @@ def _call_bag(paths: dict[str, str], extra: dict[str, Any]):
     return "ok", bad
 
 
+def _call_orientation(paths: dict[str, str], extra: dict[str, Any]):
+    import numpy as np
+
+    from urbannav_gtsam.lidar.compass import SimulatedCompass
+    from urbannav_gtsam.lidar.odometry import OdometryFileError
+
+    try:
+        c = SimulatedCompass.from_tum_file(Path(paths["ori"]))
+    except OdometryFileError as exc:
+        return "error", exc
+    problems = []
+    if not (_finite(c.samples_rad) and _finite(c.t_s)) or np.any(np.diff(c.t_s) <= 0):
+        problems.append("non-finite or unordered headings")
+    return "ok", problems
+
+
+def _call_calibration(paths: dict[str, str], extra: dict[str, Any]):
+    import numpy as np
+
+    from urbannav_gtsam.datasets.base import DatasetError
+    from urbannav_gtsam.datasets.calibration import read_extrinsics
+
+    try:
+        mats = read_extrinsics(Path(paths["cal"]))
+    except DatasetError as exc:
+        return "error", exc
+    return "ok", [f"{k}: not a finite 4x4" for k, m in mats.items()
+                  if not (isinstance(m, np.ndarray) and m.shape == (4, 4) and _finite(m))]
+
+
+def _call_metrics(paths: dict[str, str], extra: dict[str, Any]):
+    from urbannav_gtsam.evaluate import EvaluationError, load_run
+
+    try:
+        run = load_run(Path(paths["metrics"]).parent)
+    except EvaluationError as exc:
+        return "error", exc
+    return "ok", [] if isinstance(run.metrics, dict) else [f"metrics is {type(run.metrics).__name__}"]
+
+
 _CALLS = {
     "rinex": _call_rinex,
     "truth": _call_truth,
@@ -727,6 +817,9 @@ _CALLS = {
     "odom_kitti": _call_odom_kitti,
     "scan": _call_scan,
     "bag": _call_bag,
+    "orientation": _call_orientation,
+    "calibration": _call_calibration,
+    "metrics": _call_metrics,
 }
 
 
@@ -762,8 +855,11 @@ def _worker_main(conn) -> None:
     warnings.simplefilter("ignore")
     # import the readers once (not per case)
     import urbannav_gtsam.config  # noqa: F401
+    import urbannav_gtsam.datasets.calibration
     import urbannav_gtsam.datasets.truth  # noqa: F401
+    import urbannav_gtsam.evaluate
     import urbannav_gtsam.gnss.rinex  # noqa: F401
+    import urbannav_gtsam.lidar.compass
     import urbannav_gtsam.lidar.odometry  # noqa: F401
     import urbannav_gtsam.lidar.scan_files
     import urbannav_gtsam.maps.readers  # noqa: F401

@@ -119,6 +119,26 @@ def test_fuzz_ros1_bags(worker, case_dir) -> None:
     _fuzz("scan_bag", fz.seeds_for("scan_bag", None), 100)(worker, case_dir)
 
 
+@pytest.mark.parametrize("reader", ["orientation", "calibration", "metrics"])
+def test_fuzz_issue16_readers(worker, case_dir, reader: str) -> None:
+    """Orientation files (zero quaternions), calibration/extrinsic.yaml and metrics.json for
+    `urbannav evaluate`: the documented error naming the file, or a sane result."""
+    _fuzz(reader, fz.seeds_for(reader, None), 100)(worker, case_dir)
+
+
+def test_fuzz_zero_quaternions_and_non_object_metrics(worker, case_dir) -> None:
+    """The issue's cases by hand: all-zero quaternions, and metrics.json that is binary, a list or a string."""
+    zero = b"".join(f"{1556456283.8 + k} 0 0 0 0 0 0 0\n".encode() for k in range(10))
+    for name, data, call, role in [("ori.txt", zero, "orientation", "ori"),
+                                   ("metrics.json", b"\x00\xff\xfe", "metrics", "metrics"),
+                                   ("metrics.json", b"[1, 2]", "metrics", "metrics"),
+                                   ("metrics.json", b'"text"', "metrics", "metrics")]:
+        seed = fz.Seed(f"hand-made {call}", {role: (name, data)}, call)
+        case = fz.Case(call, 0, seed, dict(seed.files), role, ["none"], {})
+        status, summary, tb, _ = fz.run_one(worker, case, case_dir / f"{call}_{len(data)}")
+        assert status == "documented", (call, data, status, summary, tb)
+
+
 _BINARY_TARGETS = {
     "truth_csv": ("truth", "truth", "noise.csv", "truth"),
     "odom_tum": ("odometry", "odom", "noise_tum.txt", "odom_tum"),

@@ -102,12 +102,27 @@ class SimulatedCompass(SampledHeading):
         bias_walk_deg_per_sqrt_s: float = 0.05,
         seed: int = 0,
     ) -> SimulatedCompass:
-        """From ``folder/groundtruth/span_cpt_local_tum.txt`` (TUM: unix t, x y z, qx qy qz qw).
+        """From ``folder/groundtruth/span_cpt_local_tum.txt`` (see :meth:`from_tum_file`)."""
+        return cls.from_tum_file(Path(folder) / "groundtruth" / "span_cpt_local_tum.txt", yaw_to_enu_rad,
+                                 time_offset_s, noise_deg, bias_walk_deg_per_sqrt_s, seed)
+
+    @classmethod
+    def from_tum_file(
+        cls,
+        path: Path,
+        yaw_to_enu_rad: float = float(np.radians(42.0)),
+        time_offset_s: float = -2.75,
+        noise_deg: float = 1.0,
+        bias_walk_deg_per_sqrt_s: float = 0.05,
+        seed: int = 0,
+    ) -> SimulatedCompass:
+        """From a TUM orientation file (unix t, x y z, qx qy qz qw); a degenerate quaternion (all
+        zeros) is an :class:`OdometryFileError` naming the file and line.
 
         GPS time = unix - 315964800 + 18 + ``time_offset_s`` [s]; ENU yaw = quaternion yaw +
         ``yaw_to_enu_rad`` [rad].
         """
-        path = Path(folder) / "groundtruth" / "span_cpt_local_tum.txt"
+        path = Path(path)
         rows = read_numeric_rows(path, 8, "TUM truth (t x y z qx qy qz qw)")
         unix = np.array([v[0] for _, v in rows])
         bad = np.flatnonzero(np.diff(unix) <= 0.0)
