@@ -37,7 +37,11 @@ def test_gate_bounds_speed_and_residuals():
     assert gate.check(_est(1.0, e_m=60.0)) is None  # 60 m/s: a fast car
     assert gate.check(_est(2.0, e_m=300.0))[0] == SPEED_H  # 240 m in 1 s
     assert gate.check(_est(2.0, e_m=120.0), residuals_m=np.full(8, 5.0)) is None
-    assert gate.check(_est(3.0, e_m=120.0), residuals_m=np.full(8, 3e4))[0] == RESIDUALS
+    assert gate.check(_est(3.0, e_m=120.0), residuals_m=np.full(8, 3e4)) is None  # a common clock offset
+    spread = np.random.default_rng(0).uniform(-3e6, 3e6, 8)
+    assert gate.check(_est(3.0, e_m=120.0), residuals_m=spread)[0] == RESIDUALS
+    two_clocks = np.r_[np.full(4, 1e4), np.full(4, -2e4)] + np.arange(8)
+    assert gate.check(_est(4.0, e_m=120.0), two_clocks, ["G"] * 4 + ["C"] * 4) is None
     uav = IntegrityGate(IntegrityConfig(), platform="uav")
     assert uav.check(_est(0.0)) is None and uav.check(_est(1.0, e_m=100.0))[0] == SPEED_H
     assert IntegrityGate(IntegrityConfig(), None).max_h_mps == 70.0  # unknown platform: the looser limits

@@ -180,8 +180,9 @@ def replay(
         try:
             code = _replay(path, config, out, truth, progress, rerun, rerun_save, signals)
         except KeyboardInterrupt:
-            write_run_status(out / "run.json", "interrupted", error="interrupted before any epoch was processed")
-            typer.echo("interrupted before any epoch was processed", err=True)
+            msg = "interrupted before the outputs were written (trajectory_online.csv has the epochs processed)"
+            write_run_status(out / "run.json", "interrupted", error=msg)
+            typer.echo(f"interrupted: {msg}", err=True)
             raise typer.Exit(signals.exit_code()) from None
         except BaseException as exc:
             write_run_status(out / "run.json", "failed", error=str(exc)[:2000], error_type=type(exc).__name__)

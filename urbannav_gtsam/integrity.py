@@ -4,10 +4,12 @@ An estimate is checked before it reaches a sink or an output file. It fails when
 height lies outside ``integrity.min_height_m .. max_height_m``, when it moved from the last
 published estimate faster than the platform can (horizontal / vertical speed limits [m/s] of
 ``car`` or ``uav``, with 3 sigma of both estimates plus ``position_slack_m`` of slack), or when the
-pseudorange residuals at it are inconsistent with the sigma it claims (median |residual| above
-``max_residual_ratio`` times the larger of its horizontal 1-sigma and ``residual_floor_m``).
-A failed epoch is counted under its reason (``metrics.json["faults"]``) and listed with its time;
-the pipeline restarts the estimator instead of carrying the bad state on.
+pseudorange residuals at it are inconsistent with the sigma it claims: their spread (median
+distance from the median residual of their own system, so a receiver clock not yet settled does
+not count) above ``max_residual_ratio`` times the larger of its horizontal 1-sigma and
+``residual_floor_m``. A failed epoch is counted under its reason (``metrics.json["faults"]``)
+and listed with its time; after a height or speed failure the pipeline restarts the estimator
+instead of carrying the bad state on.
 """
 
 from __future__ import annotations
@@ -37,8 +39,9 @@ class IntegrityConfig(BaseModel):
     uav_max_horizontal_speed_mps: float = Field(40.0, gt=0)
     uav_max_vertical_speed_mps: float = Field(15.0, gt=0)
     position_slack_m: float = Field(10.0, ge=0, description="added to the speed limit times the time step [m]")
-    max_residual_ratio: float = Field(20.0, gt=0, description="median |pseudorange residual| over the claimed "
-                                      "horizontal 1-sigma (at least residual_floor_m) that fails a fix")
+    max_residual_ratio: float = Field(20.0, gt=0, description="spread of the pseudorange residuals (median "
+                                      "distance from their system's median) over the claimed horizontal 1-sigma "
+                                      "(at least residual_floor_m) that fails a fix")
     residual_floor_m: float = Field(10.0, gt=0, description="sigma [m] used when the claimed one is smaller or unknown")
 
 
@@ -61,6 +64,22 @@ class Failure:
     detail: str
 
 
+def residual_spread_m(residuals_m: Sequence[float], systems: Sequence[str] | None = None) -> float:
+    """Median distance [m] of the residuals from the median of their own system (a common clock
+    offset per system does not count); 0 with fewer than 4 finite residuals."""
+    r = np.asarray(residuals_m, float).reshape(-1)
+    sys_ = np.asarray(systems if systems is not None else ["?"] * len(r)).reshape(-1)
+    ok = np.isfinite(r)
+    r, sys_ = r[ok], sys_[ok]
+    if len(r) < 4:
+        return 0.0
+    dev = np.empty_like(r)
+    for s in np.unique(sys_):
+        m = sys_ == s
+        dev[m] = np.abs(r[m] - np.median(r[m]))
+    return float(np.median(dev))
+
+
 class IntegrityGate:
     """Checks estimates in time order against :class:`IntegrityConfig` (see the module docstring)."""
 
@@ -79,9 +98,11 @@ class IntegrityGate:
     def reset(self) -> None:
         self.last = None
 
-    def check(self, est: Estimate, residuals_m: Sequence[float] | None = None) -> tuple[str, str] | None:
+    def check(self, est: Estimate, residuals_m: Sequence[float] | None = None,
+              systems: Sequence[str] | None = None) -> tuple[str, str] | None:
         """(fault name, detail) when ``est`` must not be published, else None (and it becomes the
-        reference for the next speed check)."""
+        reference for the next speed check). ``residuals_m``: its pseudorange residuals [m],
+        ``systems`` their system letters (None: one system)."""
         if not self.cfg.enabled:
             return None
         pos = np.asarray(est.pos_ecef_m, float).reshape(3)
@@ -94,12 +115,11 @@ class IntegrityGate:
         sig = np.asarray(est.sigma_enu_m, float).reshape(3)
         sig_h = float(np.hypot(sig[0], sig[1])) if np.all(np.isfinite(sig[:2])) else 0.0
         if residuals_m is not None:
-            r = np.abs(np.asarray(residuals_m, float))
-            r = r[np.isfinite(r)]
+            spread = residual_spread_m(residuals_m, systems)
             scale = max(sig_h, self.cfg.residual_floor_m)
-            if len(r) >= 4 and float(np.median(r)) > self.cfg.max_residual_ratio * scale:
-                return RESIDUALS, (f"median |pseudorange residual| {np.median(r):.0f} m against a claimed "
-                                   f"horizontal sigma of {sig_h:.1f} m")
+            if spread > self.cfg.max_residual_ratio * scale:
+                return RESIDUALS, (f"pseudorange residuals spread {spread:.0f} m (median distance from their "
+                                   f"system's median) against a claimed horizontal sigma of {sig_h:.1f} m")
         if self.last is not None:
             dt = float(est.time - self.last.time)
             if dt > 0:

@@ -24,7 +24,7 @@ from .geodesy import ecef_to_lla, enu_rotation, sigma_enu
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
 from .gnss.wls import first_fix, solve_wls
-from .integrity import SOLVER, Failure, IntegrityGate
+from .integrity import RESIDUALS, SOLVER, Failure, IntegrityGate
 from .records import (
     SPEED_OF_LIGHT,
     Estimate,
@@ -333,6 +333,7 @@ class Replay:
         self.gate = IntegrityGate(cfg.integrity, getattr(dataset, "platform", None))  # before publication
         self._setup_warnings = calibration_warnings(cfg, dataset)
         self._failed: set[tuple[int, float]] = set()  # (week, tow) of the epochs that failed the gate
+        self._failed_reason: str | None = None  # why the last checked estimate failed, or None
 
     def run(self, progress: bool = False) -> ReplayResult:
         """Replay the dataset; with ``nlos.smoothed_passes`` > 0 (factor graph), replay again with
@@ -567,7 +568,7 @@ class Replay:
                 estimate = Estimate(epoch.time, fix.pos_ecef_m, np.zeros(3),
                                     sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
                                     dict(fix.clock_bias_m), int(fix.n_sats))
-                if not self._passes(estimate, fix.residuals_m, result):
+                if not self._passes(estimate, (fix.residuals_m, None), result):
                     return None, est
                 result.estimates.append(estimate)
                 result.online.append(estimate)
@@ -602,18 +603,22 @@ class Replay:
                                          loops=self._loop_closure(est, epoch.time, odo))
         residuals = est.residuals_m() if isinstance(est, FactorGraphEstimator) else None
         if not self._passes(estimate, residuals, result):
-            self._finish(est, result)  # keep its earlier epochs; the failed one is left out of them
-            return None, None  # the next epoch restarts from a fresh single-point fix
+            if self._failed_reason != RESIDUALS:
+                self._finish(est, result)  # keep its earlier epochs; the failed one is left out of them
+                return None, None  # the next epoch restarts from a fresh single-point fix
+            return None, est  # residuals alone: not published; the estimator carries on
         if method == "ekf":
             result.estimates.append(estimate)
         result.online.append(estimate)
         self._emit(epoch, prs, estimate)
         return estimate, est
 
-    def _passes(self, estimate: Estimate, residuals_m, result: ReplayResult) -> bool:
-        """True if the estimate may be published (``integrity.IntegrityGate``); else the epoch is
-        recorded as failed with its reason."""
-        failed = self.gate.check(estimate, residuals_m)
+    def _passes(self, estimate: Estimate, residuals, result: ReplayResult) -> bool:
+        """True if the estimate may be published (``integrity.IntegrityGate``; ``residuals``:
+        (residuals [m], systems or None) or None); else the epoch is recorded as failed with its
+        reason (also in ``_failed_reason``)."""
+        failed = self.gate.check(estimate, *(residuals or (None, None)))
+        self._failed_reason = None if failed is None else failed[0]
         if failed is None:
             return True
         self._fail(estimate.time, *failed, result)
@@ -765,7 +770,8 @@ class Replay:
         try:
             est.finish()
             traj = est.smoothed_trajectory() if self.cfg.fgo.output == "smoothed" else est.online_trajectory()
-            labels = {(lab.time.week, round(lab.time.tow, 6)): lab.residual_m for lab in est.satellite_labels()}
+            labels = {(lab.time.week, round(lab.time.tow, 6)): (lab.residual_m, lab.system)
+                      for lab in est.satellite_labels()}
         except RuntimeError as exc:
             log.warning("final solve failed (%s): keeping the epochs published online", str(exc).splitlines()[0])
             result.stats["final_solve_failures"] = result.stats.get("final_solve_failures", 0) + 1
@@ -775,7 +781,7 @@ class Replay:
             key = (e.time.week, round(e.time.tow, 6))
             if key in self._failed:
                 continue
-            failed = gate.check(e, labels.get(key))
+            failed = gate.check(e, *labels.get(key, (None, None)))
             if failed is not None:
                 self._fail(e.time, *failed, result)
                 continue

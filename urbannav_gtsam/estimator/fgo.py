@@ -192,11 +192,11 @@ class FactorGraphEstimator:
             out.append(est)
         return out
 
-    def residuals_m(self, k: int | None = None) -> np.ndarray:
+    def residuals_m(self, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Pseudorange residuals [m] (measured minus predicted) of epoch k (default: the latest)
-        at the current values."""
+        at the current values, and the system letter of each."""
         k = self.num_epochs - 1 if k is None else k
-        return self._pseudorange_residuals(self._epochs[k])[0]
+        return self._pseudorange_residuals(self._epochs[k])[0], np.asarray(self._epochs[k].system)
 
     def satellite_labels(self) -> list[SatelliteLabels]:
         """Per epoch: each pseudorange's residual at the current estimate and its inlier weight
