@@ -12,7 +12,10 @@ Each case runs in a fresh Python process and reports its peak RSS (``ru_maxrss``
   given to ``read_rinex``: refused from its size (``MAX_RINEX_FILE_BYTES``) before it is read;
 * ``garbage_tail``: the same size, valid epochs and then garbage from the middle on, validated
   with the size limit lifted: the streamed scan walks the valid half and stops at the garbage;
-* ``full_scan`` (with ``--full-scan``, slow): the whole valid file validated with the limit lifted.
+* ``full_scan`` (with ``--full-scan``, slow): the whole valid file validated with the limit lifted;
+* ``valid_read``: 23 copies of the TST half hour at hours 0..22 of its day (44 MB of distinct,
+  valid epochs the day's broadcast orbits cover) read whole by ``read_rinex``: what a file the
+  size limit lets through costs (pyrtklib holds it in memory, then the epochs are kept).
 
 The ratio column is peak RSS over the baseline's; the issue's bar is "a few hundred MB" for a
 2 GB file (the reader before this change reached 6.4 GB on it).
@@ -44,8 +47,9 @@ CHILD = textwrap.dedent("""
         if case == "baseline":
             data = rinex.read_rinex([path], [nav], ["G", "C"])
             outcome = f"{len(data.epochs)} epochs"
-        elif case == "oversized":
-            rinex.read_rinex([path], [nav], ["G", "C"])
+        elif case in ("oversized", "valid_read"):
+            data = rinex.read_rinex([path], [nav], ["G", "C"])
+            outcome = f"{len(data.epochs)} epochs"
         else:  # the streamed validation alone, size limit lifted
             rinex._validate(path, "obs", False, max_bytes=1 << 62)
     except rinex.RinexError as exc:
@@ -65,6 +69,18 @@ def _run(case: str, path: Path) -> tuple[float, float, str]:
 def _shift_day(block: bytes, k: int) -> bytes:
     """The epoch records of ``block`` with the day of month moved on by ``k`` (ascending times)."""
     return block.replace(b"> 2019  4 28", f"> 2019  5 {1 + k % 28:2d}".encode()) if k else block
+
+
+def make_day(path: Path, copies: int = 23) -> None:
+    """The TST epochs (12:44-13:13) copied to start at hours 0 .. ``copies - 1`` of the same day."""
+    text = OBS.read_bytes()
+    cut = text.index(b"END OF HEADER") + len(b"END OF HEADER\n")
+    head, body = text[:cut], text[cut:]
+    body = body.replace(b"> 2019  4 28 12", b"> 2019  4 28 @1").replace(b"> 2019  4 28 13", b"> 2019  4 28 @2")
+    with path.open("wb") as f:
+        f.write(head)
+        for h in range(copies):
+            f.write(body.replace(b"@1", f"{h:2d}".encode()).replace(b"@2", f"{h + 1:2d}".encode()))
 
 
 def make_big(path: Path, size: int, garbage_from: float | None) -> None:
@@ -107,6 +123,11 @@ def main() -> None:
         rows.append(("garbage_tail", tail.stat().st_size, *_run("garbage_tail", tail)))
         if args.full_scan:
             rows.append(("full_scan", valid.stat().st_size, *_run("full_scan", valid)))
+        valid.unlink()
+        tail.unlink()
+        small = Path(tmp) / "valid_read.obs"
+        make_day(small)
+        rows.append(("valid_read", small.stat().st_size, *_run("valid_read", small)))
     base = rows[0][2]
     print("| case | file MB | peak RSS MB | ratio to baseline | s | outcome |")
     print("|---|---|---|---|---|---|")

@@ -25,7 +25,7 @@ def test_a_file_above_the_size_limit_is_refused_unread(tmp_path):
         f.write(b"     3.03           OBSERVATION DATA    M: Mixed            RINEX VERSION / TYPE\n")
         f.truncate(3 * 1024**3)
     t0 = time.perf_counter()
-    with pytest.raises(RinexError, match="larger than the 512 MB"):
+    with pytest.raises(RinexError, match="larger than the 128 MB"):
         read_rinex([big], [big])
     assert time.perf_counter() - t0 < 5.0  # refused from its size, not after reading 3 GB
 

@@ -88,9 +88,11 @@ class _Header:
     last_epoch: tuple | None = None  # observation epoch (observation files; see _epoch_key)
 
 
-#: Largest RINEX file read [bytes]: pyrtklib holds a whole file in memory (about 3x its size), so a
-#: bigger one is refused before it is opened (24 h of 1 Hz multi-GNSS is about 100 MB).
-MAX_RINEX_FILE_BYTES = 512 * 1024**2
+#: Largest RINEX file read [bytes]. pyrtklib holds a whole file in memory and the replay keeps its
+#: epochs: about 7x the file size at peak (scripts/bench_reader_memory.py: 42 MB -> 302 MB), so a
+#: bigger file is refused from its size before it is opened. 24 h of the TST receiver at 1 Hz is
+#: about 90 MB.
+MAX_RINEX_FILE_BYTES = 128 * 1024**2
 #: Longest line accepted [characters] (RINEX 3 observation lines of 40 types are 643).
 MAX_LINE_CHARS = 4096
 
