@@ -460,31 +460,38 @@ class Replay:
                 result.skipped.append((str(epoch.time), "time does not increase"))
                 log.warning("epoch %s skipped: time does not increase (previous %s)", epoch.time, last_time)
                 continue
-            if est is not None and last_time is not None and self._bridge_gap(est, last_time, epoch.time, result):
-                last_time = result.online[-1].time
-            if last_time is not None and epoch.time - last_time > self.cfg.dataset.max_gap_s and est is not None:
-                log.warning("time jump of %.1f s before %s: estimator restarted", epoch.time - last_time, epoch.time)
-                result.stats["restarts_after_time_gap"] = result.stats.get("restarts_after_time_gap", 0) + 1
-                self._finish(est, result)
-                est = None
-            self._step_t0 = time.perf_counter()
-            if est is not None and method != "wls" and self._diverged(est, epoch):
-                log.warning("estimate at %s diverged from %d clean single-point fixes in a row: estimator restarted",
-                            epoch.time, self.cfg.divergence.epochs)
-                result.stats["restarts_after_divergence"] = result.stats.get("restarts_after_divergence", 0) + 1
-                self._finish(est, result)
-                est = None
             try:
-                estimate, est = self._step(method, est, epoch, result)
+                estimate, est, last_time = self._epoch(method, est, epoch, last_time, result)
             except RuntimeError as exc:  # gtsam's IndeterminantLinearSystem and kin: restart, do not crash
                 self._fail(epoch.time, SOLVER, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}", result)
-                self._finish(est, result)
+                self._finish(self._interrupted_estimator, result)  # the estimator that was stepping
                 estimate, est = None, None
             self._interrupted_estimator = est
             if estimate is None:
                 continue
             last_time = epoch.time
         return est, last_time
+
+    def _epoch(self, method, est, epoch: GnssEpoch, last_time, result: ReplayResult):
+        """One GNSS epoch: bridge a gap before it, restart after a long gap or a divergence, step.
+        Returns (estimate or None, estimator, last time)."""
+        if est is not None and last_time is not None and self._bridge_gap(est, last_time, epoch.time, result):
+            last_time = result.online[-1].time
+        if last_time is not None and epoch.time - last_time > self.cfg.dataset.max_gap_s and est is not None:
+            log.warning("time jump of %.1f s before %s: estimator restarted", epoch.time - last_time, epoch.time)
+            result.stats["restarts_after_time_gap"] = result.stats.get("restarts_after_time_gap", 0) + 1
+            self._finish(est, result)
+            est = None
+        self._step_t0 = time.perf_counter()
+        if est is not None and method != "wls" and self._diverged(est, epoch):
+            log.warning("estimate at %s diverged from %d clean single-point fixes in a row: estimator restarted",
+                        epoch.time, self.cfg.divergence.epochs)
+            result.stats["restarts_after_divergence"] = result.stats.get("restarts_after_divergence", 0) + 1
+            self._finish(est, result)
+            est = None
+        self._interrupted_estimator = est
+        estimate, est = self._step(method, est, epoch, result)
+        return estimate, est, last_time
 
     def _clean_fix(self, epoch: GnssEpoch):
         """This epoch's single-point fix if it is clean (``divergence``: at least ``min_satellites``,
@@ -764,8 +771,8 @@ class Replay:
         """Final solve of a factor graph; its trajectory, checked again by the integrity gate
         (the smoothed solution is a new claim), joins the result. A final solve that fails keeps
         the epochs published online."""
-        if not isinstance(est, FactorGraphEstimator):
-            return
+        if not isinstance(est, FactorGraphEstimator) or any(e is est for e in result.estimators):
+            return  # not a graph, or finished already
         result.estimators.append(est)
         try:
             est.finish()
