@@ -59,6 +59,10 @@ def test_error_names_file_and_line():
     assert str(UrbanNavError("a.csv: bad value", path="a.csv")) == "a.csv: bad value"
     err = RinexError("x.obs", "garbled", 12)
     assert str(err) == "x.obs:12: garbled" and err.line == 12 and err.path == Path("x.obs")
+    from urbannav_gtsam.maps import BuildingFileError
+
+    err = BuildingFileError("b.kml", "malformed XML", "line 3")
+    assert err.path == Path("b.kml") and str(err) == "b.kml: line 3: malformed XML"
 
 
 def test_unexpected_exception_gives_a_log_not_a_traceback(tmp_path, monkeypatch, capsys):

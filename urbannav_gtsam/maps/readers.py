@@ -82,10 +82,9 @@ class BuildingFileError(UrbanNavError):
     """A building file could not be read; the message names the file (and line/feature)."""
 
     def __init__(self, path: Path | str, message: str, where: str | None = None) -> None:
-        self.path = Path(path)
         self.where = where
-        text = f"{self.path}: {where}: {message}" if where else f"{self.path}: {message}"
-        super().__init__(text)
+        text = f"{Path(path)}: {where}: {message}" if where else f"{Path(path)}: {message}"
+        super().__init__(text, path=path)
 
 
 def read_buildings(
