@@ -139,3 +139,23 @@ def test_zero_quaternion_orientation_is_a_reader_error(tst_copy):
     ori.write_text("".join(" ".join(r[:4] + ["0", "0", "0", "0"]) + "\n" for r in rows))
     with pytest.raises(OdometryFileError, match=r"span_cpt_local_tum.txt:1: .*quaternion"):
         SimulatedCompass.from_urbannav_truth(tst_copy)
+
+
+def test_out_in_a_read_only_folder(tmp_path, monkeypatch):
+    """A folder the user cannot write (root can write anywhere, so os.access is made to say no)."""
+    import urbannav_gtsam.output_folder as of
+
+    monkeypatch.setattr(of.os, "access", lambda *a, **k: False)
+    text = _clean_exit_2(runner.invoke(app, ["replay", "--out", str(tmp_path / "ro"), "--no-progress"]))
+    assert "not writable" in text
+
+
+def test_os_error_inside_a_command_is_a_clean_exit_2(capsys):
+    @clean_errors
+    def readonly():
+        raise OSError(30, "Read-only file system", "/mnt/ro/trajectory.csv")
+
+    with pytest.raises(cli.typer.Exit) as exc:
+        readonly()
+    assert exc.value.exit_code == 2
+    assert capsys.readouterr().err.strip() == "error: /mnt/ro/trajectory.csv: Read-only file system"
