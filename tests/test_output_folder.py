@@ -91,6 +91,8 @@ def test_simulate_twice_into_its_own_folder(tmp_path):
         result = runner.invoke(app, ["simulate", "--out", str(out), "--duration", "5", "--no-lidar", "--seed", seed])
         assert result.exit_code == 0, _output(result)
     assert json.loads((out / "scenario.json").read_text())["seed"] == 2
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "complete" and run["seed"] == 2 and "error" not in run
 
 
 def test_replay_writes_status_first_and_last(tmp_path):

@@ -276,7 +276,7 @@ def simulate(
         problems = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
         raise UrbanNavError(f"invalid simulation settings: {problems}") from exc
     summary = run_simulation(out, cfg, city="procedural" if city == "procedural" else Path(city), path=path,
-                             nav=list(nav) if nav else None, force=force)
+                             nav=list(nav) if nav else None, force=force, run_status=True)
     typer.echo(f"simulated {summary.duration_s:.0f} s ({summary.epochs} GNSS epochs, {summary.scans} LiDAR scans, "
                f"{summary.mean_points_per_scan:.0f} points per scan on average) in {summary.runtime_s:.1f} s -> {out}/")
     typer.echo("| region | epochs | satellites (mean / min) | epochs < 4 | NLOS share | blocked share |")

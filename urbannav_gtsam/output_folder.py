@@ -36,7 +36,7 @@ OWN_FILES: dict[str, tuple[str, ...]] = {
     "simulate": (
         "scenario.json", "gnss/sim.obs", "gnss/sim.nav", "groundtruth/truth_llh.csv", "groundtruth/truth_tum.txt",
         "groundtruth/satellites.csv", "compass/heading.csv", "buildings/city.geojson", "lidar/sensor.json",
-        "lidar/scans_*.npz", ".*.tmp", "*/.*.tmp",
+        "lidar/scans_*.npz", "run.json", ".*.tmp", "*/.*.tmp",
     ),
 }
 

@@ -372,8 +372,8 @@ def write_run_status(path: Path, status: str, **fields) -> dict:
         raise ValueError(f"run status {status!r} not one of {RUN_STATUSES}")
     path = Path(path)
     doc: dict = {}
-    try:
-        old = json.loads(path.read_text(encoding="utf-8"))
+    try:  # a new run ("running") starts afresh; its end keeps what its start wrote
+        old = json.loads(path.read_text(encoding="utf-8")) if status != "running" else {}
         doc = old if isinstance(old, dict) else {}
     except (OSError, ValueError):
         pass

@@ -253,7 +253,7 @@ def region_stats(epochs: list[SimEpoch], regions: np.ndarray) -> dict:
 
 def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["procedural"] | Path = "procedural",
              path: Path | None = None, nav: Path | Sequence[Path] | None = None, progress: bool = False,
-             name: str | None = None, force: bool = False) -> SimSummary:
+             name: str | None = None, force: bool = False, run_status: bool = False) -> SimSummary:
     """Simulate a scenario into ``out_dir`` (layout in the module docstring).
 
     ``city``: "procedural" or a building file (KML/GeoJSON/GeoPackage); ``path``: a trajectory file
@@ -263,18 +263,40 @@ def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["proc
 
     ``out_dir`` must be new, empty or an earlier simulation (``output_folder.claim_output_folder``:
     else :class:`~urbannav_gtsam.output_folder.OutputFolderError` and nothing is touched, unless
-    ``force``); only the simulator's own files of an earlier run are removed.
+    ``force``); only the simulator's own files of an earlier run are removed. ``run_status``
+    (the CLI): a ``run.json`` with ``status`` "running" first and "complete", "interrupted" or
+    "failed" last (not by default: it holds times, and the same seed gives the same bytes).
     """
-    from urbannav_gtsam.maps import BuildingMap
-    from urbannav_gtsam.output_folder import claim_output_folder, record_files
+    from urbannav_gtsam.output_folder import claim_output_folder
+    from urbannav_gtsam.outputs import write_run_status
 
-    t_wall = time.perf_counter()
-    cfg = cfg or SimConfig()
     out = Path(out_dir)
-    rngs = _rngs(cfg.seed)
     if city != "procedural" and path is None:
         raise PathError(f"{city}: a building file needs --path (the designed path fits only the procedural city)")
     claim_output_folder(out, "simulate", force=force)
+    if not run_status:
+        return _simulate(out, cfg, city, path, nav, progress, name)
+    write_run_status(out / "run.json", "running")
+    try:
+        summary = _simulate(out, cfg, city, path, nav, progress, name)
+    except KeyboardInterrupt:
+        write_run_status(out / "run.json", "interrupted", error="interrupted: the dataset is incomplete")
+        raise
+    except BaseException as exc:
+        write_run_status(out / "run.json", "failed", error=str(exc)[:2000], error_type=type(exc).__name__)
+        raise
+    write_run_status(out / "run.json", "complete", seed=(cfg or SimConfig()).seed, epochs=summary.epochs)
+    return summary
+
+
+def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool, name: str | None) -> SimSummary:
+    """The simulation into a claimed folder (see :func:`simulate`)."""
+    from urbannav_gtsam.maps import BuildingMap
+    from urbannav_gtsam.output_folder import record_files
+
+    t_wall = time.perf_counter()
+    cfg = cfg or SimConfig()
+    rngs = _rngs(cfg.seed)
 
     bfile, origin = _city(city, cfg.seed, cfg.ground_height_m, out)
     record_files(out, "simulate", [bfile])
