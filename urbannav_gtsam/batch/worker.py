@@ -86,7 +86,7 @@ def run_job(job: Job, out: Path, dataset: dict | None = None) -> dict:
 def _replay(job: Job, job_dir: Path) -> dict:
     from ..config import RunConfig
     from ..datasets import open_dataset
-    from ..outputs import LiveTrajectoryWriter
+    from ..outputs import LiveTrajectoryWriter, write_run_status
     from ..pipeline import Replay
     from ..results import write_outputs
 
@@ -95,6 +95,7 @@ def _replay(job: Job, job_dir: Path) -> dict:
     cfg = RunConfig.model_validate(job.config)
     if cfg.lidar.icp.max_threads == 0:
         cfg.lidar.icp.max_threads = 1  # one job, one CPU (a run-time setting, not part of the config's hash)
+    write_run_status(job_dir / "run.json", "running")  # as a replay does: a job that dies here is never 'complete'
     src = job.dataset
     path = Path(src.folder)
     if not path.exists():

@@ -34,7 +34,7 @@ def rinex_type(path: Path) -> str:
     """The RINEX file-type letter of the first header line (column 21; '' if unreadable)."""
     try:
         with open(path, encoding="ascii", errors="replace") as fh:
-            first = fh.readline()
+            first = fh.readline(200)  # bounded: a huge file without newlines is not read whole
     except OSError:
         return ""
     return first[20:21].upper() if "RINEX VERSION" in first.upper() else ""
@@ -72,7 +72,7 @@ def read_approx_position(obs_path: Path) -> np.ndarray | None:
     """ECEF [m] of the obs header's ``APPROX POSITION XYZ``, or None if absent or zero."""
     try:
         with open(obs_path, encoding="ascii", errors="replace") as fh:
-            for line in fh:
+            for line in iter(lambda: fh.readline(4096), ""):  # bounded lines; the header only
                 label = line[60:].strip().upper()
                 if label == "APPROX POSITION XYZ":
                     try:
@@ -129,6 +129,14 @@ def load_gnss(dataset: Dataset, obs: list[Path], nav: list[Path], systems: Seque
     dataset.systems = tuple(systems)
     epochs, dataset.iono_params = load_rinex_epochs(obs, nav, dataset.systems, where)
     dataset.gnss_epochs = clip_epochs_to_truth(epochs, dataset.truth, truth_margin_s) if clip_to_truth else epochs
+    if epochs and not dataset.gnss_epochs:
+        t0, t1 = min(dataset.truth.times), max(dataset.truth.times)
+        weeks = {t0.week, t1.week} - {epochs[0].time.week, epochs[-1].time.week}
+        other = (f" (another GPS week: truth week {t0.week}, observations week {epochs[0].time.week})" if weeks
+                 else "")
+        raise DatasetError(f"{dataset.truth.source or 'the truth'}: covers {t0} .. {t1} and the observations in {where} "
+                           f"{epochs[0].time} .. {epochs[-1].time}: no overlap{other}; give the truth of this "
+                           "recording (--truth) or set dataset.clip_to_truth: false")
     dataset.origin_ecef_m = read_approx_position(obs[0])
     dataset._origin_from_truth()
 

@@ -20,6 +20,7 @@ import numpy as np
 from urbannav_gtsam.lidar.odometry import (
     OdometryFileError,
     read_numeric_rows,
+    unit_quaternions,
     unix_to_gps,
 )
 from urbannav_gtsam.records import GpsTime
@@ -77,7 +78,7 @@ class SimulatedCompass(SampledHeading):
         self.ref = ref
         self.t_s = np.asarray(t_s, float)
         if len(self.t_s) < 2 or np.any(np.diff(self.t_s) <= 0.0):
-            raise ValueError(f"{source}: need >= 2 strictly increasing truth times")
+            raise OdometryFileError(f"{source}: need >= 2 strictly increasing truth times")
         self.yaw_true_rad = np.unwrap(np.asarray(yaw_enu_rad, float))
         self.sigma_rad = math.radians(noise_deg)
         rng = np.random.default_rng(seed)
@@ -101,18 +102,33 @@ class SimulatedCompass(SampledHeading):
         bias_walk_deg_per_sqrt_s: float = 0.05,
         seed: int = 0,
     ) -> SimulatedCompass:
-        """From ``folder/groundtruth/span_cpt_local_tum.txt`` (TUM: unix t, x y z, qx qy qz qw).
+        """From ``folder/groundtruth/span_cpt_local_tum.txt`` (see :meth:`from_tum_file`)."""
+        return cls.from_tum_file(Path(folder) / "groundtruth" / "span_cpt_local_tum.txt", yaw_to_enu_rad,
+                                 time_offset_s, noise_deg, bias_walk_deg_per_sqrt_s, seed)
+
+    @classmethod
+    def from_tum_file(
+        cls,
+        path: Path,
+        yaw_to_enu_rad: float = float(np.radians(42.0)),
+        time_offset_s: float = -2.75,
+        noise_deg: float = 1.0,
+        bias_walk_deg_per_sqrt_s: float = 0.05,
+        seed: int = 0,
+    ) -> SimulatedCompass:
+        """From a TUM orientation file (unix t, x y z, qx qy qz qw); a degenerate quaternion (all
+        zeros) is an :class:`OdometryFileError` naming the file and line.
 
         GPS time = unix - 315964800 + 18 + ``time_offset_s`` [s]; ENU yaw = quaternion yaw +
         ``yaw_to_enu_rad`` [rad].
         """
-        path = Path(folder) / "groundtruth" / "span_cpt_local_tum.txt"
+        path = Path(path)
         rows = read_numeric_rows(path, 8, "TUM truth (t x y z qx qy qz qw)")
         unix = np.array([v[0] for _, v in rows])
         bad = np.flatnonzero(np.diff(unix) <= 0.0)
         if bad.size:
             raise OdometryFileError(f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
-        q = np.array([v[4:8] for _, v in rows])
+        q = unit_quaternions(path, rows, 4)
         qx, qy, qz, qw = q.T
         yaw_local = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         ref = unix_to_gps(float(unix[0]), time_offset_s)
