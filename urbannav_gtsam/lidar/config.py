@@ -48,8 +48,8 @@ class LidarConfig(BaseModel):
         None, description="match each odometry step's covariance to the GNSS Doppler velocity over the step: the part "
         "of their disagreement that neither sigma explains becomes odometry variance along it (KISS-ICP can misread a "
         "corridor's motion by half while claiming centimetres); no Doppler, no change. None (auto): on for KISS-ICP "
-        "odometry, off for precomputed poses (on TST's real odometry the canyon Doppler's NLOS tails widened good "
-        "steps: 2D RMSE 1.97 -> 2.56 m)")
+        "odometry, off for precomputed poses (on TST's real odometry the canyon Doppler's NLOS tails widen good steps: "
+        "lidar_gnss with the heading aligned online 3.01 -> 3.13 m 2D RMSE)")
     doppler_check_sigmas: float = Field(
         3.0, gt=0, description="the Doppler check widens a step only by the disagreement beyond this many sigmas of what "
         "odometry and Doppler claim together: an ordinary NLOS tail in the Doppler leaves a good step alone")
