@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from cli_helpers import cli_output
 from typer.testing import CliRunner
 
 from urbannav_gtsam.cli import app
@@ -23,14 +24,7 @@ OUTPUT_FILES = ("trajectory.csv", "trajectory_tum.txt", "metrics.json")
 LIDAR_OUTPUT_FILES = ("pointcloud_map.ply", "pointcloud_map.las", "buildings_updated.geojson", "loop_closures.csv")
 
 
-def _output(result) -> str:
-    """stdout + stderr of a CliRunner result, whichever click version."""
-    text = result.output or ""
-    try:
-        text += result.stderr or ""
-    except ValueError:  # click < 8.2 without mix_stderr=False
-        pass
-    return text
+_output = cli_output
 
 
 # ---------------------------------------------------------------------------- config

@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from cli_helpers import cli_output
 from typer.testing import CliRunner
 
 from urbannav_gtsam import cli
@@ -17,13 +18,7 @@ from urbannav_gtsam.errors import UrbanNavError
 runner = CliRunner()
 
 
-def _output(result) -> str:
-    text = result.output or ""
-    try:
-        text += result.stderr or ""
-    except ValueError:
-        pass
-    return text
+_output = cli_output
 
 
 def _clean_exit_2(result) -> str:

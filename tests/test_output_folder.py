@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_helpers import cli_output
 from typer.testing import CliRunner
 
 from urbannav_gtsam.cli import app
@@ -27,13 +28,7 @@ from urbannav_gtsam.outputs import read_trajectory_csv, write_run_status
 runner = CliRunner()
 
 
-def _output(result) -> str:
-    text = result.output or ""
-    try:
-        text += result.stderr or ""
-    except ValueError:
-        pass
-    return text
+_output = cli_output
 
 
 def _tree(folder: Path) -> dict[str, bytes]:

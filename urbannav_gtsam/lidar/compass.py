@@ -93,18 +93,9 @@ class SimulatedCompass(SampledHeading):
         )
 
     @classmethod
-    def from_urbannav_truth(
-        cls,
-        folder: Path,
-        yaw_to_enu_rad: float = float(np.radians(42.0)),
-        time_offset_s: float = -2.75,
-        noise_deg: float = 1.0,
-        bias_walk_deg_per_sqrt_s: float = 0.05,
-        seed: int = 0,
-    ) -> SimulatedCompass:
-        """From ``folder/groundtruth/span_cpt_local_tum.txt`` (see :meth:`from_tum_file`)."""
-        return cls.from_tum_file(Path(folder) / "groundtruth" / "span_cpt_local_tum.txt", yaw_to_enu_rad,
-                                 time_offset_s, noise_deg, bias_walk_deg_per_sqrt_s, seed)
+    def from_urbannav_truth(cls, folder: Path, **options) -> SimulatedCompass:
+        """From ``folder/groundtruth/span_cpt_local_tum.txt``; ``options`` as for :meth:`from_tum_file`."""
+        return cls.from_tum_file(Path(folder) / "groundtruth" / "span_cpt_local_tum.txt", **options)
 
     @classmethod
     def from_tum_file(
