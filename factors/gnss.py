@@ -27,7 +27,12 @@ def pseudorange(
     """One pseudorange factor on ECEF position ``x_key`` [m] and clock bias ``b_key`` [s]."""
     noise = robust(kernel, gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m)), kernel_k)
     return gtsam.PseudorangeFactor(
-        x_key, b_key, float(pseudorange_m), np.asarray(sat_pos_ecef_m, float), float(sat_clock_s), noise
+        x_key,
+        b_key,
+        float(pseudorange_m),
+        np.asarray(sat_pos_ecef_m, float),
+        float(sat_clock_s),
+        noise,
     )
 
 

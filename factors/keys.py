@@ -27,7 +27,9 @@ def B(system: str, k: int) -> int:
     try:
         return gtsam.symbol(_CLOCK_CHARS[system], k)
     except KeyError as exc:
-        raise ValueError(f"unknown GNSS system {system!r}; expected one of {sorted(_CLOCK_CHARS)}") from exc
+        raise ValueError(
+            f"unknown GNSS system {system!r}; expected one of {sorted(_CLOCK_CHARS)}"
+        ) from exc
 
 
 def D(k: int) -> int:

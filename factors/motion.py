@@ -43,7 +43,9 @@ def constant_velocity(
     psd = np.asarray(accel_psd, float).reshape(3)
     if not linear:
         return gtsam.WnoaMotionFactorPoint3(
-            gtsam.StateData(X(k0), V(k0), float(t0_s)), gtsam.StateData(X(k1), V(k1), float(t1_s)), psd
+            gtsam.StateData(X(k0), V(k0), float(t0_s)),
+            gtsam.StateData(X(k1), V(k1), float(t1_s)),
+            psd,
         )
     dt = float(t1_s - t0_s)
     eye = np.eye(3)
@@ -52,8 +54,13 @@ def constant_velocity(
     a_v0 = np.vstack([-dt * eye, -eye])
     a_x1 = np.vstack([eye, np.zeros((3, 3))])
     a_v1 = np.vstack([np.zeros((3, 3)), eye])
-    return _linear([X(k0), V(k0), X(k1), V(k1)], [a_x0, a_v0, a_x1, a_v1], wnoa_covariance(dt, psd), [3, 3, 3, 3],
-                   linearization)
+    return _linear(
+        [X(k0), V(k0), X(k1), V(k1)],
+        [a_x0, a_v0, a_x1, a_v1],
+        wnoa_covariance(dt, psd),
+        [3, 3, 3, 3],
+        linearization,
+    )
 
 
 def clock(
@@ -78,16 +85,32 @@ def clock(
     sb = np.sqrt(bias_psd_m2 * dt_s)
     for kb0, kb1 in b_keys:
         out.append(
-            _linear([kb0, kb1, D(k0)], [np.array([[-SPEED_OF_LIGHT]]), np.array([[SPEED_OF_LIGHT]]), np.array([[-dt_s]])],
-                    np.array([[sb**2]]), [1, 1, 1], linearization)
+            _linear(
+                [kb0, kb1, D(k0)],
+                [np.array([[-SPEED_OF_LIGHT]]), np.array([[SPEED_OF_LIGHT]]), np.array([[-dt_s]])],
+                np.array([[sb**2]]),
+                [1, 1, 1],
+                linearization,
+            )
         )
-    out.append(_linear([D(k0), D(k1)], [np.array([[-1.0]]), np.array([[1.0]])], np.array([[drift_psd_m2 * dt_s]]),
-                       [1, 1], linearization))
+    out.append(
+        _linear(
+            [D(k0), D(k1)],
+            [np.array([[-1.0]]), np.array([[1.0]])],
+            np.array([[drift_psd_m2 * dt_s]]),
+            [1, 1],
+            linearization,
+        )
+    )
     return out
 
 
 def _linear(
-    keys: list[int], blocks: list[np.ndarray], cov: np.ndarray, dims: list[int], linearization: gtsam.Values | None
+    keys: list[int],
+    blocks: list[np.ndarray],
+    cov: np.ndarray,
+    dims: list[int],
+    linearization: gtsam.Values | None,
 ) -> gtsam.LinearContainerFactor:
     """The zero-mean linear factor sum_i A_i x_i ~ N(0, cov) on vector-space keys.
 
@@ -106,7 +129,10 @@ def _linear(
         rhs = np.zeros(cov.shape[0])
     else:
         lin = linearization
-        x0 = [np.atleast_1d(lin.atDouble(k) if d == 1 else lin.atPoint3(k)) for k, d in zip(keys, dims)]
+        x0 = [
+            np.atleast_1d(lin.atDouble(k) if d == 1 else lin.atPoint3(k))
+            for k, d in zip(keys, dims)
+        ]
         rhs = -sum(a @ x for a, x in zip(wa, x0))
     unit = gtsam.noiseModel.Unit.Create(cov.shape[0])
     if len(keys) == 1:
@@ -122,6 +148,10 @@ def _linear(
             pieces.add(gtsam.HessianFactor(ki, ai.T @ ai, ai.T @ rhs, f))
             for kj, aj in zip(keys[i + 1 :], wa[i + 1 :]):
                 zi, zj = np.zeros((ai.shape[1],) * 2), np.zeros((aj.shape[1],) * 2)
-                pieces.add(gtsam.HessianFactor(ki, kj, zi, ai.T @ aj, np.zeros(ai.shape[1]), zj, np.zeros(aj.shape[1]), 0.0))
+                pieces.add(
+                    gtsam.HessianFactor(
+                        ki, kj, zi, ai.T @ aj, np.zeros(ai.shape[1]), zj, np.zeros(aj.shape[1]), 0.0
+                    )
+                )
         gf = gtsam.HessianFactor(pieces)
     return gtsam.LinearContainerFactor(gf, lin)

@@ -11,7 +11,12 @@ import numpy as np
 RobustKind = Literal["none", "huber", "cauchy", "dcs", "tukey"]
 
 _EST = gtsam.noiseModel.mEstimator
-_MAKERS = {"huber": _EST.Huber.Create, "cauchy": _EST.Cauchy.Create, "dcs": _EST.DCS.Create, "tukey": _EST.Tukey.Create}
+_MAKERS = {
+    "huber": _EST.Huber.Create,
+    "cauchy": _EST.Cauchy.Create,
+    "dcs": _EST.DCS.Create,
+    "tukey": _EST.Tukey.Create,
+}
 
 
 @lru_cache(maxsize=64)
@@ -25,10 +30,14 @@ def m_estimator(kind: RobustKind, k: float):
     try:
         return _MAKERS[kind](float(k))
     except KeyError as exc:
-        raise ValueError(f"unknown robust kernel {kind!r}; expected none, huber, cauchy, dcs or tukey") from exc
+        raise ValueError(
+            f"unknown robust kernel {kind!r}; expected none, huber, cauchy, dcs or tukey"
+        ) from exc
 
 
-def robust(kind: RobustKind, base: gtsam.noiseModel.Base, k: float = 1.345) -> gtsam.noiseModel.Base:
+def robust(
+    kind: RobustKind, base: gtsam.noiseModel.Base, k: float = 1.345
+) -> gtsam.noiseModel.Base:
     """Wrap ``base`` in the M-estimator ``kind`` with threshold ``k``; ``none`` returns ``base``."""
     est = m_estimator(kind, k)
     return base if est is None else gtsam.noiseModel.Robust.Create(est, base)

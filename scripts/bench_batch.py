@@ -37,7 +37,9 @@ def _simulate(root: Path, seeds: list[int], duration_s: float) -> list[Path]:
 
 def _spec(root: Path, name: str, paths: list[Path]) -> Path:
     p = root / f"{name}.yaml"
-    p.write_text("datasets:\n" + "".join(f"  - path: {d}\n" for d in paths) + "configs: [gnss_fgo]\n")
+    p.write_text(
+        "datasets:\n" + "".join(f"  - path: {d}\n" for d in paths) + "configs: [gnss_fgo]\n"
+    )
     return p
 
 
@@ -51,8 +53,11 @@ def _sweep(spec: Path, out: Path, workers: int) -> tuple[float, list[float], flo
     bad = [j.id for j in res.jobs if res.records[j.id]["status"] != "ok"]
     if bad:
         raise SystemExit(f"jobs failed: {bad}")
-    return (wall, [res.records[j.id]["runtime_s"] for j in res.jobs],
-            sum(res.records[j.id]["cpu_s"] for j in res.jobs))
+    return (
+        wall,
+        [res.records[j.id]["runtime_s"] for j in res.jobs],
+        sum(res.records[j.id]["cpu_s"] for j in res.jobs),
+    )
 
 
 def _resolve_latency(dataset: Path, repeats: int) -> tuple[float, float, int]:
@@ -68,7 +73,9 @@ def _resolve_latency(dataset: Path, repeats: int) -> tuple[float, float, int]:
     est._refresh_values()
 
     def job() -> BatchJob:
-        return BatchJob(gtsam.NonlinearFactorGraph(est.graph), gtsam.Values(est._values), est.num_epochs - 1)
+        return BatchJob(
+            gtsam.NonlinearFactorGraph(est.graph), gtsam.Values(est._values), est.num_epochs - 1
+        )
 
     def latency(ex) -> float:
         times = []
@@ -95,7 +102,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration-s", type=float, default=90.0, help="flight length per job [s]")
     ap.add_argument("--repeats", type=int, default=5, help="re-solves per executor")
-    ap.add_argument("--rounds", type=int, default=2, help="1- and 2-worker sweeps, interleaved; the best of each")
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=2,
+        help="1- and 2-worker sweeps, interleaved; the best of each",
+    )
     args = ap.parse_args()
 
     import ray
@@ -106,19 +118,27 @@ def main() -> None:
         root = Path(tmp)
         t0 = time.perf_counter()
         data = _simulate(root / "data", list(range(8)), args.duration_s)
-        print(f"simulated 8 flights of {args.duration_s:.0f} s (no LiDAR) in {time.perf_counter() - t0:.1f} s")
+        print(
+            f"simulated 8 flights of {args.duration_s:.0f} s (no LiDAR) in {time.perf_counter() - t0:.1f} s"
+        )
         ensure_ray(None, 2)  # one local Ray with 2 CPUs for every measurement below
-        _sweep(_spec(root, "warmup", data[:2]), root / "warmup", 2)  # start both workers, import the package
+        _sweep(
+            _spec(root, "warmup", data[:2]), root / "warmup", 2
+        )  # start both workers, import the package
         runs: dict[int, list] = {1: [], 2: []}
         for r in range(args.rounds):  # interleaved, best of each: the machine's other load drifts
             for w in (1, 2):
                 runs[w].append(_sweep(_spec(root, f"w{w}", data), root / f"w{w}-{r}", w))
         (t1, rt1, cpu1), (t2, rt2, cpu2) = min(runs[1]), min(runs[2])
-        print(f"8 jobs, 1 worker: {t1:.2f} s (mean job {statistics.mean(rt1):.2f} s); "
-              f"2 workers: {t2:.2f} s (mean job {statistics.mean(rt2):.2f} s)")
+        print(
+            f"8 jobs, 1 worker: {t1:.2f} s (mean job {statistics.mean(rt1):.2f} s); "
+            f"2 workers: {t2:.2f} s (mean job {statistics.mean(rt2):.2f} s)"
+        )
         print(f"speed-up 2 vs 1 worker: {t1 / t2:.2f}x (target >= 1.7)")
-        print(f"CPU the jobs got per second of the sweep: {cpu1 / t1:.2f} cores with 1 worker, {cpu2 / t2:.2f} with 2 "
-              f"(job CPU time {cpu1:.1f} s vs {cpu2:.1f} s)")
+        print(
+            f"CPU the jobs got per second of the sweep: {cpu1 / t1:.2f} cores with 1 worker, {cpu2 / t2:.2f} with 2 "
+            f"(job CPU time {cpu1:.1f} s vs {cpu2:.1f} s)"
+        )
 
         noop = ray.remote(num_cpus=1)(lambda: None)
         ray.get(noop.remote())
@@ -127,15 +147,21 @@ def main() -> None:
         for _ in range(n):
             ray.get(noop.remote())
         rt = (time.perf_counter() - t0) / n
-        print(f"Ray per-task overhead (no-op round trip): {rt * 1e3:.2f} ms = {rt / statistics.mean(rt1):.4f} of a "
-              f"mean job")
+        print(
+            f"Ray per-task overhead (no-op round trip): {rt * 1e3:.2f} ms = {rt / statistics.mean(rt1):.4f} of a "
+            f"mean job"
+        )
 
         thread_s, ray_s, factors, (enc, dec) = _resolve_latency(data[0], args.repeats)
-        print(f"re-solve of a {factors}-factor graph: thread {thread_s * 1e3:.1f} ms, ray {ray_s * 1e3:.1f} ms; "
-              f"ray / thread latency = {ray_s / thread_s:.2f}x (of it: encode {enc * 1e3:.1f} ms, decode on the "
-              f"worker {dec * 1e3:.1f} ms)")
-        print(f"load average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
-              "(other processes share the cores: the speed-up is only meaningful on an idle machine)")
+        print(
+            f"re-solve of a {factors}-factor graph: thread {thread_s * 1e3:.1f} ms, ray {ray_s * 1e3:.1f} ms; "
+            f"ray / thread latency = {ray_s / thread_s:.2f}x (of it: encode {enc * 1e3:.1f} ms, decode on the "
+            f"worker {dec * 1e3:.1f} ms)"
+        )
+        print(
+            f"load average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+            "(other processes share the cores: the speed-up is only meaningful on an idle machine)"
+        )
         ray.shutdown()
 
 

@@ -45,17 +45,19 @@ def _median_ms(fn: Callable[[], object], runs: int) -> float:
     return 1e3 * float(np.median(ts))
 
 
-def shapely_los_blocked(m: BuildingMap, rx: np.ndarray, dirs: np.ndarray, max_range_m: float
-                        ) -> np.ndarray:
+def shapely_los_blocked(
+    m: BuildingMap, rx: np.ndarray, dirs: np.ndarray, max_range_m: float
+) -> np.ndarray:
     """Pure-shapely 2.5D baseline: (M, N) blocked flags for prismatic buildings."""
     mm, n = len(rx), len(dirs)
     horiz = np.hypot(dirs[:, 0], dirs[:, 1])
     tan_el = dirs[:, 2] / np.maximum(horiz, 1e-12)
     top = float(m.top_z.max())
     # horizontal reach: until the ray leaves range or climbs above the highest roof
-    reach = np.minimum(max_range_m * horiz[None, :],
-                       np.where(tan_el[None, :] > 0, (top - rx[:, 2:3]) / np.maximum(tan_el, 1e-12),
-                                max_range_m))
+    reach = np.minimum(
+        max_range_m * horiz[None, :],
+        np.where(tan_el[None, :] > 0, (top - rx[:, 2:3]) / np.maximum(tan_el, 1e-12), max_range_m),
+    )
     reach = np.maximum(reach, 1e-3)
     u = dirs[:, :2] / np.maximum(horiz, 1e-12)[:, None]
     start = np.broadcast_to(rx[:, None, :2], (mm, n, 2))
@@ -108,13 +110,19 @@ def bench_tst(runs: int, n_rx: int, n_sat: int) -> None:
     t_one = 1e3 * (time.perf_counter() - t0) * n_rx / sub
     inside = m.inside(rx)
     agree = float(np.mean(blocked == ref))
-    print(f"los_blocked {n_sat} sats x {n_rx} rx = {blocked.size} rays, {os.cpu_count()} cores: "
-          f"median {t_o3d:.2f} ms over {runs} runs (goal <= 3 ms: {'OK' if t_o3d <= 3 else 'MISSED'})")
+    print(
+        f"los_blocked {n_sat} sats x {n_rx} rx = {blocked.size} rays, {os.cpu_count()} cores: "
+        f"median {t_o3d:.2f} ms over {runs} runs (goal <= 3 ms: {'OK' if t_o3d <= 3 else 'MISSED'})"
+    )
     print(f"  NLOS fraction {blocked.mean():.3f}; receivers inside a footprint {inside.mean():.3f}")
-    print(f"  baseline shapely 2.5D (vectorised): {t_shp:.1f} ms  -> ratio o3d/shapely "
-          f"{t_o3d / t_shp:.4f} (x{t_shp / t_o3d:.0f} faster); agreement {100 * agree:.2f} %")
-    print(f"  baseline one ray per call (from {sub * n_sat} calls): {t_one:.1f} ms -> ratio "
-          f"{t_o3d / t_one:.5f} (x{t_one / t_o3d:.0f} faster)")
+    print(
+        f"  baseline shapely 2.5D (vectorised): {t_shp:.1f} ms  -> ratio o3d/shapely "
+        f"{t_o3d / t_shp:.4f} (x{t_shp / t_o3d:.0f} faster); agreement {100 * agree:.2f} %"
+    )
+    print(
+        f"  baseline one ray per call (from {sub * n_sat} calls): {t_one:.1f} ms -> ratio "
+        f"{t_o3d / t_one:.5f} (x{t_one / t_o3d:.0f} faster)"
+    )
 
 
 def bench_shibuya() -> None:
@@ -137,8 +145,10 @@ def bench_shibuya() -> None:
     log.propagate = False  # reader warnings are counted, not printed
     b = read_buildings(SHIBUYA)
     if counter.records:
-        print(f"  (reader skipped {len(counter.records)} features, e.g. "
-              f"{counter.records[0].getMessage()})")
+        print(
+            f"  (reader skipped {len(counter.records)} features, e.g. "
+            f"{counter.records[0].getMessage()})"
+        )
     c = shapely.union_all([x.footprint_lonlat for x in b]).centroid
     # ellipsoidal ground ~ 70 m (about 33 m MSL + 37 m geoid); only used for relative heights here
     origin = lla_to_ecef(np.radians(c.y), np.radians(c.x), 70.0)
@@ -156,8 +166,10 @@ def bench_shibuya() -> None:
         t0 = time.perf_counter()
         _ = warm.scene
         t_scene = time.perf_counter() - t0
-    print(f"Shibuya map: {cold}, {len(b)} read; load cold {1e3 * t_cold:.0f} ms, cached "
-          f"{1e3 * t_warm:.0f} ms (ratio {t_warm / t_cold:.3f}); Embree scene build {1e3 * t_scene:.1f} ms")
+    print(
+        f"Shibuya map: {cold}, {len(b)} read; load cold {1e3 * t_cold:.0f} ms, cached "
+        f"{1e3 * t_warm:.0f} ms (ratio {t_warm / t_cold:.3f}); Embree scene build {1e3 * t_scene:.1f} ms"
+    )
 
 
 def main() -> None:

@@ -65,14 +65,22 @@ def bench_synthetic(n: int) -> None:
     ekf_ms = np.asarray(ekf_t) * 1e3
     job = BatchJob(est.graph, est._values, est.num_epochs - 1)
     res = solve(job)
-    print(f"synthetic open sky: {len(prs_list)} epochs, {np.mean([len(p) for p in prs_list]):.1f} sats/epoch "
-          f"(generated in {gen_s:.1f} s)")
-    print(f"  iSAM2 update per epoch: p50 {np.percentile(upd, 50):.2f} ms, p99 {np.percentile(upd, 99):.2f} ms, "
-          f"max {upd.max():.1f} ms  (goal <= 2 / <= 15 ms)")
-    print(f"  EKF step per epoch:     p50 {np.percentile(ekf_ms, 50):.2f} ms  -> iSAM2/EKF p50 ratio "
-          f"{np.percentile(upd, 50) / np.percentile(ekf_ms, 50):.1f}x")
-    print(f"  full LM re-solve of {est.graph.size()} factors: {res.runtime_s:.3f} s, {res.iterations} iterations "
-          f"(goal <= 1 s); ratio to total iSAM2 time {res.runtime_s / (upd.sum() / 1e3):.3f}")
+    print(
+        f"synthetic open sky: {len(prs_list)} epochs, {np.mean([len(p) for p in prs_list]):.1f} sats/epoch "
+        f"(generated in {gen_s:.1f} s)"
+    )
+    print(
+        f"  iSAM2 update per epoch: p50 {np.percentile(upd, 50):.2f} ms, p99 {np.percentile(upd, 99):.2f} ms, "
+        f"max {upd.max():.1f} ms  (goal <= 2 / <= 15 ms)"
+    )
+    print(
+        f"  EKF step per epoch:     p50 {np.percentile(ekf_ms, 50):.2f} ms  -> iSAM2/EKF p50 ratio "
+        f"{np.percentile(upd, 50) / np.percentile(ekf_ms, 50):.1f}x"
+    )
+    print(
+        f"  full LM re-solve of {est.graph.size()} factors: {res.runtime_s:.3f} s, {res.iterations} iterations "
+        f"(goal <= 1 s); ratio to total iSAM2 time {res.runtime_s / (upd.sum() / 1e3):.3f}"
+    )
 
 
 def bench_real() -> None:
@@ -102,12 +110,16 @@ def bench_real() -> None:
         subprocess.run(cmd, check=True, capture_output=True)
         rtk = time.perf_counter() - t0
         n = sum(1 for line in out.read_text().splitlines() if line and not line.startswith("%"))
-    print(f"  rnx2rtkp single point on the same files: {rtk:.2f} s ({n} solutions); "
-          f"ratio ours/rnx2rtkp {ours / rtk:.1f}x; ours solved {len(res.estimates)} epochs")
+    print(
+        f"  rnx2rtkp single point on the same files: {rtk:.2f} s ({n} solutions); "
+        f"ratio ours/rnx2rtkp {ours / rtk:.1f}x; ours solved {len(res.estimates)} epochs"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--epochs", type=int, default=5000)
     ap.add_argument("--skip-real", action="store_true")
     args = ap.parse_args(argv)

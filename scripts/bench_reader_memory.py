@@ -60,8 +60,16 @@ CHILD = textwrap.dedent("""
 
 
 def _run(case: str, path: Path) -> tuple[float, float, str]:
-    out = subprocess.run([sys.executable, "-c", CHILD, str(ROOT), case, str(path), str(NAV)], capture_output=True,
-                         text=True, check=True).stdout.strip().splitlines()[-1]
+    out = (
+        subprocess.run(
+            [sys.executable, "-c", CHILD, str(ROOT), case, str(path), str(NAV)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        .stdout.strip()
+        .splitlines()[-1]
+    )
     rss, secs, outcome = out.split("\t")
     return float(rss), float(secs), outcome
 
@@ -76,7 +84,9 @@ def make_day(path: Path, copies: int = 23) -> None:
     text = OBS.read_bytes()
     cut = text.index(b"END OF HEADER") + len(b"END OF HEADER\n")
     head, body = text[:cut], text[cut:]
-    body = body.replace(b"> 2019  4 28 12", b"> 2019  4 28 @1").replace(b"> 2019  4 28 13", b"> 2019  4 28 @2")
+    body = body.replace(b"> 2019  4 28 12", b"> 2019  4 28 @1").replace(
+        b"> 2019  4 28 13", b"> 2019  4 28 @2"
+    )
     with path.open("wb") as f:
         f.write(head)
         for h in range(copies):
@@ -107,7 +117,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size-gb", type=float, default=2.0)
     ap.add_argument("--tmp", type=Path, default=Path(tempfile.gettempdir()))
-    ap.add_argument("--full-scan", action="store_true", help="also stream-validate the whole valid file (slow)")
+    ap.add_argument(
+        "--full-scan", action="store_true", help="also stream-validate the whole valid file (slow)"
+    )
     args = ap.parse_args()
     if not OBS.is_file():
         sys.exit(f"needs the UrbanNav TST drive at {DRIVE}")
@@ -118,7 +130,10 @@ def main() -> None:
         t0 = time.perf_counter()
         make_big(valid, size, None)
         make_big(tail, size, 0.5)
-        print(f"wrote two {size / 1024**3:.1f} GB files in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        print(
+            f"wrote two {size / 1024**3:.1f} GB files in {time.perf_counter() - t0:.0f} s",
+            file=sys.stderr,
+        )
         rows.append(("oversized", valid.stat().st_size, *_run("oversized", valid)))
         rows.append(("garbage_tail", tail.stat().st_size, *_run("garbage_tail", tail)))
         if args.full_scan:
@@ -132,7 +147,9 @@ def main() -> None:
     print("| case | file MB | peak RSS MB | ratio to baseline | s | outcome |")
     print("|---|---|---|---|---|---|")
     for name, nbytes, rss, secs, outcome in rows:
-        print(f"| {name} | {nbytes / 2**20:.0f} | {rss:.0f} | {rss / base:.2f} | {secs:.1f} | {outcome} |")
+        print(
+            f"| {name} | {nbytes / 2**20:.0f} | {rss:.0f} | {rss / base:.2f} | {secs:.1f} | {outcome} |"
+        )
 
 
 if __name__ == "__main__":

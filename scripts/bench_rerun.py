@@ -67,7 +67,9 @@ def verify(rrd: Path) -> int:
     if exe is None:
         print("rerun rrd verify: skipped (`rerun` is not on PATH)")
         return 0
-    proc = subprocess.run([exe, "rrd", "verify", str(rrd)], capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [exe, "rrd", "verify", str(rrd)], capture_output=True, text=True, check=False
+    )
     msg = (proc.stdout + proc.stderr).strip().splitlines()
     print(f"rerun rrd verify: exit {proc.returncode}: {msg[-1] if msg else ''}")
     return proc.returncode
@@ -81,15 +83,32 @@ def fake_views(n: int = 8, seed: int = 0) -> list[dict]:
     for i in range(n):
         az = rng.uniform(-np.pi, np.pi, SCAN_POINTS)
         r = rng.uniform(3.0, 60.0, SCAN_POINTS)
-        scan = np.column_stack([r * np.cos(az), np.clip(r * np.sin(az), -12.0, 12.0), rng.uniform(-2.0, 25.0, SCAN_POINTS)])
+        scan = np.column_stack(
+            [
+                r * np.cos(az),
+                np.clip(r * np.sin(az), -12.0, 12.0),
+                rng.uniform(-2.0, 25.0, SCAN_POINTS),
+            ]
+        )
         scan[rng.random(SCAN_POINTS) < 0.02] = np.nan
-        walls = np.column_stack([rng.uniform(-40.0, 40.0, 1500), np.where(rng.random(1500) < 0.5, -12.0, 12.0),
-                                 rng.uniform(0.0, 20.0, 1500)])
+        walls = np.column_stack(
+            [
+                rng.uniform(-40.0, 40.0, 1500),
+                np.where(rng.random(1500) < 0.5, -12.0, 12.0),
+                rng.uniform(0.0, 20.0, 1500),
+            ]
+        )
         w = rng.random(500)
-        out.append({"scan_enu_m": scan.astype(np.float32), "wall_points_enu_m": walls,
-                    "particles_enu_m": rng.normal(0.0, 3.0, (500, 3)), "particle_weights": w / w.sum(),
-                    "best_enu_m": rng.normal(0.0, 1.0, 3) if i % 2 == 0 else None,
-                    "reason": "" if i % 2 == 0 else "below threshold"})
+        out.append(
+            {
+                "scan_enu_m": scan.astype(np.float32),
+                "wall_points_enu_m": walls,
+                "particles_enu_m": rng.normal(0.0, 3.0, (500, 3)),
+                "particle_weights": w / w.sum(),
+                "best_enu_m": rng.normal(0.0, 1.0, 3) if i % 2 == 0 else None,
+                "reason": "" if i % 2 == 0 else "below threshold",
+            }
+        )
     return out
 
 
@@ -106,7 +125,9 @@ class FakeLidar:
 
     def on_epoch(self, record) -> None:
         if record.lidar is None:
-            record.lidar = self.view_cls(record.estimate.pos_ecef_m, **self.views[self.k % len(self.views)])
+            record.lidar = self.view_cls(
+                record.estimate.pos_ecef_m, **self.views[self.k % len(self.views)]
+            )
         self.k += 1
         self.sink.on_epoch(record)
 
@@ -123,8 +144,12 @@ def bench_tst(args, rrd: Path) -> int:
         print(f"skipped: the TST drive is not at {TST}")
         return 0
     cfg = load_config(args.config or "gnss_fgo_lm")
-    ds = open_dataset(TST, systems=tuple(cfg.gnss.systems), clip_to_truth=cfg.dataset.clip_to_truth,
-                      truth_margin_s=cfg.dataset.truth_margin_s)
+    ds = open_dataset(
+        TST,
+        systems=tuple(cfg.gnss.systems),
+        clip_to_truth=cfg.dataset.clip_to_truth,
+        truth_margin_s=cfg.dataset.truth_margin_s,
+    )
     print(f"{ds.name} with {cfg.name}: {len(ds)} epochs, {ds.span_s:.0f} s of data")
     if not args.no_warmup:
         Replay(ds, cfg).run()
@@ -140,11 +165,15 @@ def bench_tst(args, rrd: Path) -> int:
         inside.append(sink.cost_s)
     plain_s, sink_run_s, cost_s = min(plain), min(with_sink), min(inside)
     print(f"without sink:     {plain_s:7.3f} s  ({len(res0.estimates)} estimates){runs(plain)}")
-    print(f"with RerunSink:   {sink_run_s:7.3f} s  ({len(res1.estimates)} estimates){runs(with_sink)}")
+    print(
+        f"with RerunSink:   {sink_run_s:7.3f} s  ({len(res1.estimates)} estimates){runs(with_sink)}"
+    )
     ratio = sink_run_s / plain_s - 1.0
     print(f"overhead (wall):  {100 * ratio:+6.1f} %   {verdict(ratio)}")
-    print(f"time inside sink: {cost_s:7.3f} s = {100 * cost_s / plain_s:5.1f} % of the plain replay "
-          f"({1e3 * cost_s / max(len(res1.online), 1):.3f} ms/epoch){runs(inside)}")
+    print(
+        f"time inside sink: {cost_s:7.3f} s = {100 * cost_s / plain_s:5.1f} % of the plain replay "
+        f"({1e3 * cost_s / max(len(res1.online), 1):.3f} ms/epoch){runs(inside)}"
+    )
     return verify(rrd)
 
 
@@ -175,15 +204,19 @@ def bench_lidar_stream(args, rrd: Path) -> int:
     records = keep.records
     n = len(records)
     views = fake_views()
-    print(f"{ds.name} with {cfg.name}: {n} epochs; GNSS-only replay {replay_s:.3f} s = {1e3 * replay_s / n:.2f} ms/epoch; "
-          f"fake LiDAR views of {SCAN_POINTS} scan points")
+    print(
+        f"{ds.name} with {cfg.name}: {n} epochs; GNSS-only replay {replay_s:.3f} s = {1e3 * replay_s / n:.2f} ms/epoch; "
+        f"fake LiDAR views of {SCAN_POINTS} scan points"
+    )
 
     def stream(sink, lidar: bool) -> float:
         t0 = time.perf_counter()
         if hasattr(sink, "on_start"):
             sink.on_start(replay)
         for k, rec in enumerate(records):
-            rec.lidar = LidarView(rec.estimate.pos_ecef_m, **views[k % len(views)]) if lidar else None
+            rec.lidar = (
+                LidarView(rec.estimate.pos_ecef_m, **views[k % len(views)]) if lidar else None
+            )
             sink.on_epoch(rec)
         if hasattr(sink, "on_finish"):
             sink.on_finish(result)
@@ -203,12 +236,16 @@ def bench_lidar_stream(args, rrd: Path) -> int:
     lidar_part = 1e3 * (full_s - gnss_s) / n
     print(f"baseline loop:    {base_s:7.4f} s  (views attached, no sink){runs(base)}")
     print(f"sink, no LiDAR:   {gnss_s:7.3f} s{runs(gnss)}")
-    print(f"sink with LiDAR:  {full_s:7.3f} s  = {per:.3f} ms/epoch over the baseline "
-          f"(LiDAR entities {lidar_part:.3f} ms/epoch; inside the sink {1e3 * cost_s / n:.3f} ms/epoch){runs(full)}")
+    print(
+        f"sink with LiDAR:  {full_s:7.3f} s  = {per:.3f} ms/epoch over the baseline "
+        f"(LiDAR entities {lidar_part:.3f} ms/epoch; inside the sink {1e3 * cost_s / n:.3f} ms/epoch){runs(full)}"
+    )
     r_gnss = per / (1e3 * replay_s / n)
     r_lidar = per / args.lidar_epoch_ms
     print(f"overhead vs the GNSS-only replay of these epochs (pessimistic): {100 * r_gnss:5.1f} %")
-    print(f"overhead vs a LiDAR replay at {args.lidar_epoch_ms:.0f} ms/epoch:      {100 * r_lidar:5.1f} %   {verdict(r_lidar)}")
+    print(
+        f"overhead vs a LiDAR replay at {args.lidar_epoch_ms:.0f} ms/epoch:      {100 * r_lidar:5.1f} %   {verdict(r_lidar)}"
+    )
     return verify(rrd)
 
 
@@ -219,7 +256,9 @@ def bench_lidar_sim(args, rrd: Path) -> int:
     folder, _ = ensure_default_scenario()
     cfg = load_config(args.config or "lidar_gnss_nlos")
     ds = open_dataset(folder, systems=tuple(cfg.gnss.systems))
-    print(f"{ds.name} with {cfg.name}: {len(ds)} epochs, {ds.span_s:.0f} s of data, scans in {ds.lidar_scans}")
+    print(
+        f"{ds.name} with {cfg.name}: {len(ds)} epochs, {ds.span_s:.0f} s of data, scans in {ds.lidar_scans}"
+    )
     views = fake_views()
     if not args.no_warmup:
         Replay(ds, cfg).run()
@@ -237,26 +276,47 @@ def bench_lidar_sim(args, rrd: Path) -> int:
         finish.append(wrap.finish_s)
     plain_s, sink_run_s, cost_s = min(plain), min(with_sink), min(inside)
     n = max(len(res1.online), 1)
-    print(f"without sink:     {plain_s:7.3f} s  ({len(res0.estimates)} estimates, {1e3 * plain_s / n:.1f} ms/epoch){runs(plain)}")
-    print(f"with RerunSink:   {sink_run_s:7.3f} s  ({len(res1.estimates)} estimates){runs(with_sink)}")
+    print(
+        f"without sink:     {plain_s:7.3f} s  ({len(res0.estimates)} estimates, {1e3 * plain_s / n:.1f} ms/epoch){runs(plain)}"
+    )
+    print(
+        f"with RerunSink:   {sink_run_s:7.3f} s  ({len(res1.estimates)} estimates){runs(with_sink)}"
+    )
     ratio = sink_run_s / plain_s - 1.0
     print(f"overhead (wall):  {100 * ratio:+6.1f} %   {verdict(ratio)}")
-    print(f"time inside sink: {cost_s:7.3f} s = {100 * cost_s / plain_s:5.1f} % of the plain replay "
-          f"({1e3 * cost_s / n:.3f} ms/epoch){runs(inside)}; of which on_finish (point-cloud map, flush): "
-          f"{min(finish):.3f} s{runs(finish)}")
+    print(
+        f"time inside sink: {cost_s:7.3f} s = {100 * cost_s / plain_s:5.1f} % of the plain replay "
+        f"({1e3 * cost_s / n:.3f} ms/epoch){runs(inside)}; of which on_finish (point-cloud map, flush): "
+        f"{min(finish):.3f} s{runs(finish)}"
+    )
     return verify(rrd)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", choices=("tst", "lidar-stream", "lidar-sim"), default="tst")
-    ap.add_argument("--config", default=None, help="preset (default: gnss_fgo_lm / gnss_fgo / lidar_gnss_nlos)")
-    ap.add_argument("--out", type=Path, default=None, help="the .rrd to write (default: a temporary folder)")
+    ap.add_argument(
+        "--config", default=None, help="preset (default: gnss_fgo_lm / gnss_fgo / lidar_gnss_nlos)"
+    )
+    ap.add_argument(
+        "--out", type=Path, default=None, help="the .rrd to write (default: a temporary folder)"
+    )
     ap.add_argument("--no-warmup", action="store_true", help="skip the untimed first run")
-    ap.add_argument("--repeat", type=int, default=1, help="timed runs of each variant (alternating); best of each")
-    ap.add_argument("--epochs", type=int, default=300, help="lidar-stream: epochs of the synthetic replay")
-    ap.add_argument("--lidar-epoch-ms", type=float, default=LIDAR_EPOCH_MS,
-                    help="lidar-stream: time per epoch of a LiDAR replay [ms] to compare with")
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="timed runs of each variant (alternating); best of each",
+    )
+    ap.add_argument(
+        "--epochs", type=int, default=300, help="lidar-stream: epochs of the synthetic replay"
+    )
+    ap.add_argument(
+        "--lidar-epoch-ms",
+        type=float,
+        default=LIDAR_EPOCH_MS,
+        help="lidar-stream: time per epoch of a LiDAR replay [ms] to compare with",
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     tmp = None
@@ -266,7 +326,9 @@ def main() -> int:
     else:
         rrd = args.out
     try:
-        return {"tst": bench_tst, "lidar-stream": bench_lidar_stream, "lidar-sim": bench_lidar_sim}[args.case](args, rrd)
+        return {"tst": bench_tst, "lidar-stream": bench_lidar_stream, "lidar-sim": bench_lidar_sim}[
+            args.case
+        ](args, rrd)
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -25,7 +25,9 @@ from urbannav_gtsam.gnss.frontend import GnssFrontEnd
 from urbannav_gtsam.gnss.nlos import EDGE, LOS, NLOS, UNKNOWN, NlosConfig, NlosStage
 from urbannav_gtsam.maps import BuildingMap
 
-DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urbannav_hk_tst_20190428"
+DEFAULT = (
+    Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urbannav_hk_tst_20190428"
+)
 
 
 def cn0_by_class(ds, offset_m: float) -> dict[str, np.ndarray]:
@@ -48,7 +50,9 @@ def cn0_by_class(ds, offset_m: float) -> dict[str, np.ndarray]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("dataset", nargs="?", type=Path, default=DEFAULT)
     ap.add_argument("--offsets", default="-6,-4.5,-3,-1.5,0,1.5,3")
     args = ap.parse_args(argv)
@@ -59,13 +63,19 @@ def main(argv: list[str] | None = None) -> int:
     if ds.buildings is None or ds.truth is None:
         print("the dataset needs a building model and truth", file=sys.stderr)
         return 2
-    print(f"{ds.name}: {len(ds.gnss_epochs)} epochs at the truth positions, building model {ds.buildings.name}")
-    print(f"{'offset_m':>9}{'n_LOS':>8}{'C/N0 LOS':>10}{'n_NLOS':>8}{'C/N0 NLOS':>11}{'gap_dB':>8}{'n_unknown':>11}")
+    print(
+        f"{ds.name}: {len(ds.gnss_epochs)} epochs at the truth positions, building model {ds.buildings.name}"
+    )
+    print(
+        f"{'offset_m':>9}{'n_LOS':>8}{'C/N0 LOS':>10}{'n_NLOS':>8}{'C/N0 NLOS':>11}{'gap_dB':>8}{'n_unknown':>11}"
+    )
     for off in (float(x) for x in args.offsets.split(",")):
         c = cn0_by_class(ds, off)
         gap = np.nanmean(c[LOS]) - np.nanmean(c[NLOS])
-        print(f"{off:9.1f}{c[LOS].size:8d}{np.nanmean(c[LOS]):10.1f}{c[NLOS].size:8d}{np.nanmean(c[NLOS]):11.1f}"
-              f"{gap:8.1f}{c[UNKNOWN].size:11d}")
+        print(
+            f"{off:9.1f}{c[LOS].size:8d}{np.nanmean(c[LOS]):10.1f}{c[NLOS].size:8d}{np.nanmean(c[NLOS]):11.1f}"
+            f"{gap:8.1f}{c[UNKNOWN].size:11d}"
+        )
     return 0
 
 

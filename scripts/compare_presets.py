@@ -19,7 +19,9 @@ from urbannav_gtsam.datasets import open_dataset
 from urbannav_gtsam.pipeline import Replay
 from urbannav_gtsam.results import write_outputs
 
-DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urbannav_hk_tst_20190428"
+DEFAULT = (
+    Path(__file__).resolve().parents[1].parent / "shared" / "data" / "urbannav_hk_tst_20190428"
+)
 
 
 def label_map_coverage(ds, radius_m: float = 60.0) -> None:
@@ -35,10 +37,15 @@ def label_map_coverage(ds, radius_m: float = 60.0) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("dataset", nargs="?", type=Path, default=DEFAULT)
-    ap.add_argument("--configs", default="gnss_wls,gnss_ekf,gnss_fgo_lm,gnss_fgo,gnss_fgo_nlos,lidar_gnss,"
-                    "lidar_gnss_nlos,full_no_loop,full")
+    ap.add_argument(
+        "--configs",
+        default="gnss_wls,gnss_ekf,gnss_fgo_lm,gnss_fgo,gnss_fgo_nlos,lidar_gnss,"
+        "lidar_gnss_nlos,full_no_loop,full",
+    )
     ap.add_argument("--out", type=Path, default=Path("results/compare"))
     args = ap.parse_args(argv)
     if not args.dataset.exists():
@@ -47,8 +54,12 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name in args.configs.split(","):
         cfg = load_config(name)
-        ds = open_dataset(args.dataset, systems=tuple(cfg.gnss.systems), clip_to_truth=cfg.dataset.clip_to_truth,
-                          truth_margin_s=cfg.dataset.truth_margin_s)
+        ds = open_dataset(
+            args.dataset,
+            systems=tuple(cfg.gnss.systems),
+            clip_to_truth=cfg.dataset.clip_to_truth,
+            truth_margin_s=cfg.dataset.truth_margin_s,
+        )
         label_map_coverage(ds)
         res = Replay(ds, cfg).run()
         m = write_outputs(res, ds, cfg, args.out / name)
@@ -57,15 +68,20 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         rows.append((name, m))
     base = rows[0][1]["rmse_2d_m"]
-    print(f"{'config':<16}{'avail':>7}{'rmse2d':>9}{'rmse3d':>9}{'med2d':>8}{'p95_2d':>8}{'online2d':>10}"
-          f"{'vs ' + rows[0][0]:>16}{'runtime':>9}")
+    print(
+        f"{'config':<16}{'avail':>7}{'rmse2d':>9}{'rmse3d':>9}{'med2d':>8}{'p95_2d':>8}{'online2d':>10}"
+        f"{'vs ' + rows[0][0]:>16}{'runtime':>9}"
+    )
     for name, m in rows:
         online = (m.get("online") or {}).get("rmse_2d_m")
         online_s = f"{online:10.2f}" if online is not None else f"{'-':>10}"
-        print(f"{name:<16}{m['availability']:7.3f}{m['rmse_2d_m']:9.2f}{m['rmse_3d_m']:9.2f}{m['median_2d_m']:8.2f}"
-              f"{m['p95_2d_m']:8.2f}{online_s}{m['rmse_2d_m'] / base:16.2f}{m['runtime_s']:8.1f}s")
+        print(
+            f"{name:<16}{m['availability']:7.3f}{m['rmse_2d_m']:9.2f}{m['rmse_3d_m']:9.2f}{m['median_2d_m']:8.2f}"
+            f"{m['p95_2d_m']:8.2f}{online_s}{m['rmse_2d_m'] / base:16.2f}{m['runtime_s']:8.1f}s"
+        )
         regions = m.get("regions") or {}
         if regions:
+
             def region(r: str, v: dict) -> str:
                 rmse = "-" if v["rmse_2d_m"] is None else f"{v['rmse_2d_m']:.2f} m"
                 return f"{r}: {rmse} 2D RMSE over {v['epochs']} epochs (availability {v['availability']:.2f})"
@@ -73,8 +89,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{'':<16}" + ", ".join(region(r, v) for r, v in sorted(regions.items())))
         st = m.get("stats", {})
         if "isam2_vs_batch_m_median" in st:
-            print(f"{'':<16}iSAM2 (converged) vs final {st.get('final_solver', 'lm').upper()} on the same graph: median {st['isam2_vs_batch_m_median']:.3f} m, "
-                  f"p95 {st['isam2_vs_batch_m_p95']:.3f} m, max {st['isam2_vs_batch_m_max']:.2f} m; iSAM2 update p50 {st['isam2_update_ms_p50']:.1f} ms")
+            print(
+                f"{'':<16}iSAM2 (converged) vs final {st.get('final_solver', 'lm').upper()} on the same graph: median {st['isam2_vs_batch_m_median']:.3f} m, "
+                f"p95 {st['isam2_vs_batch_m_p95']:.3f} m, max {st['isam2_vs_batch_m_max']:.2f} m; iSAM2 update p50 {st['isam2_update_ms_p50']:.1f} ms"
+            )
     return 0
 
 

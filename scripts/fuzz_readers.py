@@ -30,6 +30,7 @@ are imported by ``tests/test_fuzz_readers.py``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -50,8 +51,20 @@ PROJECT_ROOT = SCRIPTS_DIR.parent
 DATA_DIR = PROJECT_ROOT.parent / "shared" / "data"
 DRIVE = "urbannav_hk_tst_20190428"
 CONFIG_DIR = PROJECT_ROOT / "configs"
-READERS = ("rinex", "truth", "buildings", "config", "odometry", "scan_pcd", "scan_ply", "scan_bin", "scan_bag",
-           "orientation", "calibration", "metrics")
+READERS = (
+    "rinex",
+    "truth",
+    "buildings",
+    "config",
+    "odometry",
+    "scan_pcd",
+    "scan_ply",
+    "scan_bin",
+    "scan_bag",
+    "orientation",
+    "calibration",
+    "metrics",
+)
 DEFAULT_CRASH_DIR = Path("/tmp/fuzz_crashes")
 
 # =============================================================================================
@@ -60,9 +73,28 @@ DEFAULT_CRASH_DIR = Path("/tmp/fuzz_crashes")
 
 _NUMBER_RE = re.compile(rb"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eEdD][-+]?\d+)?")
 SPECIAL_NUMBERS: tuple[bytes, ...] = (
-    b"nan", b"NaN", b"inf", b"-inf", b"Infinity", b"1e309", b"-1e309", b"1e300", b"-1e300",
-    b"1.7976931348623157e308", b"1e-320", b"-1", b"-0", b"0", b"-999999999", b"99999999999999999999",
-    b"4294967296", b"-2147483649", b"1e18", b".", b"-", b"",
+    b"nan",
+    b"NaN",
+    b"inf",
+    b"-inf",
+    b"Infinity",
+    b"1e309",
+    b"-1e309",
+    b"1e300",
+    b"-1e300",
+    b"1.7976931348623157e308",
+    b"1e-320",
+    b"-1",
+    b"-0",
+    b"0",
+    b"-999999999",
+    b"99999999999999999999",
+    b"4294967296",
+    b"-2147483649",
+    b"1e18",
+    b".",
+    b"-",
+    b"",
 )
 
 
@@ -82,8 +114,32 @@ def _flip_byte(data: bytes, rng: random.Random) -> bytes:
 
 def _insert_bytes(data: bytes, rng: random.Random) -> bytes:
     k = rng.randint(0, len(data))
-    pool = (b"\x00", b"\n", b"\r", b" ", b",", b"-", b".", b"e", b"<", b">", b"{", b"}", b"[", b"]",
-            b"\"", b"'", b":", b"#", b"\t", b"\xff", b"\xc3", b"&", b"!", b"*")
+    pool = (
+        b"\x00",
+        b"\n",
+        b"\r",
+        b" ",
+        b",",
+        b"-",
+        b".",
+        b"e",
+        b"<",
+        b">",
+        b"{",
+        b"}",
+        b"[",
+        b"]",
+        b'"',
+        b"'",
+        b":",
+        b"#",
+        b"\t",
+        b"\xff",
+        b"\xc3",
+        b"&",
+        b"!",
+        b"*",
+    )
     if rng.random() < 0.5:
         chunk = b"".join(rng.choice(pool) for _ in range(rng.randint(1, 6)))
     else:
@@ -141,7 +197,9 @@ def _replace_number(data: bytes, rng: random.Random) -> bytes:
         return data
     out = data
     # replace from the end so earlier offsets stay valid
-    for m in sorted(rng.sample(matches, min(len(matches), rng.randint(1, 4))), key=lambda m: -m.start()):
+    for m in sorted(
+        rng.sample(matches, min(len(matches), rng.randint(1, 4))), key=lambda m: -m.start()
+    ):
         new = rng.choice(SPECIAL_NUMBERS)
         if rng.random() < 0.5:  # keep fixed-width columns aligned (RINEX)
             width = m.end() - m.start()
@@ -174,8 +232,18 @@ MUTATORS = {
     "empty": _empty,
 }
 #: relative weights: structure-preserving mutations dominate so the readers' deeper code runs
-_WEIGHTS = {"flip": 3, "insert": 2, "delete": 2, "del_line": 3, "dup_line": 3, "swap_lines": 2,
-            "truncate": 2, "number": 6, "random": 0.3, "empty": 0.2}
+_WEIGHTS = {
+    "flip": 3,
+    "insert": 2,
+    "delete": 2,
+    "del_line": 3,
+    "dup_line": 3,
+    "swap_lines": 2,
+    "truncate": 2,
+    "number": 6,
+    "random": 0.3,
+    "empty": 0.2,
+}
 
 
 def mutate(data: bytes, rng: random.Random) -> tuple[bytes, list[str]]:
@@ -215,21 +283,33 @@ def _head_lines(path: Path, n: int) -> bytes:
 
 def _rinex_seeds(data_dir: Path) -> list[Seed]:
     gnss = data_dir / DRIVE / "gnss"
-    obs, nav_n, nav_b = gnss / "COM3_190428_124409.obs", gnss / "hksc1180.19n", gnss / "hksc1180.19b"
+    obs, nav_n, nav_b = (
+        gnss / "COM3_190428_124409.obs",
+        gnss / "hksc1180.19n",
+        gnss / "hksc1180.19b",
+    )
     if not (obs.is_file() and nav_n.is_file() and nav_b.is_file()):
         return []
     lines = obs.read_bytes().splitlines(keepends=True)
     starts = [i for i, line in enumerate(lines) if line.startswith(b">")]
     head = b"".join(lines[: starts[30]] if len(starts) > 30 else lines)
-    files = {"obs": (obs.name, head), "nav_n": (nav_n.name, nav_n.read_bytes()), "nav_b": (nav_b.name, nav_b.read_bytes())}
-    return [Seed("COM3 obs (30 epochs) + hksc nav", files, "rinex", {"obs": 6, "nav_n": 2, "nav_b": 2})]
+    files = {
+        "obs": (obs.name, head),
+        "nav_n": (nav_n.name, nav_n.read_bytes()),
+        "nav_b": (nav_b.name, nav_b.read_bytes()),
+    }
+    return [
+        Seed("COM3 obs (30 epochs) + hksc nav", files, "rinex", {"obs": 6, "nav_n": 2, "nav_b": 2})
+    ]
 
 
 def synthetic_llh_csv(n: int = 50) -> bytes:
     rows = ["week,tow,lat_deg,lon_deg,h_m,region"]
     for k in range(n):
-        rows.append(f"2051,{46701 + k},{22.30115538 + 1e-5 * k:.8f},{114.17900033 + 2e-5 * k:.8f},{6.6 + 0.01 * k:.4f},"
-                    f"{'open' if k < n // 2 else 'urban'}")
+        rows.append(
+            f"2051,{46701 + k},{22.30115538 + 1e-5 * k:.8f},{114.17900033 + 2e-5 * k:.8f},{6.6 + 0.01 * k:.4f},"
+            f"{'open' if k < n // 2 else 'urban'}"
+        )
     return ("\n".join(rows) + "\n").encode()
 
 
@@ -237,8 +317,10 @@ def synthetic_tum(n: int = 50, dt: float = 1.0) -> bytes:
     rows = ["# t x y z qx qy qz qw"]
     for k in range(n):
         yaw = 0.01 * k
-        rows.append(f"{1556456283.83376 + dt * k:.5f} {1.5 * k:.4f} {0.3 * k:.4f} {0.01 * k:.4f} 0 0 "
-                    f"{math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}")
+        rows.append(
+            f"{1556456283.83376 + dt * k:.5f} {1.5 * k:.4f} {0.3 * k:.4f} {0.01 * k:.4f} 0 0 "
+            f"{math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}"
+        )
     return ("\n".join(rows) + "\n").encode()
 
 
@@ -257,17 +339,37 @@ TST_ORIGIN_ECEF_M = (-2418178.111, 5385969.030, 2405301.811)
 def _truth_seeds(data_dir: Path | None) -> list[Seed]:
     seeds = [
         Seed("synthetic LLH CSV", {"truth": ("truth.csv", synthetic_llh_csv())}, "truth"),
-        Seed("synthetic TUM", {"truth": ("truth_tum.txt", synthetic_tum())}, "truth",
-             extra={"origin_ecef_m": TST_ORIGIN_ECEF_M}),
+        Seed(
+            "synthetic TUM",
+            {"truth": ("truth_tum.txt", synthetic_tum())},
+            "truth",
+            extra={"origin_ecef_m": TST_ORIGIN_ECEF_M},
+        ),
     ]
     if data_dir is not None:
         gt = data_dir / DRIVE / "groundtruth"
         if (gt / "span_cpt_llh.csv").is_file():
-            seeds.append(Seed("span_cpt_llh.csv (50 lines)", {"truth": ("span_cpt_llh.csv", _head_lines(gt / "span_cpt_llh.csv", 50))}, "truth"))
+            seeds.append(
+                Seed(
+                    "span_cpt_llh.csv (50 lines)",
+                    {"truth": ("span_cpt_llh.csv", _head_lines(gt / "span_cpt_llh.csv", 50))},
+                    "truth",
+                )
+            )
         if (gt / "span_cpt_local_tum.txt").is_file():
-            seeds.append(Seed("span_cpt_local_tum.txt (50 lines)",
-                              {"truth": ("span_cpt_local_tum.txt", _head_lines(gt / "span_cpt_local_tum.txt", 50))},
-                              "truth", extra={"origin_ecef_m": TST_ORIGIN_ECEF_M}))
+            seeds.append(
+                Seed(
+                    "span_cpt_local_tum.txt (50 lines)",
+                    {
+                        "truth": (
+                            "span_cpt_local_tum.txt",
+                            _head_lines(gt / "span_cpt_local_tum.txt", 50),
+                        )
+                    },
+                    "truth",
+                    extra={"origin_ecef_m": TST_ORIGIN_ECEF_M},
+                )
+            )
     return seeds
 
 
@@ -277,14 +379,43 @@ def synthetic_geojson() -> bytes:
     doc = {
         "type": "FeatureCollection",
         "features": [
-            {"type": "Feature", "properties": {"height": 60.0, "name": "a"},
-             "geometry": {"type": "Polygon", "coordinates": [sq(lon0, lat0, 4e-4), sq(lon0 + 1e-4, lat0 + 1e-4, 1e-4)]}},
-            {"type": "Feature", "properties": {"measuredHeight": "35.5 m"},
-             "geometry": {"type": "MultiPolygon", "coordinates": [[sq(lon0 + 1e-3, lat0, 2e-4)], [sq(lon0 + 2e-3, lat0, 2e-4)]]}},
-            {"type": "Feature", "properties": {"roof_altitude": 80},  # a bowtie: repaired by make_valid
-             "geometry": {"type": "Polygon", "coordinates": [[[lon0, lat0 + 1e-3], [lon0 + 3e-4, lat0 + 1.3e-3],
-                                                               [lon0 + 3e-4, lat0 + 1e-3], [lon0, lat0 + 1.3e-3], [lon0, lat0 + 1e-3]]]}},
-            {"type": "Feature", "properties": {"height": 12}, "geometry": {"type": "Point", "coordinates": [lon0, lat0]}},
+            {
+                "type": "Feature",
+                "properties": {"height": 60.0, "name": "a"},
+                "geometry": {
+                    "type": "Polygon",
+                    "coordinates": [sq(lon0, lat0, 4e-4), sq(lon0 + 1e-4, lat0 + 1e-4, 1e-4)],
+                },
+            },
+            {
+                "type": "Feature",
+                "properties": {"measuredHeight": "35.5 m"},
+                "geometry": {
+                    "type": "MultiPolygon",
+                    "coordinates": [[sq(lon0 + 1e-3, lat0, 2e-4)], [sq(lon0 + 2e-3, lat0, 2e-4)]],
+                },
+            },
+            {
+                "type": "Feature",
+                "properties": {"roof_altitude": 80},  # a bowtie: repaired by make_valid
+                "geometry": {
+                    "type": "Polygon",
+                    "coordinates": [
+                        [
+                            [lon0, lat0 + 1e-3],
+                            [lon0 + 3e-4, lat0 + 1.3e-3],
+                            [lon0 + 3e-4, lat0 + 1e-3],
+                            [lon0, lat0 + 1.3e-3],
+                            [lon0, lat0 + 1e-3],
+                        ]
+                    ],
+                },
+            },
+            {
+                "type": "Feature",
+                "properties": {"height": 12},
+                "geometry": {"type": "Point", "coordinates": [lon0, lat0]},
+            },
         ],
     }
     return json.dumps(doc, indent=1).encode()
@@ -294,8 +425,17 @@ def synthetic_geojson_projected() -> bytes:
     """HK1980 Grid (EPSG:2326) coordinates in a legacy ``crs`` member: exercises reprojection."""
     e0, n0 = 836000.0, 818000.0
     ring = [[e0, n0], [e0 + 40, n0], [e0 + 40, n0 + 30], [e0, n0 + 30], [e0, n0]]
-    doc = {"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": "EPSG:2326"}},
-           "features": [{"type": "Feature", "properties": {"HEIGHT": 45.0}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]}
+    doc = {
+        "type": "FeatureCollection",
+        "crs": {"type": "name", "properties": {"name": "EPSG:2326"}},
+        "features": [
+            {
+                "type": "Feature",
+                "properties": {"HEIGHT": 45.0},
+                "geometry": {"type": "Polygon", "coordinates": [ring]},
+            }
+        ],
+    }
     return json.dumps(doc, indent=1).encode()
 
 
@@ -343,44 +483,92 @@ def synthetic_gpkg() -> bytes:
     import pyogrio.raw
     import shapely
 
-    polys = [shapely.box(139.70 + 1e-4 * k, 35.66, 139.70 + 1e-4 * k + 5e-5, 35.66 + 5e-5) for k in range(3)]
+    polys = [
+        shapely.box(139.70 + 1e-4 * k, 35.66, 139.70 + 1e-4 * k + 5e-5, 35.66 + 5e-5)
+        for k in range(3)
+    ]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "seed.gpkg"
-        pyogrio.raw.write(str(path), geometry=shapely.to_wkb(polys), field_data=[np.array([12.5, 30.0, 48.2])],
-                          fields=["measuredHeight"], geometry_type="Polygon", crs="EPSG:6668", driver="GPKG",
-                          layer="bld")
+        pyogrio.raw.write(
+            str(path),
+            geometry=shapely.to_wkb(polys),
+            field_data=[np.array([12.5, 30.0, 48.2])],
+            fields=["measuredHeight"],
+            geometry_type="Polygon",
+            crs="EPSG:6668",
+            driver="GPKG",
+            layer="bld",
+        )
         return path.read_bytes()
 
 
 def _building_seeds(data_dir: Path | None) -> list[Seed]:
     seeds = [
         Seed("synthetic GeoPackage", {"buildings": ("city.gpkg", synthetic_gpkg())}, "buildings"),
-        Seed("synthetic GeoJSON", {"buildings": ("city.geojson", synthetic_geojson())}, "buildings"),
-        Seed("synthetic GeoJSON (EPSG:2326)", {"buildings": ("hk1980.geojson", synthetic_geojson_projected())}, "buildings"),
+        Seed(
+            "synthetic GeoJSON", {"buildings": ("city.geojson", synthetic_geojson())}, "buildings"
+        ),
+        Seed(
+            "synthetic GeoJSON (EPSG:2326)",
+            {"buildings": ("hk1980.geojson", synthetic_geojson_projected())},
+            "buildings",
+        ),
         Seed("synthetic KML", {"buildings": ("city.kml", synthetic_kml())}, "buildings"),
     ]
     if data_dir is not None:
         kml = data_dir / DRIVE / "buildings" / "tst_buildings.kml"
         if kml.is_file():
-            seeds.append(Seed("tst_buildings.kml (4 Placemarks)", {"buildings": (kml.name, _kml_head(kml))}, "buildings"))
+            seeds.append(
+                Seed(
+                    "tst_buildings.kml (4 Placemarks)",
+                    {"buildings": (kml.name, _kml_head(kml))},
+                    "buildings",
+                )
+            )
     return seeds
 
 
 def _config_seeds() -> list[Seed]:
-    return [Seed(f"configs/{p.name}", {"config": (p.name, p.read_bytes())}, "config") for p in sorted(CONFIG_DIR.glob("*.yaml"))]
+    return [
+        Seed(f"configs/{p.name}", {"config": (p.name, p.read_bytes())}, "config")
+        for p in sorted(CONFIG_DIR.glob("*.yaml"))
+    ]
 
 
 def _odometry_seeds(data_dir: Path | None) -> list[Seed]:
     seeds = [
-        Seed("synthetic TUM odometry", {"odom": ("odom_tum.txt", synthetic_tum(50, 1.0))}, "odom_tum"),
-        Seed("synthetic KITTI odometry", {"odom": ("odom_kitti.txt", synthetic_kitti(50))}, "odom_kitti"),
+        Seed(
+            "synthetic TUM odometry", {"odom": ("odom_tum.txt", synthetic_tum(50, 1.0))}, "odom_tum"
+        ),
+        Seed(
+            "synthetic KITTI odometry",
+            {"odom": ("odom_kitti.txt", synthetic_kitti(50))},
+            "odom_kitti",
+        ),
     ]
     if data_dir is not None:
         lo = data_dir / DRIVE / "lidar_odometry"
         if (lo / "simple_1hz_tum.txt").is_file():
-            seeds.append(Seed("simple_1hz_tum.txt (50 lines)", {"odom": ("simple_1hz_tum.txt", _head_lines(lo / "simple_1hz_tum.txt", 50))}, "odom_tum"))
+            seeds.append(
+                Seed(
+                    "simple_1hz_tum.txt (50 lines)",
+                    {"odom": ("simple_1hz_tum.txt", _head_lines(lo / "simple_1hz_tum.txt", 50))},
+                    "odom_tum",
+                )
+            )
         if (lo / "simple_10hz_kitti.txt").is_file():
-            seeds.append(Seed("simple_10hz_kitti.txt (50 lines)", {"odom": ("simple_10hz_kitti.txt", _head_lines(lo / "simple_10hz_kitti.txt", 50))}, "odom_kitti"))
+            seeds.append(
+                Seed(
+                    "simple_10hz_kitti.txt (50 lines)",
+                    {
+                        "odom": (
+                            "simple_10hz_kitti.txt",
+                            _head_lines(lo / "simple_10hz_kitti.txt", 50),
+                        )
+                    },
+                    "odom_kitti",
+                )
+            )
     return seeds
 
 
@@ -390,7 +578,9 @@ def synthetic_orientation(n: int = 30) -> bytes:
     rows = []
     for k in range(n):
         yaw = 0.02 * k
-        rows.append(f"{1556456283.8 + k:.4f} {k * 0.5:.3f} 0 0 0 0 {math.sin(yaw / 2):.6f} {math.cos(yaw / 2):.6f}\n")
+        rows.append(
+            f"{1556456283.8 + k:.4f} {k * 0.5:.3f} 0 0 0 0 {math.sin(yaw / 2):.6f} {math.cos(yaw / 2):.6f}\n"
+        )
     return "".join(rows).encode()
 
 
@@ -399,35 +589,78 @@ def synthetic_extrinsics() -> bytes:
     m = "   rows: 4\n   cols: 4\n   dt: d\n   data: [ {} ]\n"
     lidar = "2.67949e-08, -1, 0, 0, 1, 2.67949e-08, 0, 0, 0, 0, 1, -0.28, 0., 0., 0., 1"
     ident = "1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1"
-    return ("%YAML:1.0\n\n# extrinsics\nbody_T_LiDAR: !!opencv-matrix\n" + m.format(lidar)
-            + "\nbody_T_SPAN: !!opencv-matrix\n" + m.format(ident)).encode()
+    return (
+        "%YAML:1.0\n\n# extrinsics\nbody_T_LiDAR: !!opencv-matrix\n"
+        + m.format(lidar)
+        + "\nbody_T_SPAN: !!opencv-matrix\n"
+        + m.format(ident)
+    ).encode()
 
 
 def synthetic_metrics_json() -> bytes:
     """A metrics.json as ``urbannav replay`` writes it (the keys evaluate reads)."""
-    doc = {"dataset": "d", "config": "gnss_fgo", "epochs": 10, "availability": 1.0, "rmse_2d_m": 1.5,
-           "rmse_3d_m": 2.0, "median_2d_m": 1.2, "p95_2d_m": 3.0, "max_2d_m": 4.0, "regions": {},
-           "faults": {"skipped: no single-point fix": 1}, "warnings": []}
+    doc = {
+        "dataset": "d",
+        "config": "gnss_fgo",
+        "epochs": 10,
+        "availability": 1.0,
+        "rmse_2d_m": 1.5,
+        "rmse_3d_m": 2.0,
+        "median_2d_m": 1.2,
+        "p95_2d_m": 3.0,
+        "max_2d_m": 4.0,
+        "regions": {},
+        "faults": {"skipped: no single-point fix": 1},
+        "warnings": [],
+    }
     return json.dumps(doc, indent=2).encode()
 
 
 def _extra_seeds(reader: str, data_dir: Path | None) -> list[Seed]:
     """Seeds of the readers issue 16 added: orientation (zero quaternions), calibration, metrics.json."""
     if reader == "orientation":
-        seeds = [Seed("synthetic TUM orientation", {"ori": ("orientation_tum.txt", synthetic_orientation())},
-                      "orientation")]
-        tum = None if data_dir is None else data_dir / DRIVE / "groundtruth" / "span_cpt_local_tum.txt"
+        seeds = [
+            Seed(
+                "synthetic TUM orientation",
+                {"ori": ("orientation_tum.txt", synthetic_orientation())},
+                "orientation",
+            )
+        ]
+        tum = (
+            None
+            if data_dir is None
+            else data_dir / DRIVE / "groundtruth" / "span_cpt_local_tum.txt"
+        )
         if tum is not None and tum.is_file():
-            seeds.append(Seed("span_cpt_local_tum.txt (40 lines)", {"ori": (tum.name, _head_lines(tum, 40))},
-                              "orientation"))
+            seeds.append(
+                Seed(
+                    "span_cpt_local_tum.txt (40 lines)",
+                    {"ori": (tum.name, _head_lines(tum, 40))},
+                    "orientation",
+                )
+            )
         return seeds
     if reader == "calibration":
-        seeds = [Seed("synthetic extrinsic.yaml", {"cal": ("extrinsic.yaml", synthetic_extrinsics())}, "calibration")]
+        seeds = [
+            Seed(
+                "synthetic extrinsic.yaml",
+                {"cal": ("extrinsic.yaml", synthetic_extrinsics())},
+                "calibration",
+            )
+        ]
         cal = None if data_dir is None else data_dir / DRIVE / "calibration" / "extrinsic.yaml"
         if cal is not None and cal.is_file():
-            seeds.append(Seed("extrinsic.yaml (TST)", {"cal": (cal.name, cal.read_bytes())}, "calibration"))
+            seeds.append(
+                Seed("extrinsic.yaml (TST)", {"cal": (cal.name, cal.read_bytes())}, "calibration")
+            )
         return seeds
-    return [Seed("synthetic metrics.json", {"metrics": ("metrics.json", synthetic_metrics_json())}, "metrics")]
+    return [
+        Seed(
+            "synthetic metrics.json",
+            {"metrics": ("metrics.json", synthetic_metrics_json())},
+            "metrics",
+        )
+    ]
 
 
 def _scan_points(n: int = 60) -> Any:
@@ -436,7 +669,9 @@ def _scan_points(n: int = 60) -> Any:
 
     a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
     r = 8.0 + 2.0 * np.sin(3.0 * a)
-    pts = np.column_stack([r * np.cos(a), r * np.sin(a), np.linspace(-1.5, 3.0, n)]).astype(np.float32)
+    pts = np.column_stack([r * np.cos(a), r * np.sin(a), np.linspace(-1.5, 3.0, n)]).astype(
+        np.float32
+    )
     pts[n // 3] = np.nan
     return pts
 
@@ -446,12 +681,19 @@ def synthetic_pcd(mode: str, n: int = 60) -> bytes:
     import numpy as np
 
     pts = _scan_points(n)
-    head = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity ring\n"
-            f"SIZE 4 4 4 4 2\nTYPE F F F F U\nCOUNT 1 1 1 1 1\nWIDTH {n // 2}\nHEIGHT 2\n"
-            f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {mode}\n").encode()
+    head = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity ring\n"
+        f"SIZE 4 4 4 4 2\nTYPE F F F F U\nCOUNT 1 1 1 1 1\nWIDTH {n // 2}\nHEIGHT 2\n"
+        f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {mode}\n"
+    ).encode()
     if mode == "ascii":
-        return head + "".join(f"{x:.4f} {y:.4f} {z:.4f} {k % 100} {k % 32}\n"
-                              for k, (x, y, z) in enumerate(pts.tolist())).encode()
+        return (
+            head
+            + "".join(
+                f"{x:.4f} {y:.4f} {z:.4f} {k % 100} {k % 32}\n"
+                for k, (x, y, z) in enumerate(pts.tolist())
+            ).encode()
+        )
     rec = np.zeros(n, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4"), ("r", "<u2")])
     rec["x"], rec["y"], rec["z"], rec["i"], rec["r"] = *pts.T, np.arange(n) % 100, np.arange(n) % 32
     return head + rec.tobytes()
@@ -462,12 +704,22 @@ def synthetic_ply(fmt: str, n: int = 60) -> bytes:
     import numpy as np
 
     pts = _scan_points(n)
-    head = (f"ply\nformat {fmt} 1.0\ncomment fuzz seed\nelement vertex {n}\nproperty double x\n"
-            "property uchar red\nproperty float y\nproperty float z\nelement face 2\n"
-            "property list uchar int vertex_indices\nend_header\n").encode()
+    head = (
+        f"ply\nformat {fmt} 1.0\ncomment fuzz seed\nelement vertex {n}\nproperty double x\n"
+        "property uchar red\nproperty float y\nproperty float z\nelement face 2\n"
+        "property list uchar int vertex_indices\nend_header\n"
+    ).encode()
     if fmt == "ascii":
-        return head + ("".join(f"{x:.4f} {k % 256} {y:.4f} {z:.4f}\n" for k, (x, y, z) in enumerate(pts.tolist()))
-                       + "3 0 1 2\n3 2 3 4\n").encode()
+        return (
+            head
+            + (
+                "".join(
+                    f"{x:.4f} {k % 256} {y:.4f} {z:.4f}\n"
+                    for k, (x, y, z) in enumerate(pts.tolist())
+                )
+                + "3 0 1 2\n3 2 3 4\n"
+            ).encode()
+        )
     e = "<" if fmt == "binary_little_endian" else ">"
     rec = np.zeros(n, [("x", e + "f8"), ("red", "u1"), ("y", e + "f4"), ("z", e + "f4")])
     rec["x"], rec["y"], rec["z"], rec["red"] = *pts.T, np.arange(n) % 256
@@ -510,23 +762,44 @@ def synthetic_ros1_bag(n_msgs: int = 2) -> bytes:
     ts = get_typestore(Stores.ROS1_NOETIC)
     T = ts.types
     pts = _scan_points(40)
-    dt = np.dtype({"names": ["x", "y", "z"], "formats": ["<f4"] * 3, "offsets": [0, 4, 8], "itemsize": 16})
+    dt = np.dtype(
+        {"names": ["x", "y", "z"], "formats": ["<f4"] * 3, "offsets": [0, 4, 8], "itemsize": 16}
+    )
     rec = np.zeros(len(pts), dt)
     rec["x"], rec["y"], rec["z"] = pts.T
-    fields = [T["sensor_msgs/msg/PointField"](name=c, offset=4 * i, datatype=7, count=1) for i, c in enumerate("xyz")]
+    fields = [
+        T["sensor_msgs/msg/PointField"](name=c, offset=4 * i, datatype=7, count=1)
+        for i, c in enumerate("xyz")
+    ]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "seed.bag"
         with Writer(path) as w:
             c0 = w.add_connection("/status", "std_msgs/msg/String", typestore=ts)
-            w.write(c0, 1_556_423_000_000_000_000, ts.serialize_ros1(T["std_msgs/msg/String"](data="ok"), "std_msgs/msg/String"))
+            w.write(
+                c0,
+                1_556_423_000_000_000_000,
+                ts.serialize_ros1(T["std_msgs/msg/String"](data="ok"), "std_msgs/msg/String"),
+            )
             c = w.add_connection("/velodyne_points", "sensor_msgs/msg/PointCloud2", typestore=ts)
             for k in range(n_msgs):
                 stamp = T["builtin_interfaces/msg/Time"](sec=1_556_423_000 + k, nanosec=0)
                 header = T["std_msgs/msg/Header"](seq=k, stamp=stamp, frame_id="velodyne")
-                msg = T["sensor_msgs/msg/PointCloud2"](header=header, height=1, width=len(pts), fields=fields,
-                                                       is_bigendian=False, point_step=16, row_step=16 * len(pts),
-                                                       data=np.frombuffer(rec.tobytes(), np.uint8), is_dense=False)
-                w.write(c, (1_556_423_000 + k) * 1_000_000_000, ts.serialize_ros1(msg, "sensor_msgs/msg/PointCloud2"))
+                msg = T["sensor_msgs/msg/PointCloud2"](
+                    header=header,
+                    height=1,
+                    width=len(pts),
+                    fields=fields,
+                    is_bigendian=False,
+                    point_step=16,
+                    row_step=16 * len(pts),
+                    data=np.frombuffer(rec.tobytes(), np.uint8),
+                    is_dense=False,
+                )
+                w.write(
+                    c,
+                    (1_556_423_000 + k) * 1_000_000_000,
+                    ts.serialize_ros1(msg, "sensor_msgs/msg/PointCloud2"),
+                )
         return path.read_bytes()
 
 
@@ -534,15 +807,26 @@ def _scan_seeds(reader: str, data_dir: Path | None) -> list[Seed]:
     if reader == "scan_bag":
         return [Seed("synthetic ROS1 bag", {"bag": ("drive.bag", synthetic_ros1_bag())}, "bag")]
     if reader == "scan_pcd":
-        seeds = [Seed(f"synthetic PCD {m}", {"scan": (f"scan_{m}.pcd", synthetic_pcd(m))}, "scan") for m in ("ascii", "binary")]
+        seeds = [
+            Seed(f"synthetic PCD {m}", {"scan": (f"scan_{m}.pcd", synthetic_pcd(m))}, "scan")
+            for m in ("ascii", "binary")
+        ]
         scans = data_dir / "lidar_scans" if data_dir is not None else None
         for rel in ("hdl32_pair/251370668.pcd", "urbannav_frame/hk_street_hdl32.pcd"):
             if scans is not None and (scans / rel).is_file():
-                seeds.append(Seed(f"{rel} (200 points)", {"scan": (Path(rel).name, _pcd_head(scans / rel, 200))}, "scan"))
+                seeds.append(
+                    Seed(
+                        f"{rel} (200 points)",
+                        {"scan": (Path(rel).name, _pcd_head(scans / rel, 200))},
+                        "scan",
+                    )
+                )
         return seeds
     if reader == "scan_ply":
-        return [Seed(f"synthetic PLY {f}", {"scan": (f"scan_{f}.ply", synthetic_ply(f))}, "scan")
-                for f in ("ascii", "binary_little_endian", "binary_big_endian")]
+        return [
+            Seed(f"synthetic PLY {f}", {"scan": (f"scan_{f}.ply", synthetic_ply(f))}, "scan")
+            for f in ("ascii", "binary_little_endian", "binary_big_endian")
+        ]
     return [Seed("synthetic KITTI .bin", {"scan": ("000000.bin", synthetic_kitti_bin())}, "scan")]
 
 
@@ -587,7 +871,11 @@ class Case:
 
 
 def _count_data_lines(data: bytes) -> int:
-    return sum(1 for raw in data.decode("utf-8", "replace").splitlines() if raw.strip() and not raw.strip().startswith("#"))
+    return sum(
+        1
+        for raw in data.decode("utf-8", "replace").splitlines()
+        if raw.strip() and not raw.strip().startswith("#")
+    )
 
 
 def make_case(reader: str, seeds: list[Seed], rng: random.Random, index: int = 0) -> Case:
@@ -626,8 +914,12 @@ def _call_rinex(paths: dict[str, str], extra: dict[str, Any]):
     from urbannav_gtsam.gnss.rinex import RinexError, read_rinex
 
     try:
-        data = read_rinex([paths["obs"]], [paths["nav_n"], paths["nav_b"]], ("G", "C", "E", "R"),
-                          allow_truncated_tail=extra.get("allow_truncated_tail", False))
+        data = read_rinex(
+            [paths["obs"]],
+            [paths["nav_n"], paths["nav_b"]],
+            ("G", "C", "E", "R"),
+            allow_truncated_tail=extra.get("allow_truncated_tail", False),
+        )
     except RinexError as exc:
         return "error", exc
     problems = []
@@ -656,7 +948,9 @@ def _call_truth(paths: dict[str, str], extra: dict[str, Any]):
 
     origin = extra.get("origin_ecef_m")
     try:
-        truth = read_truth(Path(paths["truth"]), origin_ecef_m=None if origin is None else np.array(origin))
+        truth = read_truth(
+            Path(paths["truth"]), origin_ecef_m=None if origin is None else np.array(origin)
+        )
     except TruthError as exc:
         return "error", exc
     problems = []
@@ -664,7 +958,9 @@ def _call_truth(paths: dict[str, str], extra: dict[str, Any]):
     if pos.shape != (len(truth.times), 3) or len(truth.times) == 0:
         problems.append(f"bad shape {pos.shape} for {len(truth.times)} times")
     elif not _finite(pos):
-        problems.append(f"non-finite truth positions (first bad row {np.flatnonzero(~np.isfinite(pos).all(axis=1))[0]})")
+        problems.append(
+            f"non-finite truth positions (first bad row {np.flatnonzero(~np.isfinite(pos).all(axis=1))[0]})"
+        )
     if not all(math.isfinite(t.tow) for t in truth.times):
         problems.append("non-finite truth times")
     elif any((b - a) < 0 for a, b in zip(truth.times, truth.times[1:])):
@@ -747,8 +1043,15 @@ def _call_scan(paths: dict[str, str], extra: dict[str, Any]):
         pts = read_scan_file(paths["scan"])
     except ScanFileError as exc:
         return "error", exc
-    if not isinstance(pts, np.ndarray) or pts.dtype != np.float32 or pts.ndim != 2 or pts.shape[1] != 3:
-        return "ok", [f"returned {type(pts).__name__} {getattr(pts, 'dtype', '')}{getattr(pts, 'shape', '')}"]
+    if (
+        not isinstance(pts, np.ndarray)
+        or pts.dtype != np.float32
+        or pts.ndim != 2
+        or pts.shape[1] != 3
+    ):
+        return "ok", [
+            f"returned {type(pts).__name__} {getattr(pts, 'dtype', '')}{getattr(pts, 'shape', '')}"
+        ]
     return "ok", [] if np.isfinite(pts).all() else ["non-finite points returned"]
 
 
@@ -761,10 +1064,17 @@ def _call_bag(paths: dict[str, str], extra: dict[str, Any]):
         scans = list(read_bag_scans(paths["bag"]))
     except ScanFileError as exc:
         return "error", exc
-    bad = [f"scan {k}: points {getattr(s.points, 'dtype', '')}{getattr(s.points, 'shape', '')}"
-           for k, s in enumerate(scans)
-           if not (isinstance(s.points, np.ndarray) and s.points.dtype == np.float32 and s.points.ndim == 2
-                   and s.points.shape[1] == 3 and np.isfinite(s.points).all())]
+    bad = [
+        f"scan {k}: points {getattr(s.points, 'dtype', '')}{getattr(s.points, 'shape', '')}"
+        for k, s in enumerate(scans)
+        if not (
+            isinstance(s.points, np.ndarray)
+            and s.points.dtype == np.float32
+            and s.points.ndim == 2
+            and s.points.shape[1] == 3
+            and np.isfinite(s.points).all()
+        )
+    ]
     return "ok", bad
 
 
@@ -794,8 +1104,11 @@ def _call_calibration(paths: dict[str, str], extra: dict[str, Any]):
         mats = read_extrinsics(Path(paths["cal"]))
     except DatasetError as exc:
         return "error", exc
-    return "ok", [f"{k}: not a finite 4x4" for k, m in mats.items()
-                  if not (isinstance(m, np.ndarray) and m.shape == (4, 4) and _finite(m))]
+    return "ok", [
+        f"{k}: not a finite 4x4"
+        for k, m in mats.items()
+        if not (isinstance(m, np.ndarray) and m.shape == (4, 4) and _finite(m))
+    ]
 
 
 def _call_metrics(paths: dict[str, str], extra: dict[str, Any]):
@@ -805,7 +1118,9 @@ def _call_metrics(paths: dict[str, str], extra: dict[str, Any]):
         run = load_run(Path(paths["metrics"]).parent)
     except EvaluationError as exc:
         return "error", exc
-    return "ok", [] if isinstance(run.metrics, dict) else [f"metrics is {type(run.metrics).__name__}"]
+    return "ok", [] if isinstance(run.metrics, dict) else [
+        f"metrics is {type(run.metrics).__name__}"
+    ]
 
 
 _CALLS = {
@@ -823,7 +1138,9 @@ _CALLS = {
 }
 
 
-def run_case_inline(call: str, paths: dict[str, str], extra: dict[str, Any]) -> tuple[str, str, str]:
+def run_case_inline(
+    call: str, paths: dict[str, str], extra: dict[str, Any]
+) -> tuple[str, str, str]:
     """(status, summary, traceback) of one reader call in this process.
 
     status: ``ok`` (sane result), ``documented`` (documented error naming a file), ``crash``
@@ -831,7 +1148,7 @@ def run_case_inline(call: str, paths: dict[str, str], extra: dict[str, Any]) -> 
     """
     try:
         kind, payload = _CALLS[call](paths, extra)
-    except BaseException as exc:  # noqa: BLE001 - everything else is a finding
+    except BaseException as exc:
         if isinstance(exc, (KeyboardInterrupt, SystemExit)):
             raise
         tb = traceback.format_exc()
@@ -839,8 +1156,11 @@ def run_case_inline(call: str, paths: dict[str, str], extra: dict[str, Any]) -> 
     if kind == "error":
         msg = str(payload)
         if not any(p in msg for p in paths.values()):
-            return "crash", f"{type(payload).__name__} does not name the file: {msg[:300]}", \
-                "".join(traceback.format_exception(payload))
+            return (
+                "crash",
+                f"{type(payload).__name__} does not name the file: {msg[:300]}",
+                "".join(traceback.format_exception(payload)),
+            )
         return "documented", f"{type(payload).__name__}: {msg[:200]}", ""
     if payload:
         return "bad", "insane result: " + "; ".join(payload)[:400], ""
@@ -854,13 +1174,13 @@ def _worker_main(conn) -> None:
     logging.disable(logging.CRITICAL)
     warnings.simplefilter("ignore")
     # import the readers once (not per case)
-    import urbannav_gtsam.config  # noqa: F401
+    import urbannav_gtsam.config
     import urbannav_gtsam.datasets.calibration
-    import urbannav_gtsam.datasets.truth  # noqa: F401
+    import urbannav_gtsam.datasets.truth
     import urbannav_gtsam.evaluate
-    import urbannav_gtsam.gnss.rinex  # noqa: F401
+    import urbannav_gtsam.gnss.rinex
     import urbannav_gtsam.lidar.compass
-    import urbannav_gtsam.lidar.odometry  # noqa: F401
+    import urbannav_gtsam.lidar.odometry
     import urbannav_gtsam.lidar.scan_files
     import urbannav_gtsam.maps.readers  # noqa: F401
 
@@ -900,10 +1220,8 @@ class Worker:
     def stop(self) -> None:
         if self.proc is None:
             return
-        try:
+        with contextlib.suppress(OSError, BrokenPipeError):
             self.conn.send(None)
-        except (OSError, BrokenPipeError):
-            pass
         self.proc.join(2)
         if self.proc.is_alive():
             self.proc.kill()
@@ -1012,9 +1330,18 @@ class Stats:
     messages: dict[str, str] = field(default_factory=dict)
 
 
-def fuzz_reader(reader: str, cases: int, seed: int, worker: Worker, out_dir: Path, tmp: Path,
-                data_dir: Path = DATA_DIR, max_saved_per_sig: int = 3, time_budget_s: float | None = None,
-                progress: bool = False) -> Stats | None:
+def fuzz_reader(
+    reader: str,
+    cases: int,
+    seed: int,
+    worker: Worker,
+    out_dir: Path,
+    tmp: Path,
+    data_dir: Path = DATA_DIR,
+    max_saved_per_sig: int = 3,
+    time_budget_s: float | None = None,
+    progress: bool = False,
+) -> Stats | None:
     seeds = seeds_for(reader, data_dir)
     if not seeds:
         return None
@@ -1048,36 +1375,65 @@ def fuzz_reader(reader: str, cases: int, seed: int, worker: Worker, out_dir: Pat
                 st.examples.setdefault(sig, folder)
                 st.messages.setdefault(sig, summary)
         if progress and (i + 1) % 1000 == 0:
-            print(f"  {reader}: {i + 1} cases, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"  {reader}: {i + 1} cases, {time.perf_counter() - t0:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     st.seconds = time.perf_counter() - t0
     return st
 
 
 def print_table(rows: list[Stats]) -> None:
-    head = ("reader", "cases", "returned ok", "documented errors", "crashes", "hangs", "wall time [s]")
-    body = [(r.reader, r.cases, r.ok, r.documented, r.crashes + r.bad, r.hangs, f"{r.seconds:.1f}") for r in rows]
+    head = (
+        "reader",
+        "cases",
+        "returned ok",
+        "documented errors",
+        "crashes",
+        "hangs",
+        "wall time [s]",
+    )
+    body = [
+        (r.reader, r.cases, r.ok, r.documented, r.crashes + r.bad, r.hangs, f"{r.seconds:.1f}")
+        for r in rows
+    ]
     widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
     fmt = " | ".join(f"{{:>{w}}}" if k else f"{{:<{w}}}" for k, w in enumerate(widths))
     print(fmt.format(*head))
     print("-+-".join("-" * w for w in widths))
     for row in body:
         print(fmt.format(*row))
-    print("(crashes = undocumented exceptions, worker deaths and insane results; hang = no result within the timeout)")
+    print(
+        "(crashes = undocumented exceptions, worker deaths and insane results; hang = no result within the timeout)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", type=int, default=10000, help="cases per reader (default 10000)")
-    ap.add_argument("--reader", "--readers", default="all",
-                    help=f"'all' or a comma-separated list of {', '.join(READERS)}")
+    ap.add_argument(
+        "--reader",
+        "--readers",
+        default="all",
+        help=f"'all' or a comma-separated list of {', '.join(READERS)}",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=10.0, help="per-case timeout [s] (a hang)")
-    ap.add_argument("--out", type=Path, default=DEFAULT_CRASH_DIR, help="folder for crashing inputs")
-    ap.add_argument("--time-budget", type=float, default=None, help="stop a reader after this many seconds")
+    ap.add_argument(
+        "--out", type=Path, default=DEFAULT_CRASH_DIR, help="folder for crashing inputs"
+    )
+    ap.add_argument(
+        "--time-budget", type=float, default=None, help="stop a reader after this many seconds"
+    )
     ap.add_argument("--progress", action="store_true", help="progress every 1000 cases on stderr")
     args = ap.parse_args(argv)
 
-    readers = READERS if args.reader == "all" else tuple(r.strip() for r in args.reader.split(",") if r.strip())
+    readers = (
+        READERS
+        if args.reader == "all"
+        else tuple(r.strip() for r in args.reader.split(",") if r.strip())
+    )
     if unknown := [r for r in readers if r not in READERS]:
         ap.error(f"unknown reader(s) {unknown}; choose from all, {', '.join(READERS)}")
     if not DATA_DIR.is_dir():
@@ -1086,8 +1442,16 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[Stats] = []
     with tempfile.TemporaryDirectory(prefix="fuzz_readers_") as tmp, Worker(args.timeout) as worker:
         for reader in readers:
-            st = fuzz_reader(reader, args.cases, args.seed, worker, args.out, Path(tmp),
-                             time_budget_s=args.time_budget, progress=args.progress)
+            st = fuzz_reader(
+                reader,
+                args.cases,
+                args.seed,
+                worker,
+                args.out,
+                Path(tmp),
+                time_budget_s=args.time_budget,
+                progress=args.progress,
+            )
             if st is None:
                 print(f"{reader}: skipped, seed files not found under {DATA_DIR / DRIVE}")
                 continue
@@ -1098,7 +1462,9 @@ def main(argv: list[str] | None = None) -> int:
     for st in rows:
         for sig, n in st.findings.most_common():
             any_finding = True
-            print(f"\n{st.reader}: {n} x {sig}\n    e.g. {st.messages[sig]}\n    saved: {st.examples[sig]}")
+            print(
+                f"\n{st.reader}: {n} x {sig}\n    e.g. {st.messages[sig]}\n    saved: {st.examples[sig]}"
+            )
     if not any_finding:
         print("\nno crashes or hangs")
     return 1 if any_finding else 0

@@ -64,14 +64,33 @@ def _restore_logging():
 def box_building_file(tmp_path) -> Callable[..., Path]:
     """A factory writing a GeoJSON with one box building given in ENU [m] at an ECEF origin."""
 
-    def make(origin_ecef_m: np.ndarray, e0: float, e1: float, n0: float, n1: float, height_m: float = 60.0) -> Path:
+    def make(
+        origin_ecef_m: np.ndarray,
+        e0: float,
+        e1: float,
+        n0: float,
+        n1: float,
+        height_m: float = 60.0,
+    ) -> Path:
         frame = LocalFrame(origin_ecef_m)
         enu = np.array([[e0, n0, 0.0], [e1, n0, 0.0], [e1, n1, 0.0], [e0, n1, 0.0], [e0, n0, 0.0]])
         lla = ecef_to_lla(frame.to_ecef(enu))
         ring = np.column_stack([np.degrees(lla[:, 1]), np.degrees(lla[:, 0])]).tolist()
         path = tmp_path / "city.geojson"
-        path.write_text(json.dumps({"type": "FeatureCollection", "features": [
-            {"type": "Feature", "properties": {"height": height_m}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
+        path.write_text(
+            json.dumps(
+                {
+                    "type": "FeatureCollection",
+                    "features": [
+                        {
+                            "type": "Feature",
+                            "properties": {"height": height_m},
+                            "geometry": {"type": "Polygon", "coordinates": [ring]},
+                        }
+                    ],
+                }
+            )
+        )
         return path
 
     return make

@@ -16,8 +16,20 @@ from urbannav_gtsam.batch import SpecError, load_spec
 from urbannav_gtsam.batch.jobs import code_version, expand, replay_status
 from urbannav_gtsam.cli import app
 
-REQUIRED = ["dataset", "seed", "config", "status", "error", "rmse_2d_m", "rmse_3d_m", "max_3d_m", "p95_2d_m",
-            "online_rmse_2d_m", "beyond_3sigma", "runtime_s"]
+REQUIRED = [
+    "dataset",
+    "seed",
+    "config",
+    "status",
+    "error",
+    "rmse_2d_m",
+    "rmse_3d_m",
+    "max_3d_m",
+    "p95_2d_m",
+    "online_rmse_2d_m",
+    "beyond_3sigma",
+    "runtime_s",
+]
 
 
 def _spec(tmp_path: Path, text: str) -> Path:
@@ -32,7 +44,9 @@ def _rows(out: Path) -> list[dict]:
 
 
 def test_spec_errors_name_file_and_line(tmp_path: Path) -> None:
-    p = _spec(tmp_path, """\
+    p = _spec(
+        tmp_path,
+        """\
         datasets:
           - simulate: {seeds: [0, 1], duration_s: 20}
           - simulate:
@@ -40,14 +54,17 @@ def test_spec_errors_name_file_and_line(tmp_path: Path) -> None:
               sim: {gnss: {rate_hz: 100}}
           - {path: a, simulate: {seeds: [1]}}
         configs: [gnss_fgo]
-        """)
+        """,
+    )
     with pytest.raises(SpecError) as exc:
         load_spec(p)
     lines = str(exc.value).splitlines()
     assert lines[0].startswith(f"{p}:3: datasets.1.simulate") and "rate_hz" in lines[0]
     assert lines[1].startswith(f"{p}:6: datasets.2") and "exactly one of" in lines[1]
     p = _spec(tmp_path, "datasets:\n  - path: x\nconfigs:\n  - gnss_fgo\n  - no_such_preset\n")
-    with pytest.raises(SpecError, match=r"spec.yaml:5: configs.1: config 'no_such_preset' not found"):
+    with pytest.raises(
+        SpecError, match=r"spec.yaml:5: configs.1: config 'no_such_preset' not found"
+    ):
         load_spec(p)
     p = _spec(tmp_path, "datasets:\n  - path: x\n  - path: y\n  - path: x\nconfigs: [gnss_fgo]\n")
     with pytest.raises(SpecError, match=r"spec.yaml:4: datasets.2: the same entry as datasets.0"):
@@ -60,12 +77,17 @@ def test_spec_errors_name_file_and_line(tmp_path: Path) -> None:
 
 
 def test_jobs_have_stable_ids_and_keys_with_every_simulate_option(tmp_path: Path) -> None:
-    spec = load_spec(_spec(tmp_path, """\
+    spec = load_spec(
+        _spec(
+            tmp_path,
+            """\
         datasets:
           - simulate: {seeds: [0, 1], duration_s: 20, lidar: false}
           - path: recorded
         configs: [gnss_fgo, gnss_wls]
-        """))
+        """,
+        )
+    )
     a, b = expand(spec, tmp_path / "out"), expand(spec, tmp_path / "out")
     assert [j.id for j in a] == [j.id for j in b] and len({j.id for j in a}) == 6
     assert a[0].id.startswith("procedural-s0__gnss_fgo__")
@@ -93,13 +115,18 @@ def test_three_job_sweep_with_a_bad_dataset_and_resume(tmp_path: Path, ray_local
     from urbannav_gtsam.batch.runner import run_batch
 
     (tmp_path / "empty").mkdir()
-    spec = load_spec(_spec(tmp_path, """\
+    spec = load_spec(
+        _spec(
+            tmp_path,
+            """\
         datasets:
           - simulate: {city: procedural, seeds: [0, 1, 2], duration_s: 20, lidar: false}
           - path: missing_folder
           - path: empty
         configs: [gnss_fgo]
-        """))
+        """,
+        )
+    )
     out = tmp_path / "out"
     first = run_batch(spec, out, progress=False, plots=True)
     rows = _rows(out)
@@ -107,7 +134,11 @@ def test_three_job_sweep_with_a_bad_dataset_and_resume(tmp_path: Path, ray_local
     assert [r["status"] for r in rows] == ["ok", "ok", "ok", "failed", "failed"]
     assert [r["seed"] for r in rows[:3]] == ["0", "1", "2"]
     for r in rows[:3]:
-        assert 0 < float(r["rmse_3d_m"]) < 20 and 0 <= float(r["beyond_3sigma"]) <= 1 and float(r["runtime_s"]) > 0
+        assert (
+            0 < float(r["rmse_3d_m"]) < 20
+            and 0 <= float(r["beyond_3sigma"]) <= 1
+            and float(r["runtime_s"]) > 0
+        )
     assert "does not exist" in rows[3]["error"]
     assert rows[4]["error"]  # the reader's message for a folder that is no dataset
     assert len(list((out / "datasets").iterdir())) == 3
@@ -120,7 +151,9 @@ def test_three_job_sweep_with_a_bad_dataset_and_resume(tmp_path: Path, ray_local
     (out / "jobs" / rerun_id / "run.json").write_text(json.dumps({**run, "status": "interrupted"}))
     stamps = {j.id: (out / "jobs" / j.id / "job.json").stat().st_mtime_ns for j in first.jobs}
     again = run_batch(spec, out, progress=False, plots=False)
-    assert again.skipped == 2  # seeds 0 and 2; seed 1 (not complete) and the two bad entries ran again
+    assert (
+        again.skipped == 2
+    )  # seeds 0 and 2; seed 1 (not complete) and the two bad entries ran again
     for j in again.jobs:
         changed = (out / "jobs" / j.id / "job.json").stat().st_mtime_ns != stamps[j.id]
         assert changed == (j.id == rerun_id or j.dataset.seed is None)
@@ -130,8 +163,18 @@ def test_three_job_sweep_with_a_bad_dataset_and_resume(tmp_path: Path, ray_local
 def test_cli_exit_code_and_timeout(tmp_path: Path, short_flight, ray_local) -> None:
     """A job over --job-timeout-s is cancelled and is a timeout row; the command exits 1."""
     spec = _spec(tmp_path, f"datasets:\n  - path: {short_flight}\nconfigs: [gnss_fgo]\n")
-    result = CliRunner().invoke(app, ["batch", str(spec), "--out", str(tmp_path / "o"), "--no-progress",
-                                      "--job-timeout-s", "0.05"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "batch",
+            str(spec),
+            "--out",
+            str(tmp_path / "o"),
+            "--no-progress",
+            "--job-timeout-s",
+            "0.05",
+        ],
+    )
     assert result.exit_code == 1, result.output
     rows = _rows(tmp_path / "o")
     assert rows[0]["status"] == "timeout" and "job-timeout-s" in rows[0]["error"]
@@ -148,5 +191,7 @@ def test_single_replay_does_not_import_ray(tmp_path: Path, short_flight) -> None
         assert "ray" not in sys.modules, "the single-replay path imported Ray"
         print("ok")
         """)
-    proc = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-2000:]

@@ -36,8 +36,10 @@ def rect_lonlat(e0: float, e1: float, n0: float, n1: float, frame: LocalFrame = 
 
 
 def street(top_m: float = 20.0, relative: bool = True) -> list[Building]:
-    return [Building(rect_lonlat(-30, -10, -50, 50), top_m, relative, name="west"),
-            Building(rect_lonlat(10, 30, -50, 50), top_m, relative, name="east")]
+    return [
+        Building(rect_lonlat(-30, -10, -50, 50), top_m, relative, name="west"),
+        Building(rect_lonlat(10, 30, -50, 50), top_m, relative, name="east"),
+    ]
 
 
 def unit(az_deg: float, el_deg: float) -> np.ndarray:
@@ -79,7 +81,7 @@ def test_ray_range_exact_and_enu_precision() -> None:
     origin2 = FRAME.to_ecef(np.array([1000.0, 0.0, 0.0]))
     m2 = BuildingMap(street(), origin2)
     rx2 = m2.to_enu(FRAME.to_ecef(RX))
-    d2 = (m2.frame.rotation @ FRAME.rotation.T @ unit(90, 0))
+    d2 = m2.frame.rotation @ FRAME.rotation.T @ unit(90, 0)
     assert abs(m2.ray_ranges(rx2, d2)[0] - 10.0) < 0.01
     # whereas float32 ECEF coordinates alone are off by decimetres
     pts = FRAME.to_ecef(np.random.default_rng(0).uniform(-500, 500, (20, 3)))
@@ -126,7 +128,9 @@ def test_height_offset_grazing_ray() -> None:
     el = np.degrees(np.arctan2(21.0 - 1.5, 10.0))  # passes 1 m above the near roof edge
     d = unit(90, el)
     assert not BuildingMap(street(30.0, relative=False), ORIGIN).los_blocked(RX, d)[0]
-    assert BuildingMap(street(30.0, relative=False), ORIGIN, height_offset_m=3.0).los_blocked(RX, d)[0]
+    assert BuildingMap(street(30.0, relative=False), ORIGIN, height_offset_m=3.0).los_blocked(
+        RX, d
+    )[0]
     assert not BuildingMap(street(30.0, False), ORIGIN, height_offset_m=-3.0).los_blocked(RX, d)[0]
 
 
@@ -136,19 +140,25 @@ def test_absolute_vs_relative_heights() -> None:
     np.testing.assert_allclose(rel.top_z, ab.top_z, atol=1e-6)
     np.testing.assert_allclose(rel.top_z, 20.0, atol=0.01)
     # ground_height_m moves relative buildings only; height_offset_m absolute only
-    np.testing.assert_allclose(BuildingMap(street(20.0, True), ORIGIN, ground_height_m=15.0).top_z,
-                               25.0, atol=0.01)
-    np.testing.assert_allclose(BuildingMap(street(20.0, True), ORIGIN, height_offset_m=5.0).top_z,
-                               20.0, atol=0.01)
-    np.testing.assert_allclose(BuildingMap(street(30.0, False), ORIGIN, ground_height_m=15.0).top_z,
-                               20.0, atol=0.01)
+    np.testing.assert_allclose(
+        BuildingMap(street(20.0, True), ORIGIN, ground_height_m=15.0).top_z, 25.0, atol=0.01
+    )
+    np.testing.assert_allclose(
+        BuildingMap(street(20.0, True), ORIGIN, height_offset_m=5.0).top_z, 20.0, atol=0.01
+    )
+    np.testing.assert_allclose(
+        BuildingMap(street(30.0, False), ORIGIN, ground_height_m=15.0).top_z, 20.0, atol=0.01
+    )
     # explicit base
     b = Building(rect_lonlat(10, 30, -50, 50), 20.0, True, base_m=2.0)
     m = BuildingMap([b], ORIGIN)
     np.testing.assert_allclose(m.base_z, 2.0, atol=0.01)
     assert not m.los_blocked(RX, unit(90, 0))[0]  # horizontal ray passes under a raised base
     # a building with its top below its base is skipped
-    assert len(BuildingMap([Building(rect_lonlat(10, 30, -50, 50), 1.0, True, base_m=5.0)], ORIGIN)) == 0
+    assert (
+        len(BuildingMap([Building(rect_lonlat(10, 30, -50, 50), 1.0, True, base_m=5.0)], ORIGIN))
+        == 0
+    )
 
 
 def test_crop() -> None:
@@ -176,7 +186,9 @@ def test_concave_footprint_with_hole() -> None:
 
 def test_direction_enu(city: BuildingMap) -> None:
     rx_ecef = FRAME.to_ecef(RX)
-    sats = lla_to_ecef(np.radians([22.3, 40.0]), np.radians([114.18, 100.0]), np.array([2.0e7, 2.0e7]))
+    sats = lla_to_ecef(
+        np.radians([22.3, 40.0]), np.radians([114.18, 100.0]), np.array([2.0e7, 2.0e7])
+    )
     d = city.direction_enu(sats, rx_ecef)
     assert d.shape == (2, 3)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
@@ -241,7 +253,11 @@ def test_real_tst_map(shared_data: Path, tmp_path: Path) -> None:
 def test_covers(city: BuildingMap) -> None:
     assert city.covers(RX, 60.0) is True
     assert city.covers(np.array([300.0, 0.0, 1.5]), 60.0) is False
-    assert city.covers(np.array([[0.0, 0.0], [69.0, 0.0], [71.0, 0.0]]), 40.0).tolist() == [True, True, False]
+    assert city.covers(np.array([[0.0, 0.0], [69.0, 0.0], [71.0, 0.0]]), 40.0).tolist() == [
+        True,
+        True,
+        False,
+    ]
     assert BuildingMap([], ORIGIN).covers(RX, 1e4) is False
 
 

@@ -18,10 +18,28 @@ from urbannav_gtsam.config import (
     resolve_config_path,
 )
 
-METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
-               "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions")
+METRIC_KEYS = (
+    "dataset",
+    "config",
+    "epochs",
+    "availability",
+    "rmse_2d_m",
+    "rmse_3d_m",
+    "mean_2d_m",
+    "median_2d_m",
+    "p95_2d_m",
+    "max_2d_m",
+    "runtime_s",
+    "realtime_factor",
+    "regions",
+)
 OUTPUT_FILES = ("trajectory.csv", "trajectory_tum.txt", "metrics.json")
-LIDAR_OUTPUT_FILES = ("pointcloud_map.ply", "pointcloud_map.las", "buildings_updated.geojson", "loop_closures.csv")
+LIDAR_OUTPUT_FILES = (
+    "pointcloud_map.ply",
+    "pointcloud_map.las",
+    "buildings_updated.geojson",
+    "loop_closures.csv",
+)
 
 
 _output = cli_output
@@ -66,11 +84,14 @@ def test_empty_yaml_gives_defaults(tmp_path):
     assert cfg.name == "empty" and cfg.method == "fgo"
 
 
-@pytest.mark.parametrize("text,where", [
-    ("method: fgo\nbogus_key: 1\n", "bogus_key"),
-    ("fgo:\n  batch:\n    every_n_epoch: 5\n", "every_n_epoch"),
-    ("gnss:\n  elevation_mask: 10\n", "elevation_mask"),
-])
+@pytest.mark.parametrize(
+    "text,where",
+    [
+        ("method: fgo\nbogus_key: 1\n", "bogus_key"),
+        ("fgo:\n  batch:\n    every_n_epoch: 5\n", "every_n_epoch"),
+        ("gnss:\n  elevation_mask: 10\n", "elevation_mask"),
+    ],
+)
 def test_unknown_key_names_file(tmp_path, text, where):
     p = tmp_path / "bad_key.yaml"
     p.write_text(text)
@@ -157,7 +178,10 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
     assert mm["accepted"] >= 200 and mm["median_error_2d_m"] <= 1.0
     assert lc["true"] >= 1 and lc["false"] == 0
     rows = (out / "loop_closures.csv").read_text().splitlines()
-    assert len(rows) == lc["candidates"] + 1 and sum(r.split(",")[13] == "1" for r in rows[1:]) == lc["accepted"]
+    assert (
+        len(rows) == lc["candidates"] + 1
+        and sum(r.split(",")[13] == "1" for r in rows[1:]) == lc["accepted"]
+    )
     assert "Map matching:" in result.output and "Loop closure:" in result.output
     assert metrics["stats"]["odometry_only_epochs"] >= 60
     nc = metrics["nlos_classification"]
@@ -172,11 +196,17 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
     points = np.asarray(o3d.io.read_point_cloud(str(out / "pointcloud_map.ply")).points)
     assert len(points) > 100_000
     ds = open_dataset(default_scenario)
-    bmap = BuildingMap.from_file(ds.buildings, ds.origin_ecef_m, ground_height_m=ds.building_ground_height_m,
-                                 crop_radius_m=None)
+    bmap = BuildingMap.from_file(
+        ds.buildings,
+        ds.origin_ecef_m,
+        ground_height_m=ds.building_ground_height_m,
+        crop_radius_m=None,
+    )
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(bmap.vertices.astype(np.float32)),
-                        o3d.core.Tensor(bmap.triangles.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(bmap.vertices.astype(np.float32)),
+        o3d.core.Tensor(bmap.triangles.astype(np.uint32)),
+    )
     dist = scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
     assert np.median(dist) < 1.0
     assert (out / "replay.log").is_file()
@@ -184,7 +214,9 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
 
 @pytest.mark.parametrize("preset", ["gnss_wls", "gnss_ekf"])
 def test_cli_replay_builtin_other_presets(tmp_path, preset):
-    result = runner.invoke(app, ["replay", "--config", preset, "--out", str(tmp_path), "--no-progress"])
+    result = runner.invoke(
+        app, ["replay", "--config", preset, "--out", str(tmp_path), "--no-progress"]
+    )
     assert result.exit_code == 0, _output(result)
     assert json.loads((tmp_path / "metrics.json").read_text())["config"] == preset
 
@@ -232,7 +264,9 @@ def test_cli_replay_real_data_wls(shared_data, tmp_path):
     if not data.is_dir():
         pytest.skip(f"{data} not found")
     out = tmp_path / "tst"
-    result = runner.invoke(app, ["replay", str(data), "--config", "gnss_wls", "--out", str(out), "--no-progress"])
+    result = runner.invoke(
+        app, ["replay", str(data), "--config", "gnss_wls", "--out", str(out), "--no-progress"]
+    )
     assert result.exit_code == 0, _output(result)
     for name in OUTPUT_FILES:
         assert (out / name).is_file(), name
@@ -248,6 +282,8 @@ def test_cli_bad_building_file_exits_2(tmp_path):
     bad.write_text("<kml><Document><Placemark>")  # truncated XML
     cfg = tmp_path / "nlos.yaml"
     cfg.write_text(f"method: fgo\nnlos:\n  enabled: true\n  buildings: {bad}\n")
-    result = CliRunner().invoke(app, ["replay", "--config", str(cfg), "--out", str(tmp_path / "o"), "--no-progress"])
+    result = CliRunner().invoke(
+        app, ["replay", "--config", str(cfg), "--out", str(tmp_path / "o"), "--no-progress"]
+    )
     assert result.exit_code == 2, result.output
     assert "city.kml" in result.output

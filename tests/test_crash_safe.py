@@ -37,7 +37,9 @@ SCRIPT = textwrap.dedent("""
 
 
 def _start(tmp_path: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SCRIPT, str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
     assert proc.stdout.readline().strip() == "started"
     live = tmp_path / "trajectory_online.csv"
     deadline = time.time() + 60
@@ -62,7 +64,7 @@ def test_ctrl_c_stops_cleanly_and_writes_metrics(tmp_path):
     assert proc.returncode == 0, out
     assert out.split()[-3:-1] == ["done", "True"]
     m = json.loads((tmp_path / "metrics.json").read_text())
-    assert 0 < m["epochs"] and m["availability"] < 1.0 and m["faults"].get("interrupted") == 1
+    assert m["epochs"] > 0 and m["availability"] < 1.0 and m["faults"].get("interrupted") == 1
     assert len(read_trajectory_csv(tmp_path / "trajectory.csv")) == int(out.split()[-1])
 
 
@@ -75,5 +77,9 @@ def test_atomic_write_replaces_whole_files(tmp_path):
 
 def test_reader_skips_a_cut_last_line(tmp_path):
     p = tmp_path / "t.csv"
-    p.write_text(CSV_HEADER + "\n" + "2051,1.000000,-2418293.259,5385974.000,2405184.731,22.3,114.18,10.0,1,1,1\n2051,2.0")
+    p.write_text(
+        CSV_HEADER
+        + "\n"
+        + "2051,1.000000,-2418293.259,5385974.000,2405184.731,22.3,114.18,10.0,1,1,1\n2051,2.0"
+    )
     assert len(read_trajectory_csv(p)) == 1

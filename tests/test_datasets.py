@@ -110,7 +110,9 @@ def test_tum_truth_conversion(tmp_path: Path) -> None:
     assert truth.times[0].week == 2051
     assert truth.times[0].tow == pytest.approx(46701.5, abs=1e-6)
     enu = LocalFrame(origin).to_enu(truth.pos_ecef_m)
-    np.testing.assert_allclose(enu[1], [0.0, 1.0, 0.0], atol=1e-6)  # local x rotated +90 deg -> north
+    np.testing.assert_allclose(
+        enu[1], [0.0, 1.0, 0.0], atol=1e-6
+    )  # local x rotated +90 deg -> north
 
 
 def test_truth_at_interpolates_and_masks() -> None:
@@ -222,7 +224,7 @@ def test_synthetic_pseudoranges_match_model(scenario) -> None:
 
 def test_synthetic_geometry_and_signals(scenario) -> None:
     assert scenario.iono_params is None and scenario.atmosphere_free
-    for k, ep in enumerate(scenario.epochs):
+    for _k, ep in enumerate(scenario.epochs):
         for sys in ("G", "C"):
             above = (ep.system == sys) & (ep.elevation_rad > math.radians(15.0))
             assert above.sum() >= 6
@@ -241,7 +243,11 @@ def test_synthetic_geometry_and_signals(scenario) -> None:
     np.testing.assert_allclose(c - g, 2.0e-8, atol=1e-15)
     np.testing.assert_allclose(np.diff(g), 1.0e-8, rtol=1e-6)
     # speed of the receiver
-    np.testing.assert_allclose(np.hypot(*LocalFrame(scenario.origin_ecef_m).rotation[:2] @ scenario.truth_vel_ecef_mps.T), 5.0, rtol=1e-9)
+    np.testing.assert_allclose(
+        np.hypot(*LocalFrame(scenario.origin_ecef_m).rotation[:2] @ scenario.truth_vel_ecef_mps.T),
+        5.0,
+        rtol=1e-9,
+    )
 
 
 def test_synthetic_doppler_matches_range_rate(scenario) -> None:
@@ -264,7 +270,9 @@ def test_synthetic_doppler_matches_range_rate(scenario) -> None:
     r0, r1 = scenario.truth.pos_ecef_m[10], scenario.truth.pos_ecef_m[11]
     rho0 = np.linalg.norm(e0.sat_pos_ecef_m[i0] - r0, axis=1) + sagnac_m(e0.sat_pos_ecef_m[i0], r0)
     rho1 = np.linalg.norm(e1.sat_pos_ecef_m[i1] - r1, axis=1) + sagnac_m(e1.sat_pos_ecef_m[i1], r1)
-    dop_mean = 0.5 * (e0.doppler_hz[i0] * e0.wavelength_m[i0] + e1.doppler_hz[i1] * e1.wavelength_m[i1])
+    dop_mean = 0.5 * (
+        e0.doppler_hz[i0] * e0.wavelength_m[i0] + e1.doppler_hz[i1] * e1.wavelength_m[i1]
+    )
     np.testing.assert_allclose(-(rho1 - rho0) - c * scenario.rx_clock_drift_sps, dop_mean, atol=0.3)
 
 
@@ -293,6 +301,6 @@ def test_urbannav_real_folder(shared_data: Path) -> None:
     assert ds.iono_params is not None and np.asarray(ds.iono_params).shape == (8,)
     assert 470 <= len(ds.gnss_epochs) <= 500
     first, last = ds.truth.times[0], ds.truth.times[-1]
-    assert all(-5.0 <= e.time - first and e.time - last <= 5.0 for e in ds.gnss_epochs)
+    assert all(e.time - first >= -5.0 and e.time - last <= 5.0 for e in ds.gnss_epochs)
     assert ds.span_s == pytest.approx(494.0, abs=3.0)
     assert set(np.concatenate([e.system for e in ds.gnss_epochs]).tolist()) <= {"G", "C"}

@@ -89,10 +89,14 @@ def test_calibration_read_validated_and_said_unused(tst_copy):
     ds = open_dataset(tst_copy)
     (msg,) = calibration_warnings(load_config("lidar_gnss"), ds)
     assert "not used" in msg and "extrinsic.yaml" in msg
-    cal.write_text("%YAML:1.0\nbody_T_LiDAR: !!opencv-matrix\n   rows: 4\n   cols: 4\n   data: [1, 2, 3]\n")
+    cal.write_text(
+        "%YAML:1.0\nbody_T_LiDAR: !!opencv-matrix\n   rows: 4\n   cols: 4\n   data: [1, 2, 3]\n"
+    )
     with pytest.raises(DatasetError, match="body_T_LiDAR: expected a 4x4"):
         calibration_warnings(load_config("lidar_gnss"), ds)
-    (msg,) = calibration_warnings(load_config("gnss_fgo"), ds)  # no LiDAR: broken but unused, said so
+    (msg,) = calibration_warnings(
+        load_config("gnss_fgo"), ds
+    )  # no LiDAR: broken but unused, said so
     assert "ignored" in msg
     cal.write_text("%YAML:1.0\nbody_T_LiDAR: [unclosed\n")
     with pytest.raises(DatasetError, match=r"extrinsic.yaml:\d+: not valid"):

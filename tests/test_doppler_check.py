@@ -66,11 +66,19 @@ def test_memory_fades_and_carries_over_a_step_without_doppler():
 def test_doppler_fix_with_inconsistent_residuals_is_made_weaker():
     r = np.eye(3)
     cov = np.eye(3) * 0.01
-    good = doppler_velocity_enu(np.zeros(3), cov, np.array([0.1, -0.1, 0.1, -0.1, 0.1, 0.0]), np.full(6, 0.5), r)
-    bad = doppler_velocity_enu(np.zeros(3), cov, np.array([2.0, -2.0, 2.0, -2.0, 2.0, 0.0]), np.full(6, 0.5), r)
+    good = doppler_velocity_enu(
+        np.zeros(3), cov, np.array([0.1, -0.1, 0.1, -0.1, 0.1, 0.0]), np.full(6, 0.5), r
+    )
+    bad = doppler_velocity_enu(
+        np.zeros(3), cov, np.array([2.0, -2.0, 2.0, -2.0, 2.0, 0.0]), np.full(6, 0.5), r
+    )
     np.testing.assert_allclose(good.cov_enu, cov)  # residuals within their sigmas: as claimed
-    assert bad.cov_enu[0, 0] == pytest.approx(0.01 * (5 * 16) / 2)  # a-posteriori variance factor (dof 2)
-    assert doppler_velocity_enu(np.zeros(3), cov, np.zeros(3), np.full(3, 0.5), r) is None  # < 4 range rates
+    assert bad.cov_enu[0, 0] == pytest.approx(
+        0.01 * (5 * 16) / 2
+    )  # a-posteriori variance factor (dof 2)
+    assert (
+        doppler_velocity_enu(np.zeros(3), cov, np.zeros(3), np.full(3, 0.5), r) is None
+    )  # < 4 range rates
 
 
 def test_bad_input_leaves_the_covariance_alone():

@@ -42,8 +42,19 @@ def test_every_input_error_shares_the_root():
     from urbannav_gtsam.sim.lidar import ScanFileError
     from urbannav_gtsam.sim.path import PathError
 
-    for cls in (ConfigError, DatasetError, TruthError, EvaluationError, RinexError, OdometryFileError,
-                BuildingFileError, OutputFolderError, SimulationError, ScanFileError, PathError):
+    for cls in (
+        ConfigError,
+        DatasetError,
+        TruthError,
+        EvaluationError,
+        RinexError,
+        OdometryFileError,
+        BuildingFileError,
+        OutputFolderError,
+        SimulationError,
+        ScanFileError,
+        PathError,
+    ):
         assert issubclass(cls, UrbanNavError) and issubclass(cls, ValueError), cls
 
 
@@ -86,7 +97,9 @@ def test_out_naming_an_existing_file(tmp_path):
     assert "cannot create" in text
 
 
-@pytest.mark.parametrize("content", [b"\x00\x01\xff\xfe binary", b"[1, 2, 3]", b'"a string"', b"{not json"])
+@pytest.mark.parametrize(
+    "content", [b"\x00\x01\xff\xfe binary", b"[1, 2, 3]", b'"a string"', b"{not json"]
+)
 def test_evaluate_malformed_metrics(tmp_path, content):
     run = tmp_path / "run"
     run.mkdir()
@@ -108,8 +121,11 @@ def test_corrupt_lidar_odometry_exits_2(tst_copy, tmp_path, content):
     odo = tst_copy / "lidar_odometry" / "simple_1hz_tum.txt"
     odo.write_text(content)
     out = tmp_path / "out"
-    text = _clean_exit_2(runner.invoke(app, ["replay", str(tst_copy), "-c", "lidar_gnss", "--out", str(out),
-                                             "--no-progress"]))
+    text = _clean_exit_2(
+        runner.invoke(
+            app, ["replay", str(tst_copy), "-c", "lidar_gnss", "--out", str(out), "--no-progress"]
+        )
+    )
     assert "simple_1hz_tum.txt" in text
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "failed" and "simple_1hz_tum.txt" in run["error"]
@@ -120,8 +136,20 @@ def test_corrupt_orientation_file_exits_2(tst_copy, tmp_path):
     lines = ori.read_text().splitlines()
     lines[5] = "1556455000.0 1 2 nan 0 0 0 1"
     ori.write_text("\n".join(lines) + "\n")
-    text = _clean_exit_2(runner.invoke(app, ["replay", str(tst_copy), "-c", "lidar_gnss", "--out",
-                                             str(tmp_path / "o"), "--no-progress"]))
+    text = _clean_exit_2(
+        runner.invoke(
+            app,
+            [
+                "replay",
+                str(tst_copy),
+                "-c",
+                "lidar_gnss",
+                "--out",
+                str(tmp_path / "o"),
+                "--no-progress",
+            ],
+        )
+    )
     assert "span_cpt_local_tum.txt:6" in text
 
 
@@ -130,7 +158,9 @@ def test_zero_quaternion_orientation_is_a_reader_error(tst_copy):
     from urbannav_gtsam.lidar.odometry import OdometryFileError
 
     ori = tst_copy / "groundtruth" / "span_cpt_local_tum.txt"
-    rows = [ln.split() for ln in ori.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    rows = [
+        ln.split() for ln in ori.read_text().splitlines() if ln.strip() and not ln.startswith("#")
+    ]
     ori.write_text("".join(" ".join(r[:4] + ["0", "0", "0", "0"]) + "\n" for r in rows))
     with pytest.raises(OdometryFileError, match=r"span_cpt_local_tum.txt:1: .*quaternion"):
         SimulatedCompass.from_urbannav_truth(tst_copy)
@@ -141,7 +171,9 @@ def test_out_in_a_read_only_folder(tmp_path, monkeypatch):
     import urbannav_gtsam.output_folder as of
 
     monkeypatch.setattr(of.os, "access", lambda *a, **k: False)
-    text = _clean_exit_2(runner.invoke(app, ["replay", "--out", str(tmp_path / "ro"), "--no-progress"]))
+    text = _clean_exit_2(
+        runner.invoke(app, ["replay", "--out", str(tmp_path / "ro"), "--no-progress"])
+    )
     assert "not writable" in text
 
 

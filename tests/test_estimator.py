@@ -30,8 +30,21 @@ from urbannav_gtsam.records import SPEED_OF_LIGHT, Estimate
 from urbannav_gtsam.results import write_outputs
 
 N_EPOCHS = 60
-METRIC_KEYS = ("dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
-               "p95_2d_m", "max_2d_m", "runtime_s", "realtime_factor", "regions")
+METRIC_KEYS = (
+    "dataset",
+    "config",
+    "epochs",
+    "availability",
+    "rmse_2d_m",
+    "rmse_3d_m",
+    "mean_2d_m",
+    "median_2d_m",
+    "p95_2d_m",
+    "max_2d_m",
+    "runtime_s",
+    "realtime_factor",
+    "regions",
+)
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -95,9 +108,18 @@ class RecordingExecutor(InlineExecutor):
         self.jobs: list[BatchJob] = []
 
     def submit(self, job):
-        self.jobs.append(BatchJob(gtsam.NonlinearFactorGraph(job.graph), gtsam.Values(job.initial), job.last_epoch,
-                                  job.solver, job.gnc_loss, job.gnc_inlier_probability, job.max_iterations,
-                                  list(job.robust_factor_indices)))
+        self.jobs.append(
+            BatchJob(
+                gtsam.NonlinearFactorGraph(job.graph),
+                gtsam.Values(job.initial),
+                job.last_epoch,
+                job.solver,
+                job.gnc_loss,
+                job.gnc_inlier_probability,
+                job.max_iterations,
+                list(job.robust_factor_indices),
+            )
+        )
         return super().submit(job)
 
 
@@ -156,8 +178,12 @@ def test_fgo_clock_estimate_matches_truth(default_run, scenario):
 
 def test_fgo_batch_inline_merge_matches_direct_solve(scenario, frontend):
     rec = RecordingExecutor()
-    est = FactorGraphEstimator(_cfg(executor="inline", every_n_epochs=20, final=False), executor=rec)
-    _feed(est, scenario.epochs[:20], frontend)  # epoch 19 submits; inline -> done, merged on the next collect
+    est = FactorGraphEstimator(
+        _cfg(executor="inline", every_n_epochs=20, final=False), executor=rec
+    )
+    _feed(
+        est, scenario.epochs[:20], frontend
+    )  # epoch 19 submits; inline -> done, merged on the next collect
     assert len(rec.jobs) == 1 and rec.jobs[0].last_epoch == 19
     est.finish()  # collects (merges) the pending result; no final solve
     assert len(est.batch_results) == 1
@@ -247,8 +273,12 @@ def test_gnc_uses_linear_motion_and_runs(gnc_run, scenario):
     assert _cfg(solver="lm").use_linear_motion is False
     kinds = {type(est.graph.at(i)).__name__ for i in range(est.graph.size())}
     assert "WnoaMotionFactorPoint3" not in kinds
-    motion = [est.graph.at(i) for i in range(est.graph.size())
-              if isinstance(est.graph.at(i), gtsam.LinearContainerFactor) and F.X(1) in est.graph.at(i).keys()]
+    motion = [
+        est.graph.at(i)
+        for i in range(est.graph.size())
+        if isinstance(est.graph.at(i), gtsam.LinearContainerFactor)
+        and F.X(1) in est.graph.at(i).keys()  # noqa: SIM118 (a gtsam factor is not a container)
+    ]
     assert motion, "no linear constant-velocity factor on x1"
     _, e3 = _errors(est.smoothed_trajectory(with_sigma=False), scenario)
     assert e3.max() < 2.0
@@ -294,12 +324,23 @@ def test_robust_kernel_weights_flag_outliers(scenario, frontend):
 # ---------------------------------------------------------------------------- clock tags
 def test_clock_tag_jumps(scenario, frontend):
     """Receiver tags off the grid by -4 ms / +3 ms, pseudoranges longer by c*offset (as a receiver does)."""
-    offsets = {0: -0.004, 1: -0.004, 10: -0.004, 11: -0.004, 12: -0.004, 30: 0.003, 31: 0.003, 45: -0.004}
+    offsets = {
+        0: -0.004,
+        1: -0.004,
+        10: -0.004,
+        11: -0.004,
+        12: -0.004,
+        30: 0.003,
+        31: 0.003,
+        45: -0.004,
+    }
     epochs = []
     for k, ep in enumerate(scenario.epochs):
         off = offsets.get(k, 0.0)
         if off:
-            ep = dataclasses.replace(ep, time=ep.time.add(off), pseudorange_m=ep.pseudorange_m + SPEED_OF_LIGHT * off)
+            ep = dataclasses.replace(
+                ep, time=ep.time.add(off), pseudorange_m=ep.pseudorange_m + SPEED_OF_LIGHT * off
+            )
         epochs.append(ep)
     # the front-end turns the tag into clock_tag_offset_s
     prs = frontend.measurements(epochs[10], scenario.truth.pos_ecef_m[10])
@@ -330,14 +371,24 @@ def test_clock_tag_on_pseudorange_set(scenario, frontend):
         if k == 0:
             fix = first_fix(ep, frontend)
             prs = frontend.measurements(ep, fix.pos_ecef_m)
-            online.append(est.add_epoch(prs, fix.pos_ecef_m, _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)))
+            online.append(
+                est.add_epoch(
+                    prs,
+                    fix.pos_ecef_m,
+                    _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s),
+                )
+            )
             continue
         last = est.estimate()
         prs = frontend.measurements(ep, last.pos_ecef_m + last.vel_ecef_mps * (ep.time - last.time))
         off = offsets.get(k, 0.0)
         if off:
-            prs = dataclasses.replace(prs, time=prs.time.add(off), clock_tag_offset_s=off,
-                                      pseudorange_m=prs.pseudorange_m + SPEED_OF_LIGHT * off)
+            prs = dataclasses.replace(
+                prs,
+                time=prs.time.add(off),
+                clock_tag_offset_s=off,
+                pseudorange_m=prs.pseudorange_m + SPEED_OF_LIGHT * off,
+            )
         online.append(est.add_epoch(prs))
     est.finish()
     assert est.recoveries == []
@@ -412,7 +463,9 @@ def dataset40():
     return SyntheticDataset(n_epochs=40)
 
 
-@pytest.mark.parametrize("preset,method", [("gnss_wls", "wls"), ("gnss_ekf", "ekf"), ("gnss_fgo", "fgo")])
+@pytest.mark.parametrize(
+    "preset,method", [("gnss_wls", "wls"), ("gnss_ekf", "ekf"), ("gnss_fgo", "fgo")]
+)
 def test_pipeline_replay_and_outputs(preset, method, dataset40, tmp_path):
     cfg = load_config(preset)
     assert cfg.method == method
@@ -459,7 +512,7 @@ def test_pipeline_skips_epoch_with_three_satellites(caplog):
 @pytest.mark.parametrize("preset", ["gnss_ekf", "gnss_fgo"])
 def test_running_estimator_uses_epoch_with_three_satellites(preset):
     """Once an estimator runs, the motion model carries an epoch with 3 (or fewer) satellites."""
-    ds, ep = _three_satellite_epoch()
+    ds, _ep = _three_satellite_epoch()
     result = Replay(ds, load_config(preset)).run()
     assert result.skipped == [] and len(result.estimates) == 40
 
@@ -485,7 +538,10 @@ def test_pipeline_repeated_epoch_skipped(preset):
 
 def test_fgo_system_appears_and_vanishes(scenario, frontend):
     """BeiDou missing for epochs 0-4 (its clock chain starts at 5) and 20-24 (the chain carries on)."""
-    epochs = [ep.select(ep.system == "G") if (k < 5 or 20 <= k < 25) else ep for k, ep in enumerate(scenario.epochs)]
+    epochs = [
+        ep.select(ep.system == "G") if (k < 5 or 20 <= k < 25) else ep
+        for k, ep in enumerate(scenario.epochs)
+    ]
     est = FactorGraphEstimator(_cfg(executor="inline", every_n_epochs=20))
     online = _feed(est, epochs, frontend)
     assert set(online[2].clock_bias_m) == {"G"}
@@ -496,7 +552,9 @@ def test_fgo_system_appears_and_vanishes(scenario, frontend):
     _, e3 = _errors(sm, scenario)
     assert e3.max() < 2.0
     isb = np.array([e.clock_bias_m["C"] - e.clock_bias_m["G"] for e in sm[5:]])
-    assert np.median(np.abs(isb - SPEED_OF_LIGHT * 2.0e-8)) < 2.0  # the scenario's BeiDou inter-system bias
+    assert (
+        np.median(np.abs(isb - SPEED_OF_LIGHT * 2.0e-8)) < 2.0
+    )  # the scenario's BeiDou inter-system bias
 
 
 def test_fgo_linear_motion_matches_native(scenario, frontend):
@@ -513,7 +571,9 @@ def test_fgo_linear_motion_matches_native(scenario, frontend):
 
 
 def test_fgo_qr_factorization(scenario, frontend):
-    cfg = FgoConfig.model_validate({"isam2": {"factorization": "qr"}, "batch": {"executor": "inline"}})
+    cfg = FgoConfig.model_validate(
+        {"isam2": {"factorization": "qr"}, "batch": {"executor": "inline"}}
+    )
     est = FactorGraphEstimator(cfg)
     online = _feed(est, scenario.epochs[:30], frontend)
     assert est.recoveries == []
@@ -548,7 +608,9 @@ def test_isam2_failure_is_recovered(scenario, frontend, caplog, monkeypatch):
         def update(self, *a, **kw):
             calls["n"] += 1
             if calls["n"] == 6:
-                raise RuntimeError("Indeterminant linear system detected while working near variable x5")
+                raise RuntimeError(
+                    "Indeterminant linear system detected while working near variable x5"
+                )
             return self._inner.update(*a, **kw)
 
         def __getattr__(self, name):

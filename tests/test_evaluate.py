@@ -58,17 +58,33 @@ def _check_pngs(ev_dir: Path, names=("top_view.png", "error_vs_time.png", "error
 
 
 def test_evaluate_function_table_plots_report(runs, tmp_path):
-    ev = evaluate([runs[c] for c in CONFIGS], out=tmp_path / "ev", dataset=SyntheticDataset(n_epochs=40))
+    ev = evaluate(
+        [runs[c] for c in CONFIGS], out=tmp_path / "ev", dataset=SyntheticDataset(n_epochs=40)
+    )
     assert ev.out_dir == tmp_path / "ev"
     for name in CONFIGS:
         m = _metrics(runs[name])
         row = _row(ev.table_md, name)
         assert row[2] == str(m["epochs"]) and row[3] == f"{m['availability']:.3f}"
-        assert row[4:] == [f"{m[k]:.2f}" for k in ("rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m",
-                                                   "p95_2d_m", "max_2d_m", "max_3d_m")]
+        assert row[4:] == [
+            f"{m[k]:.2f}"
+            for k in (
+                "rmse_2d_m",
+                "rmse_3d_m",
+                "mean_2d_m",
+                "median_2d_m",
+                "p95_2d_m",
+                "max_2d_m",
+                "max_3d_m",
+            )
+        ]
     assert ev.table_md in ev.markdown_path.read_text()
     _check_pngs(ev.out_dir)
-    assert set(ev.plots) == {"top_view.png", "error_vs_time.png", "error_cdf.png"}  # no building map labels
+    assert set(ev.plots) == {
+        "top_view.png",
+        "error_vs_time.png",
+        "error_cdf.png",
+    }  # no building map labels
     html = ev.html_path.read_text()
     assert html.count('src="data:image/png;base64,') == len(ev.plots)
     import base64
@@ -87,16 +103,22 @@ def test_errors_match_the_metrics_module(runs):
     expected = epoch_errors_enu(load_run(runs["gnss_fgo"]).estimates, ds.truth)
     np.testing.assert_array_equal(r.errors_enu, expected)
     e2 = np.hypot(expected[:, 0], expected[:, 1])
-    assert np.sqrt(np.mean(e2**2)) == pytest.approx(_metrics(runs["gnss_fgo"])["rmse_2d_m"], abs=2e-3)
+    assert np.sqrt(np.mean(e2**2)) == pytest.approx(
+        _metrics(runs["gnss_fgo"])["rmse_2d_m"], abs=2e-3
+    )
 
 
 def test_cli_uses_the_dataset_recorded_in_run_json(runs, tmp_path):
-    res = CliRunner().invoke(app, ["evaluate", *(str(runs[c]) for c in CONFIGS), "--out", str(tmp_path / "cli")])
+    res = CliRunner().invoke(
+        app, ["evaluate", *(str(runs[c]) for c in CONFIGS), "--out", str(tmp_path / "cli")]
+    )
     assert res.exit_code == 0, res.output
     for name in CONFIGS:
         assert f"{_metrics(runs[name])['rmse_2d_m']:.2f}" in _row(res.stdout, name)
     _check_pngs(tmp_path / "cli")
-    assert (tmp_path / "cli" / "report.html").is_file() and (tmp_path / "cli" / "evaluation.md").is_file()
+    assert (tmp_path / "cli" / "report.html").is_file() and (
+        tmp_path / "cli" / "evaluation.md"
+    ).is_file()
 
 
 def test_default_out_dir_is_beside_the_runs(runs):
@@ -107,7 +129,9 @@ def test_default_out_dir_is_beside_the_runs(runs):
 
 def test_missing_run_dir_exits_2(runs, tmp_path):
     missing = tmp_path / "nope"
-    res = CliRunner().invoke(app, ["evaluate", str(runs["gnss_wls"]), str(missing), "--out", str(tmp_path / "x")])
+    res = CliRunner().invoke(
+        app, ["evaluate", str(runs["gnss_wls"]), str(missing), "--out", str(tmp_path / "x")]
+    )
     assert res.exit_code == 2
     assert str(missing) in res.output
     empty = tmp_path / "empty"
@@ -119,7 +143,9 @@ def test_missing_run_dir_exits_2(runs, tmp_path):
 
 
 def test_bad_dataset_option_exits_2(runs, tmp_path):
-    res = CliRunner().invoke(app, ["evaluate", str(runs["gnss_wls"]), "--dataset", str(tmp_path / "no_data")])
+    res = CliRunner().invoke(
+        app, ["evaluate", str(runs["gnss_wls"]), "--dataset", str(tmp_path / "no_data")]
+    )
     assert res.exit_code == 2 and "no_data" in res.output
 
 
@@ -127,7 +153,9 @@ def test_run_without_truth_is_only_in_the_top_view(runs, tmp_path):
     no_truth = tmp_path / "no_truth"
     shutil.copytree(runs["gnss_wls"], no_truth)
     (no_truth / "metrics.json").unlink()
-    ev = evaluate([runs["gnss_fgo"], no_truth], out=tmp_path / "ev", dataset=SyntheticDataset(n_epochs=40))
+    ev = evaluate(
+        [runs["gnss_fgo"], no_truth], out=tmp_path / "ev", dataset=SyntheticDataset(n_epochs=40)
+    )
     assert ev.runs[1].errors_enu is None and ev.runs[1].estimates
     assert any("no_truth" in n and "top view" in n for n in ev.notes)
     assert "no truth" in _row(ev.table_md, "gnss_wls")

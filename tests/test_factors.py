@@ -6,6 +6,8 @@ ECEF metres, receiver clock keys in seconds, the Sagnac term inside the factor.
 
 from __future__ import annotations
 
+import itertools
+
 import gtsam
 import numpy as np
 import pytest
@@ -71,19 +73,25 @@ def test_pseudorange_clock_units_seconds():
     e_rx = _err(f, _pr_values(b=RX_BIAS_S + 1e-9))
     assert e_rx == pytest.approx(C * 1e-9, abs=1e-6)
     assert e_rx == pytest.approx(0.2998, abs=1e-4)
-    f_sat = F.pseudorange(F.X(0), F.B("G", 0), _true_pseudorange(), SAT, SAT_CLOCK_S + 1e-9, sigma_m=3.0)
+    f_sat = F.pseudorange(
+        F.X(0), F.B("G", 0), _true_pseudorange(), SAT, SAT_CLOCK_S + 1e-9, sigma_m=3.0
+    )
     assert _err(f_sat, _pr_values()) == pytest.approx(-C * 1e-9, abs=1e-6)
 
 
 def test_pseudorange_whitening_uses_sigma():
     sigma = 2.5
-    f = F.pseudorange(F.X(0), F.B("G", 0), _true_pseudorange() + 5.0, SAT, SAT_CLOCK_S, sigma_m=sigma)
+    f = F.pseudorange(
+        F.X(0), F.B("G", 0), _true_pseudorange() + 5.0, SAT, SAT_CLOCK_S, sigma_m=sigma
+    )
     v = _pr_values()
     assert f.error(v) == pytest.approx(0.5 * (5.0 / sigma) ** 2, rel=1e-9)
 
 
 def test_pseudorange_robust_kernel_wraps_noise():
-    f = F.pseudorange(F.X(0), F.B("G", 0), _true_pseudorange() + 50.0, SAT, SAT_CLOCK_S, 1.0, "cauchy", 2.0)
+    f = F.pseudorange(
+        F.X(0), F.B("G", 0), _true_pseudorange() + 50.0, SAT, SAT_CLOCK_S, 1.0, "cauchy", 2.0
+    )
     assert isinstance(f.noiseModel(), gtsam.noiseModel.Robust)
     g = F.pseudorange(F.X(0), F.B("G", 0), _true_pseudorange() + 50.0, SAT, SAT_CLOCK_S, 1.0)
     v = _pr_values()
@@ -101,7 +109,19 @@ def _doppler_case(dt=1.0, b0=RX_BIAS_S, drift_sps=1.0e-8, sat_drift=1.0e-11, rx_
     los = (SAT - RX) / np.linalg.norm(SAT - RX)
     range_rate = los @ (SAT_VEL - rx_vel) + C * (b1 - b0) / dt - C * sat_drift
     doppler_hz = -range_rate / WAVELENGTH
-    f = F.doppler(F.V(1), F.B("G", 0), F.B("G", 1), doppler_hz, WAVELENGTH, SAT, SAT_VEL, RX, dt, sat_drift, 0.05)
+    f = F.doppler(
+        F.V(1),
+        F.B("G", 0),
+        F.B("G", 1),
+        doppler_hz,
+        WAVELENGTH,
+        SAT,
+        SAT_VEL,
+        RX,
+        dt,
+        sat_drift,
+        0.05,
+    )
     v = gtsam.Values()
     v.insert(F.V(1), np.asarray(rx_vel, float))
     v.insert(F.B("G", 0), b0)
@@ -114,17 +134,38 @@ def test_doppler_zero_error_up_to_sagnac_rate():
     assert isinstance(f, gtsam.DopplerFactor)
     e = _err(f, v)
     # gtsam.DopplerFactor includes the Sagnac rate; it is sub-mm/s here, far below 1 cm/s
-    sag_rate = OMEGA_E * (SAT_VEL[0] * RX[1] + SAT[0] * RX_VEL[1] - SAT_VEL[1] * RX[0] - SAT[1] * RX_VEL[0]) / C
+    sag_rate = (
+        OMEGA_E
+        * (SAT_VEL[0] * RX[1] + SAT[0] * RX_VEL[1] - SAT_VEL[1] * RX[0] - SAT[1] * RX_VEL[0])
+        / C
+    )
     assert abs(e) < 0.01
-    assert e == pytest.approx(sag_rate, abs=1e-6)  # empirically: error = predicted - measured range rate
+    assert e == pytest.approx(
+        sag_rate, abs=1e-6
+    )  # empirically: error = predicted - measured range rate
 
 
 def test_doppler_exact_with_sagnac_rate():
     """With the Sagnac rate in the measurement (the synthetic model) the error is zero."""
-    sag_rate = OMEGA_E * (SAT_VEL[0] * RX[1] + SAT[0] * RX_VEL[1] - SAT_VEL[1] * RX[0] - SAT[1] * RX_VEL[0]) / C
+    sag_rate = (
+        OMEGA_E
+        * (SAT_VEL[0] * RX[1] + SAT[0] * RX_VEL[1] - SAT_VEL[1] * RX[0] - SAT[1] * RX_VEL[0])
+        / C
+    )
     _, v, doppler_hz = _doppler_case()
-    f = F.doppler(F.V(1), F.B("G", 0), F.B("G", 1), doppler_hz - sag_rate / WAVELENGTH, WAVELENGTH, SAT, SAT_VEL,
-                  RX, 1.0, 1.0e-11, 0.05)
+    f = F.doppler(
+        F.V(1),
+        F.B("G", 0),
+        F.B("G", 1),
+        doppler_hz - sag_rate / WAVELENGTH,
+        WAVELENGTH,
+        SAT,
+        SAT_VEL,
+        RX,
+        1.0,
+        1.0e-11,
+        0.05,
+    )
     assert abs(_err(f, v)) < 1e-8
 
 
@@ -132,7 +173,19 @@ def test_doppler_error_in_range_rate_units():
     """The error is a range rate [m/s]: 1 Hz of Doppler is one wavelength per second; bias step / dt is drift."""
     f, v, dop = _doppler_case(dt=0.5)
     e0 = _err(f, v)
-    f2 = F.doppler(F.V(1), F.B("G", 0), F.B("G", 1), dop + 1.0, WAVELENGTH, SAT, SAT_VEL, RX, 0.5, 1.0e-11, 0.05)
+    f2 = F.doppler(
+        F.V(1),
+        F.B("G", 0),
+        F.B("G", 1),
+        dop + 1.0,
+        WAVELENGTH,
+        SAT,
+        SAT_VEL,
+        RX,
+        0.5,
+        1.0e-11,
+        0.05,
+    )
     assert _err(f2, v) - e0 == pytest.approx(WAVELENGTH, abs=1e-6)
     v2 = gtsam.Values(v)
     v2.update(F.B("G", 1), v.atDouble(F.B("G", 1)) + 1e-9)
@@ -214,10 +267,15 @@ def test_clock_zero_error_on_model():
 def test_clock_error_grows_with_mismatch():
     dt, d0, b0 = 1.0, 3.0, 1.0e-4
     fs = F.clock([(F.B("G", 0), F.B("G", 1))], 0, 1, dt, 1.0, 0.1)
-    errs = [_clock_error(fs, _clock_values(b0, b0 + (dt * d0 + m) / C, d0, d0)) for m in (0.0, 0.5, 1.0, 2.0)]
-    assert all(a < b for a, b in zip(errs, errs[1:]))
-    errs_d = [_clock_error(fs, _clock_values(b0, b0 + dt * d0 / C, d0, d0 + m)) for m in (0.0, 0.1, 0.3)]
-    assert all(a < b for a, b in zip(errs_d, errs_d[1:]))
+    errs = [
+        _clock_error(fs, _clock_values(b0, b0 + (dt * d0 + m) / C, d0, d0))
+        for m in (0.0, 0.5, 1.0, 2.0)
+    ]
+    assert all(a < b for a, b in itertools.pairwise(errs))
+    errs_d = [
+        _clock_error(fs, _clock_values(b0, b0 + dt * d0 / C, d0, d0 + m)) for m in (0.0, 0.1, 0.3)
+    ]
+    assert all(a < b for a, b in itertools.pairwise(errs_d))
 
 
 @pytest.mark.parametrize("dt,bias_psd", [(1.0, 1.0), (0.2, 4.0), (2.0, 0.25)])
@@ -249,7 +307,9 @@ def test_clock_multiple_systems_share_drift():
 def test_robust_none_returns_base():
     base = gtsam.noiseModel.Isotropic.Sigma(1, 2.0)
     assert F.robust("none", base) is base
-    np.testing.assert_array_equal(F.robust_weight("none", 1.345, np.array([0.0, 3.0, -50.0])), np.ones(3))
+    np.testing.assert_array_equal(
+        F.robust_weight("none", 1.345, np.array([0.0, 3.0, -50.0])), np.ones(3)
+    )
 
 
 @pytest.mark.parametrize("kind", ["huber", "cauchy", "dcs", "tukey"])
@@ -281,7 +341,9 @@ def test_robust_weight_matches_gtsam(kind, k):
 
 def test_robust_weight_symmetric():
     e = np.array([0.5, 3.0, 7.0])
-    np.testing.assert_allclose(F.robust_weight("cauchy", 2.0, e), F.robust_weight("cauchy", 2.0, -e))
+    np.testing.assert_allclose(
+        F.robust_weight("cauchy", 2.0, e), F.robust_weight("cauchy", 2.0, -e)
+    )
 
 
 def test_m_estimator_kinds():
@@ -289,11 +351,14 @@ def test_m_estimator_kinds():
     assert isinstance(F.m_estimator("huber", 1.0), gtsam.noiseModel.mEstimator.Huber)
 
 
-@pytest.mark.parametrize("call", [
-    lambda: F.robust("bogus", gtsam.noiseModel.Isotropic.Sigma(1, 1.0)),
-    lambda: F.robust_weight("bogus", 1.0, np.array([1.0])),
-    lambda: F.m_estimator("Huber", 1.0),
-])
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: F.robust("bogus", gtsam.noiseModel.Isotropic.Sigma(1, 1.0)),
+        lambda: F.robust_weight("bogus", 1.0, np.array([1.0])),
+        lambda: F.m_estimator("Huber", 1.0),
+    ],
+)
 def test_robust_unknown_kind_raises(call):
     with pytest.raises(ValueError, match="unknown robust kernel"):
         call()

@@ -22,8 +22,12 @@ def _replay(mutate):
     cfg = load_config("gnss_fgo")
     cfg.fgo.batch.executor = "inline"
     res = Replay(ds, cfg).run()
-    m = compute_metrics(res.estimates, ds.truth, dataset="s", config="c", runtime_s=1.0, data_span_s=1.0)
-    online = compute_metrics(res.online, ds.truth, dataset="s", config="c", runtime_s=1.0, data_span_s=1.0)
+    m = compute_metrics(
+        res.estimates, ds.truth, dataset="s", config="c", runtime_s=1.0, data_span_s=1.0
+    )
+    online = compute_metrics(
+        res.online, ds.truth, dataset="s", config="c", runtime_s=1.0, data_span_s=1.0
+    )
     return ds, res, m, online
 
 
@@ -74,7 +78,7 @@ def test_gnss_outage_60s():
 
 def test_fewer_than_four_satellites():
     """Epochs with 1-3 satellites still add them: full availability, honest growing sigma."""
-    ds, res, m, online = _replay(_few)
+    ds, res, m, _online = _replay(_few)
     assert m["availability"] == 1.0 and m["max_2d_m"] < 5.0
     assert res.faults["epochs with fewer than 4 satellites (motion model carries them)"] == 20
     frame = LocalFrame(ds.origin_ecef_m)
@@ -99,7 +103,10 @@ def test_nan_and_absurd_pseudoranges(caplog):
     _, res, m, online = _replay(_nan_absurd)
     assert m["max_2d_m"] < 1.0 and online["max_2d_m"] < 1.5
     # each dropped measurement counted once, however many fix passes saw it
-    assert res.faults["dropped: absurd_pseudorange"] == 10 and res.faults["dropped: nan_measurement"] == 5
+    assert (
+        res.faults["dropped: absurd_pseudorange"] == 10
+        and res.faults["dropped: nan_measurement"] == 5
+    )
     assert any("outside" in r.getMessage() for r in caplog.records)
 
 

@@ -37,8 +37,13 @@ def _load_script():
 
 fz = _load_script()
 
-FUZZ = dict(deadline=None, derandomize=True, database=None,
-            suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+FUZZ = dict(
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+
 
 @pytest.fixture(scope="module")
 def worker():
@@ -54,8 +59,10 @@ def case_dir(tmp_path_factory) -> Path:
 def _check(worker, case_dir: Path, case) -> None:
     status, summary, tb, _ = fz.run_one(worker, case, case_dir)
     if status not in ("ok", "documented"):
-        pytest.fail(f"{case.seed.call} on {case.seed.label} (mutated {case.mutated_role} with {case.mutations}): "
-                    f"{status}: {summary}\n{tb}")
+        pytest.fail(
+            f"{case.seed.call} on {case.seed.label} (mutated {case.mutated_role} with {case.mutations}): "
+            f"{status}: {summary}\n{tb}"
+        )
 
 
 def _fuzz(reader: str, seeds, n: int):
@@ -129,10 +136,12 @@ def test_fuzz_issue16_readers(worker, case_dir, reader: str) -> None:
 def test_fuzz_zero_quaternions_and_non_object_metrics(worker, case_dir) -> None:
     """The issue's cases by hand: all-zero quaternions, and metrics.json that is binary, a list or a string."""
     zero = b"".join(f"{1556456283.8 + k} 0 0 0 0 0 0 0\n".encode() for k in range(10))
-    for name, data, call, role in [("ori.txt", zero, "orientation", "ori"),
-                                   ("metrics.json", b"\x00\xff\xfe", "metrics", "metrics"),
-                                   ("metrics.json", b"[1, 2]", "metrics", "metrics"),
-                                   ("metrics.json", b'"text"', "metrics", "metrics")]:
+    for name, data, call, role in [
+        ("ori.txt", zero, "orientation", "ori"),
+        ("metrics.json", b"\x00\xff\xfe", "metrics", "metrics"),
+        ("metrics.json", b"[1, 2]", "metrics", "metrics"),
+        ("metrics.json", b'"text"', "metrics", "metrics"),
+    ]:
         seed = fz.Seed(f"hand-made {call}", {role: (name, data)}, call)
         case = fz.Case(call, 0, seed, dict(seed.files), role, ["none"], {})
         status, summary, tb, _ = fz.run_one(worker, case, case_dir / f"{call}_{len(data)}")
@@ -165,10 +174,16 @@ def test_fuzz_random_bytes(worker, case_dir, target: str) -> None:
     @given(data=st.binary(max_size=2048))
     def run(data: bytes) -> None:
         seed = fz.Seed("st.binary", {role: (name, data)}, call)
-        extra = {"times": [(2051, 0.1 * k) for k in range(fz._count_data_lines(data))]} if call == "odom_kitti" else {}
+        extra = (
+            {"times": [(2051, 0.1 * k) for k in range(fz._count_data_lines(data))]}
+            if call == "odom_kitti"
+            else {}
+        )
         if call == "truth":
             extra["origin_ecef_m"] = fz.TST_ORIGIN_ECEF_M
-        _check(worker, case_dir, fz.Case(reader, 0, seed, dict(seed.files), role, ["binary"], extra))
+        _check(
+            worker, case_dir, fz.Case(reader, 0, seed, dict(seed.files), role, ["binary"], extra)
+        )
 
     run()
 
@@ -177,7 +192,9 @@ def test_fuzz_random_bytes(worker, case_dir, target: str) -> None:
 
 
 def _real_seeds(reader: str, shared_data: Path, pick=None):
-    seeds = [s for s in fz.seeds_for(reader, shared_data, synthetic=False) if pick is None or pick(s)]
+    seeds = [
+        s for s in fz.seeds_for(reader, shared_data, synthetic=False) if pick is None or pick(s)
+    ]
     if not seeds:
         pytest.skip(f"no {reader} seed files under {shared_data / fz.DRIVE}")
     return seeds

@@ -35,7 +35,9 @@ from urbannav_gtsam.records import SPEED_OF_LIGHT, GnssEpoch, GpsTime
 
 TST_OBS = "COM3_190428_124409.obs"
 TST_NAV = ("hksc1180.19n", "hksc1180.19b")
-ION_TST = np.array([9.3132e-09, 1.4901e-08, -5.9605e-08, -1.1921e-07, 8.8064e04, 4.9152e04, -1.3107e05, -3.2768e05])
+ION_TST = np.array(
+    [9.3132e-09, 1.4901e-08, -5.9605e-08, -1.1921e-07, 8.8064e04, 4.9152e04, -1.3107e05, -3.2768e05]
+)
 HK_ECEF = np.array([-2418300.0, 5386060.0, 2405270.0])
 
 
@@ -76,7 +78,11 @@ def rtk_tst(tst_dir: Path):
     data, idx, i = obs.data, [], 0
     while i < obs.n:
         j = i + 1
-        while j < obs.n and data[j].time.time == data[i].time.time and abs(data[j].time.sec - data[i].time.sec) < 1e-9:
+        while (
+            j < obs.n
+            and data[j].time.time == data[i].time.time
+            and abs(data[j].time.sec - data[i].time.sec) < 1e-9
+        ):
             j += 1
         idx.append((i, j))
         i = j
@@ -128,7 +134,12 @@ def test_satellite_states_match_satposs(tst: RinexData, rtk_tst) -> None:
     k = len(idx) // 2
     i, j = idx[k]
     n = j - i
-    rs, dts, var, svh = rtk.Arr1Ddouble(6 * n), rtk.Arr1Ddouble(2 * n), rtk.Arr1Ddouble(n), rtk.Arr1Dint(n)
+    rs, dts, var, svh = (
+        rtk.Arr1Ddouble(6 * n),
+        rtk.Arr1Ddouble(2 * n),
+        rtk.Arr1Ddouble(n),
+        rtk.Arr1Dint(n),
+    )
     t0 = obs.data[i].time
     rtk.satposs(t0, obs.data[i:j].ptr, n, nav, rtk.EPHOPT_BRDC, rs, dts, var, svh)
     rs_np = np.array(list(rs)).reshape(n, 6)
@@ -256,7 +267,9 @@ def _lines(path: Path) -> list[str]:
     return path.read_text(encoding="latin-1").splitlines(keepends=True)
 
 
-def test_truncated_obs_raises(tst_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_truncated_obs_raises(
+    tst_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     nav = [tst_dir / n for n in TST_NAV]
     lines = _lines(tst_dir / TST_OBS)
     cut = tmp_path / "cut_lines.obs"
@@ -275,7 +288,9 @@ def test_truncated_obs_raises(tst_dir: Path, tmp_path: Path, caplog: pytest.LogC
     with caplog.at_level(logging.WARNING, logger="urbannav_gtsam.gnss"):
         data = read_rinex([cut], nav, allow_truncated_tail=True)
     assert len(data.epochs) == 3
-    assert any("cut_lines.obs" in r.getMessage() and "line" in r.getMessage() for r in caplog.records)
+    assert any(
+        "cut_lines.obs" in r.getMessage() and "line" in r.getMessage() for r in caplog.records
+    )
 
 
 def test_garbled_files_raise(tst_dir: Path, tmp_path: Path) -> None:
@@ -291,12 +306,18 @@ def test_garbled_files_raise(tst_dir: Path, tmp_path: Path) -> None:
         read_rinex([binary], nav)
     lines = _lines(tst_dir / TST_OBS)
     junk = tmp_path / "junk.obs"
-    junk.write_text("".join(lines[:27]) + "".join(f"lorem ipsum dolor sit amet {i}\n" for i in range(20)))
+    junk.write_text(
+        "".join(lines[:27]) + "".join(f"lorem ipsum dolor sit amet {i}\n" for i in range(20))
+    )
     with pytest.raises(RinexError) as exc:
         read_rinex([junk], nav)
     assert "junk.obs" in str(exc.value) and exc.value.line == 28
     # one garbled observation line inside otherwise valid epochs
-    bad = lines[:40] + ["G 6  2067x491.775   108634688.6102       -811.224          27.000\n"] + lines[41:80]
+    bad = (
+        lines[:40]
+        + ["G 6  2067x491.775   108634688.6102       -811.224          27.000\n"]
+        + lines[41:80]
+    )
     garbled = tmp_path / "garbled_line.obs"
     garbled.write_text("".join(bad))
     with pytest.raises(RinexError) as exc:
@@ -329,13 +350,17 @@ def test_missing_and_bad_nav(tst_dir: Path, tmp_path: Path) -> None:
         read_rinex([obs], [tst_dir / TST_NAV[0]], systems=("C",))
 
 
-def test_epoch_with_few_satellites_is_skipped(tst: RinexData, caplog: pytest.LogCaptureFixture) -> None:
+def test_epoch_with_few_satellites_is_skipped(
+    tst: RinexData, caplog: pytest.LogCaptureFixture
+) -> None:
     ep = tst.epochs[100]
     small = ep.select(np.arange(len(ep)) < 3)
     fe = GnssFrontEnd(GnssConfig(), tst.iono_params)
     with caplog.at_level(logging.INFO, logger="urbannav_gtsam.gnss"):
         assert fe.measurements(small, HK_ECEF) is None
-    assert any(r.levelno == logging.INFO and f"{ep.time.tow:.3f}" in r.getMessage() for r in caplog.records)
+    assert any(
+        r.levelno == logging.INFO and f"{ep.time.tow:.3f}" in r.getMessage() for r in caplog.records
+    )
     assert first_fix(small, fe) is None
 
 
@@ -354,9 +379,11 @@ def test_weighting_monotonic() -> None:
     s_cn0 = pseudorange_sigma(np.full(5, np.pi / 2), cn0, cfg)
     assert np.all(np.diff(s_cn0[:4]) < 0) and s_cn0[3] == s_cn0[4] == pytest.approx(cfg.sigma0_m)
     # 10 dB below the reference multiplies the variance by 10
-    assert (s_cn0[1] / s_cn0[3]) ** 2 == pytest.approx(10.0 ** 1.5)
+    assert (s_cn0[1] / s_cn0[3]) ** 2 == pytest.approx(10.0**1.5)
     # NaN C/N0 -> no inflation
-    assert pseudorange_sigma(np.array([np.pi / 2]), np.array([np.nan]), cfg)[0] == pytest.approx(3.0)
+    assert pseudorange_sigma(np.array([np.pi / 2]), np.array([np.nan]), cfg)[0] == pytest.approx(
+        3.0
+    )
     const = GnssConfig(weighting="constant", sigma0_m=2.0)
     assert np.allclose(pseudorange_sigma(el, np.full(4, 20.0), const), 2.0)
     only_el = GnssConfig(weighting="elevation")
@@ -392,7 +419,9 @@ def test_corrections_match_pyrtklib() -> None:
     # frequency scaling (f_L1/f)^2 and RTKLIB's validity rules
     el1, az1 = np.array([0.5]), np.array([1.0])
     l1 = klobuchar_delay_m(GpsTime(2051, 1e5), HK_ECEF, az1, el1, ION_TST)
-    b1 = klobuchar_delay_m(GpsTime(2051, 1e5), HK_ECEF, az1, el1, ION_TST, SPEED_OF_LIGHT / 1.561098e9)
+    b1 = klobuchar_delay_m(
+        GpsTime(2051, 1e5), HK_ECEF, az1, el1, ION_TST, SPEED_OF_LIGHT / 1.561098e9
+    )
     assert b1[0] / l1[0] == pytest.approx((1.57542e9 / 1.561098e9) ** 2)
     assert np.all(klobuchar_delay_m(GpsTime(2051, 1e5), np.zeros(3), az1, el1, ION_TST) == 0.0)
     assert np.all(saastamoinen_delay_m(lla_to_ecef(0.3, 2.0, 2e4), el1) == 0.0)
@@ -401,7 +430,9 @@ def test_corrections_match_pyrtklib() -> None:
     assert el0[0] == pytest.approx(np.pi / 2)
 
 
-def _synthetic_epoch(rx: np.ndarray, clocks: dict[str, float], n_g: int = 6, n_c: int = 5, seed: int = 0) -> GnssEpoch:
+def _synthetic_epoch(
+    rx: np.ndarray, clocks: dict[str, float], n_g: int = 6, n_c: int = 5, seed: int = 0
+) -> GnssEpoch:
     """Satellites above a receiver with exact pseudoranges of the factor model (+ iono/tropo/TGD)."""
     rng = np.random.default_rng(seed)
     lat, lon, _ = ecef_to_lla(rx)
@@ -494,7 +525,11 @@ def test_wls_velocity_synthetic() -> None:
     e = (s - rx) / np.linalg.norm(s - rx, axis=1)[:, None]
     omega, c = 7.2921151467e-5, SPEED_OF_LIGHT
     # time derivative of |s - r| + omega*(s_x r_y - s_y r_x)/c + b - c*dt_sat
-    rate = np.sum(e * (vs - v_rx), axis=1) + omega / c * (vs[:, 0] * rx[1] + s[:, 0] * v_rx[1] - vs[:, 1] * rx[0] - s[:, 1] * v_rx[0]) + drift
+    rate = (
+        np.sum(e * (vs - v_rx), axis=1)
+        + omega / c * (vs[:, 0] * rx[1] + s[:, 0] * v_rx[1] - vs[:, 1] * rx[0] - s[:, 1] * v_rx[0])
+        + drift
+    )
     ep.doppler_hz = -rate / ep.wavelength_m
     prs = GnssFrontEnd(GnssConfig(), ION_TST).measurements(ep, rx)
     vel = wls_velocity(prs, rx)
@@ -518,7 +553,9 @@ def _to_rinex2_obs(lines: list[str], n_epochs: int) -> str:
         y, mo, d, h, mi = (int(v) for v in head[1:29].split()[:5])
         sec = float(head[18:29])
         ids = "".join(f"G{int(s[1:3]):2d}" for s in sats)
-        out.append(f" {y % 100:02d} {mo:2d} {d:2d} {h:2d} {mi:2d}{sec:11.7f}  0{len(sats):3d}{ids}\n")
+        out.append(
+            f" {y % 100:02d} {mo:2d} {d:2d} {h:2d} {mi:2d}{sec:11.7f}  0{len(sats):3d}{ids}\n"
+        )
         out.extend(s[3:].rstrip("\n") + "\n" for s in sats)
         i += 1 + nsat
     return "".join(out)
@@ -536,7 +573,9 @@ def _to_rinex2_nav(lines: list[str]) -> str:
     while i + 8 <= len(lines) and lines[i].startswith("G"):
         first = lines[i]
         y, mo, d, h, mi, s = (int(v) for v in first[3:23].split())
-        out.append(f"{int(first[1:3]):2d} {y % 100:02d} {mo:2d} {d:2d} {h:2d} {mi:2d}{float(s):5.1f}{first[23:].rstrip()}\n")
+        out.append(
+            f"{int(first[1:3]):2d} {y % 100:02d} {mo:2d} {d:2d} {h:2d} {mi:2d}{float(s):5.1f}{first[23:].rstrip()}\n"
+        )
         out.extend(ln[1:].rstrip() + "\n" for ln in lines[i + 1 : i + 8])
         i += 8
     return "".join(out)
@@ -549,7 +588,9 @@ def test_rinex2_matches_rinex3(tst_dir: Path, tst: RinexData, tmp_path: Path) ->
     nav2.write_text(_to_rinex2_nav(_lines(tst_dir / TST_NAV[0])))
     data = read_rinex([obs2], [nav2], systems=("G",))
     assert len(data.epochs) == 20
-    assert data.iono_params[0] == pytest.approx(0.9313e-08) and data.iono_params[7] == pytest.approx(-0.3277e06)
+    assert data.iono_params[0] == pytest.approx(0.9313e-08) and data.iono_params[
+        7
+    ] == pytest.approx(-0.3277e06)
     for e2, e3 in zip(data.epochs, tst.epochs[:20]):
         g = e3.system == "G"
         assert e2.time == e3.time

@@ -28,8 +28,14 @@ REF = GpsTime(2051, 100000.0)
 MOUNT = math.radians(1.5)  # LiDAR x axis 1.5 deg CCW of the vehicle heading
 
 
-def _square_drive(duration_s: float, speed_mps: float = 5.0, side_s: float = 16.0, turn_s: float = 4.0,
-                  still_s: float = 0.0, rate_hz: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _square_drive(
+    duration_s: float,
+    speed_mps: float = 5.0,
+    side_s: float = 16.0,
+    turn_s: float = 4.0,
+    still_s: float = 0.0,
+    rate_hz: float = 10.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times [s], ENU positions (N,3) [m], vehicle headings [rad] of a rounded square, CCW, starting
     heading 20 deg, after ``still_s`` standing still."""
     t = np.arange(0.0, duration_s + 1e-9, 1.0 / rate_hz)
@@ -37,15 +43,26 @@ def _square_drive(duration_s: float, speed_mps: float = 5.0, side_s: float = 16.
     moving = np.clip(t - still_s, 0.0, None)
     phase = np.mod(moving, period)
     rate = np.where(phase >= side_s, (math.pi / 2.0) / turn_s, 0.0) * (t >= still_s)
-    yaw = math.radians(20.0) + np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
+    yaw = math.radians(20.0) + np.concatenate(
+        [[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))]
+    )
     v = speed_mps * (t >= still_s)
     vel = np.column_stack([v * np.cos(yaw), v * np.sin(yaw), np.zeros_like(t)])
-    pos = np.vstack([[0.0, 0.0, 0.0], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * np.diff(t)[:, None], axis=0)])
+    pos = np.vstack(
+        [[0.0, 0.0, 0.0], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * np.diff(t)[:, None], axis=0)]
+    )
     return t, pos + [120.0, -40.0, 3.0], yaw
 
 
-def _odometry(t: np.ndarray, pos: np.ndarray, yaw: np.ndarray, offset_deg: float, shift_m=(500.0, 200.0, 10.0),
-              tilt_deg: float = 0.0, t_shift_s: float = 0.0) -> PrecomputedOdometry:
+def _odometry(
+    t: np.ndarray,
+    pos: np.ndarray,
+    yaw: np.ndarray,
+    offset_deg: float,
+    shift_m=(500.0, 200.0, 10.0),
+    tilt_deg: float = 0.0,
+    t_shift_s: float = 0.0,
+) -> PrecomputedOdometry:
     """The drive seen by a LiDAR odometry whose world frame is ENU turned by -``offset_deg`` (ENU =
     Rz(offset) @ world + shift) and, with ``tilt_deg``, tipped about its x axis."""
     th = math.radians(offset_deg)
@@ -91,8 +108,10 @@ def test_synthetic_square_learns_the_offset(seed: int) -> None:
             assert h.covers(tf)
             errs.append(abs(_deg(h.heading_enu(tf) - truth.heading_enu(tf))))
             assert abs(h.offset_deg(tf) - 37.0) < 1.0
-    print(f"seed {seed}: heading error after 30 s median {np.median(errs):.3f} max {max(errs):.3f} deg; "
-          f"offset {h.offset_deg(REF.add(100.0)):.3f} +- {h.offset_sigma_deg(REF.add(100.0)):.3f} deg")
+    print(
+        f"seed {seed}: heading error after 30 s median {np.median(errs):.3f} max {max(errs):.3f} deg; "
+        f"offset {h.offset_deg(REF.add(100.0)):.3f} +- {h.offset_sigma_deg(REF.add(100.0)):.3f} deg"
+    )
     assert max(errs) < 1.0
     # between fixes and between poses too: the heading follows the odometry's yaw
     for s in np.arange(30.0, 119.0, 0.37):
@@ -102,7 +121,9 @@ def test_synthetic_square_learns_the_offset(seed: int) -> None:
     for s in np.arange(30.0, 114.0, 1.0):
         t0, t1 = REF.add(float(s)), REF.add(float(s) + 5.0)
         d_enu, yaw_off = odometry_delta_enu(odom, h, t0, t1, mount_yaw_rad=MOUNT)
-        true_d = np.array([np.interp(s + 5.0, t, pos[:, k]) - np.interp(s, t, pos[:, k]) for k in range(3)])
+        true_d = np.array(
+            [np.interp(s + 5.0, t, pos[:, k]) - np.interp(s, t, pos[:, k]) for k in range(3)]
+        )
         assert np.linalg.norm(d_enu - true_d) <= 0.02 * np.linalg.norm(true_d)
         assert abs(math.degrees(yaw_off) - 37.0) < 1.0
     h.reset()
@@ -125,7 +146,9 @@ def test_two_segments_have_their_own_offsets() -> None:
     t, pos, yaw = _square_drive(200.0)
     a, b = t <= 100.0, t >= 103.0
     seg1 = _odometry(t[a], pos[a], yaw[a], 37.0)
-    seg2 = _odometry(t[b], pos[b], yaw[b], -120.0, shift_m=(-30.0, 80.0, 0.0), t_shift_s=float(t[b][0]))
+    seg2 = _odometry(
+        t[b], pos[b], yaw[b], -120.0, shift_m=(-30.0, 80.0, 0.0), t_shift_s=float(t[b][0])
+    )
     odom = SegmentedOdometry([seg1, seg2])
     truth = _TruthHeading(t, yaw)
     h = GnssAlignedHeading(odom, mount_yaw_rad=MOUNT)
@@ -164,16 +187,24 @@ def test_an_outlier_fix_does_not_move_the_offset(jump_at_s: float) -> None:
         runs["clean"].add_fix(tf, p, 1.5)
         if not at_jump:
             runs["without"].add_fix(tf, p, 1.5)
-        runs["dirty"].add_fix(tf, p + (np.array([21.0, -21.0, 5.0]) if at_jump else 0.0), 1.5)  # 30 m horizontally
+        runs["dirty"].add_fix(
+            tf, p + (np.array([21.0, -21.0, 5.0]) if at_jump else 0.0), 1.5
+        )  # 30 m horizontally
         if tf - REF >= jump_at_s and runs["without"].covers(tf):
             assert runs["dirty"].covers(tf)
             worst = max(worst, abs(runs["dirty"].offset_deg(tf) - runs["without"].offset_deg(tf)))
             if runs["clean"].offset_sigma_deg(tf) < 1.0:
-                worst_clean = max(worst_clean, abs(runs["dirty"].offset_deg(tf) - runs["clean"].offset_deg(tf)))
-    print(f"30 m jump at {jump_at_s} s: offset moved by at most {worst:.4f} deg from the run without that fix, "
-          f"{worst_clean:.4f} deg from the clean run")
+                worst_clean = max(
+                    worst_clean, abs(runs["dirty"].offset_deg(tf) - runs["clean"].offset_deg(tf))
+                )
+    print(
+        f"30 m jump at {jump_at_s} s: offset moved by at most {worst:.4f} deg from the run without that fix, "
+        f"{worst_clean:.4f} deg from the clean run"
+    )
     assert worst <= 0.5 and worst_clean <= 0.5
-    assert sum(v for k, v in runs["dirty"].report().items() if k.endswith("outlier fixes")) >= (jump_at_s < 90.0)
+    assert sum(v for k, v in runs["dirty"].report().items() if k.endswith("outlier fixes")) >= (
+        jump_at_s < 90.0
+    )
 
 
 def test_several_outliers_and_a_pessimistic_sigma() -> None:
@@ -205,7 +236,9 @@ def test_level_mode_with_a_tilted_odometry_frame() -> None:
         t0, t1 = REF.add(float(s)), REF.add(float(s) + 5.0)
         assert abs(_deg(h.heading_enu(t0) - truth.heading_enu(t0))) < 1.0
         d_enu, _ = odometry_delta_enu(odom, h, t0, t1, mount_yaw_rad=MOUNT, level=True)
-        true_d = np.array([np.interp(s + 5.0, t, pos[:, k]) - np.interp(s, t, pos[:, k]) for k in range(3)])
+        true_d = np.array(
+            [np.interp(s + 5.0, t, pos[:, k]) - np.interp(s, t, pos[:, k]) for k in range(3)]
+        )
         assert np.linalg.norm(d_enu[:2] - true_d[:2]) <= 0.02 * np.linalg.norm(true_d)
 
 
@@ -230,15 +263,18 @@ def test_tst_real_odometry_aligned_to_noisy_truth_fixes(shared_data: Path) -> No
     (noiseless) truth heading."""
     folder = shared_data / TST
     if not (folder / "lidar_odometry" / "simple_10hz_kitti.txt").is_file():
-        pytest.skip(f"{folder} (UrbanNav TST with lidar_odometry/) not found: real-data check skipped")
+        pytest.skip(
+            f"{folder} (UrbanNav TST with lidar_odometry/) not found: real-data check skipped"
+        )
     from urbannav_gtsam.datasets import open_dataset
     from urbannav_gtsam.geodesy import LocalFrame
     from urbannav_gtsam.lidar.compass import SimulatedCompass
 
     ds = open_dataset(folder)
     odom = PrecomputedOdometry.from_urbannav(folder, time_offset_s=-2.75)
-    compass = SimulatedCompass.from_urbannav_truth(folder, time_offset_s=-2.75, noise_deg=0.0,
-                                                   bias_walk_deg_per_sqrt_s=0.0)
+    compass = SimulatedCompass.from_urbannav_truth(
+        folder, time_offset_s=-2.75, noise_deg=0.0, bias_walk_deg_per_sqrt_s=0.0
+    )
     enu = LocalFrame(ds.truth.pos_ecef_m[0]).to_enu(ds.truth.pos_ecef_m)
     h = GnssAlignedHeading(odom, mount_yaw_rad=math.radians(ds.lidar_mount_yaw_deg))
     rng = np.random.default_rng(0)
@@ -249,9 +285,11 @@ def test_tst_real_odometry_aligned_to_noisy_truth_fixes(shared_data: Path) -> No
             first = first if first is not None else tf - ds.truth.times[0]
             diffs.append(abs(_deg(h.heading_enu(tf) - compass.heading_enu(tf))))
     d = np.asarray(diffs)
-    print(f"TST: aligned from {first:.0f} s (the car stands still for the first 24 s), {len(d)} of "
-          f"{len(enu)} epochs; |heading - truth| median {np.median(d):.2f} p90 {np.percentile(d, 90):.2f} "
-          f"max {d.max():.2f} deg; {h.report()}")
+    print(
+        f"TST: aligned from {first:.0f} s (the car stands still for the first 24 s), {len(d)} of "
+        f"{len(enu)} epochs; |heading - truth| median {np.median(d):.2f} p90 {np.percentile(d, 90):.2f} "
+        f"max {d.max():.2f} deg; {h.report()}"
+    )
     assert first is not None and first < 60.0
     assert len(d) > 0.85 * len(enu)
     assert np.median(d) < 2.0
@@ -264,7 +302,9 @@ def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None
     use, by the heading learned by then (on TST `full` without a compass scores 3.0 m)."""
     folder = shared_data / TST
     if not (folder / "lidar_odometry" / "simple_10hz_kitti.txt").is_file():
-        pytest.skip(f"{folder} (UrbanNav TST with lidar_odometry/) not found: real-data check skipped")
+        pytest.skip(
+            f"{folder} (UrbanNav TST with lidar_odometry/) not found: real-data check skipped"
+        )
     from urbannav_gtsam.config import load_config
     from urbannav_gtsam.datasets import open_dataset
     from urbannav_gtsam.pipeline import Replay
@@ -274,11 +314,18 @@ def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None
     cfg = load_config("lidar_gnss")
     cfg = cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"compass": "gnss_aligned"})})
     result = Replay(ds, cfg).run()
-    assert result.lidar.compass.offset_sigma_deg(result.estimates[len(result.estimates) // 2].time) < 3.0
+    assert (
+        result.lidar.compass.offset_sigma_deg(result.estimates[len(result.estimates) // 2].time)
+        < 3.0
+    )
     metrics = write_outputs(result, ds, cfg, tmp_path)
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 3.4
     full = load_config("full")
-    full = full.model_copy(update={"lidar": full.lidar.model_copy(update={"compass": "gnss_aligned"})})
+    full = full.model_copy(
+        update={"lidar": full.lidar.model_copy(update={"compass": "gnss_aligned"})}
+    )
     replay = Replay(ds, full)
     assert replay.keyframes.heading is replay.lidar.compass and len(replay.keyframes) > 400
-    assert not replay.keyframes.heading.covers(replay.keyframes.keyframes[0].time)  # nothing learned yet
+    assert not replay.keyframes.heading.covers(
+        replay.keyframes.keyframes[0].time
+    )  # nothing learned yet

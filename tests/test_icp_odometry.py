@@ -54,7 +54,11 @@ def test_kiss_icp_steps_in_the_canyon(default_scenario):
     err = []
     for k in range(0, len(ts) - 2, 2):
         r = seg.rotations[k]
-        lev = rot_z(math.atan2(r[1, 0], r[0, 0])) @ r.T @ (seg.positions_m[k + 2] - seg.positions_m[k])
+        lev = (
+            rot_z(math.atan2(r[1, 0], r[0, 0]))
+            @ r.T
+            @ (seg.positions_m[k + 2] - seg.positions_m[k])
+        )
         true = rot_z(-yaw[k]) @ (pos[k + 2] - pos[k])
         lev_body = rot_z(-math.atan2(r[1, 0], r[0, 0])) @ lev
         err.append(np.linalg.norm((lev_body - true)[:2]))
@@ -66,12 +70,22 @@ def test_bad_scans_are_skipped_and_gaps_split_segments():
     starts a new segment, and the odometry answers only within a segment."""
     rng = np.random.default_rng(0)
     # a static box room with structure: the sensor moves 0.5 m per scan along x
-    room = np.concatenate([
-        np.column_stack([rng.uniform(-30, 30, 3000), np.full(3000, 8.0), rng.uniform(-2, 8, 3000)]),
-        np.column_stack([rng.uniform(-30, 30, 3000), np.full(3000, -8.0), rng.uniform(-2, 8, 3000)]),
-        np.column_stack([np.full(2000, 30.0), rng.uniform(-8, 8, 2000), rng.uniform(-2, 8, 2000)]),
-        np.column_stack([rng.uniform(-30, 30, 3000), rng.uniform(-8, 8, 3000), np.full(3000, -2.0)]),
-    ])
+    room = np.concatenate(
+        [
+            np.column_stack(
+                [rng.uniform(-30, 30, 3000), np.full(3000, 8.0), rng.uniform(-2, 8, 3000)]
+            ),
+            np.column_stack(
+                [rng.uniform(-30, 30, 3000), np.full(3000, -8.0), rng.uniform(-2, 8, 3000)]
+            ),
+            np.column_stack(
+                [np.full(2000, 30.0), rng.uniform(-8, 8, 2000), rng.uniform(-2, 8, 2000)]
+            ),
+            np.column_stack(
+                [rng.uniform(-30, 30, 3000), rng.uniform(-8, 8, 3000), np.full(3000, -2.0)]
+            ),
+        ]
+    )
     scans = []
     for k in range(40):
         tow = 1000.0 + 0.5 * k + (10.0 if k >= 20 else 0.0)
@@ -84,7 +98,9 @@ def test_bad_scans_are_skipped_and_gaps_split_segments():
             pts = pts.copy()
             pts[:50] = np.nan
         scans.append(_Scan(2400, tow, pts))
-    segments, report = kiss_icp_odometry(scans, IcpConfig(scan_interval_s=0.0, min_points=500, max_gap_s=1.5))
+    segments, report = kiss_icp_odometry(
+        scans, IcpConfig(scan_interval_s=0.0, min_points=500, max_gap_s=1.5)
+    )
     assert report.skipped["too few points"] == 2
     assert report.skipped["non-finite points dropped"] == 2  # the all-NaN and the partly-NaN scan
     assert report.segments == 2 and report.skipped["gap: new segment"] == 1
@@ -102,7 +118,9 @@ def test_levelled_step_removes_the_odometry_frames_tilt():
     """A world frame tilted by 10 deg of pitch tips a 5 m forward step by 0.87 m; levelling it by the
     sensor rotation at t0 gives the horizontal step back."""
     pitch = math.radians(10.0)
-    ry = np.array([[math.cos(pitch), 0, math.sin(pitch)], [0, 1, 0], [-math.sin(pitch), 0, math.cos(pitch)]])
+    ry = np.array(
+        [[math.cos(pitch), 0, math.sin(pitch)], [0, 1, 0], [-math.sin(pitch), 0, math.cos(pitch)]]
+    )
     rots = np.stack([ry, ry])
     pos = np.stack([np.zeros(3), ry @ np.array([5.0, 0.0, 0.0])])
     odom = PrecomputedOdometry(GpsTime(2400, 0.0), np.array([0.0, 1.0]), pos, rots, source="tilted")

@@ -37,19 +37,26 @@ def test_gate_bounds_speed_and_residuals():
     assert gate.check(_est(1.0, e_m=60.0)) is None  # 60 m/s: a fast car
     assert gate.check(_est(2.0, e_m=300.0))[0] == SPEED_H  # 240 m in 1 s
     assert gate.check(_est(2.0, e_m=120.0), residuals_m=np.full(8, 5.0)) is None
-    assert gate.check(_est(3.0, e_m=120.0), residuals_m=np.full(8, 3e4)) is None  # a common clock offset
+    assert (
+        gate.check(_est(3.0, e_m=120.0), residuals_m=np.full(8, 3e4)) is None
+    )  # a common clock offset
     spread = np.random.default_rng(0).uniform(-3e6, 3e6, 8)
     assert gate.check(_est(3.0, e_m=120.0), residuals_m=spread)[0] == RESIDUALS
     two_clocks = np.r_[np.full(4, 1e4), np.full(4, -2e4)] + np.arange(8)
     assert gate.check(_est(4.0, e_m=120.0), two_clocks, ["G"] * 4 + ["C"] * 4) is None
     uav = IntegrityGate(IntegrityConfig(), platform="uav")
     assert uav.check(_est(0.0)) is None and uav.check(_est(1.0, e_m=100.0))[0] == SPEED_H
-    assert IntegrityGate(IntegrityConfig(), None).max_h_mps == 70.0  # unknown platform: the looser limits
+    assert (
+        IntegrityGate(IntegrityConfig(), None).max_h_mps == 70.0
+    )  # unknown platform: the looser limits
 
 
 def test_integrity_config_has_units_and_is_strict():
     cfg = RunConfig()
-    assert cfg.integrity.max_height_m == 10_000.0 and cfg.integrity.car_max_horizontal_speed_mps == 70.0
+    assert (
+        cfg.integrity.max_height_m == 10_000.0
+        and cfg.integrity.car_max_horizontal_speed_mps == 70.0
+    )
     assert cfg.integrity.uav_max_vertical_speed_mps == 15.0
     with pytest.raises(ValueError):
         RunConfig.model_validate({"integrity": {"max_height": 5}})
@@ -79,7 +86,11 @@ def test_random_pseudoranges_never_published(preset, tmp_path):
         assert np.all(np.abs(_heights(traj)) < 10_000.0)
     metrics = write_outputs(result, ds, cfg, tmp_path)
     n_failed = sum(v for k, v in metrics["faults"].items() if "integrity" in k)
-    assert n_failed >= 1 and metrics["failed_epochs"] and metrics["failed_epochs"][0]["reason"].startswith("integrity")
+    assert (
+        n_failed >= 1
+        and metrics["failed_epochs"]
+        and metrics["failed_epochs"][0]["reason"].startswith("integrity")
+    )
 
 
 def test_all_random_pseudoranges_is_a_clean_failure():
@@ -100,8 +111,10 @@ def test_solver_failure_restarts_the_estimator(monkeypatch):
     def flaky(self, prs, *args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 10:
-            raise RuntimeError("Indeterminant linear system detected while working near variable 7782220156096217406 "
-                               "(Symbol: c406).")
+            raise RuntimeError(
+                "Indeterminant linear system detected while working near variable 7782220156096217406 "
+                "(Symbol: c406)."
+            )
         return original(self, prs, *args, **kwargs)
 
     monkeypatch.setattr(FactorGraphEstimator, "add_epoch", flaky)

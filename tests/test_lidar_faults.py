@@ -47,13 +47,18 @@ def _window(folder: Path, t0: float, t1: float):
     start = ds.truth.times[0]
     ds.gnss_epochs = [e for e in ds.gnss_epochs if t0 <= e.time - start <= t1]
     keep = np.array([t0 + 0.5 <= t - start <= t1 - 0.5 for t in ds.truth.times])
-    ds.truth = Truth([t for t, k in zip(ds.truth.times, keep) if k], ds.truth.pos_ecef_m[keep],
-                     ds.truth.region[keep], ds.truth.source)
+    ds.truth = Truth(
+        [t for t, k in zip(ds.truth.times, keep) if k],
+        ds.truth.pos_ecef_m[keep],
+        ds.truth.region[keep],
+        ds.truth.source,
+    )
     return ds, start
 
 
 def _scans(t0: float, t1: float, fault=None):
     """A scan-source factory for ``pipeline.open_scan_source``: the window's scans, through ``fault``."""
+
     def source(path: Path):
         reader = SimScanReader(path)
         first = reader.times[0][1]
@@ -63,6 +68,7 @@ def _scans(t0: float, t1: float, fault=None):
                 out = fault(rel, scan) if fault else scan
                 if out is not None:
                     yield out
+
     return source
 
 
@@ -85,7 +91,11 @@ def test_lidar_dropout_of_10s_in_the_canyon(default_scenario, tmp_path, monkeypa
     """No LiDAR for 10 s in the canyon: the odometry splits into two segments and GNSS carries the
     gap; the estimate stays available and close to the fault-free 3.6 m."""
     ds, _ = _window(default_scenario, 40.0, 150.0)
-    monkeypatch.setattr(pipeline, "open_scan_source", _scans(40.0, 150.0, lambda rel, s: None if 90 <= rel < 100 else s))
+    monkeypatch.setattr(
+        pipeline,
+        "open_scan_source",
+        _scans(40.0, 150.0, lambda rel, s: None if 90 <= rel < 100 else s),
+    )
     metrics, _ = _replay(ds, _lidar_gnss(), tmp_path)
     assert metrics["availability"] == pytest.approx(1.0)
     assert metrics["rmse_2d_m"] < 4.5 and metrics["max_2d_m"] < 6.0
@@ -94,6 +104,7 @@ def test_lidar_dropout_of_10s_in_the_canyon(default_scenario, tmp_path, monkeypa
 
 def test_empty_and_nan_scans_are_skipped(default_scenario, tmp_path, monkeypatch):
     """Every third canyon scan empty or all-NaN: skipped and counted, the estimate unharmed."""
+
     def fault(rel, scan):
         k = round(rel * 10)
         if k % 3 == 0:
@@ -138,14 +149,23 @@ def test_degenerate_corridor(tmp_path):
     point-to-plane information flags the axis and its odometry sigma is inflated, so GNSS and the
     motion model carry it (117 m RMSE without the check)."""
     lat, lon, h = DEFAULT_ORIGIN_LLA
-    city = write_city(tmp_path / "corridor.geojson",
-                      [Box("south", -250, 250, -16, -6, 15.0), Box("north", -250, 250, 6, 16, 15.0)], (lat, lon, h))
+    city = write_city(
+        tmp_path / "corridor.geojson",
+        [Box("south", -250, 250, -16, -6, 15.0), Box("north", -250, 250, 6, 16, 15.0)],
+        (lat, lon, h),
+    )
     frame = LocalFrame(lla_to_ecef(np.radians(lat), np.radians(lon), h))
     t = np.arange(0.0, 70.0)
-    lla = ecef_to_lla(frame.to_ecef(np.column_stack([-170 + 5.0 * t, np.zeros_like(t), np.full_like(t, 8.0)])))
+    lla = ecef_to_lla(
+        frame.to_ecef(np.column_stack([-170 + 5.0 * t, np.zeros_like(t), np.full_like(t, 8.0)]))
+    )
     path = tmp_path / "path.csv"
-    path.write_text("".join(f"2400,{266400 + k:.1f},{np.degrees(p[0]):.9f},{np.degrees(p[1]):.9f},{p[2]:.3f}\n"
-                            for k, p in enumerate(lla)))
+    path.write_text(
+        "".join(
+            f"2400,{266400 + k:.1f},{np.degrees(p[0]):.9f},{np.degrees(p[1]):.9f},{p[2]:.3f}\n"
+            for k, p in enumerate(lla)
+        )
+    )
     simulate(tmp_path / "sim", SimConfig(), city=city, path=path)
     ds = open_dataset(tmp_path / "sim")
     metrics, _ = _replay(ds, load_config("lidar_gnss"), tmp_path / "run")
@@ -153,11 +173,14 @@ def test_degenerate_corridor(tmp_path):
     assert metrics["faults"]["lidar: degenerate steps (ICP blind along an axis)"] > 30
 
 
-def test_full_fusion_survives_empty_scans_and_a_lidar_dropout(default_scenario, tmp_path, monkeypatch):
+def test_full_fusion_survives_empty_scans_and_a_lidar_dropout(
+    default_scenario, tmp_path, monkeypatch
+):
     """The full fusion in the canyon with every third scan empty and no LiDAR at all for 10 s:
     the keyframes at the empty scans and in the gap are missing, map matching skips those epochs
     (no scan to match), the rest still match, and the estimate stays at the full fusion's level
     (far better than lidar_gnss's 3.6 m here)."""
+
     def fault(rel, scan):
         if 90 <= rel < 100:
             return None
@@ -171,5 +194,7 @@ def test_full_fusion_survives_empty_scans_and_a_lidar_dropout(default_scenario, 
     metrics, _ = _replay(ds, cfg, tmp_path)
     mm = metrics["stats"]["map_matching"]
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 1.5
-    assert mm["accepted"] >= 50 and mm["tried"] < 100  # 110 epochs, 10 s without scans, a third of the rest empty
+    assert (
+        mm["accepted"] >= 50 and mm["tried"] < 100
+    )  # 110 epochs, 10 s without scans, a third of the rest empty
     assert metrics["faults"]["lidar scans: too few points"] > 50

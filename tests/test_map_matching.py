@@ -34,7 +34,12 @@ FRAME = LocalFrame(ORIGIN)
 MODEL = Vlp16Model(range_noise_m=0.03)
 T0 = GpsTime(2300, 100000.0)
 
-BLOCKS_A = [(-70, -10, -70, -10, 30.0), (10, 70, -70, -10, 30.0), (-70, -10, 10, 70, 30.0), (10, 50, 10, 70, 30.0)]
+BLOCKS_A = [
+    (-70, -10, -70, -10, 30.0),
+    (10, 70, -70, -10, 30.0),
+    (-70, -10, 10, 70, 30.0),
+    (10, 50, 10, 70, 30.0),
+]
 DECK_A = (10, 120, -10, 10, 30.0, 34.0)  # E0, E1, N0, N1, bottom, top: over the east street
 BLOCKS_B = [(-40, -10, -200, 200, 40.0), (10, 40, -200, 200, 40.0)]
 
@@ -46,8 +51,10 @@ def rect_lonlat(e0: float, e1: float, n0: float, n1: float) -> Polygon:
 
 
 def make_map(blocks, deck=None) -> BuildingMap:
-    bs = [Building(rect_lonlat(e0, e1, n0, n1), top, True, name=f"b{i}") for i, (e0, e1, n0, n1, top) in
-          enumerate(blocks)]
+    bs = [
+        Building(rect_lonlat(e0, e1, n0, n1), top, True, name=f"b{i}")
+        for i, (e0, e1, n0, n1, top) in enumerate(blocks)
+    ]
     if deck is not None:
         e0, e1, n0, n1, bottom, top = deck
         bs.append(Building(rect_lonlat(e0, e1, n0, n1), top, True, base_m=bottom, name="deck"))
@@ -64,11 +71,14 @@ def city_b() -> BuildingMap:
     return make_map(BLOCKS_B)
 
 
-def scan_enu(bmap: BuildingMap, pos: np.ndarray, yaw: float = 0.3, seed: int = 0, ground_z_m: float = 0.0
-             ) -> np.ndarray:
+def scan_enu(
+    bmap: BuildingMap, pos: np.ndarray, yaw: float = 0.3, seed: int = 0, ground_z_m: float = 0.0
+) -> np.ndarray:
     """A simulated scan at ``pos`` [m, ENU], as offsets from the sensor in ENU axes."""
     sim = LidarSimulator(bmap.vertices, bmap.triangles, ground_z_m=ground_z_m, model=MODEL)
-    pts = ranges_to_points(sim.scan(np.asarray(pos, float), yaw, np.random.default_rng(seed)), MODEL)
+    pts = ranges_to_points(
+        sim.scan(np.asarray(pos, float), yaw, np.random.default_rng(seed)), MODEL
+    )
     c, s = math.cos(yaw), math.sin(yaw)
     return pts.astype(float) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
 
@@ -83,7 +93,7 @@ def test_walls_are_the_mapped_facades(city_a: BuildingMap) -> None:
     for w in walls:
         mid = 0.5 * (w.segment[0] + w.segment[1]) + pos[:2]
         best = np.inf
-        for (a, b) in segs:
+        for a, b in segs:
             d = b - a
             n = np.array([-d[1], d[0]]) / np.linalg.norm(d)
             if abs(abs(float(n @ w.normal)) - 1.0) < 1 - math.cos(math.radians(1.0)):
@@ -109,8 +119,12 @@ def test_matching_recovers_the_position(city_a: BuildingMap) -> None:
     pts = scan_enu(city_a, truth)
     walls, floors = fit_planes(pts)
     m = ParticleMapMatcher(city_a, MapMatchConfig()).match(
-        sample_wall_points(walls, 15), truth + [2.5, -1.8, 2.0], np.diag([9.0, 9.0, 4.0]), len(walls),
-        sample_floor_points(floors, 15))
+        sample_wall_points(walls, 15),
+        truth + [2.5, -1.8, 2.0],
+        np.diag([9.0, 9.0, 4.0]),
+        len(walls),
+        sample_floor_points(floors, 15),
+    )
     assert m.accepted, m.reason
     assert np.linalg.norm(m.position_enu_m[:2] - truth[:2]) < 0.3
     assert abs(m.position_enu_m[2] - truth[2]) < 0.3
@@ -125,7 +139,8 @@ def test_canyon_leaves_the_along_street_direction_free(city_b: BuildingMap) -> N
     truth = np.array([0.0, 30.0, 15.0])
     walls = fit_walls(scan_enu(city_b, truth))
     m = ParticleMapMatcher(city_b, MapMatchConfig()).match(
-        sample_wall_points(walls, 15), truth + [1.5, 2.0, 0.0], np.diag([9.0, 9.0, 4.0]), len(walls))
+        sample_wall_points(walls, 15), truth + [1.5, 2.0, 0.0], np.diag([9.0, 9.0, 4.0]), len(walls)
+    )
     assert m.accepted, m.reason
     assert abs(m.position_enu_m[0] - truth[0]) < 0.3
     info = np.linalg.inv(m.covariance_enu_m2[:2, :2])  # what the graph sees
@@ -133,7 +148,9 @@ def test_canyon_leaves_the_along_street_direction_free(city_b: BuildingMap) -> N
     assert np.sqrt(1.0 / info[0, 0]) < 1.0
 
 
-def test_no_match_without_walls_or_with_the_wrong_map(city_a: BuildingMap, city_b: BuildingMap) -> None:
+def test_no_match_without_walls_or_with_the_wrong_map(
+    city_a: BuildingMap, city_b: BuildingMap
+) -> None:
     """No walls: no match. Walls of a 20 m street against a map of a 40 m street: the best
     particle explains too few points, and no measurement is made (the paper's threshold)."""
     matcher = ParticleMapMatcher(city_a, MapMatchConfig())
@@ -144,19 +161,32 @@ def test_no_match_without_walls_or_with_the_wrong_map(city_a: BuildingMap, city_
     truth = np.array([0.0, 30.0, 15.0])
     walls = fit_walls(scan_enu(city_b, truth))
     wide = make_map([(-60, -20, -200, 200, 40.0), (20, 60, -200, 200, 40.0)])
-    m = ParticleMapMatcher(wide, MapMatchConfig()).match(sample_wall_points(walls, 15), truth, np.diag([9.0, 9.0, 4.0]), len(walls))
+    m = ParticleMapMatcher(wide, MapMatchConfig()).match(
+        sample_wall_points(walls, 15), truth, np.diag([9.0, 9.0, 4.0]), len(walls)
+    )
     assert not m.accepted and "explains" in m.reason
 
 
-def _keyframes(bmap: BuildingMap, positions: list[np.ndarray], ground_z_m: float = 0.0) -> KeyframeIndex:
-    return KeyframeIndex([Keyframe(T0.add(float(i)), scan_enu(bmap, p, seed=i, ground_z_m=ground_z_m).astype(np.float32))
-                          for i, p in enumerate(positions)])
+def _keyframes(
+    bmap: BuildingMap, positions: list[np.ndarray], ground_z_m: float = 0.0
+) -> KeyframeIndex:
+    return KeyframeIndex(
+        [
+            Keyframe(
+                T0.add(float(i)),
+                scan_enu(bmap, p, seed=i, ground_z_m=ground_z_m).astype(np.float32),
+            )
+            for i, p in enumerate(positions)
+        ]
+    )
 
 
 def test_frontend_adds_a_wall_the_map_lacks(city_a: BuildingMap) -> None:
     """A box standing in the real scene but not in the map: after three accepted matches that
     see it, its facade is added to the map (and the mapped walls are left alone)."""
-    scene = make_map([*BLOCKS_A, (-8.0, -3.0, 30.0, 60.0, 25.0)], DECK_A)  # a kiosk in the north street
+    scene = make_map(
+        [*BLOCKS_A, (-8.0, -3.0, 30.0, 60.0, 25.0)], DECK_A
+    )  # a kiosk in the north street
     bmap = make_map(BLOCKS_A, DECK_A)
     n0 = len(bmap.walls)
     poses = [np.array([2.0, y, 12.0]) for y in (5.0, 7.0, 9.0, 11.0, 13.0)]
@@ -179,6 +209,7 @@ def test_frontend_adds_a_wall_the_map_lacks(city_a: BuildingMap) -> None:
 def test_keyframes_are_turned_by_the_heading_at_use(city_a: BuildingMap) -> None:
     """Keyframes kept in the level body frame and turned by a heading when used give the same
     match as ENU keyframes; before the heading covers a keyframe, it is skipped."""
+
     class Heading:
         def __init__(self, yaw: float, start: GpsTime) -> None:
             self.yaw, self.start = yaw, start
@@ -192,8 +223,13 @@ def test_keyframes_are_turned_by_the_heading_at_use(city_a: BuildingMap) -> None
     yaw = 1.1
     poses = [np.array([2.0, y, 12.0]) for y in (-6.0, -4.0, 5.0)]
     enu = _keyframes(city_a, poses)
-    body = KeyframeIndex([Keyframe(k.time, (k.points.astype(float) @ rot_z(-yaw).T).astype(np.float32))
-                          for k in enu.keyframes], heading=Heading(yaw, T0.add(1.0)))
+    body = KeyframeIndex(
+        [
+            Keyframe(k.time, (k.points.astype(float) @ rot_z(-yaw).T).astype(np.float32))
+            for k in enu.keyframes
+        ],
+        heading=Heading(yaw, T0.add(1.0)),
+    )
     cfg = MapFrontEndConfig(enabled=True, update_map=False)
     fe_enu, fe_body = MapMatchingFrontEnd(enu, city_a, cfg), MapMatchingFrontEnd(body, city_a, cfg)
     for i, p in enumerate(poses):
@@ -203,12 +239,16 @@ def test_keyframes_are_turned_by_the_heading_at_use(city_a: BuildingMap) -> None
         if i == 0:
             assert b is None and view is None and fe_body.stats.rejected["no heading yet"] == 1
             continue
-        assert a is not None and b is not None  # the same walls (up to MSAC's draws): the same place
+        assert (
+            a is not None and b is not None
+        )  # the same walls (up to MSAC's draws): the same place
         assert np.linalg.norm(FRAME.to_enu(a[0])[:2] - FRAME.to_enu(b[0])[:2]) < 0.15
         assert np.linalg.norm(FRAME.to_enu(b[0])[:2] - p[:2]) < 0.3
 
 
-def test_loop_closure_accepts_a_true_loop_and_rejects_the_rest(city_a: BuildingMap, city_b: BuildingMap) -> None:
+def test_loop_closure_accepts_a_true_loop_and_rejects_the_rest(
+    city_a: BuildingMap, city_b: BuildingMap
+) -> None:
     cfg = LoopClosureConfig(enabled=True, min_time_gap_s=1.0, attempt_every_s=0.0)
     old, new = np.array([0.0, -5.0, 12.0]), np.array([6.0, 3.0, 12.0])
     kfs = _keyframes(city_a, [old, new])
@@ -222,15 +262,24 @@ def test_loop_closure_accepts_a_true_loop_and_rejects_the_rest(city_a: BuildingM
     assert lc.stats.as_dict()["accepted"] == 1
     # a canyon's parallel walls (the ground out of range): nothing fixes the position along the street
     # (rejected by its fitness already; with the other checks opened up, by the degeneracy check)
-    kb = _keyframes(city_b, [np.array([0.0, 0.0, 15.0]), np.array([0.0, 8.0, 15.0])], ground_z_m=-500.0)
-    open_cfg = cfg.model_copy(update={"min_fitness": 0.01, "max_rmse_m": 10.0, "max_correction_m": 100.0})
+    kb = _keyframes(
+        city_b, [np.array([0.0, 0.0, 15.0]), np.array([0.0, 8.0, 15.0])], ground_z_m=-500.0
+    )
+    open_cfg = cfg.model_copy(
+        update={"min_fitness": 0.01, "max_rmse_m": 10.0, "max_correction_m": 100.0}
+    )
     for c in (cfg, open_cfg):
         lc = LoopCloser(kb, c)
         lc.close(0, T0, np.array([0.0, 0.0, 15.0]), None)
-        assert lc.close(1, T0.add(1.0), np.array([0.0, 8.0, 15.0]), lambda ks: np.zeros((len(ks), 3))) is None
+        assert (
+            lc.close(1, T0.add(1.0), np.array([0.0, 8.0, 15.0]), lambda ks: np.zeros((len(ks), 3)))
+            is None
+        )
     assert "degenerate" in lc.stats.candidates[-1].reason
     # nothing within range over open ground
-    empty = KeyframeIndex([Keyframe(T0, np.zeros((5, 3), np.float32)), Keyframe(T0.add(1.0), np.zeros((5, 3)))])
+    empty = KeyframeIndex(
+        [Keyframe(T0, np.zeros((5, 3), np.float32)), Keyframe(T0.add(1.0), np.zeros((5, 3)))]
+    )
     lc = LoopCloser(empty, cfg)
     lc.close(0, T0, np.zeros(3), None)
     assert lc.close(1, T0.add(1.0), np.zeros(3), lambda ks: np.zeros((len(ks), 3))) is None
@@ -274,12 +323,16 @@ def test_full_fusion_without_scans_is_a_clear_error(shared_data) -> None:
     an error naming the dataset and the way out (``auto`` ray-casts them, SIMULATED)."""
     folder = shared_data / "urbannav_hk_tst_20190428"
     if not (folder / "lidar_odometry").is_dir():
-        pytest.skip(f"{folder} (UrbanNav TST) not found: the no-scans check needs a dataset without scans")
+        pytest.skip(
+            f"{folder} (UrbanNav TST) not found: the no-scans check needs a dataset without scans"
+        )
     from urbannav_gtsam.config import load_config
     from urbannav_gtsam.datasets import DatasetError, open_dataset
     from urbannav_gtsam.pipeline import Replay
 
     cfg = load_config("full")
     cfg = cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"scans": "dataset"})})
-    with pytest.raises(DatasetError, match=r"urbannav_hk_tst_20190428: .*raw LiDAR scans.*raycast_truth"):
+    with pytest.raises(
+        DatasetError, match=r"urbannav_hk_tst_20190428: .*raw LiDAR scans.*raycast_truth"
+    ):
         Replay(open_dataset(folder), cfg)

@@ -53,12 +53,18 @@ def _square(x0: float, y0: float, d: float = 0.0005) -> list[list[float]]:
 
 def _geojson(tmp_path: Path, features: list[dict], name: str = "b.geojson") -> Path:
     path = tmp_path / name
-    path.write_text(json.dumps({"type": "FeatureCollection", "features": features}), encoding="utf-8")
+    path.write_text(
+        json.dumps({"type": "FeatureCollection", "features": features}), encoding="utf-8"
+    )
     return path
 
 
 def _feature(coords: list, props: dict, kind: str = "Polygon") -> dict:
-    return {"type": "Feature", "geometry": {"type": kind, "coordinates": coords}, "properties": props}
+    return {
+        "type": "Feature",
+        "geometry": {"type": kind, "coordinates": coords},
+        "properties": props,
+    }
 
 
 # --------------------------------------------------------------------------- real data
@@ -71,8 +77,10 @@ def test_real_tst_kml(shared_data: Path) -> None:
     buildings = read_buildings(path)
     assert len(buildings) == 39  # every Placemark (one ring each); b7a's ring is closed within 3 cm
     tops = np.array([b.top_m for b in buildings])
-    assert np.all(np.isfinite(tops)) and 10.0 < tops.min() and tops.max() < 250.0
-    assert all(not b.relative for b in buildings)  # altitudeMode absolute: HK mean-sea-level heights
+    assert np.all(np.isfinite(tops)) and tops.min() > 10.0 and tops.max() < 250.0
+    assert all(
+        not b.relative for b in buildings
+    )  # altitudeMode absolute: HK mean-sea-level heights
     centroids = np.array([b.footprint_lonlat.centroid.coords[0] for b in buildings])
     assert np.allclose(centroids.mean(axis=0), [114.17, 22.30], atol=0.02)
     assert all(b.footprint_lonlat.is_valid and b.footprint_lonlat.area > 0 for b in buildings)
@@ -127,7 +135,9 @@ def test_kml_relative_and_clamped(tmp_path: Path, caplog: pytest.LogCaptureFixtu
         (58.0, True, "t.kml:0"),
         (12.5, True, "t.kml:2"),
     ]
-    assert any("t.kml:1" in r.getMessage() and "no height known" in r.getMessage() for r in caplog.records)
+    assert any(
+        "t.kml:1" in r.getMessage() and "no height known" in r.getMessage() for r in caplog.records
+    )
 
 
 def test_kmz(tmp_path: Path) -> None:
@@ -142,7 +152,9 @@ def test_geojson_roundtrip(tmp_path: Path) -> None:
     features = [
         _feature([_square(139.70, 35.66)], {"height": 30.0, "name": "a"}),
         _feature(
-            [[_square(139.71, 35.66)], [_square(139.72, 35.66)]], {"measuredHeight": "12 m"}, "MultiPolygon"
+            [[_square(139.71, 35.66)], [_square(139.72, 35.66)]],
+            {"measuredHeight": "12 m"},
+            "MultiPolygon",
         ),
         _feature([_square(139.73, 35.66)], {"roof_altitude": 75.0}),
     ]
@@ -204,14 +216,22 @@ _BILLION_LAUGHS = '<!ENTITY lol "lol">' + "".join(
 
 @pytest.mark.parametrize(
     ("name", "entities", "use"),
-    [("bomb", _BILLION_LAUGHS, "&lol9;"), ("xxe", '<!ENTITY xxe SYSTEM "file:///etc/passwd">', "&xxe;")],
+    [
+        ("bomb", _BILLION_LAUGHS, "&lol9;"),
+        ("xxe", '<!ENTITY xxe SYSTEM "file:///etc/passwd">', "&xxe;"),
+    ],
     ids=["billion_laughs", "external_entity"],
 )
 def test_dtd_attacks_refused(tmp_path: Path, name: str, entities: str, use: str) -> None:
     """An XML bomb and an external entity are both refused before any expansion."""
     path = tmp_path / f"{name}.kml"
     path.write_text(
-        KML_HEAD + f"<!DOCTYPE kml [{entities}]>" + KML_OPEN + f"<name>{use}</name>" + RUMS_PLACEMARK + KML_CLOSE,
+        KML_HEAD
+        + f"<!DOCTYPE kml [{entities}]>"
+        + KML_OPEN
+        + f"<name>{use}</name>"
+        + RUMS_PLACEMARK
+        + KML_CLOSE,
         encoding="utf-8",
     )
     with pytest.raises(BuildingFileError, match=rf"{name}\.kml.*refused for safety"):
@@ -221,7 +241,9 @@ def test_dtd_attacks_refused(tmp_path: Path, name: str, entities: str, use: str)
 def test_malformed_geojson(tmp_path: Path) -> None:
     path = tmp_path / "bad.geojson"
     path.write_text('{"type": "FeatureCollection",\n "features": [', encoding="utf-8")
-    with pytest.raises(BuildingFileError, match=r"bad\.geojson: line 2, column \d+: malformed JSON"):
+    with pytest.raises(
+        BuildingFileError, match=r"bad\.geojson: line 2, column \d+: malformed JSON"
+    ):
         read_buildings(path)
     path.write_text("[1, 2, 3]", encoding="utf-8")
     with pytest.raises(BuildingFileError, match="not a GeoJSON FeatureCollection"):
@@ -248,10 +270,14 @@ def test_bowtie_repaired_with_warning(tmp_path: Path, caplog: pytest.LogCaptureF
     assert len(buildings) == 2  # the two triangles of the bowtie
     assert all(b.footprint_lonlat.is_valid and b.source == "b.geojson:0" for b in buildings)
     assert sum(b.footprint_lonlat.area for b in buildings) == pytest.approx(0.5e-6)
-    assert any("b.geojson:0" in r.getMessage() and "repaired" in r.getMessage() for r in caplog.records)
+    assert any(
+        "b.geojson:0" in r.getMessage() and "repaired" in r.getMessage() for r in caplog.records
+    )
 
 
-def test_bad_features_skipped_with_warnings(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_bad_features_skipped_with_warnings(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     good = _feature([_square(0.0, 0.0)], {"height": 10})
     zero_area = _feature([[[0.0, 0.0], [0.001, 0.0], [0.002, 0.0], [0.0, 0.0]]], {"height": 10})
     two_vertices = _feature([[[0.0, 0.0], [0.001, 0.0], [0.0, 0.0], [0.0, 0.0]]], {"height": 10})
@@ -259,13 +285,25 @@ def test_bad_features_skipped_with_warnings(tmp_path: Path, caplog: pytest.LogCa
     absurd = _feature([_square(0.02, 0.0)], {"height": 5000})
     negative = _feature([_square(0.03, 0.0)], {"height": -9999})
     no_height = _feature([_square(0.04, 0.0)], {"storeys": 3})
-    nan_coord = _feature([[[0.0, 0.0], [math.nan, 0.0], [0.001, 0.001], [0.0, 0.0]]], {"height": 10})
+    nan_coord = _feature(
+        [[[0.0, 0.0], [math.nan, 0.0], [0.001, 0.001], [0.0, 0.0]]], {"height": 10}
+    )
     point = {
         "type": "Feature",
         "geometry": {"type": "Point", "coordinates": [0, 0]},
         "properties": {"height": 1},
     }
-    feats = [good, zero_area, two_vertices, nan_height, absurd, negative, no_height, nan_coord, point]
+    feats = [
+        good,
+        zero_area,
+        two_vertices,
+        nan_height,
+        absurd,
+        negative,
+        no_height,
+        nan_coord,
+        point,
+    ]
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         buildings = read_buildings(_geojson(tmp_path, feats))  # json.dumps writes NaN literals
     assert [b.source for b in buildings] == ["b.geojson:0"]
@@ -291,7 +329,9 @@ def test_all_bad_file_raises(tmp_path: Path) -> None:
     with pytest.raises(BuildingFileError, match=r"allbad\.geojson: no usable building"):
         read_buildings(_geojson(tmp_path, feats, "allbad.geojson"))
     with pytest.raises(BuildingFileError, match="no usable building"):
-        read_buildings(_kml(tmp_path, RUMS_PLACEMARK.replace("absolute", "clampToGround"), "clamped.kml"))
+        read_buildings(
+            _kml(tmp_path, RUMS_PLACEMARK.replace("absolute", "clampToGround"), "clamped.kml")
+        )
 
 
 def test_oversized_geojson_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -312,7 +352,10 @@ def test_projected_multipolygon_gpkg(tmp_path: Path) -> None:
     a = shapely.box(x, y, x + 20, y + 20)
     b = shapely.box(x + 50, y, x + 70, y + 30)
     geoms = np.array(
-        [shapely.to_wkb(shapely.MultiPolygon([a, b])), shapely.to_wkb(shapely.box(x, y + 60, x + 9, y + 69))],
+        [
+            shapely.to_wkb(shapely.MultiPolygon([a, b])),
+            shapely.to_wkb(shapely.box(x, y + 60, x + 9, y + 69)),
+        ],
         dtype=object,
     )
     path = tmp_path / "utm.gpkg"

@@ -27,8 +27,21 @@ from urbannav_gtsam.outputs import (
 from urbannav_gtsam.records import Estimate, Truth
 
 CONTRACT_KEYS = [
-    "dataset", "config", "epochs", "availability", "rmse_2d_m", "rmse_3d_m", "mean_2d_m",
-    "median_2d_m", "p95_2d_m", "max_2d_m", "max_3d_m", "beyond_3sigma", "runtime_s", "realtime_factor", "regions",
+    "dataset",
+    "config",
+    "epochs",
+    "availability",
+    "rmse_2d_m",
+    "rmse_3d_m",
+    "mean_2d_m",
+    "median_2d_m",
+    "p95_2d_m",
+    "max_2d_m",
+    "max_3d_m",
+    "beyond_3sigma",
+    "runtime_s",
+    "realtime_factor",
+    "regions",
 ]
 
 
@@ -37,12 +50,21 @@ def truth() -> Truth:
     return make_open_sky_scenario(n_epochs=40, systems=("G",)).truth
 
 
-def _estimates(truth: Truth, offset_enu=(0.0, 0.0, 0.0), time_jitter_s: float = 0.0) -> list[Estimate]:
+def _estimates(
+    truth: Truth, offset_enu=(0.0, 0.0, 0.0), time_jitter_s: float = 0.0
+) -> list[Estimate]:
     out = []
-    for k, (t, p) in enumerate(zip(truth.times, truth.pos_ecef_m)):
+    for _k, (t, p) in enumerate(zip(truth.times, truth.pos_ecef_m)):
         lat, lon, _ = ecef_to_lla(p)
         d = np.asarray(offset_enu, float) @ enu_rotation(float(lat), float(lon))
-        out.append(Estimate(time=t, pos_ecef_m=p + d, vel_ecef_mps=np.zeros(3), sigma_enu_m=np.array([1.0, 2.0, 3.0])))
+        out.append(
+            Estimate(
+                time=t,
+                pos_ecef_m=p + d,
+                vel_ecef_mps=np.zeros(3),
+                sigma_enu_m=np.array([1.0, 2.0, 3.0]),
+            )
+        )
     return out
 
 
@@ -83,7 +105,9 @@ def test_interpolation_of_offset_time_tags(truth: Truth) -> None:
         est.append(Estimate(time=tt, pos_ecef_m=truth_at(truth, [tt])[0], vel_ecef_mps=np.zeros(3)))
     m = _metrics(est, truth)
     # the first truth epoch has only a later neighbour: nearest within tol (3 ms * 5 m/s = 1.5 cm)
-    assert m["availability"] == pytest.approx(39 / 40)  # last epoch: 0.997 s beyond the last estimate
+    assert m["availability"] == pytest.approx(
+        39 / 40
+    )  # last epoch: 0.997 s beyond the last estimate
     # others are interpolated: only the kink of the piecewise-linear path remains (~1.5 mm),
     # versus 15 mm if the nearest estimate were taken as is
     assert m["max_2d_m"] < 0.02 and m["median_2d_m"] < 3e-3
@@ -100,7 +124,9 @@ def test_missing_estimates_reduce_availability(truth: Truth) -> None:
     assert m["availability"] == pytest.approx(35 / 40)
     # NaN estimates are ignored
     est_nan = _estimates(truth)
-    est_nan[3] = Estimate(time=est_nan[3].time, pos_ecef_m=np.full(3, np.nan), vel_ecef_mps=np.zeros(3))
+    est_nan[3] = Estimate(
+        time=est_nan[3].time, pos_ecef_m=np.full(3, np.nan), vel_ecef_mps=np.zeros(3)
+    )
     assert _metrics(est_nan, truth)["availability"] == pytest.approx(39 / 40)
 
 
@@ -130,7 +156,10 @@ def test_no_estimates_gives_nulls(tmp_path: Path, truth: Truth) -> None:
 
 
 def test_write_metrics_sanitises_nan(tmp_path: Path) -> None:
-    path = write_metrics(tmp_path / "m.json", {"a": float("nan"), "b": np.float64(1.5), "c": {"d": np.inf}, "e": np.int64(3)})
+    path = write_metrics(
+        tmp_path / "m.json",
+        {"a": float("nan"), "b": np.float64(1.5), "c": {"d": np.inf}, "e": np.int64(3)},
+    )
     assert json.loads(path.read_text()) == {"a": None, "b": 1.5, "c": {"d": None}, "e": 3}
 
 
@@ -139,7 +168,9 @@ def test_write_metrics_sanitises_nan(tmp_path: Path) -> None:
 
 def test_trajectory_csv_roundtrip(tmp_path: Path, truth: Truth) -> None:
     est = _estimates(truth, (1.0, 2.0, 3.0))
-    est[0] = Estimate(time=est[0].time.add(0.0034), pos_ecef_m=est[0].pos_ecef_m, vel_ecef_mps=np.zeros(3))
+    est[0] = Estimate(
+        time=est[0].time.add(0.0034), pos_ecef_m=est[0].pos_ecef_m, vel_ecef_mps=np.zeros(3)
+    )
     path = write_trajectory_csv(tmp_path / "a" / "b" / "traj.csv", est)
     lines = path.read_text().splitlines()
     assert lines[0] == CSV_HEADER
@@ -152,9 +183,11 @@ def test_trajectory_csv_roundtrip(tmp_path: Path, truth: Truth) -> None:
         assert a.time.week == b.time.week and abs(a.time.tow - b.time.tow) < 1e-6
         np.testing.assert_allclose(a.pos_ecef_m, b.pos_ecef_m, atol=1e-3)
     np.testing.assert_allclose(back[5].sigma_enu_m, [1.0, 2.0, 3.0])
-    lat, lon, h = (float(x) for x in lines[2].split(",")[5:8])
+    lat, _lon, h = (float(x) for x in lines[2].split(",")[5:8])
     lla = ecef_to_lla(est[1].pos_ecef_m)
-    assert lat == pytest.approx(math.degrees(lla[0]), abs=1e-8) and h == pytest.approx(lla[2], abs=1e-3)
+    assert lat == pytest.approx(math.degrees(lla[0]), abs=1e-8) and h == pytest.approx(
+        lla[2], abs=1e-3
+    )
 
 
 def test_trajectory_tum(tmp_path: Path, truth: Truth) -> None:
@@ -163,7 +196,9 @@ def test_trajectory_tum(tmp_path: Path, truth: Truth) -> None:
     path = write_trajectory_tum(tmp_path / "x" / "traj.tum", est, origin)
     rows = np.loadtxt(path)
     assert rows.shape == (40, 8)
-    assert rows[0, 0] == pytest.approx(truth.times[0].week * 604800.0 + truth.times[0].tow, abs=1e-3)
+    assert rows[0, 0] == pytest.approx(
+        truth.times[0].week * 604800.0 + truth.times[0].tow, abs=1e-3
+    )
     np.testing.assert_allclose(rows[:, 1:4], LocalFrame(origin).to_enu(truth.pos_ecef_m), atol=1e-4)
     np.testing.assert_allclose(rows[:, 4:], np.tile([0, 0, 0, 1], (40, 1)))
     assert path.read_text().splitlines()[1].split()[0].endswith(f"{truth.times[1].tow % 1:.3f}"[1:])
@@ -175,5 +210,7 @@ def test_beyond_3sigma_counts_any_axis_over_its_sigma(truth: Truth) -> None:
     assert _metrics(_estimates(truth, offset_enu=(3.5, 0.0, 0.0)), truth)["beyond_3sigma"] == 1.0
     err = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 0.0], [np.nan] * 3, [1.0, 1.0, 1.0]])
     sig = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0] * 3, [np.nan, 1.0, 1.0]])
-    assert beyond_sigma_share(err, sig) == 0.5  # the unavailable and the sigma-less epochs claim nothing
+    assert (
+        beyond_sigma_share(err, sig) == 0.5
+    )  # the unavailable and the sigma-less epochs claim nothing
     assert beyond_sigma_share(err[2:3], sig[2:3]) is None

@@ -32,7 +32,13 @@ def _rect(e0: float, e1: float, n0: float, n1: float) -> Polygon:
 @pytest.fixture(scope="module")
 def street() -> BuildingMap:
     """Two 20 m blocks either side of a north-south street 20 m wide."""
-    return BuildingMap([Building(_rect(-30, -10, -50, 50), 20.0, True), Building(_rect(10, 30, -50, 50), 20.0, True)], ORIGIN)
+    return BuildingMap(
+        [
+            Building(_rect(-30, -10, -50, 50), 20.0, True),
+            Building(_rect(10, 30, -50, 50), 20.0, True),
+        ],
+        ORIGIN,
+    )
 
 
 def _prs(az_el_deg: list[tuple[float, float]], rx_enu: np.ndarray = RX_ENU) -> PseudorangeSet:
@@ -40,12 +46,33 @@ def _prs(az_el_deg: list[tuple[float, float]], rx_enu: np.ndarray = RX_ENU) -> P
     a, e = np.radians(np.array(az_el_deg)).T
     dirs = np.column_stack([np.cos(e) * np.sin(a), np.cos(e) * np.cos(a), np.sin(e)])
     sats = FRAME.to_ecef(rx_enu + 2.2e7 * dirs)
-    return PseudorangeSet(GpsTime(2051, 100.0), np.array(["G"] * n), np.array([f"G{i:02d}" for i in range(n)]),
-                          np.full(n, 2.2e7), np.full(n, 3.0), sats, np.zeros((n, 3)), np.zeros(n), np.zeros(n),
-                          np.full(n, np.nan), np.full(n, 0.19), np.full(n, 0.5), e, np.full(n, 40.0))
+    return PseudorangeSet(
+        GpsTime(2051, 100.0),
+        np.array(["G"] * n),
+        np.array([f"G{i:02d}" for i in range(n)]),
+        np.full(n, 2.2e7),
+        np.full(n, 3.0),
+        sats,
+        np.zeros((n, 3)),
+        np.zeros(n),
+        np.zeros(n),
+        np.full(n, np.nan),
+        np.full(n, 0.19),
+        np.full(n, 0.5),
+        e,
+        np.full(n, 40.0),
+    )
 
 
-SKY = [(0, 88), (0, 30), (180, 30), (90, 10), (270, 12), (45, 60), (225, 70)]  # two low ones face the walls
+SKY = [
+    (0, 88),
+    (0, 30),
+    (180, 30),
+    (90, 10),
+    (270, 12),
+    (45, 60),
+    (225, 70),
+]  # two low ones face the walls
 
 
 def test_classes_and_exclusion(street: BuildingMap) -> None:
@@ -61,18 +88,32 @@ def test_classes_and_exclusion(street: BuildingMap) -> None:
 
 def test_deweight_policy_and_geometry_floor(street: BuildingMap) -> None:
     rx = FRAME.to_ecef(RX_ENU)
-    out, lab = NlosStage(NlosConfig(enabled=True, policy="deweight", sample_sigma=0.0, multipath_gain=0.0), street).apply(_prs(SKY), rx, None)
-    assert len(out) == 7 and np.allclose(out.sigma_m[[3, 4]], 15.0) and np.allclose(out.sigma_m[[0, 1, 2, 5, 6]], 3.0)
+    out, lab = NlosStage(
+        NlosConfig(enabled=True, policy="deweight", sample_sigma=0.0, multipath_gain=0.0), street
+    ).apply(_prs(SKY), rx, None)
+    assert (
+        len(out) == 7
+        and np.allclose(out.sigma_m[[3, 4]], 15.0)
+        and np.allclose(out.sigma_m[[0, 1, 2, 5, 6]], 3.0)
+    )
     # exclusion that would leave fewer than min_satellites de-weights instead
-    out, lab = NlosStage(NlosConfig(enabled=True, sample_sigma=0.0, min_satellites=6), street).apply(_prs(SKY), rx, None)
+    out, lab = NlosStage(
+        NlosConfig(enabled=True, sample_sigma=0.0, min_satellites=6), street
+    ).apply(_prs(SKY), rx, None)
     assert len(out) == 7 and list(lab.action[[3, 4]]) == ["deweighted", "deweighted"]
 
 
 def test_edge_within_uncertainty(street: BuildingMap) -> None:
     """A ray grazing the roof edge is blocked from some sample points only: EDGE, de-weighted."""
-    el = np.degrees(np.arctan2(20.0 - 1.5, 10.0))  # exactly at the east roof edge from the street centre
+    el = np.degrees(
+        np.arctan2(20.0 - 1.5, 10.0)
+    )  # exactly at the east roof edge from the street centre
     stage = NlosStage(NlosConfig(enabled=True, sample_sigma=1.0, multipath_gain=0.0), street)
-    out, lab = stage.apply(_prs([(90, el), (0, 88), (0, 30), (180, 30), (45, 60)]), FRAME.to_ecef(RX_ENU), np.array([3.0, 3.0, 5.0]))
+    out, lab = stage.apply(
+        _prs([(90, el), (0, 88), (0, 30), (180, 30), (45, 60)]),
+        FRAME.to_ecef(RX_ENU),
+        np.array([3.0, 3.0, 5.0]),
+    )
     assert lab.visibility[0] == EDGE and 0 < lab.blocked_share[0] < 1
     assert out.sigma_m[0] > 3.0 and lab.action[0] == "deweighted"
 
@@ -86,7 +127,9 @@ def test_outside_coverage_untouched(street: BuildingMap) -> None:
 
 def test_min_nlos_share_leaves_minorities_to_kernels(street: BuildingMap) -> None:
     prs = _prs(SKY)
-    out, lab = NlosStage(NlosConfig(enabled=True, sample_sigma=0.0, min_nlos_share=0.5), street).apply(prs, FRAME.to_ecef(RX_ENU), None)
+    out, lab = NlosStage(
+        NlosConfig(enabled=True, sample_sigma=0.0, min_nlos_share=0.5), street
+    ).apply(prs, FRAME.to_ecef(RX_ENU), None)
     assert out is prs and np.sum(lab.visibility == NLOS) == 2
 
 
@@ -126,9 +169,14 @@ def test_majority_nlos_epochs_need_the_map() -> None:
             low = np.isin(ep.sat_id, prs.sat_id[prs.elevation_rad < np.radians(mask_deg)])
             for sid in ep.sat_id[low]:
                 excess.setdefault(str(sid), rng.uniform(40, 120))
-            ep.pseudorange_m = ep.pseudorange_m + np.array([excess[str(s)] if m else 0.0 for s, m in zip(ep.sat_id, low)])
+            ep.pseudorange_m = ep.pseudorange_m + np.array(
+                [excess[str(s)] if m else 0.0 for s, m in zip(ep.sat_id, low)]
+            )
         epochs.append(ep)
-    stage = NlosStage(NlosConfig(enabled=True, sample_sigma=0.0, multipath_gain=0.0), _LowSkyMap(sc.origin_ecef_m, mask_deg))
+    stage = NlosStage(
+        NlosConfig(enabled=True, sample_sigma=0.0, multipath_gain=0.0),
+        _LowSkyMap(sc.origin_ecef_m, mask_deg),
+    )
 
     def run(use_map: bool) -> np.ndarray:
         cfg = FgoConfig()
@@ -140,14 +188,23 @@ def test_majority_nlos_epochs_need_the_map() -> None:
             prs = fe.measurements(ep, rx)
             if use_map:
                 prs, _ = stage.apply(prs, rx, None)
-            est.add_epoch(prs, fix.pos_ecef_m, _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s), fix.covariance)
+            est.add_epoch(
+                prs,
+                fix.pos_ecef_m,
+                _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s),
+                fix.covariance,
+            )
         est.finish()
         traj = est.smoothed_trajectory(with_sigma=False)
-        return np.array([np.linalg.norm(t.pos_ecef_m - sc.truth.pos_ecef_m[k]) for k, t in enumerate(traj)])
+        return np.array(
+            [np.linalg.norm(t.pos_ecef_m - sc.truth.pos_ecef_m[k]) for k, t in enumerate(traj)]
+        )
 
     without, with_map = run(False)[10:70], run(True)[10:70]
     assert np.median(without) > 10.0, np.median(without)  # about 34 m measured
-    assert np.median(with_map) < 1.5 and np.max(with_map) < 3.0, with_map  # 0.7 m / 2.2 m (fewer satellites: weaker geometry)
+    assert np.median(with_map) < 1.5 and np.max(with_map) < 3.0, (
+        with_map
+    )  # 0.7 m / 2.2 m (fewer satellites: weaker geometry)
 
 
 def test_replay_with_map_writes_labels(tmp_path, box_building_file) -> None:
@@ -188,7 +245,9 @@ def test_tst_nlos_satellites_are_weaker(shared_data) -> None:
     from urbannav_gtsam.datasets.truth import truth_at
 
     ds = open_dataset(shared_data / "urbannav_hk_tst_20190428")
-    bmap = BuildingMap.from_file(ds.buildings, ds.origin_ecef_m, height_offset_m=-3.0, use_cache=False)
+    bmap = BuildingMap.from_file(
+        ds.buildings, ds.origin_ecef_m, height_offset_m=-3.0, use_cache=False
+    )
     stage = NlosStage(NlosConfig(enabled=True, sample_sigma=0.0), bmap)
     fe = GnssFrontEnd(GnssConfig(), ds.iono_params)
     cn0 = {LOS: [], NLOS: []}

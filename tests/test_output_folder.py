@@ -32,7 +32,9 @@ _output = cli_output
 
 
 def _tree(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 def test_claim_refuses_foreign_folder_and_leaves_it_untouched(tmp_path):
@@ -49,7 +51,9 @@ def test_claim_force_removes_only_own_names(tmp_path):
     (tmp_path / "trajectory.csv").write_text("old")
     removed = claim_output_folder(tmp_path, "replay", force=True)
     assert [p.name for p in removed] == ["trajectory.csv"]
-    assert (tmp_path / "notes.txt").read_text() == "mine" and "replay" in read_marker(tmp_path)["commands"]
+    assert (tmp_path / "notes.txt").read_text() == "mine" and "replay" in read_marker(tmp_path)[
+        "commands"
+    ]
 
 
 def test_claim_own_folder_clears_the_old_outputs(tmp_path):
@@ -76,14 +80,18 @@ def test_simulate_refuses_a_real_dataset_folder(shared_data, tmp_path):
     before = _tree(ds)
     result = runner.invoke(app, ["simulate", "--out", str(ds), "--duration", "5", "--no-lidar"])
     text = _output(result)
-    assert result.exit_code == 2 and "error:" in text and "--force" in text and "Traceback" not in text, text
+    assert (
+        result.exit_code == 2 and "error:" in text and "--force" in text and "Traceback" not in text
+    ), text
     assert _tree(ds) == before
 
 
 def test_simulate_twice_into_its_own_folder(tmp_path):
     out = tmp_path / "sim"
     for seed in ("1", "2"):
-        result = runner.invoke(app, ["simulate", "--out", str(out), "--duration", "5", "--no-lidar", "--seed", seed])
+        result = runner.invoke(
+            app, ["simulate", "--out", str(out), "--duration", "5", "--no-lidar", "--seed", seed]
+        )
         assert result.exit_code == 0, _output(result)
     assert json.loads((out / "scenario.json").read_text())["seed"] == 2
     run = json.loads((out / "run.json").read_text())
@@ -102,7 +110,11 @@ def test_replay_writes_status_first_and_last(tmp_path):
     cfg = load_config("gnss_wls")
     write_outputs(Replay(ds, cfg).run(), ds, cfg, tmp_path)
     doc = json.loads((tmp_path / "run.json").read_text())
-    assert doc["status"] == "complete" and doc["config"]["name"] == "gnss_wls" and doc["dataset"]["name"]
+    assert (
+        doc["status"] == "complete"
+        and doc["config"]["name"] == "gnss_wls"
+        and doc["dataset"]["name"]
+    )
 
 
 def test_failed_replay_into_an_old_folder_leaves_no_stale_metrics(tmp_path, shared_data):
@@ -114,7 +126,9 @@ def test_failed_replay_into_an_old_folder_leaves_no_stale_metrics(tmp_path, shar
     claim_output_folder(out, "replay")
     (out / "metrics.json").write_text('{"rmse_2d_m": 1.0}')
     (ds / "lidar_odometry" / "simple_10hz_kitti.txt").write_text("not a pose\n")
-    result = runner.invoke(app, ["replay", str(ds), "-c", "lidar_gnss", "--out", str(out), "--no-progress"])
+    result = runner.invoke(
+        app, ["replay", str(ds), "-c", "lidar_gnss", "--out", str(out), "--no-progress"]
+    )
     assert result.exit_code == 2, _output(result)
     assert not (out / "metrics.json").exists()
     assert json.loads((out / "run.json").read_text())["status"] == "failed"
@@ -125,9 +139,24 @@ def test_sigterm_mid_replay_writes_outputs_and_exits_143(tmp_path, default_scena
     "interrupted", exit 143 (128 + 15)."""
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    proc = subprocess.Popen([sys.executable, "-m", "urbannav_gtsam.cli", "replay", str(default_scenario), "-c",
-                             "gnss_fgo", "--out", str(out), "--no-progress"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "urbannav_gtsam.cli",
+            "replay",
+            str(default_scenario),
+            "-c",
+            "gnss_fgo",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     live = out / "trajectory_online.csv"
     deadline = time.time() + 120
     while time.time() < deadline and (not live.exists() or live.read_text().count("\n") < 31):
@@ -140,4 +169,4 @@ def test_sigterm_mid_replay_writes_outputs_and_exits_143(tmp_path, default_scena
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["faults"].get("interrupted") == 1 and metrics["epochs"] > 0
     assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
-    assert 30 <= len(read_trajectory_csv(out / "trajectory.csv"))
+    assert len(read_trajectory_csv(out / "trajectory.csv")) >= 30

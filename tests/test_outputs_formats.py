@@ -68,7 +68,9 @@ def test_tum_and_kitti_read_back_within_a_millimetre(tmp_path, track):
     kitti = write_trajectory_kitti(tmp_path / "t_kitti.txt", est, ORIGIN)
     stamps, xyz = _read_tum(tum)
     np.testing.assert_allclose(xyz, enu, atol=1e-3)
-    np.testing.assert_allclose(stamps, [e.time.week * SECONDS_PER_WEEK + e.time.tow for e in est], atol=1e-3)
+    np.testing.assert_allclose(
+        stamps, [e.time.week * SECONDS_PER_WEEK + e.time.tow for e in est], atol=1e-3
+    )
     np.testing.assert_allclose(_read_kitti(kitti), enu, atol=1e-3)
 
 
@@ -92,7 +94,9 @@ def test_kml_parses_back_with_matching_coordinates(tmp_path, track):
     assert pm[0].find("k:name", ns).text == "synthetic <run> & co"
     line = pm[0].find("k:LineString", ns)
     assert line.find("k:altitudeMode", ns).text == "absolute"
-    coords = np.array([[float(v) for v in c.split(",")] for c in line.find("k:coordinates", ns).text.split()])
+    coords = np.array(
+        [[float(v) for v in c.split(",")] for c in line.find("k:coordinates", ns).text.split()]
+    )
     lla = ecef_to_lla(np.array([e.pos_ecef_m for e in est]))
     np.testing.assert_allclose(coords[:, 0], np.degrees(lla[:, 1]), atol=1e-8)
     np.testing.assert_allclose(coords[:, 1], np.degrees(lla[:, 0]), atol=1e-8)
@@ -130,7 +134,9 @@ class _FakeDataset:
         self.buildings = None
         self.origin_ecef_m = ORIGIN
         times = [GpsTime(2051, 1.0 + k) for k in range(5)]
-        self.truth = Truth(times, np.tile(ORIGIN, (5, 1)), np.array(["a", "a", "b", "b", "a"]), str(truth_file))
+        self.truth = Truth(
+            times, np.tile(ORIGIN, (5, 1)), np.array(["a", "a", "b", "b", "a"]), str(truth_file)
+        )
 
     def __len__(self) -> int:
         return 7
@@ -138,8 +144,13 @@ class _FakeDataset:
 
 def test_run_json_records_config_checksums_versions(tmp_path):
     ds = _FakeDataset(tmp_path)
-    doc = write_run_json(tmp_path / "run" / "run.json", config={"name": "x", "method": "wls"}, dataset=ds,
-                         argv=["urbannav", "replay"], extra={"runtime_s": float("nan")})
+    doc = write_run_json(
+        tmp_path / "run" / "run.json",
+        config={"name": "x", "method": "wls"},
+        dataset=ds,
+        argv=["urbannav", "replay"],
+        extra={"runtime_s": float("nan")},
+    )
     back = json.loads((tmp_path / "run" / "run.json").read_text())
     assert back == doc
     assert back["config"] == {"name": "x", "method": "wls"}
@@ -147,7 +158,11 @@ def test_run_json_records_config_checksums_versions(tmp_path):
     files = back["dataset"]["files"]
     for p in (*ds.obs_paths, *ds.nav_paths, Path(ds.truth.source)):
         assert files[str(p.resolve())]["sha256"] == hashlib.sha256(p.read_bytes()).hexdigest()
-    assert back["dataset"]["truth"]["regions"] == [[2051, 1.0, 2.0, "a"], [2051, 3.0, 4.0, "b"], [2051, 5.0, 5.0, "a"]]
+    assert back["dataset"]["truth"]["regions"] == [
+        [2051, 1.0, 2.0, "a"],
+        [2051, 3.0, 4.0, "b"],
+        [2051, 5.0, 5.0, "a"],
+    ]
     assert set(back["packages"]) == {"urbannav-gtsam", "gtsam", "numpy", "pyrtklib", "open3d"}
     assert back["packages"]["numpy"] == np.__version__
     assert back["python"].count(".") == 2
@@ -177,8 +192,14 @@ def test_write_outputs_without_truth_writes_all_formats(tmp_path, track):
     cfg = load_config("gnss_wls")
     assert write_outputs(ReplayResult(est, est, runtime_s=0.5), ds, cfg, tmp_path / "run") is None
     out = tmp_path / "run"
-    for name in ("trajectory.csv", "trajectory_tum.txt", "trajectory_kitti.txt", "trajectory.kml",
-                 "trajectory.geojson", "run.json"):
+    for name in (
+        "trajectory.csv",
+        "trajectory_tum.txt",
+        "trajectory_kitti.txt",
+        "trajectory.kml",
+        "trajectory.geojson",
+        "run.json",
+    ):
         assert (out / name).is_file(), name
     assert not (out / "metrics.json").exists()
     run = json.loads((out / "run.json").read_text())

@@ -64,7 +64,9 @@ def test_write_las_empty_and_float32(tmp_path: Path) -> None:
     assert not any(v.user_id == LAS_FRAME_VLR_USER_ID for v in las.header.vlrs)  # no origin given
     # the map builder's float32 points
     pts = np.random.default_rng(1).normal(0.0, 50.0, (500, 3)).astype(np.float32)
-    np.testing.assert_allclose(_las_xyz(write_las(tmp_path / "f32.las", pts)), pts, atol=1e-3, rtol=0)
+    np.testing.assert_allclose(
+        _las_xyz(write_las(tmp_path / "f32.las", pts)), pts, atol=1e-3, rtol=0
+    )
 
 
 def test_write_las_drops_nan_points(tmp_path: Path) -> None:
@@ -79,10 +81,15 @@ def test_write_las_drops_nan_points(tmp_path: Path) -> None:
     assert las.header.point_count == len(pts) - bad.sum()
     np.testing.assert_allclose(_las_xyz(tmp_path / "nan.las"), pts[~bad], atol=1e-3, rtol=0)
     # all NaN: a valid empty file
-    assert laspy.read(write_las(tmp_path / "all_nan.las", np.full((3, 3), np.nan))).header.point_count == 0
+    assert (
+        laspy.read(write_las(tmp_path / "all_nan.las", np.full((3, 3), np.nan))).header.point_count
+        == 0
+    )
 
 
-def test_write_pointcloud_map_writes_ply_and_las(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_write_pointcloud_map_writes_ply_and_las(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import urbannav_gtsam.lidar.pointcloud_map as pcm
     from urbannav_gtsam import pipeline
     from urbannav_gtsam.results import write_pointcloud_map
@@ -98,7 +105,9 @@ def test_write_pointcloud_map_writes_ply_and_las(tmp_path: Path, monkeypatch: py
     las = laspy.read(tmp_path / "pointcloud_map.las")
     assert n_ply == las.header.point_count == len(pts) - 1
     keep = np.all(np.isfinite(pts), axis=1)
-    np.testing.assert_allclose(_las_xyz(tmp_path / "pointcloud_map.las"), pts[keep], atol=1e-3, rtol=0)
+    np.testing.assert_allclose(
+        _las_xyz(tmp_path / "pointcloud_map.las"), pts[keep], atol=1e-3, rtol=0
+    )
 
 
 # --------------------------------------------------------------------------- building map GeoJSON
@@ -106,6 +115,7 @@ def test_write_pointcloud_map_writes_ply_and_las(tmp_path: Path, monkeypatch: py
 
 def rect_lonlat(e0: float, e1: float, n0: float, n1: float, holes=()) -> Polygon:
     """ENU rectangle (ground level) -> lon/lat [deg] polygon, with optional rectangular holes."""
+
     def ring(a0, a1, b0, b1):
         enu = np.array([[a0, b0, 0.0], [a1, b0, 0.0], [a1, b1, 0.0], [a0, b1, 0.0]])
         lla = ecef_to_lla(FRAME.to_ecef(enu))
@@ -115,11 +125,15 @@ def rect_lonlat(e0: float, e1: float, n0: float, n1: float, holes=()) -> Polygon
 
 
 def small_city() -> list[Building]:
-    return [Building(rect_lonlat(-60, -20, -50, 50), 25.0, True, name="west"),
-            Building(rect_lonlat(20, 60, -50, -5), 40.5, True, name="east_south"),
-            Building(rect_lonlat(20, 60, 5, 50, holes=[(30, 50, 15, 40)]), 18.0, True, name="east_court"),
-            Building(rect_lonlat(-60, 60, 80, 120), 62.0, True, name="north"),
-            Building(rect_lonlat(-20, 20, 55, 70), 12.0, True, base_m=8.0, name="deck")]
+    return [
+        Building(rect_lonlat(-60, -20, -50, 50), 25.0, True, name="west"),
+        Building(rect_lonlat(20, 60, -50, -5), 40.5, True, name="east_south"),
+        Building(
+            rect_lonlat(20, 60, 5, 50, holes=[(30, 50, 15, 40)]), 18.0, True, name="east_court"
+        ),
+        Building(rect_lonlat(-60, 60, 80, 120), 62.0, True, name="north"),
+        Building(rect_lonlat(-20, 20, 55, 70), 12.0, True, base_m=8.0, name="deck"),
+    ]
 
 
 def test_building_map_geojson_round_trip(tmp_path: Path) -> None:
@@ -127,7 +141,9 @@ def test_building_map_geojson_round_trip(tmp_path: Path) -> None:
     n = len(bmap)
     assert n == 5 and bmap.n_footprint_walls == len(bmap.walls)
     k = bmap.add_wall(np.array([0.0, -40.0]), np.array([0.0, 40.0]), -0.5, 15.0)
-    assert k == bmap.n_footprint_walls and len(bmap.walls) == k + 1  # the count is not moved by add_wall
+    assert (
+        k == bmap.n_footprint_walls and len(bmap.walls) == k + 1
+    )  # the count is not moved by add_wall
     path = write_building_map_geojson(bmap, tmp_path / "buildings_updated.geojson")
     assert path == tmp_path / "buildings_updated.geojson" and not list(tmp_path.glob(".*.tmp"))
 
@@ -140,11 +156,20 @@ def test_building_map_geojson_round_trip(tmp_path: Path) -> None:
     sources = [f["properties"]["source"] for f in doc["features"]]
     assert sources == ["map"] * n + ["lidar"]
     props = {f["properties"]["name"]: f["properties"] for f in doc["features"]}
-    assert props["west"]["height"] == pytest.approx(25.0, abs=0.01) and "min_height" not in props["west"]
+    assert (
+        props["west"]["height"] == pytest.approx(25.0, abs=0.01)
+        and "min_height" not in props["west"]
+    )
     assert props["deck"]["min_height"] == pytest.approx(8.0, abs=0.01)
     assert props["lidar_wall_0"]["wall_index"] == k
-    assert len(next(f for f in doc["features"] if f["properties"]["name"] == "east_court")
-               ["geometry"]["coordinates"]) == 2  # the courtyard stays a hole
+    assert (
+        len(
+            next(f for f in doc["features"] if f["properties"]["name"] == "east_court")["geometry"][
+                "coordinates"
+            ]
+        )
+        == 2
+    )  # the courtyard stays a hole
 
     back = BuildingMap.from_file(path, ORIGIN, use_cache=False)
     # the added wall comes back as a thin building of its own (the reader knows only buildings),
@@ -170,20 +195,29 @@ def test_building_map_geojson_from_simulated_city(tmp_path: Path) -> None:
     """The simulator's own city (relative heights, a deck) survives a map -> GeoJSON -> map trip."""
     from urbannav_gtsam.sim.city import procedural_city, write_city
 
-    boxes = [b for b in procedural_city(0) if b.name in ("canyon_south_0", "canyon_north_1", "deck", "east_0")]
+    boxes = [
+        b
+        for b in procedural_city(0)
+        if b.name in ("canyon_south_0", "canyon_north_1", "deck", "east_0")
+    ]
     src = write_city(tmp_path / "city.geojson", boxes, (LAT0, LON0, H0))
     bmap = BuildingMap.from_file(src, ORIGIN, use_cache=False)
     out = write_building_map_geojson(bmap, tmp_path / "out.geojson")
-    assert [f["properties"]["source"] for f in json.loads(out.read_text())["features"]] == ["map"] * len(bmap)
+    assert [f["properties"]["source"] for f in json.loads(out.read_text())["features"]] == [
+        "map"
+    ] * len(bmap)
     back = BuildingMap.from_file(out, ORIGIN, use_cache=False)
     assert len(back) == len(bmap) == 4
     np.testing.assert_allclose(back.top_z, bmap.top_z, atol=0.05)
     np.testing.assert_allclose(back.base_z, bmap.base_z, atol=0.05)
-    np.testing.assert_allclose([p.area for p in back.footprints_enu], [p.area for p in bmap.footprints_enu],
-                               rtol=0.01)
+    np.testing.assert_allclose(
+        [p.area for p in back.footprints_enu], [p.area for p in bmap.footprints_enu], rtol=0.01
+    )
 
 
-def test_write_outputs_writes_las_and_buildings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_write_outputs_writes_las_and_buildings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import urbannav_gtsam.lidar.pointcloud_map as pcm
     from urbannav_gtsam import pipeline
     from urbannav_gtsam.config import load_config
@@ -192,8 +226,15 @@ def test_write_outputs_writes_las_and_buildings(tmp_path: Path, monkeypatch: pyt
     from urbannav_gtsam.records import Estimate, GpsTime
     from urbannav_gtsam.results import write_outputs
 
-    est = [Estimate(GpsTime(2051, 46701.0 + t), FRAME.to_ecef(np.array([t, 0.0, 1.0])), np.zeros(3),
-                    np.ones(3)) for t in range(3)]
+    est = [
+        Estimate(
+            GpsTime(2051, 46701.0 + t),
+            FRAME.to_ecef(np.array([t, 0.0, 1.0])),
+            np.zeros(3),
+            np.ones(3),
+        )
+        for t in range(3)
+    ]
     ds = SyntheticDataset(n_epochs=3)
     ds.truth = None
     ds.origin_ecef_m = ORIGIN
@@ -202,10 +243,14 @@ def test_write_outputs_writes_las_and_buildings(tmp_path: Path, monkeypatch: pyt
     monkeypatch.setattr(pipeline, "open_scan_source", lambda p: [])
     bmap = BuildingMap(small_city(), ORIGIN)
     bmap.add_wall(np.array([0.0, -40.0]), np.array([0.0, 40.0]), 0.0, 15.0)
-    res = ReplayResult(est, est, lidar=SimpleNamespace(compass=None, mount_yaw_rad=0.0), building_map=bmap)
+    res = ReplayResult(
+        est, est, lidar=SimpleNamespace(compass=None, mount_yaw_rad=0.0), building_map=bmap
+    )
     write_outputs(res, ds, load_config("gnss_wls"), tmp_path / "run")
     out = tmp_path / "run"
-    assert laspy.read(out / "pointcloud_map.las").header.point_count == 0  # empty map: a valid empty LAS
+    assert (
+        laspy.read(out / "pointcloud_map.las").header.point_count == 0
+    )  # empty map: a valid empty LAS
     feats = json.loads((out / "buildings_updated.geojson").read_text())["features"]
     assert [f["properties"]["source"] for f in feats].count("lidar") == 1
     # without a building map there is no such file

@@ -31,18 +31,29 @@ def test_codec_round_trip_solves_the_same(short_flight, linear_motion) -> None:
     from urbannav_gtsam.estimator.remote import decode_job, encode_job
 
     cfg = load_config("gnss_fgo")
-    cfg.fgo.batch.final, cfg.fgo.batch.every_n_epochs, cfg.fgo.linear_motion = False, 0, linear_motion
-    est = Replay(open_dataset(short_flight, systems=tuple(cfg.gnss.systems)), cfg).run().estimators[0]
+    cfg.fgo.batch.final, cfg.fgo.batch.every_n_epochs, cfg.fgo.linear_motion = (
+        False,
+        0,
+        linear_motion,
+    )
+    est = (
+        Replay(open_dataset(short_flight, systems=tuple(cfg.gnss.systems)), cfg).run().estimators[0]
+    )
     est._refresh_values()
     kinds = {type(est.graph.at(i)).__name__ for i in range(est.graph.size())}
     assert {"PseudorangeFactor", "DopplerFactor"} <= kinds
     assert ("LinearContainerFactor" if linear_motion else "WnoaMotionFactorPoint3") in kinds
-    job = BatchJob(gtsam.NonlinearFactorGraph(est.graph), gtsam.Values(est._values), est.num_epochs - 1)
+    job = BatchJob(
+        gtsam.NonlinearFactorGraph(est.graph), gtsam.Values(est._values), est.num_epochs - 1
+    )
     back = decode_job(encode_job(job))
     assert back.graph.size() == job.graph.size()
     assert back.graph.error(back.initial) == pytest.approx(job.graph.error(job.initial), rel=1e-12)
     a, b = solve(job), solve(back)
-    d = max(np.linalg.norm(a.values.atPoint3(F.X(k)) - b.values.atPoint3(F.X(k))) for k in range(est.num_epochs))
+    d = max(
+        np.linalg.norm(a.values.atPoint3(F.X(k)) - b.values.atPoint3(F.X(k)))
+        for k in range(est.num_epochs)
+    )
     assert d < 1e-6 and a.iterations == b.iterations
 
 
@@ -70,7 +81,9 @@ def test_a_factor_that_does_not_round_trip_is_solved_locally(ray_local, caplog) 
 
     graph = gtsam.NonlinearFactorGraph()
     graph.add(F.position(F.X(0), np.zeros(3), np.eye(3)))
-    graph.add(F.between_point3(F.X(0), F.X(1), np.ones(3), np.eye(3) * 0.1, kernel="tukey", kernel_k=3.0))
+    graph.add(
+        F.between_point3(F.X(0), F.X(1), np.ones(3), np.eye(3) * 0.1, kernel="tukey", kernel_k=3.0)
+    )
     values = gtsam.Values()
     values.insert(F.X(0), np.full(3, 0.5))
     values.insert(F.X(1), np.array([2.0, 0.0, 1.0]))

@@ -76,14 +76,18 @@ def test_box_scans_lie_on_walls(box_map: BuildingMap, tmp_path: Path) -> None:
     assert "NOT recorded" in meta["provenance"]["note"] and "ray-cast" in meta["provenance"]["note"]
     w, t, p, y, g = read_poses(out)
     assert np.array_equal(w, [2051] * 3) and np.allclose(t, [x.tow for x in TIMES])
-    assert np.allclose(p, POSES, atol=1e-4) and np.allclose(y, YAWS) and np.allclose(g, 0.0, atol=1e-4)
+    assert (
+        np.allclose(p, POSES, atol=1e-4) and np.allclose(y, YAWS) and np.allclose(g, 0.0, atol=1e-4)
+    )
     top_z = float(box_map.top_z[0])
     for i, scan in enumerate(reader):
         q = to_enu(scan.points, POSES[i], YAWS[i])
         ground = np.abs(q[:, 2]) < 0.1
         on_box = box_distance(q, top_z) < 0.1
         assert len(q) > 1000 and ground.sum() > 1000
-        assert np.all(ground | on_box), f"scan {i}: {np.sum(~(ground | on_box))} points off the box and ground"
+        assert np.all(ground | on_box), (
+            f"scan {i}: {np.sum(~(ground | on_box))} points off the box and ground"
+        )
         assert (on_box & ~ground).sum() > 500  # every pose sees the box
     # straight ahead (azimuth column 0, beam nearest 0 deg elevation) at yaw 90 deg: the box's south
     # wall (N = -10), 20 m north of the sensor at (20, -30)
@@ -97,14 +101,25 @@ def test_box_scans_lie_on_walls(box_map: BuildingMap, tmp_path: Path) -> None:
 
 def test_ground_option_and_determinism(box_map: BuildingMap, tmp_path: Path) -> None:
     a = raycast_scans(box_map, TIMES, POSES, YAWS, tmp_path / "a", model=MODEL, seed=3)
-    b = raycast_scans(box_map, ([2051] * 3, [x.tow for x in TIMES]), POSES, YAWS, tmp_path / "b",
-                      model=MODEL, seed=3)
+    b = raycast_scans(
+        box_map,
+        ([2051] * 3, [x.tow for x in TIMES]),
+        POSES,
+        YAWS,
+        tmp_path / "b",
+        model=MODEL,
+        seed=3,
+    )
     for f in sorted(p.name for p in a.iterdir()):
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
     # one plane far below: no ground returns, so every point is on the box (walls extend underground)
-    far = raycast_scans(box_map, TIMES, POSES, YAWS, tmp_path / "far", model=MODEL, ground_z_m=-500.0)
+    far = raycast_scans(
+        box_map, TIMES, POSES, YAWS, tmp_path / "far", model=MODEL, ground_z_m=-500.0
+    )
     for i, scan in enumerate(SimScanReader(far)):
-        assert np.all(box_distance(to_enu(scan.points, POSES[i], YAWS[i]), float(box_map.top_z[0])) < 0.1)
+        assert np.all(
+            box_distance(to_enu(scan.points, POSES[i], YAWS[i]), float(box_map.top_z[0])) < 0.1
+        )
     with pytest.raises(ValueError):
         raycast_scans(box_map, TIMES, POSES[:2], YAWS, tmp_path / "bad")
 
@@ -115,15 +130,20 @@ def _fake_dataset(tmp_path: Path, box_map: BuildingMap) -> types.SimpleNamespace
     folder = tmp_path / "fake_drive"
     (folder / "groundtruth").mkdir(parents=True)
     t0 = GpsTime(2051, 1000.0)
-    unix0 = t0.total_seconds + 315964800.0 - 18.0 + 2.75  # inverse of SimulatedCompass' time conversion
+    unix0 = (
+        t0.total_seconds + 315964800.0 - 18.0 + 2.75
+    )  # inverse of SimulatedCompass' time conversion
     qz, qw = math.sin(math.radians(48.0) / 2), math.cos(math.radians(48.0) / 2)
-    rows = [f"{unix0 + k:.3f} 0 {k} 0 0 0 {qz:.9f} {qw:.9f}" for k in range(-1, 8)]  # from 1 s before
+    rows = [
+        f"{unix0 + k:.3f} 0 {k} 0 0 0 {qz:.9f} {qw:.9f}" for k in range(-1, 8)
+    ]  # from 1 s before
     (folder / "groundtruth" / "span_cpt_local_tum.txt").write_text("\n".join(rows) + "\n")
     times = [t0.add(float(k)) for k in range(7)]
     enu = np.column_stack([np.full(7, 20.0), -40.0 + np.arange(7.0), np.full(7, 1.9)])
     truth = Truth(times, box_map.frame.to_ecef(enu), source="fake")
-    return types.SimpleNamespace(name="fake_drive", path=folder, truth=truth, buildings=None,
-                                 lidar_mount_yaw_deg=1.0)
+    return types.SimpleNamespace(
+        name="fake_drive", path=folder, truth=truth, buildings=None, lidar_mount_yaw_deg=1.0
+    )
 
 
 def test_truth_scans_cache_and_mount_yaw(box_map: BuildingMap, tmp_path: Path, monkeypatch) -> None:
@@ -168,9 +188,13 @@ def tst():
 
     ds = open_dataset(root / TST)
     # as pipeline.make_nlos_stage builds it (TST heights: HK MSL, -3 m to the ellipsoid)
-    bmap = BuildingMap.from_file(ds.buildings, ds.origin_ecef_m, height_offset_m=-3.0,
-                                 ground_height_m=ds.building_ground_height_m,
-                                 crop_radius_m=NlosConfig().crop_radius_m)
+    bmap = BuildingMap.from_file(
+        ds.buildings,
+        ds.origin_ecef_m,
+        height_offset_m=-3.0,
+        ground_height_m=ds.building_ground_height_m,
+        crop_radius_m=NlosConfig().crop_radius_m,
+    )
     return ds, bmap
 
 
@@ -195,7 +219,11 @@ def test_tst_first_30_s(tst, tmp_path: Path) -> None:
         d = bmap.scene.compute_distance(o3d.core.Tensor(q[building].astype(np.float32))).numpy()
         worst = max(worst, float(d.max()) if d.size else 0.0)
     n_points, n_building = np.array(n_points), np.array(n_building)
-    print(f"TST first 30 s: points/scan median {np.median(n_points):.0f} (buildings "
-          f"{np.median(n_building):.0f}), worst distance to the mesh {worst:.3f} m")
-    assert np.mean(n_points > 1000) > 0.9 and np.mean(n_building > 1000) > 0.9  # a dense urban canyon
+    print(
+        f"TST first 30 s: points/scan median {np.median(n_points):.0f} (buildings "
+        f"{np.median(n_building):.0f}), worst distance to the mesh {worst:.3f} m"
+    )
+    assert (
+        np.mean(n_points > 1000) > 0.9 and np.mean(n_building > 1000) > 0.9
+    )  # a dense urban canyon
     assert worst < 0.2

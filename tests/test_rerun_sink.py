@@ -27,7 +27,9 @@ def _verify(path) -> None:
     exe = shutil.which("rerun")
     if exe is None:
         pytest.skip("the `rerun` executable is not on PATH: cannot run `rerun rrd verify`")
-    proc = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60, check=False
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
@@ -35,7 +37,9 @@ def _entities(path) -> str:
     exe = shutil.which("rerun")
     if exe is None:
         return ""
-    return subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=60, check=False).stdout
+    return subprocess.run(
+        [exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=60, check=False
+    ).stdout
 
 
 def _cfg():
@@ -52,9 +56,18 @@ def test_replay_records_a_valid_rrd(tmp_path) -> None:
     assert path.is_file() and path.stat().st_size > 0
     _verify(path)
     text = _entities(path)
-    for entity in ("world/truth", "world/receiver", "world/receiver/sigma", "world/receiver/satellites",
-                   "world/online", "world/gnss_only", "world/smoothed", "plots/error_2d_m", "plots/satellites_used",
-                   "plots/step_time_ms"):
+    for entity in (
+        "world/truth",
+        "world/receiver",
+        "world/receiver/sigma",
+        "world/receiver/satellites",
+        "world/online",
+        "world/gnss_only",
+        "world/smoothed",
+        "plots/error_2d_m",
+        "plots/satellites_used",
+        "plots/step_time_ms",
+    ):
         assert entity in text, entity
     assert "world/buildings" not in text  # no map
     assert "world/lidar" not in text and "world/pointcloud_map" not in text  # no LiDAR
@@ -87,7 +100,9 @@ def test_unavailable_live_viewer_is_a_warning(tmp_path, monkeypatch, caplog) -> 
     with caplog.at_level(logging.WARNING, logger="urbannav_gtsam.viz"):
         Replay(SyntheticDataset(n_epochs=10), _cfg(), sinks=[sink]).run()
     assert not sink.live
-    assert any("--rerun-save" in r.getMessage() and "`rerun`" in r.getMessage() for r in caplog.records)
+    assert any(
+        "--rerun-save" in r.getMessage() and "`rerun`" in r.getMessage() for r in caplog.records
+    )
     _verify(path)
 
     sink = RerunSink(spawn=True)  # nowhere to log to: disabled, the replay still runs
@@ -100,7 +115,9 @@ def test_cli_replay_rerun_save(tmp_path) -> None:
     from urbannav_gtsam.cli import app
 
     rrd, out = tmp_path / "X.rrd", tmp_path / "out"
-    result = CliRunner().invoke(app, ["replay", "--rerun-save", str(rrd), "--out", str(out), "--no-progress"])
+    result = CliRunner().invoke(
+        app, ["replay", "--rerun-save", str(rrd), "--out", str(out), "--no-progress"]
+    )
     assert result.exit_code == 0, result.output
     assert rrd.is_file() and rrd.stat().st_size > 0
     assert (out / "trajectory.csv").is_file()
@@ -162,14 +179,35 @@ def _view(k: int, record, rng=np.random.default_rng(7)):
     if k % 6 == 1:  # nothing but the sensor
         return LidarView(record.estimate.pos_ecef_m, reason="no scan")
     if k % 6 == 3:  # empty arrays, and a sensor position of None
-        return LidarView(None, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), None, "no walls")
+        return LidarView(
+            None,
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros(0),
+            None,
+            "no walls",
+        )
     return LidarView(record.estimate.pos_ecef_m, scan, walls, parts, weights, best)
 
 
 def _match_rows(path) -> list[str]:
     """The ``world/lidar/match`` position cells of the temporal chunks (``rerun rrd print -vvv``)."""
-    text = subprocess.run([shutil.which("rerun"), "rrd", "print", "-vvv", "--entity", "/world/lidar/match", str(path)],
-                          capture_output=True, text=True, timeout=60, check=False).stdout
+    text = subprocess.run(
+        [
+            shutil.which("rerun"),
+            "rrd",
+            "print",
+            "-vvv",
+            "--entity",
+            "/world/lidar/match",
+            str(path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    ).stdout
     return re.findall(r"PT[\d.]+S\s*┆\s*(\[.*?\])\s*│", text)
 
 
@@ -180,8 +218,14 @@ def test_replay_with_lidar_views_records_a_valid_rrd(tmp_path) -> None:
     assert len(res.estimates) == 30
     _verify(path)
     text = _entities(path)
-    for entity in ("world/lidar/scan", "world/lidar/walls", "world/lidar/particles", "world/lidar/match",
-                   "plots/wall_points", "world/receiver"):
+    for entity in (
+        "world/lidar/scan",
+        "world/lidar/walls",
+        "world/lidar/particles",
+        "world/lidar/match",
+        "plots/wall_points",
+        "world/receiver",
+    ):
         assert entity in text, entity
     assert "world/pointcloud_map" not in text  # no raw scans, no LiDAR inputs
     rows = _match_rows(path)
@@ -219,8 +263,14 @@ def test_lidar_points_are_placed_at_the_sensor_strided_and_finite(tmp_path) -> N
     walls = np.array([[1.0, 2.0, 3.0], [np.nan, 0.0, 0.0], [4.0, 5.0, np.inf]])
     parts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [np.nan, 1.0, 0.0], [2.0, 0.0, 0.0]])
     r0 = records[0]
-    r0.lidar = LidarView(r0.estimate.pos_ecef_m, scan, walls, parts, np.array([0.1, 0.4, 0.3, 0.2]),
-                         np.array([0.5, -0.5, 0.0]))
+    r0.lidar = LidarView(
+        r0.estimate.pos_ecef_m,
+        scan,
+        walls,
+        parts,
+        np.array([0.1, 0.4, 0.3, 0.2]),
+        np.array([0.5, -0.5, 0.0]),
+    )
     sink.on_epoch(r0)
     sensor = sink._frame.to_enu(r0.estimate.pos_ecef_m)
     got = sink._l_scan[0]
@@ -237,8 +287,14 @@ def test_lidar_points_are_placed_at_the_sensor_strided_and_finite(tmp_path) -> N
     # no view, a view of Nones, malformed and all-NaN arrays: empty rows, never an error
     records[1].lidar = None
     records[2].lidar = LidarView(None)
-    records[3].lidar = LidarView(np.full(3, np.nan), np.ones((5, 2)), np.full((4, 3), np.nan),
-                                 np.ones((3, 3)), np.ones(2), np.array([np.nan, 0.0, 0.0]))
+    records[3].lidar = LidarView(
+        np.full(3, np.nan),
+        np.ones((5, 2)),
+        np.full((4, 3), np.nan),
+        np.ones((3, 3)),
+        np.ones(2),
+        np.array([np.nan, 0.0, 0.0]),
+    )
     for r in records[1:4]:
         sink.on_epoch(r)
     assert [len(x) for x in sink._l_scan] == [len(got), 0, 0, 0]
@@ -326,8 +382,10 @@ def test_pointcloud_map_is_logged_at_the_end(tmp_path) -> None:
 def test_pointcloud_map_failure_is_a_warning(tmp_path, caplog) -> None:
     with caplog.at_level(logging.WARNING, logger="urbannav_gtsam.viz"):
         path = _map_replay(tmp_path, _Heading(fail=True), "broken")
-    assert any("point-cloud map not logged" in r.getMessage() and "compass broken" in r.getMessage()
-               for r in caplog.records)
+    assert any(
+        "point-cloud map not logged" in r.getMessage() and "compass broken" in r.getMessage()
+        for r in caplog.records
+    )
     _verify(path)
     text = _entities(path)
     assert "world/pointcloud_map" not in text and "world/smoothed" in text

@@ -22,7 +22,9 @@ def _header(shared_data: Path) -> bytes:
 def test_a_file_above_the_size_limit_is_refused_unread(tmp_path):
     big = tmp_path / "huge.obs"
     with big.open("wb") as f:  # sparse: 3 GB on paper, nothing on disk
-        f.write(b"     3.03           OBSERVATION DATA    M: Mixed            RINEX VERSION / TYPE\n")
+        f.write(
+            b"     3.03           OBSERVATION DATA    M: Mixed            RINEX VERSION / TYPE\n"
+        )
         f.truncate(3 * 1024**3)
     t0 = time.perf_counter()
     with pytest.raises(RinexError, match="larger than the 128 MB"):
@@ -39,7 +41,11 @@ def test_a_line_without_end_is_refused_at_once(tmp_path, shared_data):
 
 
 def test_the_first_bad_line_stops_the_scan(tmp_path, shared_data):
-    obs = (shared_data / TST / "gnss" / "COM3_190428_124409.obs").read_bytes().splitlines(keepends=True)
+    obs = (
+        (shared_data / TST / "gnss" / "COM3_190428_124409.obs")
+        .read_bytes()
+        .splitlines(keepends=True)
+    )
     end = next(i for i, ln in enumerate(obs) if b"END OF HEADER" in ln)
     bad = obs[: end + 3] + [b"this is not RINEX\n"] + obs[end + 3 :] * 3
     p = tmp_path / "bad.obs"
@@ -52,6 +58,10 @@ def test_the_first_bad_line_stops_the_scan(tmp_path, shared_data):
 def test_streamed_scan_reads_the_real_files(shared_data):
     gnss = shared_data / TST / "gnss"
     hdr, dropped = rinex._validate(gnss / "COM3_190428_124409.obs", "obs", False)
-    assert hdr.first_epoch[:4] == (2019, 4, 28, 12) and hdr.last_epoch[:5] == (2019, 4, 28, 13, 13) and not dropped
+    assert (
+        hdr.first_epoch[:4] == (2019, 4, 28, 12)
+        and hdr.last_epoch[:5] == (2019, 4, 28, 13, 13)
+        and not dropped
+    )
     for nav in ("hksc1180.19n", "hksc1180.19b"):
         rinex._validate(gnss / nav, "nav", False)

@@ -53,27 +53,40 @@ def write_pcd(path: Path, pts: np.ndarray, mode: str = "binary", points: int | N
     """PCD with fields x y z intensity and a 2-byte padding field ``_`` (binary) / a ring count."""
     n = len(pts)
     inten = np.arange(n, dtype=np.float32)
-    head = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity ring\n"
-            "SIZE 4 4 4 4 2\nTYPE F F F F U\nCOUNT 1 1 1 1 1\n"
-            f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n if points is None else points}\n"
-            f"DATA {mode}\n")
+    head = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity ring\n"
+        "SIZE 4 4 4 4 2\nTYPE F F F F U\nCOUNT 1 1 1 1 1\n"
+        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n if points is None else points}\n"
+        f"DATA {mode}\n"
+    )
     if mode == "ascii":
-        body = "".join(f"{x!r} {y!r} {z!r} {i:g} {k % 32}\n" for k, ((x, y, z), i) in
-                       enumerate(zip(pts.tolist(), inten.tolist(), strict=True))).encode()
+        body = "".join(
+            f"{x!r} {y!r} {z!r} {i:g} {k % 32}\n"
+            for k, ((x, y, z), i) in enumerate(zip(pts.tolist(), inten.tolist(), strict=True))
+        ).encode()
     else:
-        rec = np.zeros(n, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4"), ("r", "<u2")]))
+        rec = np.zeros(
+            n, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4"), ("r", "<u2")])
+        )
         rec["x"], rec["y"], rec["z"], rec["i"], rec["r"] = *pts.T, inten, np.arange(n) % 32
         body = rec.tobytes()
     path.write_bytes(head.encode() + body)
     return path
 
 
-def write_ply(path: Path, pts: np.ndarray, fmt: str = "binary_little_endian", faces: bool = True,
-              count: int | None = None) -> Path:
+def write_ply(
+    path: Path,
+    pts: np.ndarray,
+    fmt: str = "binary_little_endian",
+    faces: bool = True,
+    count: int | None = None,
+) -> Path:
     """PLY: vertex (double x, uchar red, float y, float z, int id) then an optional face list."""
     n = len(pts)
-    head = (f"ply\nformat {fmt} 1.0\ncomment written by test_scan_files\nelement vertex {n if count is None else count}\n"
-            "property double x\nproperty uchar red\nproperty float y\nproperty float z\nproperty int id\n")
+    head = (
+        f"ply\nformat {fmt} 1.0\ncomment written by test_scan_files\nelement vertex {n if count is None else count}\n"
+        "property double x\nproperty uchar red\nproperty float y\nproperty float z\nproperty int id\n"
+    )
     if faces:
         head += "element face 1\nproperty list uchar int vertex_indices\n"
     head += "end_header\n"
@@ -82,9 +95,18 @@ def write_ply(path: Path, pts: np.ndarray, fmt: str = "binary_little_endian", fa
         body = (body + ("3 0 1 2\n" if faces else "")).encode()
     else:
         e = "<" if fmt == "binary_little_endian" else ">"
-        rec = np.zeros(n, np.dtype([("x", e + "f8"), ("red", "u1"), ("y", e + "f4"), ("z", e + "f4"), ("id", e + "i4")]))
+        rec = np.zeros(
+            n,
+            np.dtype(
+                [("x", e + "f8"), ("red", "u1"), ("y", e + "f4"), ("z", e + "f4"), ("id", e + "i4")]
+            ),
+        )
         rec["x"], rec["y"], rec["z"], rec["red"], rec["id"] = *pts.T, 7, np.arange(n)
-        body = rec.tobytes() + (np.array([3], "u1").tobytes() + np.array([0, 1, 2], e + "i4").tobytes() if faces else b"")
+        body = rec.tobytes() + (
+            np.array([3], "u1").tobytes() + np.array([0, 1, 2], e + "i4").tobytes()
+            if faces
+            else b""
+        )
     path.write_bytes(head.encode() + body)
     return path
 
@@ -103,7 +125,9 @@ FORMATS = {
     "ply_ascii": lambda p, x: write_ply(p / "s.ply", x, "ascii"),
     "ply_binary_le": lambda p, x: write_ply(p / "s.ply", x, "binary_little_endian"),
     "ply_binary_be": lambda p, x: write_ply(p / "s.ply", x, "binary_big_endian"),
-    "ply_binary_le_no_faces": lambda p, x: write_ply(p / "s.ply", x, "binary_little_endian", faces=False),
+    "ply_binary_le_no_faces": lambda p, x: write_ply(
+        p / "s.ply", x, "binary_little_endian", faces=False
+    ),
     "kitti_bin": lambda p, x: write_bin(p / "s.bin", x),
 }
 
@@ -164,41 +188,75 @@ def test_truncated_binary(tmp_path: Path) -> None:
 
 
 def test_header_lies_about_the_count(tmp_path: Path) -> None:
-    raises(write_pcd(tmp_path / "a.pcd", PTS, "binary", points=19), "POINTS 19 != WIDTH 20", line=10)
+    raises(
+        write_pcd(tmp_path / "a.pcd", PTS, "binary", points=19), "POINTS 19 != WIDTH 20", line=10
+    )
     p = tmp_path / "b.pcd"
-    p.write_bytes(write_pcd(p, PTS).read_bytes().replace(b"WIDTH 20", b"WIDTH 25").replace(b"POINTS 20", b"POINTS 25"))
+    p.write_bytes(
+        write_pcd(p, PTS)
+        .read_bytes()
+        .replace(b"WIDTH 20", b"WIDTH 25")
+        .replace(b"POINTS 20", b"POINTS 25")
+    )
     raises(p, "truncated", "25 points")
-    p.write_bytes(write_pcd(p, PTS).read_bytes().replace(b"WIDTH 20", b"WIDTH 15").replace(b"POINTS 20", b"POINTS 15"))
+    p.write_bytes(
+        write_pcd(p, PTS)
+        .read_bytes()
+        .replace(b"WIDTH 20", b"WIDTH 15")
+        .replace(b"POINTS 20", b"POINTS 15")
+    )
     raises(p, "after the 15 points")
     a = tmp_path / "c.pcd"
-    a.write_bytes(write_pcd(a, PTS, "ascii").read_bytes().replace(b"WIDTH 20", b"WIDTH 30").replace(b"POINTS 20", b"POINTS 30"))
+    a.write_bytes(
+        write_pcd(a, PTS, "ascii")
+        .read_bytes()
+        .replace(b"WIDTH 20", b"WIDTH 30")
+        .replace(b"POINTS 20", b"POINTS 30")
+    )
     raises(a, "only 20 of the 30 points")
-    raises(write_ply(tmp_path / "d.ply", PTS, "ascii", faces=False, count=10), "more data lines than the 10", line=21)
-    raises(write_ply(tmp_path / "e.ply", PTS, "binary_little_endian", faces=False, count=30), "truncated")
+    raises(
+        write_ply(tmp_path / "d.ply", PTS, "ascii", faces=False, count=10),
+        "more data lines than the 10",
+        line=21,
+    )
+    raises(
+        write_ply(tmp_path / "e.ply", PTS, "binary_little_endian", faces=False, count=30),
+        "truncated",
+    )
 
 
 def test_huge_declared_count_is_refused_before_allocating(tmp_path: Path) -> None:
     p = tmp_path / "huge.pcd"
-    p.write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 4000000000\nHEIGHT 1\nPOINTS 4000000000\nDATA binary\n")
+    p.write_text(
+        "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 4000000000\nHEIGHT 1\nPOINTS 4000000000\nDATA binary\n"
+    )
     raises(p, "WIDTH", "not an integer in [0, 50000000]", line=4)
     q = tmp_path / "huge.ply"
-    q.write_text("ply\nformat binary_little_endian 1.0\nelement vertex 999999999999\nproperty float x\nend_header\n")
+    q.write_text(
+        "ply\nformat binary_little_endian 1.0\nelement vertex 999999999999\nproperty float x\nend_header\n"
+    )
     raises(q, "not an integer", line=3)
     wide = tmp_path / "wide.pcd"  # 4000 fields x 8 bytes x COUNT 10000: a 320 MB record
     f = 4003
-    wide.write_text(f"FIELDS x y z {' '.join(f'f{k}' for k in range(f - 3))}\nSIZE {' 8' * f}\nTYPE {' F' * f}\n"
-                    f"COUNT 1 1 1{' 10000' * (f - 3)}\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n")
+    wide.write_text(
+        f"FIELDS x y z {' '.join(f'f{k}' for k in range(f - 3))}\nSIZE {' 8' * f}\nTYPE {' F' * f}\n"
+        f"COUNT 1 1 1{' 10000' * (f - 3)}\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n"
+    )
     raises(wide, "points of more than 1048576 bytes", line=4)
 
 
 def test_non_ascii_comments_are_accepted(tmp_path: Path) -> None:
     p = tmp_path / "c.pcd"
-    p.write_bytes("# écrit à la main\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\n"
-                  "DATA ascii\n1 2 3\n".encode())
+    p.write_bytes(
+        "# écrit à la main\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\n"
+        "DATA ascii\n1 2 3\n".encode()
+    )
     np.testing.assert_array_equal(read_scan_file(p), [[1, 2, 3]])
     q = tmp_path / "c.ply"
-    q.write_bytes("ply\nformat ascii 1.0\ncomment José\nelement vertex 1\nproperty float x\nproperty float y\n"
-                  "property float z\nend_header\n1 2 3\n".encode())
+    q.write_bytes(
+        "ply\nformat ascii 1.0\ncomment José\nelement vertex 1\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n1 2 3\n".encode()
+    )
     np.testing.assert_array_equal(read_scan_file(q), [[1, 2, 3]])
 
 
@@ -206,20 +264,30 @@ def test_garbage_header(tmp_path: Path) -> None:
     g = bytes(RNG.integers(0, 256, 500, dtype=np.uint8))
     (tmp_path / "g.pcd").write_bytes(b"hello world\n" + g)
     raises(tmp_path / "g.pcd", "unknown PCD header keyword 'hello'", line=1)
-    (tmp_path / "g.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nbogus\n")
+    (tmp_path / "g.ply").write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nbogus\n"
+    )
     raises(tmp_path / "g.ply", "invalid or misplaced", line=5)
     (tmp_path / "h.ply").write_bytes(g)
     raises(tmp_path / "h.ply")
     (tmp_path / "n.pcd").write_bytes(b"FIELDS x y z\nSIZE 4 4\xff\n")
     raises(tmp_path / "n.pcd", "non-ASCII", line=2)
-    (tmp_path / "m.pcd").write_bytes(b"FIELDS x y\nSIZE 4 4\nTYPE F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n")
+    (tmp_path / "m.pcd").write_bytes(
+        b"FIELDS x y\nSIZE 4 4\nTYPE F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n"
+    )
     raises(tmp_path / "m.pcd", "must hold x, y and z", line=1)
-    (tmp_path / "s.pcd").write_bytes(b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n")
+    (tmp_path / "s.pcd").write_bytes(
+        b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n"
+    )
     raises(tmp_path / "s.pcd", "TYPE has 2 values, expected 3", line=3)
-    (tmp_path / "d.pcd").write_bytes(b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n"[:-12])
+    (tmp_path / "d.pcd").write_bytes(
+        b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n"[:-12]
+    )
     raises(tmp_path / "d.pcd", "ends inside the header")
-    (tmp_path / "v.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty int x\nproperty float y\n"
-                                     b"property float z\nend_header\n1 2 3\n")
+    (tmp_path / "v.ply").write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty int x\nproperty float y\n"
+        b"property float z\nend_header\n1 2 3\n"
+    )
     raises(tmp_path / "v.ply", "float/double x, y, z")
 
 
@@ -271,28 +339,57 @@ def _typestore():
     return get_typestore(Stores.ROS1_NOETIC)
 
 
-def make_cloud(ts, pts: np.ndarray, stamp: float, *, f64: bool = False, big: bool = False, pad_row: int = 0,
-               fields: str = "xyz"):
+def make_cloud(
+    ts,
+    pts: np.ndarray,
+    stamp: float,
+    *,
+    f64: bool = False,
+    big: bool = False,
+    pad_row: int = 0,
+    fields: str = "xyz",
+):
     """A PointCloud2 (height 2 if the point count is even) with an intensity field between y and z."""
     T = ts.types
     e, f = (">" if big else "<"), ("f8" if f64 else "f4")
-    dt = np.dtype({"names": ["x", "y", "i", "z"], "formats": [e + f, e + f, e + "f4", e + f],
-                   "offsets": [0, 8, 16, 20] if f64 else [0, 4, 8, 12], "itemsize": 32 if f64 else 20})
+    dt = np.dtype(
+        {
+            "names": ["x", "y", "i", "z"],
+            "formats": [e + f, e + f, e + "f4", e + f],
+            "offsets": [0, 8, 16, 20] if f64 else [0, 4, 8, 12],
+            "itemsize": 32 if f64 else 20,
+        }
+    )
     h = 2 if len(pts) % 2 == 0 else 1
     w = len(pts) // h
     rec = np.zeros(len(pts), dt)
     rec["x"], rec["y"], rec["z"], rec["i"] = *pts.T, 1.0
-    rows = [rec[r * w:(r + 1) * w].tobytes() + b"\0" * pad_row for r in range(h)]
-    kind = T["sensor_msgs/msg/PointField"].FLOAT64 if f64 else T["sensor_msgs/msg/PointField"].FLOAT32
-    pf = [T["sensor_msgs/msg/PointField"](name=n, offset=dt.fields[n][1], datatype=kind if n != "i" else 7, count=1)
-          for n in ("x", "y", "i", "z") if n in fields or n == "i"]
+    rows = [rec[r * w : (r + 1) * w].tobytes() + b"\0" * pad_row for r in range(h)]
+    kind = (
+        T["sensor_msgs/msg/PointField"].FLOAT64 if f64 else T["sensor_msgs/msg/PointField"].FLOAT32
+    )
+    pf = [
+        T["sensor_msgs/msg/PointField"](
+            name=n, offset=dt.fields[n][1], datatype=kind if n != "i" else 7, count=1
+        )
+        for n in ("x", "y", "i", "z")
+        if n in fields or n == "i"
+    ]
     sec = int(stamp)
     time = T["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp - sec) * 1e9))
     seq = {"seq": 0} if "seq" in T["std_msgs/msg/Header"].__dataclass_fields__ else {}  # ROS1 only
     header = T["std_msgs/msg/Header"](**seq, stamp=time, frame_id="velodyne")
-    return T["sensor_msgs/msg/PointCloud2"](header=header, height=h, width=w, fields=pf, is_bigendian=big,
-                                            point_step=dt.itemsize, row_step=dt.itemsize * w + pad_row,
-                                            data=np.frombuffer(b"".join(rows), np.uint8), is_dense=False)
+    return T["sensor_msgs/msg/PointCloud2"](
+        header=header,
+        height=h,
+        width=w,
+        fields=pf,
+        is_bigendian=big,
+        point_step=dt.itemsize,
+        row_step=dt.itemsize * w + pad_row,
+        data=np.frombuffer(b"".join(rows), np.uint8),
+        is_dense=False,
+    )
 
 
 def write_bag(path: Path, clouds: dict[str, list], strings: bool = True) -> Path:
@@ -302,18 +399,35 @@ def write_bag(path: Path, clouds: dict[str, list], strings: bool = True) -> Path
     with Writer(path) as w:
         if strings:
             c = w.add_connection("/status", "std_msgs/msg/String", typestore=ts)
-            w.write(c, int(T0_UNIX * 1e9), ts.serialize_ros1(ts.types["std_msgs/msg/String"](data="ok"), "std_msgs/msg/String"))
+            w.write(
+                c,
+                int(T0_UNIX * 1e9),
+                ts.serialize_ros1(
+                    ts.types["std_msgs/msg/String"](data="ok"), "std_msgs/msg/String"
+                ),
+            )
         for topic, msgs in clouds.items():
             c = w.add_connection(topic, "sensor_msgs/msg/PointCloud2", typestore=ts)
             for k, m in enumerate(msgs):
-                w.write(c, int(T0_UNIX * 1e9) + k * 100_000_000, ts.serialize_ros1(m, "sensor_msgs/msg/PointCloud2"))
+                w.write(
+                    c,
+                    int(T0_UNIX * 1e9) + k * 100_000_000,
+                    ts.serialize_ros1(m, "sensor_msgs/msg/PointCloud2"),
+                )
     return path
 
 
 def test_ros1_bag_round_trip(tmp_path: Path) -> None:
     ts = _typestore()
-    bag = write_bag(tmp_path / "drive.bag", {"/velodyne_points": [make_cloud(ts, PTS, T0_UNIX),
-                                                                  make_cloud(ts, pts_with_nan(), T0_UNIX + 0.1)]})
+    bag = write_bag(
+        tmp_path / "drive.bag",
+        {
+            "/velodyne_points": [
+                make_cloud(ts, PTS, T0_UNIX),
+                make_cloud(ts, pts_with_nan(), T0_UNIX + 0.1),
+            ]
+        },
+    )
     src = open_scan_source(bag)
     assert isinstance(src, BagScans) and isinstance(src, ScanSource) and len(src) == 2
     scans = list(src)
@@ -336,7 +450,9 @@ def test_ros2_bag_round_trip(tmp_path: Path) -> None:
         c = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=ts)
         for k in range(2):
             msg = make_cloud(ts, PTS + k, T0_UNIX + k)
-            w.write(c, int((T0_UNIX + k) * 1e9), ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
+            w.write(
+                c, int((T0_UNIX + k) * 1e9), ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2")
+            )
     src = open_scan_source(folder)
     assert isinstance(src, BagScans)
     scans = list(src)
@@ -347,7 +463,9 @@ def test_ros2_bag_round_trip(tmp_path: Path) -> None:
 def test_cloud_layouts_float64_big_endian_row_padding() -> None:
     ts = _typestore()
     for f64, big, pad in ((False, False, 0), (True, False, 0), (False, True, 3), (True, True, 8)):
-        np.testing.assert_array_equal(cloud_xyz(make_cloud(ts, PTS, T0_UNIX, f64=f64, big=big, pad_row=pad)), PTS)
+        np.testing.assert_array_equal(
+            cloud_xyz(make_cloud(ts, PTS, T0_UNIX, f64=f64, big=big, pad_row=pad)), PTS
+        )
 
 
 def test_bag_errors(tmp_path: Path) -> None:
@@ -355,15 +473,24 @@ def test_bag_errors(tmp_path: Path) -> None:
     no_clouds = write_bag(tmp_path / "strings.bag", {})
     with pytest.raises(ScanFileError, match=r"no.*PointCloud2|0 sensor_msgs") as exc:
         open_scan_source(no_clouds)
-    assert str(exc.value).startswith(str(no_clouds)) and "/status (std_msgs/msg/String)" in str(exc.value)
+    assert str(exc.value).startswith(str(no_clouds)) and "/status (std_msgs/msg/String)" in str(
+        exc.value
+    )
     bag = write_bag(tmp_path / "a.bag", {"/velodyne_points": [make_cloud(ts, PTS, T0_UNIX)]})
     with pytest.raises(ScanFileError) as exc:
         read_bag_scans(bag, "/points_raw")
     msg = str(exc.value)
-    assert msg.startswith(str(bag)) and "'/points_raw'" in msg and "/velodyne_points (sensor_msgs/msg/PointCloud2)" in msg
+    assert (
+        msg.startswith(str(bag))
+        and "'/points_raw'" in msg
+        and "/velodyne_points (sensor_msgs/msg/PointCloud2)" in msg
+    )
     with pytest.raises(ScanFileError, match="not a PointCloud2 topic"):
         read_bag_scans(bag, "/status")
-    two = write_bag(tmp_path / "two.bag", {"/a": [make_cloud(ts, PTS, T0_UNIX)], "/b": [make_cloud(ts, PTS, T0_UNIX)]})
+    two = write_bag(
+        tmp_path / "two.bag",
+        {"/a": [make_cloud(ts, PTS, T0_UNIX)], "/b": [make_cloud(ts, PTS, T0_UNIX)]},
+    )
     with pytest.raises(ScanFileError, match="2 sensor_msgs/msg/PointCloud2 topics, pass topic="):
         read_bag_scans(two)
     assert len(list(read_bag_scans(two, "/b"))) == 1
@@ -381,12 +508,20 @@ def test_bag_skips_bad_and_out_of_order_messages(tmp_path: Path, caplog) -> None
     ts = _typestore()
     bad = make_cloud(ts, PTS, T0_UNIX + 0.1)
     bad.data = bad.data[:-7]  # truncated point data
-    msgs = [make_cloud(ts, PTS, T0_UNIX), bad, make_cloud(ts, PTS, T0_UNIX - 5), make_cloud(ts, PTS, T0_UNIX + 0.2)]
+    msgs = [
+        make_cloud(ts, PTS, T0_UNIX),
+        bad,
+        make_cloud(ts, PTS, T0_UNIX - 5),
+        make_cloud(ts, PTS, T0_UNIX + 0.2),
+    ]
     src = BagScans(write_bag(tmp_path / "b.bag", {"/p": msgs}))
     with caplog.at_level(logging.WARNING, logger="urbannav_gtsam.lidar"):
         scans = list(src)
     assert len(scans) == 2 and src.skipped == 2
-    assert any("message 1 skipped" in r.getMessage() and "truncated" in r.getMessage() for r in caplog.records)
+    assert any(
+        "message 1 skipped" in r.getMessage() and "truncated" in r.getMessage()
+        for r in caplog.records
+    )
 
 
 # ------------------------------------------------------------------------------ scan folders
@@ -394,12 +529,19 @@ def test_bag_skips_bad_and_out_of_order_messages(tmp_path: Path, caplog) -> None
 
 def make_folder(folder: Path, n: int = 4, times: str | None = None) -> Path:
     folder.mkdir()
-    writers = [lambda p, x: write_pcd(p, x, "binary"), lambda p, x: write_ply(p, x, "ascii"), write_bin]
+    writers = [
+        lambda p, x: write_pcd(p, x, "binary"),
+        lambda p, x: write_ply(p, x, "ascii"),
+        write_bin,
+    ]
     for k in range(n):
         writers[k % 3](folder / f"{k:06d}{('.pcd', '.ply', '.bin')[k % 3]}", PTS + k)
     (folder / "notes.md").write_text("not a scan")
-    (folder / "times.txt").write_text(times if times is not None else
-                                      "# week tow\n" + "".join(f"2051 {46700 + 0.1 * k:.1f}\n" for k in range(n)))
+    (folder / "times.txt").write_text(
+        times
+        if times is not None
+        else "# week tow\n" + "".join(f"2051 {46700 + 0.1 * k:.1f}\n" for k in range(n))
+    )
     return folder
 
 
@@ -407,7 +549,9 @@ def test_scan_folder(tmp_path: Path) -> None:
     src = open_scan_source(make_folder(tmp_path / "scans"))
     assert isinstance(src, ScanFolder) and len(src) == 4
     scans = list(src)
-    assert [(s.week, s.tow) for s in scans] == [(2051, pytest.approx(46700 + 0.1 * k)) for k in range(4)]
+    assert [(s.week, s.tow) for s in scans] == [
+        (2051, pytest.approx(46700 + 0.1 * k)) for k in range(4)
+    ]
     for k, s in enumerate(scans):
         np.testing.assert_array_equal(s.points, PTS + k)
     assert src.skipped == 0
@@ -445,19 +589,31 @@ def test_scan_folder_bad_times(tmp_path: Path, times: str, words: str, line: int
     folder = make_folder(tmp_path / "t", 4, times)
     with pytest.raises(ScanFileError) as exc:
         ScanFolder(folder)
-    assert str(exc.value).startswith(f"{folder / 'times.txt'}:{line}:") and words in str(exc.value), str(exc.value)
+    assert str(exc.value).startswith(f"{folder / 'times.txt'}:{line}:") and words in str(
+        exc.value
+    ), str(exc.value)
 
 
 def test_open_scan_source_dispatch(tmp_path: Path) -> None:
     model = Vlp16Model(n_beams=2, azimuth_step_deg=90.0, range_noise_m=0.0)
-    write_scans(tmp_path / "sim", np.array([2051]), np.array([10.0]), np.full((1, 2, 4), 5.0), model)
+    write_scans(
+        tmp_path / "sim", np.array([2051]), np.array([10.0]), np.full((1, 2, 4), 5.0), model
+    )
     sim = open_scan_source(tmp_path / "sim")
-    assert isinstance(sim, SimScanReader) and isinstance(sim, ScanSource) and len(next(iter(sim)).points) == 8
+    assert (
+        isinstance(sim, SimScanReader)
+        and isinstance(sim, ScanSource)
+        and len(next(iter(sim)).points) == 8
+    )
     (tmp_path / "empty").mkdir()
     for bad in (tmp_path / "empty", tmp_path / "missing", write_bin(tmp_path / "x.bin", PTS)):
         with pytest.raises(ScanFileError, match="accepted: a simulator scan folder") as exc:
             open_scan_source(bad)
-        assert str(exc.value).startswith(str(bad)) and "times.txt" in str(exc.value) and "metadata.yaml" in str(exc.value)
+        assert (
+            str(exc.value).startswith(str(bad))
+            and "times.txt" in str(exc.value)
+            and "metadata.yaml" in str(exc.value)
+        )
 
 
 # ------------------------------------------------------------------------------ real scans
@@ -471,8 +627,10 @@ def real_scans() -> Path:
     return path
 
 
-@pytest.mark.parametrize("name", ["hdl32_pair/251370668.pcd", "hdl32_pair/251371071.pcd",
-                                  "urbannav_frame/hk_street_hdl32.pcd"])
+@pytest.mark.parametrize(
+    "name",
+    ["hdl32_pair/251370668.pcd", "hdl32_pair/251371071.pcd", "urbannav_frame/hk_street_hdl32.pcd"],
+)
 def test_real_pcd_files(real_scans: Path, name: str) -> None:
     path = real_scans / name
     if not path.is_file():

@@ -64,7 +64,9 @@ def test_model_geometry_and_dict() -> None:
     assert d.shape == (16, 1800, 3)
     np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-12)
     np.testing.assert_allclose(
-        d[0, az_index(90.0)], [0.0, math.cos(math.radians(-15)), math.sin(math.radians(-15))], atol=1e-12
+        d[0, az_index(90.0)],
+        [0.0, math.cos(math.radians(-15)), math.sin(math.radians(-15))],
+        atol=1e-12,
     )  # azimuth 90 deg = sensor +y (left), beam 0 lowest
     assert Vlp16Model.from_dict(json.loads(json.dumps(MODEL.to_dict()))) == MODEL
     with pytest.raises((TypeError, ValueError)):
@@ -84,7 +86,9 @@ def test_wall_range_points_and_yaw_convention(sim: LidarSimulator) -> None:
         np.testing.assert_allclose(r[:, az_index(-yaw_deg)], 10.0 / np.cos(elev), atol=TOL)
         # Every return of the columns within +-40 deg of East lies on the wall plane after Rz(yaw).
         near = np.zeros_like(r, bool)
-        near[:, [az_index(-yaw_deg + a) for a in np.arange(-40.0, 40.01, MODEL.azimuth_step_deg)]] = True
+        near[
+            :, [az_index(-yaw_deg + a) for a in np.arange(-40.0, 40.01, MODEL.azimuth_step_deg)]
+        ] = True
         wall = np.where(near, r, 0.0)
         assert (wall[near] > 0).all()
         p_enu = ranges_to_points(wall, MODEL) @ rot_z(yaw).T + SENSOR
@@ -112,7 +116,9 @@ def test_ground_returns(sim: LidarSimulator) -> None:
             assert r[b] == pytest.approx(expected, abs=TOL), b
         elif expected > MODEL.max_range_m + TOL:
             assert r[b] == 0.0, b
-    assert (r[:8] > 0).sum() == 7  # -15..-3 deg reach the ground within 100 m; -1 deg (286 m) does not
+    assert (
+        r[:8] > 0
+    ).sum() == 7  # -15..-3 deg reach the ground within 100 m; -1 deg (286 m) does not
 
 
 def test_range_limits() -> None:
@@ -167,7 +173,12 @@ def scan_set(sim: LidarSimulator, n: int = 5) -> tuple[np.ndarray, np.ndarray, n
 def test_storage_round_trip_and_reproducible_bytes(sim: LidarSimulator, tmp_path: Path) -> None:
     weeks, tows, ranges = scan_set(sim)
     files = write_scans(tmp_path / "a", weeks, tows, ranges, MODEL, scans_per_file=2)
-    assert [f.name for f in files] == ["scans_00000.npz", "scans_00001.npz", "scans_00002.npz", "sensor.json"]
+    assert [f.name for f in files] == [
+        "scans_00000.npz",
+        "scans_00001.npz",
+        "scans_00002.npz",
+        "sensor.json",
+    ]
     reader = SimScanReader(tmp_path / "a")
     assert len(reader) == 5 and reader.model == MODEL
     assert reader.times == list(zip(weeks.tolist(), tows.tolist(), strict=True))
@@ -200,7 +211,9 @@ def test_storage_round_trip_and_reproducible_bytes(sim: LidarSimulator, tmp_path
     for name, data in before.items():
         assert (tmp_path / "b" / name).read_bytes() == data
         assert (tmp_path / "a" / name).read_bytes() == data
-    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(before)  # no temp files left
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(
+        before
+    )  # no temp files left
 
 
 def test_write_scans_rejects_bad_inputs(sim: LidarSimulator, tmp_path: Path) -> None:
@@ -269,7 +282,9 @@ def test_corrupt_chunks(good_folder: Path) -> None:
         "nan_tow": lambda: save_chunk(chunk, week, np.array([tow[0], np.nan]), r2),
         "decreasing_tow": lambda: save_chunk(chunk, week, tow[::-1].copy(), r2),
         "before_previous_chunk": lambda: save_chunk(chunk, week - 1, tow, r2),
-        "flipped_data_byte": lambda: chunk.write_bytes(data[:400] + bytes([data[400] ^ 0xFF]) + data[401:]),
+        "flipped_data_byte": lambda: chunk.write_bytes(
+            data[:400] + bytes([data[400] ^ 0xFF]) + data[401:]
+        ),
     }
     for name, corrupt in cases.items():
         corrupt()

@@ -26,7 +26,9 @@ from urbannav_gtsam.sim.scenario import LidarSimSettings
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 def test_same_seed_gives_byte_identical_outputs(tmp_path):
@@ -53,7 +55,9 @@ def test_default_scenario_regions(default_scenario):
     reg = meta["regions"]
     assert reg["friendly"]["nlos_share"] < 0.02 and reg["friendly"]["measured_min"] >= 8
     assert 0.2 <= reg["challenged"]["nlos_share"] <= 0.5
-    assert reg["denied"]["epochs"] >= 60 and reg["denied"]["epochs_below_4"] == reg["denied"]["epochs"]
+    assert (
+        reg["denied"]["epochs"] >= 60 and reg["denied"]["epochs_below_4"] == reg["denied"]["epochs"]
+    )
     lidar = meta["lidar"]["mean_points_per_scan_by_region"]
     assert 20_000 <= lidar["challenged"] <= 30_000 and 20_000 <= lidar["denied"] <= 30_000
     assert meta["simulated"] is True
@@ -68,7 +72,9 @@ def test_default_scenario_labels_match_observations(default_scenario):
     """satellites.csv agrees with the RINEX file: measured rows are the observed satellites,
     blocked ones are never measured, NLOS errors equal their excess path."""
     ds = open_dataset(default_scenario)
-    observed = {(e.time.week, round(e.time.tow, 3), str(s)) for e in ds.gnss_epochs for s in e.sat_id}
+    observed = {
+        (e.time.week, round(e.time.tow, 3), str(s)) for e in ds.gnss_epochs for s in e.sat_id
+    }
     measured = set(ds.satellite_truth)
     assert observed == measured
     with open(default_scenario / "groundtruth" / "satellites.csv") as fh:
@@ -108,30 +114,52 @@ def test_open_region_single_point_fixes_ours(default_scenario, tmp_path):
 def test_open_region_single_point_fixes_rnx2rtkp(default_scenario, tmp_path):
     """RTKLIB reads the simulated RINEX too, and its single-point fixes are good in the open."""
     conf = tmp_path / "spp.conf"
-    conf.write_text("pos1-posmode=single\npos1-ionoopt=brdc\npos1-tropopt=saas\npos1-navsys=45\npos1-elmask=10\n"
-                    "out-solformat=llh\nout-timesys=gpst\nout-timeform=tow\n")
+    conf.write_text(
+        "pos1-posmode=single\npos1-ionoopt=brdc\npos1-tropopt=saas\npos1-navsys=45\npos1-elmask=10\n"
+        "out-solformat=llh\nout-timesys=gpst\nout-timeform=tow\n"
+    )
     pos = tmp_path / "spp.pos"
     gnss = default_scenario / "gnss"
-    subprocess.run(["rnx2rtkp", "-k", str(conf), "-o", str(pos), str(gnss / "sim.obs"), str(gnss / "sim.nav")],
-                   check=True, capture_output=True, timeout=120)
+    subprocess.run(
+        ["rnx2rtkp", "-k", str(conf), "-o", str(pos), str(gnss / "sim.obs"), str(gnss / "sim.nav")],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     sols = []
     for line in pos.read_text().splitlines():
         if line.startswith("%") or not line.strip():
             continue
         f = line.split()
-        sols.append((GpsTime(int(f[0]), float(f[1])),
-                     lla_to_ecef(np.radians(float(f[2])), np.radians(float(f[3])), float(f[4]))))
+        sols.append(
+            (
+                GpsTime(int(f[0]), float(f[1])),
+                lla_to_ecef(np.radians(float(f[2])), np.radians(float(f[3])), float(f[4])),
+            )
+        )
     truth = read_truth(default_scenario / "groundtruth" / "truth_llh.csv")
     assert _friendly_rmse(sols, truth) < 2.0
 
 
 def test_simulate_cli_writes_a_replayable_folder(tmp_path):
     out = tmp_path / "sim"
-    result = CliRunner().invoke(app, ["simulate", "--out", str(out), "--duration", "30", "--no-lidar", "--seed", "2"])
+    result = CliRunner().invoke(
+        app, ["simulate", "--out", str(out), "--duration", "30", "--no-lidar", "--seed", "2"]
+    )
     assert result.exit_code == 0, result.output
     assert "| friendly |" in result.output
-    replay = CliRunner().invoke(app, ["replay", str(out), "--config", "gnss_fgo", "--out", str(tmp_path / "run"),
-                                      "--no-progress"])
+    replay = CliRunner().invoke(
+        app,
+        [
+            "replay",
+            str(out),
+            "--config",
+            "gnss_fgo",
+            "--out",
+            str(tmp_path / "run"),
+            "--no-progress",
+        ],
+    )
     assert replay.exit_code == 0, replay.output
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 2.0
@@ -142,11 +170,15 @@ def test_simulate_cli_bad_inputs_exit_2(tmp_path):
     bad.write_text("<kml><Document><Placemark>")
     path = tmp_path / "path.csv"
     path.write_text("2400,266400,22.3,114.17,50\n2400,266401,22.3,114.17,50\n")
-    result = CliRunner().invoke(app, ["simulate", "--out", str(tmp_path / "o"), "--city", str(bad), "--path", str(path)])
+    result = CliRunner().invoke(
+        app, ["simulate", "--out", str(tmp_path / "o"), "--city", str(bad), "--path", str(path)]
+    )
     assert result.exit_code == 2 and "city.kml" in result.output
     far = tmp_path / "far.csv"
     far.write_text("2400,266400,22.40,114.17,50\n2400,266401,22.40,114.1701,50\n")
-    result = CliRunner().invoke(app, ["simulate", "--out", str(tmp_path / "o"), "--path", str(far), "--no-lidar"])
+    result = CliRunner().invoke(
+        app, ["simulate", "--out", str(tmp_path / "o"), "--path", str(far), "--no-lidar"]
+    )
     assert result.exit_code == 2 and "leaves the building map" in result.output
 
 
@@ -175,10 +207,17 @@ def test_simulate_real_plateau_city_along_a_path_file(shared_data, tmp_path):
     from urbannav_gtsam.maps import BuildingMap
     from urbannav_gtsam.maps.readers import read_buildings
 
-    cents = np.array([[b.footprint_lonlat.centroid.x, b.footprint_lonlat.centroid.y] for b in read_buildings(gpkg)])
+    cents = np.array(
+        [
+            [b.footprint_lonlat.centroid.x, b.footprint_lonlat.centroid.y]
+            for b in read_buildings(gpkg)
+        ]
+    )
     lon, lat = np.median(cents, axis=0)
     origin = lla_to_ecef(np.radians(lat), np.radians(lon), 5.0)
-    bmap = BuildingMap.from_file(gpkg, origin, ground_height_m=5.0, crop_radius_m=None, use_cache=False)
+    bmap = BuildingMap.from_file(
+        gpkg, origin, ground_height_m=5.0, crop_radius_m=None, use_cache=False
+    )
     north, e0, e1 = _free_street(bmap, 30.0)
     assert e1 - e0 > 150.0
     frame = LocalFrame(origin)
@@ -186,11 +225,19 @@ def test_simulate_real_plateau_city_along_a_path_file(shared_data, tmp_path):
     enu = np.column_stack([e0 + 5.0 + 5.0 * t, np.full_like(t, north), np.full_like(t, 30.0)])
     lla = ecef_to_lla(frame.to_ecef(enu))
     path = tmp_path / "street.csv"
-    path.write_text("".join(f"2400,{266400 + k:.1f},{np.degrees(p[0]):.9f},{np.degrees(p[1]):.9f},{p[2]:.3f}\n"
-                            for k, p in enumerate(lla)))
+    path.write_text(
+        "".join(
+            f"2400,{266400 + k:.1f},{np.degrees(p[0]):.9f},{np.degrees(p[1]):.9f},{p[2]:.3f}\n"
+            for k, p in enumerate(lla)
+        )
+    )
     out = tmp_path / "shibuya"
     summary = simulate(out, SimConfig(lidar=LidarSimSettings(rate_hz=1.0)), city=gpkg, path=path)
     assert summary.epochs == len(t) and (out / "buildings" / gpkg.name).is_file()
     ds = open_dataset(out)
-    assert ds.truth.region is not None and set(ds.truth.region) <= {"friendly", "challenged", "denied"}
+    assert ds.truth.region is not None and set(ds.truth.region) <= {
+        "friendly",
+        "challenged",
+        "denied",
+    }
     assert sum(len(e) for e in ds.gnss_epochs) > 4 * len(ds.gnss_epochs)

@@ -70,7 +70,9 @@ from urbannav_gtsam.sim.scenario import LidarSimSettings
 
 MAPS_LOGGER = "urbannav_gtsam.maps"
 GROUND_H = DEFAULT_ORIGIN_LLA[2]
-ORIGIN = lla_to_ecef(math.radians(DEFAULT_ORIGIN_LLA[0]), math.radians(DEFAULT_ORIGIN_LLA[1]), GROUND_H)
+ORIGIN = lla_to_ecef(
+    math.radians(DEFAULT_ORIGIN_LLA[0]), math.radians(DEFAULT_ORIGIN_LLA[1]), GROUND_H
+)
 FRAME = LocalFrame(ORIGIN)
 #: Mid-week start on the GPS (2 h) and Galileo (1 h) toe grids: Galileo's first usable toe is
 #: then strictly before the start (RTKLIB wants toe < t for Galileo).
@@ -90,15 +92,22 @@ def _ring_lonlat(e0: float, e1: float, n0: float, n1: float) -> list[list[float]
     return np.column_stack([np.degrees(lla[:, 1]), np.degrees(lla[:, 0])]).tolist()
 
 
-def _box(e0: float, e1: float, n0: float, n1: float, top_m: float, base_m: float | None = None) -> Building:
+def _box(
+    e0: float, e1: float, n0: float, n1: float, top_m: float, base_m: float | None = None
+) -> Building:
     """A box Building (heights above ground [m]) from its ENU footprint [m]."""
     return Building(Polygon(_ring_lonlat(e0, e1, n0, n1)), top_m, True, base_m, "box", "test")
 
 
-def _llh_csv(path: Path, enu_m: Sequence[Sequence[float]], tows: Sequence[float], week: int = START.week) -> Path:
+def _llh_csv(
+    path: Path, enu_m: Sequence[Sequence[float]], tows: Sequence[float], week: int = START.week
+) -> Path:
     """A ``week,tow,lat_deg,lon_deg,h_m`` trajectory file of ENU points [m] at the origin frame."""
     lla = ecef_to_lla(FRAME.to_ecef(np.asarray(enu_m, float)))
-    rows = [f"{week},{t:.3f},{math.degrees(a):.9f},{math.degrees(b):.9f},{h:.3f}\n" for t, (a, b, h) in zip(tows, lla)]
+    rows = [
+        f"{week},{t:.3f},{math.degrees(a):.9f},{math.degrees(b):.9f},{h:.3f}\n"
+        for t, (a, b, h) in zip(tows, lla)
+    ]
     path.write_text("week,tow,lat_deg,lon_deg,h_m\n" + "".join(rows), encoding="utf-8")
     return path
 
@@ -113,8 +122,13 @@ def _toes_gpst(ephs: Sequence[Ephemeris], sat_id: str) -> list[float]:
     return sorted(out)
 
 
-def _switch_jumps(orbits: SatelliteOrbits, sats: Sequence[NominalSatellite], ephs: Sequence[Ephemeris],
-                  start: GpsTime, end: GpsTime) -> dict[str, float]:
+def _switch_jumps(
+    orbits: SatelliteOrbits,
+    sats: Sequence[NominalSatellite],
+    ephs: Sequence[Ephemeris],
+    start: GpsTime,
+    end: GpsTime,
+) -> dict[str, float]:
     """Per system, the largest position jump [m] at a possible ephemeris switch-over in [start, end].
 
     RTKLIB switches at the midpoint between toes (GPS, BeiDou: closest toe) or at the toe
@@ -126,7 +140,9 @@ def _switch_jumps(orbits: SatelliteOrbits, sats: Sequence[NominalSatellite], eph
     worst: dict[str, float] = {}
     for s in sats:
         toes = _toes_gpst(ephs, s.sat_id)
-        switches = [t for t in toes + [(a + b) / 2 for a, b in pairwise(toes)] if t_start <= t <= t_end]
+        switches = [
+            t for t in toes + [(a + b) / 2 for a, b in pairwise(toes)] if t_start <= t <= t_end
+        ]
         for tb in switches:
             t0 = start.add(tb - t_start)
             states = [orbits.state(sat_no[s.sat_id], t0.add(dt)) for dt in (-3.0, -2.0, -1.0, 1.0)]
@@ -211,7 +227,9 @@ def test_rinex_writers_round_trip_through_read_rinex(tmp_path: Path) -> None:
     system's carrier wavelength, and epoch times equal to the written tags within 1e-6 s."""
     rng = np.random.default_rng(11)
     sats = nominal_constellation("GCE", rng)
-    nav = write_nav(tmp_path / "rt.nav", ephemerides(sats, START, START.add(60.0)), KLOBUCHAR_DEFAULT, START)
+    nav = write_nav(
+        tmp_path / "rt.nav", ephemerides(sats, START, START.add(60.0)), KLOBUCHAR_DEFAULT, START
+    )
     orbits = SatelliteOrbits([nav], ["G", "C", "E"])
     written: dict[tuple[int, str], tuple[float, float, float]] = {}
     epochs = []
@@ -256,7 +274,12 @@ WALL_NORMAL = np.array([0.0, -1.0, 0.0])  # outward, towards the receivers
 
 @pytest.fixture(scope="module")
 def wall_map() -> BuildingMap:
-    return BuildingMap([_box(-200.0, 200.0, WALL_N, 60.0, 60.0)], ORIGIN, ground_height_m=GROUND_H, crop_radius_m=None)
+    return BuildingMap(
+        [_box(-200.0, 200.0, WALL_N, 60.0, 60.0)],
+        ORIGIN,
+        ground_height_m=GROUND_H,
+        crop_radius_m=None,
+    )
 
 
 def _unit(az_deg: float, el_deg: float) -> np.ndarray:
@@ -265,9 +288,13 @@ def _unit(az_deg: float, el_deg: float) -> np.ndarray:
     return np.array([math.cos(el) * math.sin(az), math.cos(el) * math.cos(az), math.sin(el)])
 
 
-@pytest.mark.parametrize(("d", "az", "el"), [(5.0, 180.0, 30.0), (20.0, 200.0, 50.0), (50.0, 160.0, 20.0),
-                                             (12.5, 135.0, 15.0)])
-def test_reflection_excess_is_two_d_n_dot_u(wall_map: BuildingMap, d: float, az: float, el: float) -> None:
+@pytest.mark.parametrize(
+    ("d", "az", "el"),
+    [(5.0, 180.0, 30.0), (20.0, 200.0, 50.0), (50.0, 160.0, 20.0), (12.5, 135.0, 15.0)],
+)
+def test_reflection_excess_is_two_d_n_dot_u(
+    wall_map: BuildingMap, d: float, az: float, el: float
+) -> None:
     """Receiver in the open at perpendicular distance d from a long wall, satellite behind it (the
     signal reaches the wall and bounces back): not blocked, and the shortest reflection's excess
     path is 2 d (n . u) to < 1 cm with n the wall's outward normal; the specular point is on the
@@ -280,7 +307,9 @@ def test_reflection_excess_is_two_d_n_dot_u(wall_map: BuildingMap, d: float, az:
     spec = mirror + (d / n_dot_u) * u  # where the mirrored receiver's ray meets the wall plane
     assert abs(spec[1] - WALL_N) < 1e-9 and 0.0 < spec[2] < 60.0 and abs(spec[0]) < 200.0  # premise
     leg = spec - rx
-    assert wall_map.ray_ranges(rx, leg / np.linalg.norm(leg), 500.0) == pytest.approx(np.linalg.norm(leg), abs=0.01)
+    assert wall_map.ray_ranges(rx, leg / np.linalg.norm(leg), 500.0) == pytest.approx(
+        np.linalg.norm(leg), abs=0.01
+    )
 
     blocked, excess, normals = ReflectionTracer(wall_map, 100.0).trace(rx, u[None])
     assert not blocked[0]
@@ -293,10 +322,14 @@ def test_reflection_tracer_blocked_and_no_reflection(wall_map: BuildingMap) -> N
     blocked; directions with no specular point on a wall (parallel to it, satellite beyond its far
     side above the roof, or a reflection point above the roof) give no reflection (nan), unblocked."""
     rx = np.array([0.0, WALL_N - 20.0, 10.0])
-    dirs = np.array([_unit(0.0, 30.0),   # north, hits the wall at z = 21.5 m: blocked
-                     _unit(90.0, 30.0),  # along the wall: no specular point
-                     _unit(45.0, 70.0),  # over the roof; the wall faces away from the satellite
-                     _unit(180.0, 80.0)])  # south but steep: specular point at z = 123 m > roof
+    dirs = np.array(
+        [
+            _unit(0.0, 30.0),  # north, hits the wall at z = 21.5 m: blocked
+            _unit(90.0, 30.0),  # along the wall: no specular point
+            _unit(45.0, 70.0),  # over the roof; the wall faces away from the satellite
+            _unit(180.0, 80.0),
+        ]
+    )  # south but steep: specular point at z = 123 m > roof
     blocked, excess, normals = ReflectionTracer(wall_map, 100.0).trace(rx, dirs)
     assert blocked.tolist() == [True, False, False, False]
     assert np.all(np.isnan(excess[1:]))
@@ -344,7 +377,9 @@ def test_geojson_min_height_gives_a_raised_deck(box_building_file: Callable[...,
     path = _with_min_height(box_building_file(ORIGIN, -20.0, 20.0, -20.0, 20.0, height_m=40.0), 30)
     (b,) = read_buildings(path)
     assert b.base_m == 30.0 and b.top_m == 40.0 and b.relative
-    bmap = BuildingMap.from_file(path, ORIGIN, ground_height_m=GROUND_H, crop_radius_m=None, use_cache=False)
+    bmap = BuildingMap.from_file(
+        path, ORIGIN, ground_height_m=GROUND_H, crop_radius_m=None, use_cache=False
+    )
     up = np.array([0.0, 0.0, 1.0])
     assert bmap.ray_ranges(np.array([0.0, 0.0, 10.0]), up, 500.0) == pytest.approx(20.0, abs=0.01)
     assert bmap.ray_ranges(np.array([0.0, 0.0, 35.0]), up, 500.0) == pytest.approx(5.0, abs=0.01)
@@ -354,16 +389,23 @@ def test_geojson_min_height_gives_a_raised_deck(box_building_file: Callable[...,
 
 
 @pytest.mark.parametrize("min_height", [40, 55.5])
-def test_geojson_min_height_not_below_roof_is_ignored(box_building_file: Callable[..., Path],
-                                                      caplog: pytest.LogCaptureFixture, min_height: float) -> None:
+def test_geojson_min_height_not_below_roof_is_ignored(
+    box_building_file: Callable[..., Path], caplog: pytest.LogCaptureFixture, min_height: float
+) -> None:
     """A min_height at or above the roof height is ignored with a warning naming the file (base
     None): the building stands on the ground, so a ray up from 10 m hits its roof (30 m up)."""
-    path = _with_min_height(box_building_file(ORIGIN, -20.0, 20.0, -20.0, 20.0, height_m=40.0), min_height)
+    path = _with_min_height(
+        box_building_file(ORIGIN, -20.0, 20.0, -20.0, 20.0, height_m=40.0), min_height
+    )
     with caplog.at_level(logging.WARNING, logger=MAPS_LOGGER):
         (b,) = read_buildings(path)
     assert b.base_m is None and b.top_m == 40.0
-    assert any(path.name in r.getMessage() and "base height" in r.getMessage() for r in caplog.records)
-    bmap = BuildingMap.from_file(path, ORIGIN, ground_height_m=GROUND_H, crop_radius_m=None, use_cache=False)
+    assert any(
+        path.name in r.getMessage() and "base height" in r.getMessage() for r in caplog.records
+    )
+    bmap = BuildingMap.from_file(
+        path, ORIGIN, ground_height_m=GROUND_H, crop_radius_m=None, use_cache=False
+    )
     up = np.array([0.0, 0.0, 1.0])
     assert bmap.ray_ranges(np.array([0.0, 0.0, 10.0]), up, 500.0) == pytest.approx(30.0, abs=0.01)
     assert bmap.inside(np.array([0.0, 0.0, 10.0]))[0]
@@ -380,7 +422,7 @@ def test_designed_path_fits_the_procedural_city(tmp_path: Path) -> None:
     assert 350.0 <= fp.duration_s <= 450.0
     assert np.all(np.diff(fp.t_s) > 0) and fp.region is not None and len(fp.region) == len(fp)
     z = fp.pos_enu_m[:, 2]
-    assert 20.0 <= z.min() and z.max() <= 60.0
+    assert z.min() >= 20.0 and z.max() <= 60.0
 
     denied = np.flatnonzero(fp.region == DENIED)
     runs = np.split(denied, np.flatnonzero(np.diff(denied) > 1) + 1)
@@ -394,7 +436,9 @@ def test_designed_path_fits_the_procedural_city(tmp_path: Path) -> None:
     assert np.linalg.norm(fp.pos_enu_m[late] - fp.pos_enu_m[0], axis=1).min() < 15.0
 
     city = write_city(tmp_path / "city.geojson", procedural_city(0), DEFAULT_ORIGIN_LLA)
-    bmap = BuildingMap.from_file(city, ORIGIN, ground_height_m=GROUND_H, crop_radius_m=None, use_cache=False)
+    bmap = BuildingMap.from_file(
+        city, ORIGIN, ground_height_m=GROUND_H, crop_radius_m=None, use_cache=False
+    )
     assert len(bmap) == len(procedural_city(0))
     assert not np.any(bmap.inside(fp.pos_enu_m))
 
@@ -408,8 +452,11 @@ def test_path_from_file_rejects_one_row_and_repeated_times(tmp_path: Path) -> No
     with pytest.raises(PathError, match="at least two samples") as exc:
         path_from_file(one, FRAME)
     assert str(one) in str(exc.value)
-    rep = _llh_csv(tmp_path / "rep.csv", [[0.0, 0.0, 30.0], [5.0, 0.0, 30.0], [10.0, 0.0, 30.0]],
-                   [START.tow, START.tow + 1.0, START.tow + 1.0])
+    rep = _llh_csv(
+        tmp_path / "rep.csv",
+        [[0.0, 0.0, 30.0], [5.0, 0.0, 30.0], [10.0, 0.0, 30.0]],
+        [START.tow, START.tow + 1.0, START.tow + 1.0],
+    )
     with pytest.raises(PathError, match="not after the previous") as exc:
         path_from_file(rep, FRAME)
     assert str(rep) in str(exc.value)
@@ -417,8 +464,11 @@ def test_path_from_file_rejects_one_row_and_repeated_times(tmp_path: Path) -> No
 
 def test_path_from_file_rejects_decreasing_times(tmp_path: Path) -> None:
     """A flight-path CSV whose times go backwards raises PathError (not a silently reordered path)."""
-    bad = _llh_csv(tmp_path / "back.csv", [[0.0, 0.0, 30.0], [5.0, 0.0, 30.0], [10.0, 0.0, 30.0]],
-                   [START.tow, START.tow + 2.0, START.tow + 1.0])
+    bad = _llh_csv(
+        tmp_path / "back.csv",
+        [[0.0, 0.0, 30.0], [5.0, 0.0, 30.0], [10.0, 0.0, 30.0]],
+        [START.tow, START.tow + 2.0, START.tow + 1.0],
+    )
     with pytest.raises(PathError, match="not after the previous"):
         path_from_file(bad, FRAME)
 
@@ -432,8 +482,11 @@ def box_city(box_building_file: Callable[..., Path]) -> Path:
 @pytest.fixture
 def open_path(tmp_path: Path) -> Path:
     """A 3 s CSV flight west of the box, at 30 m, clear of it."""
-    return _llh_csv(tmp_path / "open.csv", [[-100.0, 0.0, 30.0], [-95.0, 0.0, 30.0], [-90.0, 0.0, 30.0],
-                                           [-85.0, 0.0, 30.0]], [START.tow + k for k in range(4)])
+    return _llh_csv(
+        tmp_path / "open.csv",
+        [[-100.0, 0.0, 30.0], [-95.0, 0.0, 30.0], [-90.0, 0.0, 30.0], [-85.0, 0.0, 30.0]],
+        [START.tow + k for k in range(4)],
+    )
 
 
 def test_simulate_malformed_kml_names_the_file(tmp_path: Path, open_path: Path) -> None:
@@ -441,28 +494,41 @@ def test_simulate_malformed_kml_names_the_file(tmp_path: Path, open_path: Path) 
     bad = tmp_path / "broken.kml"
     bad.write_text("<?xml version='1.0'?><kml><Document><Placemark><name>x</name>")
     with pytest.raises(BuildingFileError) as exc:
-        simulate(tmp_path / "out", SimConfig(duration_s=2.0, lidar=NO_LIDAR), city=bad, path=open_path)
+        simulate(
+            tmp_path / "out", SimConfig(duration_s=2.0, lidar=NO_LIDAR), city=bad, path=open_path
+        )
     assert exc.value.path == bad and str(bad) in str(exc.value)
 
 
 def test_simulate_path_leaving_the_map(tmp_path: Path, box_city: Path) -> None:
     """A path 5 km from the only building raises PathError naming the path file: it leaves the map."""
-    far = _llh_csv(tmp_path / "far.csv", [[5000.0, 0.0, 30.0], [5005.0, 0.0, 30.0]], [START.tow, START.tow + 1.0])
+    far = _llh_csv(
+        tmp_path / "far.csv",
+        [[5000.0, 0.0, 30.0], [5005.0, 0.0, 30.0]],
+        [START.tow, START.tow + 1.0],
+    )
     with pytest.raises(PathError, match="leaves the building map") as exc:
-        simulate(tmp_path / "out", SimConfig(duration_s=2.0, lidar=NO_LIDAR), city=box_city, path=far)
+        simulate(
+            tmp_path / "out", SimConfig(duration_s=2.0, lidar=NO_LIDAR), city=box_city, path=far
+        )
     assert str(far) in str(exc.value)
 
 
 def test_simulate_path_through_a_building(tmp_path: Path, box_city: Path) -> None:
     """A path crossing the box at 30 m (below its 60 m roof) raises PathError 'enters a building'."""
-    through = _llh_csv(tmp_path / "through.csv", [[-50.0, 0.0, 30.0], [50.0, 0.0, 30.0]],
-                       [START.tow, START.tow + 20.0])
+    through = _llh_csv(
+        tmp_path / "through.csv",
+        [[-50.0, 0.0, 30.0], [50.0, 0.0, 30.0]],
+        [START.tow, START.tow + 20.0],
+    )
     with pytest.raises(PathError, match="enters a building") as exc:
         simulate(tmp_path / "out", SimConfig(lidar=NO_LIDAR), city=box_city, path=through)
     assert str(through) in str(exc.value)
 
 
-def test_simulate_nav_without_requested_systems(tmp_path: Path, box_city: Path, open_path: Path) -> None:
+def test_simulate_nav_without_requested_systems(
+    tmp_path: Path, box_city: Path, open_path: Path
+) -> None:
     """A GPS-only navigation file with BeiDou and Galileo requested raises SimulationError naming it."""
     ephs = ephemerides(nominal_constellation("G", np.random.default_rng(0)), START, START.add(60.0))
     nav = write_nav(tmp_path / "gps_only.nav", ephs, None, START)
@@ -487,17 +553,27 @@ _SAT_HEADER = "week,tow,sat,label,measured,excess_m,error_m,cn0_dbhz,elevation_d
 def test_read_satellite_truth_good_rows(tmp_path: Path) -> None:
     """Measured rows map (week, tow to 1 ms, sat) to their label; unmeasured rows are left out."""
     path = tmp_path / "satellites.csv"
-    path.write_text(_SAT_HEADER + "2400,266400.0004567,G01,los,1,,,45.00,30.000,100.000\n"
-                    "2400,266400.0004567,C20,nlos,1,12.345,12.345,35.00,20.000,200.000\n"
-                    "2400,266400.0004567,E02,blocked,0,,,30.00,15.000,300.000\n")
-    assert read_satellite_truth(path) == {(2400, 266400.0, "G01"): "los", (2400, 266400.0, "C20"): "nlos"}
+    path.write_text(
+        _SAT_HEADER + "2400,266400.0004567,G01,los,1,,,45.00,30.000,100.000\n"
+        "2400,266400.0004567,C20,nlos,1,12.345,12.345,35.00,20.000,200.000\n"
+        "2400,266400.0004567,E02,blocked,0,,,30.00,15.000,300.000\n"
+    )
+    assert read_satellite_truth(path) == {
+        (2400, 266400.0, "G01"): "los",
+        (2400, 266400.0, "C20"): "nlos",
+    }
 
 
-@pytest.mark.parametrize(("bad_row", "what"), [
-    ("2400,266401.0,G05,multipath,1,,,40.00,30.000,100.000\n", "label 'multipath'"),
-    ("2400,26640x.0,G05,los,1,,,40.00,30.000,100.000\n", "not numbers"),
-])
-def test_read_satellite_truth_errors_name_file_and_line(tmp_path: Path, bad_row: str, what: str) -> None:
+@pytest.mark.parametrize(
+    ("bad_row", "what"),
+    [
+        ("2400,266401.0,G05,multipath,1,,,40.00,30.000,100.000\n", "label 'multipath'"),
+        ("2400,26640x.0,G05,los,1,,,40.00,30.000,100.000\n", "not numbers"),
+    ],
+)
+def test_read_satellite_truth_errors_name_file_and_line(
+    tmp_path: Path, bad_row: str, what: str
+) -> None:
     """A bad label or a non-numeric tow on line 3 raises DatasetError with the file name and ':3:'."""
     path = tmp_path / "satellites.csv"
     path.write_text(_SAT_HEADER + "2400,266400.0,G01,los,1,,,45.00,30.000,100.000\n" + bad_row)
@@ -518,10 +594,14 @@ def test_short_simulation_reads_back(tmp_path: Path) -> None:
     summary = simulate(out, SimConfig(duration_s=3.0, lidar=NO_LIDAR))
     assert summary.epochs == 4 and summary.scans == 0 and is_simulated_folder(out)
     assert not (out / "lidar").exists()
-    data = read_rinex([out / "gnss" / "sim.obs"], [out / "gnss" / "sim.nav"], systems=("G", "C", "E"))
+    data = read_rinex(
+        [out / "gnss" / "sim.obs"], [out / "gnss" / "sim.nav"], systems=("G", "C", "E")
+    )
     assert len(data.epochs) == 4
     assert set(np.concatenate([ep.system for ep in data.epochs])) == {"G", "C", "E"}
-    observed = {(ep.time.week, round(ep.time.tow, 3), str(s)) for ep in data.epochs for s in ep.sat_id}
+    observed = {
+        (ep.time.week, round(ep.time.tow, 3), str(s)) for ep in data.epochs for s in ep.sat_id
+    }
     truth = read_satellite_truth(out / "groundtruth" / "satellites.csv")
     assert set(truth) == observed
     assert set(truth.values()) <= {"los", "nlos"}

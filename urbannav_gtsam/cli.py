@@ -18,8 +18,11 @@ import typer
 
 from .errors import UrbanNavError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="urbannav-gtsam: GNSS/LiDAR/building-map factor-graph navigation in cities.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="urbannav-gtsam: GNSS/LiDAR/building-map factor-graph navigation in cities.",
+)
 log = logging.getLogger("urbannav_gtsam")
 
 #: Exit codes: bad input, and a run stopped by Ctrl-C / SIGTERM (128 + signal number).
@@ -54,7 +57,13 @@ def clean_errors(command):
     def run(*args, **kwargs):
         try:
             return command(*args, **kwargs)
-        except (typer.Exit, typer.Abort, click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
+        except (
+            typer.Exit,
+            typer.Abort,
+            click.exceptions.Exit,
+            click.exceptions.Abort,
+            click.ClickException,
+        ):
             raise
         except UrbanNavError as exc:
             typer.echo(f"error: {exc}", err=True)
@@ -63,10 +72,13 @@ def clean_errors(command):
             where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
             typer.echo(f"error: {where}{exc.strerror or exc}", err=True)
             raise typer.Exit(EXIT_BAD_INPUT) from None
-        except Exception as exc:  # noqa: BLE001 - the one place that turns a bug into a clean message
+        except Exception as exc:
             path = _crash_log(exc)
-            typer.echo(f"error: unexpected {type(exc).__name__}: {str(exc)[:300]} (a bug, or an input the checks "
-                       f"missed; full traceback in {path})", err=True)
+            typer.echo(
+                f"error: unexpected {type(exc).__name__}: {str(exc)[:300]} (a bug, or an input the checks "
+                f"missed; full traceback in {path})",
+                err=True,
+            )
             raise typer.Exit(1) from None
 
     return run
@@ -87,7 +99,7 @@ class _Signals:
     def _note(self, signum, frame) -> None:  # while the outputs are written: finish them first
         self.received = self.received or signum
 
-    def __enter__(self) -> _Signals:  # noqa: PYI034
+    def __enter__(self) -> _Signals:
         try:
             self._old = signal.signal(signal.SIGTERM, self._raise)
         except ValueError:  # not the main thread: leave signals alone
@@ -118,55 +130,94 @@ def _setup_logging(verbose: bool, out: Path | None) -> None:
         fh.urbannav_run_log = True  # where an unexpected error's traceback goes (_crash_log)
         fh.setLevel(level)
         handlers.append(fh)
-    logging.basicConfig(level=level, handlers=handlers, format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
+    logging.basicConfig(
+        level=level,
+        handlers=handlers,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        force=True,
+    )
 
 
 def _metrics_table(metrics: dict) -> str:
     """A Markdown table of a replay's accuracy, overall and per region."""
+
     def cell(v: float | None, nd: int = 2) -> str:
         return "-" if v is None else f"{v:.{nd}f}"
 
     rows = [("all", metrics)] + list((metrics.get("regions") or {}).items())
-    lines = ["| region | epochs | availability | 2D RMSE m | 3D RMSE m | median 2D m | p95 2D m | max 2D m | max 3D m |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| region | epochs | availability | 2D RMSE m | 3D RMSE m | median 2D m | p95 2D m | max 2D m | max 3D m |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, m in rows:
-        lines.append(f"| {name} | {m.get('epochs')} | {cell(m.get('availability'), 3)} | {cell(m.get('rmse_2d_m'))} | "
-                     f"{cell(m.get('rmse_3d_m'))} | {cell(m.get('median_2d_m'))} | {cell(m.get('p95_2d_m'))} | "
-                     f"{cell(m.get('max_2d_m'))} | {cell(m.get('max_3d_m'))} |")
+        lines.append(
+            f"| {name} | {m.get('epochs')} | {cell(m.get('availability'), 3)} | {cell(m.get('rmse_2d_m'))} | "
+            f"{cell(m.get('rmse_3d_m'))} | {cell(m.get('median_2d_m'))} | {cell(m.get('p95_2d_m'))} | "
+            f"{cell(m.get('max_2d_m'))} | {cell(m.get('max_3d_m'))} |"
+        )
     st = metrics.get("stats", {})
     mm, lc = st.get("map_matching"), st.get("loop_closure")
     if mm and mm.get("scored"):
-        lines.append(f"\nMap matching: {mm['accepted']} of {mm['tried']} epochs matched, median error "
-                     f"{cell(mm.get('median_error_2d_m'))} m, {cell(100 * mm.get('share_within_1m', 0), 0)} % within 1 m")
+        lines.append(
+            f"\nMap matching: {mm['accepted']} of {mm['tried']} epochs matched, median error "
+            f"{cell(mm.get('median_error_2d_m'))} m, {cell(100 * mm.get('share_within_1m', 0), 0)} % within 1 m"
+        )
     if lc:
-        lines.append(f"Loop closure: {lc.get('candidates', 0)} candidates, {lc.get('accepted', 0)} accepted "
-                     f"({lc.get('true', 0)} true, {lc.get('false', 0)} false against the truth)")
+        lines.append(
+            f"Loop closure: {lc.get('candidates', 0)} candidates, {lc.get('accepted', 0)} accepted "
+            f"({lc.get('true', 0)} true, {lc.get('false', 0)} false against the truth)"
+        )
     nc = metrics.get("nlos_classification")
     if nc:
-        lines.append(f"\nNLOS classification against the simulator's labels: precision {cell(nc.get('precision'), 3)}, "
-                     f"recall {cell(nc.get('recall'), 3)} (tp {nc['tp']}, fp {nc['fp']}, fn {nc['fn']}, edge {nc['edge']})")
+        lines.append(
+            f"\nNLOS classification against the simulator's labels: precision {cell(nc.get('precision'), 3)}, "
+            f"recall {cell(nc.get('recall'), 3)} (tp {nc['tp']}, fp {nc['fp']}, fn {nc['fn']}, edge {nc['edge']})"
+        )
     return "\n".join(lines)
 
 
 @app.command()
 @clean_errors
 def replay(
-    path: Path | None = typer.Argument(None, help="dataset folder or RINEX obs file; omit for the embedded default "
-                                       "scenario (simulated on first use and cached)"),
-    config: str | None = typer.Option(None, "--config", "-c", help="preset name or YAML file (default: the best the "
-                                      "dataset allows: lidar_gnss_nlos with a map, LiDAR and a compass; gnss_fgo_nlos "
-                                      "with a map; else gnss_fgo)"),
-    out: Path = typer.Option(Path("results"), "--out", "-o", help="output folder: new, empty, or an earlier replay's "
-                             "(its outputs are replaced)"),
-    force: bool = typer.Option(False, "--force", help="write into a non-empty --out that is not an earlier replay's "
-                               "(only files of the replay's own names are replaced)"),
-    truth: Path | None = typer.Option(None, "--truth", help="truth file (week,tow,lat,lon,h CSV or TUM)"),
+    path: Path | None = typer.Argument(
+        None,
+        help="dataset folder or RINEX obs file; omit for the embedded default "
+        "scenario (simulated on first use and cached)",
+    ),
+    config: str | None = typer.Option(
+        None,
+        "--config",
+        "-c",
+        help="preset name or YAML file (default: the best the "
+        "dataset allows: lidar_gnss_nlos with a map, LiDAR and a compass; gnss_fgo_nlos "
+        "with a map; else gnss_fgo)",
+    ),
+    out: Path = typer.Option(
+        Path("results"),
+        "--out",
+        "-o",
+        help="output folder: new, empty, or an earlier replay's (its outputs are replaced)",
+    ),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="write into a non-empty --out that is not an earlier replay's "
+        "(only files of the replay's own names are replaced)",
+    ),
+    truth: Path | None = typer.Option(
+        None, "--truth", help="truth file (week,tow,lat,lon,h CSV or TUM)"
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
-    rerun: bool = typer.Option(False, "--rerun", help="show the replay live in a Rerun viewer (connects to a "
-                               "running `rerun`, else spawns one)"),
-    rerun_save: Path | None = typer.Option(None, "--rerun-save", help="record the replay to this Rerun .rrd file",
-                                           metavar="FILE.rrd"),
+    rerun: bool = typer.Option(
+        False,
+        "--rerun",
+        help="show the replay live in a Rerun viewer (connects to a "
+        "running `rerun`, else spawns one)",
+    ),
+    rerun_save: Path | None = typer.Option(
+        None, "--rerun-save", help="record the replay to this Rerun .rrd file", metavar="FILE.rrd"
+    ),
 ) -> None:
     """Replay a dataset through the estimator; write trajectory.csv, trajectory_tum.txt, metrics.json.
 
@@ -187,13 +238,17 @@ def replay(
             typer.echo(f"interrupted: {msg}", err=True)
             raise typer.Exit(signals.exit_code()) from None
         except BaseException as exc:
-            write_run_status(out / "run.json", "failed", error=str(exc)[:2000], error_type=type(exc).__name__)
+            write_run_status(
+                out / "run.json", "failed", error=str(exc)[:2000], error_type=type(exc).__name__
+            )
             raise
     if code:
         raise typer.Exit(code)
 
 
-def _replay(path, config, out: Path, truth, progress: bool, rerun: bool, rerun_save, signals: _Signals) -> int:
+def _replay(
+    path, config, out: Path, truth, progress: bool, rerun: bool, rerun_save, signals: _Signals
+) -> int:
     """The replay command once the output folder is claimed; returns the exit code."""
     from .config import best_preset, load_config
     from .datasets import open_dataset
@@ -206,10 +261,17 @@ def _replay(path, config, out: Path, truth, progress: bool, rerun: bool, rerun_s
 
         path, made = ensure_default_scenario()
         if made is not None:
-            typer.echo(f"simulated the default scenario in {made.runtime_s:.1f} s -> {path}", err=True)
+            typer.echo(
+                f"simulated the default scenario in {made.runtime_s:.1f} s -> {path}", err=True
+            )
     cfg = load_config(config or "gnss_fgo")
-    dataset = open_dataset(path, truth=truth, systems=tuple(cfg.gnss.systems),
-                           clip_to_truth=cfg.dataset.clip_to_truth, truth_margin_s=cfg.dataset.truth_margin_s)
+    dataset = open_dataset(
+        path,
+        truth=truth,
+        systems=tuple(cfg.gnss.systems),
+        clip_to_truth=cfg.dataset.clip_to_truth,
+        truth_margin_s=cfg.dataset.truth_margin_s,
+    )
     if config is None and best_preset(dataset) != cfg.name:
         cfg = load_config(best_preset(dataset))
     sinks = []
@@ -219,22 +281,35 @@ def _replay(path, config, out: Path, truth, progress: bool, rerun: bool, rerun_s
         sinks.append(RerunSink(save_path=rerun_save, spawn=rerun))
     from .outputs import LiveTrajectoryWriter
 
-    replay_ = Replay(dataset, cfg, sinks=sinks)  # the front-ends' setup (odometry, maps) may fail first
+    replay_ = Replay(
+        dataset, cfg, sinks=sinks
+    )  # the front-ends' setup (odometry, maps) may fail first
     replay_.sinks.append(LiveTrajectoryWriter(out / "trajectory_online.csv"))  # survives a kill
     result = replay_.run(progress=progress)
     signals.writing()
     if not result.estimates:
-        why = ", ".join(f"{n} {reason}" for reason, n in Counter(r for _, r in result.skipped).most_common(3))
-        msg = (f"no epoch of {dataset.name} could be solved or passed the integrity checks ({len(result.skipped)} "
-               f"skipped: {why}; see {out / 'replay.log'})")
-        write_run_status(out / "run.json", "interrupted" if result.interrupted else "failed", error=msg)
+        why = ", ".join(
+            f"{n} {reason}" for reason, n in Counter(r for _, r in result.skipped).most_common(3)
+        )
+        msg = (
+            f"no epoch of {dataset.name} could be solved or passed the integrity checks ({len(result.skipped)} "
+            f"skipped: {why}; see {out / 'replay.log'})"
+        )
+        write_run_status(
+            out / "run.json", "interrupted" if result.interrupted else "failed", error=msg
+        )
         typer.echo(f"error: {msg}", err=True)
         return signals.exit_code() if result.interrupted else 1
     metrics = write_outputs(result, dataset, cfg, out)
     if result.interrupted:
-        typer.echo(f"interrupted: outputs in {out}/ cover the {len(result.estimates)} epochs processed", err=True)
-    typer.echo(f"{dataset.name} with {cfg.name}: {len(result.estimates)} epochs in {result.runtime_s:.1f} s, "
-               f"{len(result.skipped)} skipped -> {out}/")
+        typer.echo(
+            f"interrupted: outputs in {out}/ cover the {len(result.estimates)} epochs processed",
+            err=True,
+        )
+    typer.echo(
+        f"{dataset.name} with {cfg.name}: {len(result.estimates)} epochs in {result.runtime_s:.1f} s, "
+        f"{len(result.skipped)} skipped -> {out}/"
+    )
     if metrics is not None:
         typer.echo(_metrics_table(metrics))
     return signals.exit_code() if result.interrupted else 0
@@ -243,21 +318,51 @@ def _replay(path, config, out: Path, truth, progress: bool, rerun: bool, rerun_s
 @app.command()
 @clean_errors
 def simulate(
-    out: Path = typer.Option(..., "--out", "-o", help="output dataset folder: new, empty, or an earlier "
-                             "simulation's (its files are replaced)"),
-    force: bool = typer.Option(False, "--force", help="write into a non-empty --out that is not an earlier "
-                               "simulation's (only files of the simulator's own names are replaced)"),
-    city: str = typer.Option("procedural", "--city", help="'procedural' or a building file (KML/GeoJSON/GeoPackage)"),
-    path: Path | None = typer.Option(None, "--path", help="flight path file: week,tow,lat,lon,h CSV or TUM (ENU at "
-                                     "the map origin); required with a building file"),
-    nav: list[Path] | None = typer.Option(None, "--nav", help="RINEX navigation file(s) for the orbits, repeatable "
-                                          "(default: built-in nominal GPS/BeiDou/Galileo constellation)"),
-    seed: int = typer.Option(0, "--seed", help="random seed: the same seed gives byte-identical files"),
-    duration: float | None = typer.Option(None, "--duration", help="truncate the flight to this many seconds"),
-    systems: str = typer.Option("GCE", "--systems", help="GNSS systems, RINEX letters among G, C, E"),
-    ground_height: float | None = typer.Option(None, "--ground-height", help="ellipsoidal ground height at the "
-                                               "origin in metres (default 5)"),
-    lidar: bool = typer.Option(True, "--lidar/--no-lidar", help="simulate the VLP-16 scans (10 Hz)"),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        "-o",
+        help="output dataset folder: new, empty, or an earlier "
+        "simulation's (its files are replaced)",
+    ),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="write into a non-empty --out that is not an earlier "
+        "simulation's (only files of the simulator's own names are replaced)",
+    ),
+    city: str = typer.Option(
+        "procedural", "--city", help="'procedural' or a building file (KML/GeoJSON/GeoPackage)"
+    ),
+    path: Path | None = typer.Option(
+        None,
+        "--path",
+        help="flight path file: week,tow,lat,lon,h CSV or TUM (ENU at "
+        "the map origin); required with a building file",
+    ),
+    nav: list[Path] | None = typer.Option(
+        None,
+        "--nav",
+        help="RINEX navigation file(s) for the orbits, repeatable "
+        "(default: built-in nominal GPS/BeiDou/Galileo constellation)",
+    ),
+    seed: int = typer.Option(
+        0, "--seed", help="random seed: the same seed gives byte-identical files"
+    ),
+    duration: float | None = typer.Option(
+        None, "--duration", help="truncate the flight to this many seconds"
+    ),
+    systems: str = typer.Option(
+        "GCE", "--systems", help="GNSS systems, RINEX letters among G, C, E"
+    ),
+    ground_height: float | None = typer.Option(
+        None,
+        "--ground-height",
+        help="ellipsoidal ground height at the origin in metres (default 5)",
+    ),
+    lidar: bool = typer.Option(
+        True, "--lidar/--no-lidar", help="simulate the VLP-16 scans (10 Hz)"
+    ),
 ) -> None:
     """Simulate a UAV flight through a city: RINEX obs/nav, truth, LiDAR scans, compass (a dataset folder)."""
     from pydantic import ValidationError
@@ -275,26 +380,49 @@ def simulate(
         cfg.lidar.enabled = lidar
         cfg = SimConfig.model_validate(cfg.model_dump())
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        problems = "; ".join(
+            f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()
+        )
         raise UrbanNavError(f"invalid simulation settings: {problems}") from exc
-    summary = run_simulation(out, cfg, city="procedural" if city == "procedural" else Path(city), path=path,
-                             nav=list(nav) if nav else None, force=force, run_status=True)
-    typer.echo(f"simulated {summary.duration_s:.0f} s ({summary.epochs} GNSS epochs, {summary.scans} LiDAR scans, "
-               f"{summary.mean_points_per_scan:.0f} points per scan on average) in {summary.runtime_s:.1f} s -> {out}/")
-    typer.echo("| region | epochs | satellites (mean / min) | epochs < 4 | NLOS share | blocked share |")
+    summary = run_simulation(
+        out,
+        cfg,
+        city="procedural" if city == "procedural" else Path(city),
+        path=path,
+        nav=list(nav) if nav else None,
+        force=force,
+        run_status=True,
+    )
+    typer.echo(
+        f"simulated {summary.duration_s:.0f} s ({summary.epochs} GNSS epochs, {summary.scans} LiDAR scans, "
+        f"{summary.mean_points_per_scan:.0f} points per scan on average) in {summary.runtime_s:.1f} s -> {out}/"
+    )
+    typer.echo(
+        "| region | epochs | satellites (mean / min) | epochs < 4 | NLOS share | blocked share |"
+    )
     typer.echo("|---|---|---|---|---|---|")
     for name, r in summary.regions.items():
-        typer.echo(f"| {name} | {r['epochs']} | {r['measured_mean']:.1f} / {r['measured_min']} | {r['epochs_below_4']} | "
-                   f"{r['nlos_share']:.2f} | {r['blocked_share_of_above_mask']:.2f} |")
+        typer.echo(
+            f"| {name} | {r['epochs']} | {r['measured_mean']:.1f} / {r['measured_min']} | {r['epochs_below_4']} | "
+            f"{r['nlos_share']:.2f} | {r['blocked_share_of_above_mask']:.2f} |"
+        )
 
 
 @app.command()
 @clean_errors
 def evaluate(
-    run_dirs: list[Path] = typer.Argument(..., help="run folders written by `urbannav replay --out`"),
-    out: Path | None = typer.Option(None, "--out", "-o", help="report folder (default: FIRST_RUN/../evaluation)"),
-    dataset: Path | None = typer.Option(None, "--dataset", "-d",
-                                        help="dataset for truth and buildings (default: the path in run.json)"),
+    run_dirs: list[Path] = typer.Argument(
+        ..., help="run folders written by `urbannav replay --out`"
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="report folder (default: FIRST_RUN/../evaluation)"
+    ),
+    dataset: Path | None = typer.Option(
+        None,
+        "--dataset",
+        "-d",
+        help="dataset for truth and buildings (default: the path in run.json)",
+    ),
 ) -> None:
     """Compare runs: Markdown table, PNG plots and report.html (evaluation.md in --out)."""
     from .evaluate import evaluate as run_evaluation
@@ -303,21 +431,43 @@ def evaluate(
     typer.echo(ev.table_md)
     for note in ev.notes:
         typer.echo(f"note: {note}", err=True)
-    typer.echo(f"wrote {ev.markdown_path}, {ev.html_path} and {', '.join(ev.plots)} in {ev.out_dir}/")
+    typer.echo(
+        f"wrote {ev.markdown_path}, {ev.html_path} and {', '.join(ev.plots)} in {ev.out_dir}/"
+    )
 
 
 @app.command()
 def batch(
-    spec: Annotated[Path, typer.Argument(help="sweep spec (YAML): datasets (paths, or simulate entries with "
-                                         "seeds) x configs")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="batch folder: jobs/<id>/, datasets/, batch.csv, "
-                                      "summary.md")],
-    address: Annotated[str | None, typer.Option("--address", help="Ray cluster to join ('auto', "
-                                                "'ray://host:port'); default: a local Ray on this machine")] = None,
-    workers: Annotated[int | None, typer.Option("--workers", min=1, help="jobs at once (a local Ray gets this "
-                                                "many CPUs; default: all)")] = None,
-    job_timeout_s: Annotated[float | None, typer.Option("--job-timeout-s", min=0.0,
-                                                        help="cancel a job running longer than this [s]")] = None,
+    spec: Annotated[
+        Path,
+        typer.Argument(
+            help="sweep spec (YAML): datasets (paths, or simulate entries with seeds) x configs"
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out", "-o", help="batch folder: jobs/<id>/, datasets/, batch.csv, summary.md"
+        ),
+    ],
+    address: Annotated[
+        str | None,
+        typer.Option(
+            "--address",
+            help="Ray cluster to join ('auto', "
+            "'ray://host:port'); default: a local Ray on this machine",
+        ),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers", min=1, help="jobs at once (a local Ray gets this many CPUs; default: all)"
+        ),
+    ] = None,
+    job_timeout_s: Annotated[
+        float | None,
+        typer.Option("--job-timeout-s", min=0.0, help="cancel a job running longer than this [s]"),
+    ] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
     """Run a sweep of replays on Ray; exit 0 when every job is ok, 1 when some failed or timed out."""
@@ -333,17 +483,28 @@ def batch(
             typer.echo(f"error: {line}", err=True)
         raise typer.Exit(2) from exc
     try:
-        outcome = run_batch(loaded, out, address=address, workers=workers, job_timeout_s=job_timeout_s,
-                            progress=progress)
+        outcome = run_batch(
+            loaded,
+            out,
+            address=address,
+            workers=workers,
+            job_timeout_s=job_timeout_s,
+            progress=progress,
+        )
     except RayUnavailableError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     except KeyboardInterrupt:
-        typer.echo(f"interrupted: finished jobs are in {out}/; run the same command again to resume", err=True)
+        typer.echo(
+            f"interrupted: finished jobs are in {out}/; run the same command again to resume",
+            err=True,
+        )
         raise typer.Exit(130) from None
     n = len(outcome.jobs)
-    typer.echo(f"{n} jobs ({outcome.skipped} already done): {outcome.count('ok')} ok, {outcome.count('failed')} failed, "
-               f"{outcome.count('timeout')} timeout -> {outcome.csv_path}, {outcome.summary_path}")
+    typer.echo(
+        f"{n} jobs ({outcome.skipped} already done): {outcome.count('ok')} ok, {outcome.count('failed')} failed, "
+        f"{outcome.count('timeout')} timeout -> {outcome.csv_path}, {outcome.summary_path}"
+    )
     for note in outcome.notes:
         typer.echo(f"note: {note}", err=True)
     if not outcome.all_ok:

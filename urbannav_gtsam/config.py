@@ -28,10 +28,18 @@ class ConfigError(UrbanNavError):
 
 class DatasetOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    clip_to_truth: bool = Field(True, description="replay only the truth window (plus margin) when truth exists")
-    truth_margin_s: float = Field(5.0, ge=0, description="seconds of data kept before/after the truth window")
-    max_gap_s: float = Field(30.0, gt=0, description="a time jump larger than this restarts the estimator [s]")
-    bridge_step_s: float = Field(1.0, gt=0, description="spacing of odometry-only epochs through a GNSS gap [s]")
+    clip_to_truth: bool = Field(
+        True, description="replay only the truth window (plus margin) when truth exists"
+    )
+    truth_margin_s: float = Field(
+        5.0, ge=0, description="seconds of data kept before/after the truth window"
+    )
+    max_gap_s: float = Field(
+        30.0, gt=0, description="a time jump larger than this restarts the estimator [s]"
+    )
+    bridge_step_s: float = Field(
+        1.0, gt=0, description="spacing of odometry-only epochs through a GNSS gap [s]"
+    )
 
 
 class DivergenceCheck(BaseModel):
@@ -46,10 +54,14 @@ class DivergenceCheck(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     enabled: bool = True
-    distance_m: float = Field(30.0, gt=0, description="fix-to-estimate distance that counts as diverged [m]")
+    distance_m: float = Field(
+        30.0, gt=0, description="fix-to-estimate distance that counts as diverged [m]"
+    )
     epochs: int = Field(5, ge=1, description="consecutive diverged epochs before a restart")
     min_satellites: int = Field(8, ge=5, description="satellites the fix needs to be trusted")
-    max_fix_rms_m: float = Field(3.0, gt=0, description="post-fit pseudorange RMS the fix needs to be trusted [m]")
+    max_fix_rms_m: float = Field(
+        3.0, gt=0, description="post-fit pseudorange RMS the fix needs to be trusted [m]"
+    )
 
 
 class RunConfig(BaseModel):
@@ -95,10 +107,14 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
         return p
     for d in _preset_dirs():
         cand = d / f"{p.stem}.yaml"
-        if cand.is_file() and (p.suffix in ("", ".yaml") and (p.parent == Path(".") or p.parent.name == "configs")):
+        if cand.is_file() and (
+            p.suffix in ("", ".yaml") and (p.parent == Path(".") or p.parent.name == "configs")
+        ):
             return cand
-    raise ConfigError(f"config {str(name_or_path)!r} not found: not a file, and no preset of that name "
-                      f"(presets: {', '.join(list_presets()) or 'none'})")
+    raise ConfigError(
+        f"config {str(name_or_path)!r} not found: not a file, and no preset of that name "
+        f"(presets: {', '.join(list_presets()) or 'none'})"
+    )
 
 
 def load_config(name_or_path: str | Path | None = None) -> RunConfig:
@@ -115,12 +131,16 @@ def load_config(name_or_path: str | Path | None = None) -> RunConfig:
         where = f" line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{path}:{where} is not valid YAML: {exc}") from exc
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of settings at the top level, got {type(data).__name__}")
+        raise ConfigError(
+            f"{path}: expected a mapping of settings at the top level, got {type(data).__name__}"
+        )
     data.setdefault("name", path.stem)
     try:
         return RunConfig.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        problems = "; ".join(
+            f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()
+        )
         raise ConfigError(f"{path}: invalid config: {problems}") from exc
 
 
@@ -131,8 +151,15 @@ def best_preset(dataset) -> str:
     when it has a map (the TST drive, whose compass would only be simulated from the truth);
     else the GNSS factor graph."""
     has_map = getattr(dataset, "buildings", None) is not None
-    has_lidar = getattr(dataset, "lidar_scans", None) is not None or getattr(dataset, "lidar_odometry", None) is not None
-    if has_map and getattr(dataset, "lidar_scans", None) is not None and getattr(dataset, "compass", None) is not None:
+    has_lidar = (
+        getattr(dataset, "lidar_scans", None) is not None
+        or getattr(dataset, "lidar_odometry", None) is not None
+    )
+    if (
+        has_map
+        and getattr(dataset, "lidar_scans", None) is not None
+        and getattr(dataset, "compass", None) is not None
+    ):
         return "full"  # raw scans: odometry, map matching and loop closure
     if has_map and has_lidar and getattr(dataset, "compass", None) is not None:
         return "lidar_gnss_nlos"

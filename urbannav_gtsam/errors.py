@@ -18,7 +18,9 @@ class UrbanNavError(ValueError):
     is given and the message does not already name it, ``str()`` prefixes ``PATH[:LINE]: ``.
     """
 
-    def __init__(self, message: str = "", path: Path | str | None = None, line: int | None = None) -> None:
+    def __init__(
+        self, message: str = "", path: Path | str | None = None, line: int | None = None
+    ) -> None:
         super().__init__(message)
         self.message = str(message)
         self.path = Path(path) if path is not None else None

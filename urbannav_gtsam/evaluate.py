@@ -92,13 +92,17 @@ def _read_json(path: Path) -> dict:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError as exc:
-        raise EvaluationError(f"{path}: not UTF-8 text (binary? byte {exc.start}): not a file written by "
-                              "`urbannav replay`") from exc
+        raise EvaluationError(
+            f"{path}: not UTF-8 text (binary? byte {exc.start}): not a file written by "
+            "`urbannav replay`"
+        ) from exc
     except (OSError, json.JSONDecodeError) as exc:
         raise EvaluationError(f"{path}: cannot read JSON ({exc})") from exc
     if not isinstance(doc, dict):
-        raise EvaluationError(f"{path}: expected a JSON object as `urbannav replay` writes, got a "
-                              f"{type(doc).__name__}")
+        raise EvaluationError(
+            f"{path}: expected a JSON object as `urbannav replay` writes, got a "
+            f"{type(doc).__name__}"
+        )
     return doc
 
 
@@ -107,7 +111,9 @@ def read_satellites_csv(path: Path) -> dict[str, np.ndarray]:
     as arrays: numbers as float/int, ``sat_id``/``system``/``visibility``/``action`` as str."""
     lines = Path(path).read_text(encoding="utf-8").splitlines()
     if not lines or lines[0].strip() != SATELLITES_HEADER:
-        raise EvaluationError(f"{path}: not a satellites CSV (expected header {SATELLITES_HEADER!r})")
+        raise EvaluationError(
+            f"{path}: not a satellites CSV (expected header {SATELLITES_HEADER!r})"
+        )
     names = SATELLITES_HEADER.split(",")
     rows = [ln.split(",") for ln in lines[1:] if ln.strip()]
     cols = list(zip(*rows)) if rows else [()] * len(names)
@@ -127,10 +133,16 @@ def load_run(run_dir: Path) -> RunData:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise EvaluationError(f"{run_dir}: run folder does not exist")
-    metrics_p, traj_p, run_p = run_dir / "metrics.json", run_dir / "trajectory.csv", run_dir / "run.json"
+    metrics_p, traj_p, run_p = (
+        run_dir / "metrics.json",
+        run_dir / "trajectory.csv",
+        run_dir / "run.json",
+    )
     if not metrics_p.is_file() and not traj_p.is_file():
-        raise EvaluationError(f"{run_dir}: not a run folder (no metrics.json and no trajectory.csv; "
-                              "write one with `urbannav replay --out DIR`)")
+        raise EvaluationError(
+            f"{run_dir}: not a run folder (no metrics.json and no trajectory.csv; "
+            "write one with `urbannav replay --out DIR`)"
+        )
     metrics = _read_json(metrics_p) if metrics_p.is_file() else None
     run_info = _read_json(run_p) if run_p.is_file() else None
     try:
@@ -141,7 +153,9 @@ def load_run(run_dir: Path) -> RunData:
     if metrics is not None:
         config = metrics.get("config")
     if config is None and run_info is not None:
-        config = (run_info.get("config") or {}).get("name") or (run_info.get("run") or {}).get("config")
+        config = (run_info.get("config") or {}).get("name") or (run_info.get("run") or {}).get(
+            "config"
+        )
     config = str(config or run_dir.name)
     sats = None
     if (run_dir / "satellites.csv").is_file():
@@ -149,7 +163,9 @@ def load_run(run_dir: Path) -> RunData:
     return RunData(run_dir, config, config, metrics, run_info, estimates, sats)
 
 
-def _open_dataset(spec: Path | str | Dataset | None, runs: list[RunData], notes: list[str]) -> Dataset | None:
+def _open_dataset(
+    spec: Path | str | Dataset | None, runs: list[RunData], notes: list[str]
+) -> Dataset | None:
     """The dataset to take truth and buildings from: ``spec`` (errors are fatal), else the one
     recorded in the runs' run.json (failures become notes)."""
     from urbannav_gtsam.datasets import (
@@ -166,11 +182,17 @@ def _open_dataset(spec: Path | str | Dataset | None, runs: list[RunData], notes:
             return open_dataset(Path(spec))
         except (DatasetError, TruthError, OSError, ValueError) as exc:
             raise EvaluationError(f"--dataset {spec}: {exc}") from exc
-    infos = [r.run_info.get("dataset") for r in runs if r.run_info and isinstance(r.run_info.get("dataset"), dict)]
+    infos = [
+        r.run_info.get("dataset")
+        for r in runs
+        if r.run_info and isinstance(r.run_info.get("dataset"), dict)
+    ]
     names = {i.get("name") for i in infos}
     if len(names) > 1:
-        notes.append(f"the runs come from different datasets ({', '.join(sorted(map(str, names)))}); "
-                     "truth and buildings are those of the first")
+        notes.append(
+            f"the runs come from different datasets ({', '.join(sorted(map(str, names)))}); "
+            "truth and buildings are those of the first"
+        )
     for info in infos:
         try:
             if info.get("path"):
@@ -179,11 +201,15 @@ def _open_dataset(spec: Path | str | Dataset | None, runs: list[RunData], notes:
                 return open_dataset(Path(info["path"]), truth=truth)
             if info.get("synthetic"):
                 return SyntheticDataset(**info["synthetic"])
-        except Exception as exc:  # noqa: BLE001 - a recorded path that moved must not stop the report
-            notes.append(f"could not open the dataset recorded in run.json ({info.get('path')}): {exc}")
+        except Exception as exc:
+            notes.append(
+                f"could not open the dataset recorded in run.json ({info.get('path')}): {exc}"
+            )
             return None
     if infos or runs:
-        notes.append("no dataset given (--dataset) or recorded in run.json: no truth and no buildings in the plots")
+        notes.append(
+            "no dataset given (--dataset) or recorded in run.json: no truth and no buildings in the plots"
+        )
     return None
 
 
@@ -214,8 +240,19 @@ def _fmt(v: Any, nd: int = 2) -> str:
     return f"{float(v):.{nd}f}"
 
 
-TABLE_COLUMNS = ("run", "region", "epochs", "availability", "RMSE 2D [m]", "RMSE 3D [m]", "mean 2D [m]",
-                 "median 2D [m]", "p95 2D [m]", "max 2D [m]", "max 3D [m]")
+TABLE_COLUMNS = (
+    "run",
+    "region",
+    "epochs",
+    "availability",
+    "RMSE 2D [m]",
+    "RMSE 3D [m]",
+    "mean 2D [m]",
+    "median 2D [m]",
+    "p95 2D [m]",
+    "max 2D [m]",
+    "max 3D [m]",
+)
 
 
 def table_rows(runs: list[RunData]) -> list[list[str]]:
@@ -224,23 +261,56 @@ def table_rows(runs: list[RunData]) -> list[list[str]]:
     for r in runs:
         m = r.metrics
         if m is None:
-            rows.append([r.name, "all", "-", "-", *(["no truth"] + ["-"] * (len(ACCURACY_KEYS) - 1))])
+            rows.append(
+                [r.name, "all", "-", "-", *(["no truth"] + ["-"] * (len(ACCURACY_KEYS) - 1))]
+            )
             continue
-        rows.append([r.name, "all", _fmt(m.get("epochs")), _fmt(m.get("availability"), 3),
-                     *(_fmt(m.get(k)) for k in ACCURACY_KEYS)])
+        rows.append(
+            [
+                r.name,
+                "all",
+                _fmt(m.get("epochs")),
+                _fmt(m.get("availability"), 3),
+                *(_fmt(m.get(k)) for k in ACCURACY_KEYS),
+            ]
+        )
         for label, rm in (m.get("regions") or {}).items():
-            rows.append([r.name, str(label), _fmt(rm.get("epochs")), _fmt(rm.get("availability"), 3),
-                         *(_fmt(rm.get(k)) for k in ACCURACY_KEYS)])
+            rows.append(
+                [
+                    r.name,
+                    str(label),
+                    _fmt(rm.get("epochs")),
+                    _fmt(rm.get("availability"), 3),
+                    *(_fmt(rm.get(k)) for k in ACCURACY_KEYS),
+                ]
+            )
     return rows
 
 
 def markdown_table(runs: list[RunData]) -> str:
     """The comparison table as GitHub Markdown (numbers from each run's metrics.json)."""
     rows = table_rows(runs)
-    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(TABLE_COLUMNS)]
+    widths = [
+        max(len(h), *(len(r[i]) for r in rows)) if rows else len(h)
+        for i, h in enumerate(TABLE_COLUMNS)
+    ]
+
     def line(cells):
-        return "| " + " | ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths))) + " |"
-    sep = "|" + "|".join(("-" * (w + 2)) if i < 2 else ("-" * (w + 1) + ":") for i, w in enumerate(widths)) + "|"
+        return (
+            "| "
+            + " | ".join(
+                c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths))
+            )
+            + " |"
+        )
+
+    sep = (
+        "|"
+        + "|".join(
+            ("-" * (w + 2)) if i < 2 else ("-" * (w + 1) + ":") for i, w in enumerate(widths)
+        )
+        + "|"
+    )
     return "\n".join([line(TABLE_COLUMNS), sep, *(line(r) for r in rows)])
 
 
@@ -281,8 +351,14 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def plot_top_view(path: Path, runs: list[RunData], frame: LocalFrame, truth: Truth | None,
-                  footprints: list | None, colours: list) -> Path:
+def plot_top_view(
+    path: Path,
+    runs: list[RunData],
+    frame: LocalFrame,
+    truth: Truth | None,
+    footprints: list | None,
+    colours: list,
+) -> Path:
     """Trajectories and truth in local ENU [m] over the building footprints (filled light grey)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9.0, 8.0))
@@ -310,26 +386,69 @@ def plot_top_view(path: Path, runs: list[RunData], frame: LocalFrame, truth: Tru
             minx, miny, maxx, maxy = poly.bounds
             if maxx < lo[0] or minx > hi[0] or maxy < lo[1] or miny > hi[1]:
                 continue
-            ax.add_patch(MplPolygon(np.asarray(poly.exterior.coords)[:, :2], closed=True, facecolor="#d9d9d9",
-                                    edgecolor="#a6a6a6", linewidth=0.6, zorder=1))
-        ax.plot([], [], marker="s", linestyle="none", markersize=10, markerfacecolor="#d9d9d9",
-                markeredgecolor="#a6a6a6", label="building footprints")
+            ax.add_patch(
+                MplPolygon(
+                    np.asarray(poly.exterior.coords)[:, :2],
+                    closed=True,
+                    facecolor="#d9d9d9",
+                    edgecolor="#a6a6a6",
+                    linewidth=0.6,
+                    zorder=1,
+                )
+            )
+        ax.plot(
+            [],
+            [],
+            marker="s",
+            linestyle="none",
+            markersize=10,
+            markerfacecolor="#d9d9d9",
+            markeredgecolor="#a6a6a6",
+            label="building footprints",
+        )
     if truth is not None and len(truth):
         ax.plot(te[:, 0], te[:, 1], color="black", linewidth=2.2, zorder=3, label="truth")
-        ax.plot(te[0, 0], te[0, 1], marker="o", color="black", markersize=7, zorder=6, linestyle="none")
-        ax.annotate("start", (te[0, 0], te[0, 1]), textcoords="offset points", xytext=(10, -4), fontsize=9,
-                    zorder=7, bbox={"boxstyle": "round,pad=0.2", "facecolor": "white", "edgecolor": "black",
-                                    "linewidth": 0.6, "alpha": 0.9})
+        ax.plot(
+            te[0, 0], te[0, 1], marker="o", color="black", markersize=7, zorder=6, linestyle="none"
+        )
+        ax.annotate(
+            "start",
+            (te[0, 0], te[0, 1]),
+            textcoords="offset points",
+            xytext=(10, -4),
+            fontsize=9,
+            zorder=7,
+            bbox={
+                "boxstyle": "round,pad=0.2",
+                "facecolor": "white",
+                "edgecolor": "black",
+                "linewidth": 0.6,
+                "alpha": 0.9,
+            },
+        )
     outside = []
     # the least accurate run is drawn first, the best last (on top); the legend keeps the run order
-    worst_first = sorted(range(len(runs)), key=lambda i: -((runs[i].metrics or {}).get("rmse_2d_m") or math.inf))
+    worst_first = sorted(
+        range(len(runs)), key=lambda i: -((runs[i].metrics or {}).get("rmse_2d_m") or math.inf)
+    )
     layer = {i: 4.0 + 0.01 * k for k, i in enumerate(worst_first)}
     for i, (r, tr, c) in enumerate(zip(runs, tracks, colours)):
         if tr is None:
             continue
-        ax.plot(tr[:, 0], tr[:, 1], color=c, linewidth=1.3, alpha=0.9, zorder=layer[i],
-                label=r.name + ("" if r.metrics is not None else " (no truth)"))
-        n_out = int(np.sum((tr[:, 0] < lo[0]) | (tr[:, 0] > hi[0]) | (tr[:, 1] < lo[1]) | (tr[:, 1] > hi[1])))
+        ax.plot(
+            tr[:, 0],
+            tr[:, 1],
+            color=c,
+            linewidth=1.3,
+            alpha=0.9,
+            zorder=layer[i],
+            label=r.name + ("" if r.metrics is not None else " (no truth)"),
+        )
+        n_out = int(
+            np.sum(
+                (tr[:, 0] < lo[0]) | (tr[:, 0] > hi[0]) | (tr[:, 1] < lo[1]) | (tr[:, 1] > hi[1])
+            )
+        )
         if n_out:
             outside.append(f"{r.name}: {n_out}")
     ax.set_xlim(lo[0], hi[0])
@@ -359,8 +478,9 @@ def _region_spans(t: np.ndarray, labels: np.ndarray) -> list[tuple[float, float,
     return spans
 
 
-def plot_error_vs_time(path: Path, runs: list[RunData], truth: Truth, regions: np.ndarray | None,
-                       colours: list) -> Path:
+def plot_error_vs_time(
+    path: Path, runs: list[RunData], truth: Truth, regions: np.ndarray | None, colours: list
+) -> Path:
     """Horizontal error [m] at the truth epochs vs time since the first truth epoch [s], shaded by
     region label. When one run's outliers would squash the others the linear panel is clipped at
     the 99th percentile of all errors and a logarithmic panel below shows every epoch."""
@@ -371,7 +491,9 @@ def plot_error_vs_time(path: Path, runs: list[RunData], truth: Truth, regions: n
     e2s = [np.hypot(r.errors_enu[:, 0], r.errors_enu[:, 1]) for r in runs]
     clip, vmax = _clip_value(e2s)
     if clip is not None:
-        fig, (ax, axl) = plt.subplots(2, 1, figsize=(11.0, 7.6), sharex=True, height_ratios=(1.25, 1.0))
+        fig, (ax, axl) = plt.subplots(
+            2, 1, figsize=(11.0, 7.6), sharex=True, height_ratios=(1.25, 1.0)
+        )
         panels = (ax, axl)
     else:
         fig, ax = plt.subplots(figsize=(11.0, 4.8))
@@ -380,12 +502,16 @@ def plot_error_vs_time(path: Path, runs: list[RunData], truth: Truth, regions: n
     handles_regions = []
     if regions is not None:
         half = 0.5 * (float(np.median(np.diff(t))) if len(t) > 1 else 1.0)
-        cmap = {lab: _REGION_COLOURS[i % len(_REGION_COLOURS)]
-                for i, lab in enumerate(dict.fromkeys(x for x in regions if x))}
+        cmap = {
+            lab: _REGION_COLOURS[i % len(_REGION_COLOURS)]
+            for i, lab in enumerate(dict.fromkeys(x for x in regions if x))
+        }
         for a, b, lab in _region_spans(t, regions):
             for axis in panels:
                 axis.axvspan(a - half, b + half, color=cmap[lab], alpha=0.6, zorder=0, linewidth=0)
-        handles_regions = [Patch(facecolor=col, alpha=0.6, label=f"region: {lab}") for lab, col in cmap.items()]
+        handles_regions = [
+            Patch(facecolor=col, alpha=0.6, label=f"region: {lab}") for lab, col in cmap.items()
+        ]
     for r, e2, c in zip(runs, e2s, colours):
         ax.plot(t, e2, color=c, linewidth=1.1, label=r.name, zorder=3)
         if axl is not None:
@@ -399,18 +525,27 @@ def plot_error_vs_time(path: Path, runs: list[RunData], truth: Truth, regions: n
         axl.set_ylabel("horizontal error [m], log scale")
         axl.grid(True, which="minor", alpha=0.15)
     ax.set_xlim(t[0], t[-1])
-    panels[-1].set_xlabel(f"time since the first truth epoch [s] (GPS week {truth.times[0].week}, tow {truth.times[0].tow:.0f} s)")
+    panels[-1].set_xlabel(
+        f"time since the first truth epoch [s] (GPS week {truth.times[0].week}, tow {truth.times[0].tow:.0f} s)"
+    )
     ax.set_ylabel("horizontal error [m]")
     title = "Horizontal error at the truth epochs"
     if clip is not None:
-        title += (f"\n(top: y axis clipped at {clip:.1f} m, the {CLIP_PERCENTILE:.0f}th percentile of all errors; "
-                  f"max {vmax:.1f} m -- the log panel below shows everything)")
+        title += (
+            f"\n(top: y axis clipped at {clip:.1f} m, the {CLIP_PERCENTILE:.0f}th percentile of all errors; "
+            f"max {vmax:.1f} m -- the log panel below shows everything)"
+        )
     ax.set_title(title)
     for axis in panels:
         axis.grid(True, which="major", alpha=0.4)
     lines_h, _ = ax.get_legend_handles_labels()
-    ax.legend(handles=lines_h + handles_regions, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9,
-              borderaxespad=0.0)
+    ax.legend(
+        handles=lines_h + handles_regions,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        fontsize=9,
+        borderaxespad=0.0,
+    )
     fig.tight_layout()
     return _save(fig, path)
 
@@ -429,8 +564,14 @@ def plot_error_cdf(path: Path, runs: list[RunData], colours: list) -> Path:
             continue
         e2s.append(e2)
         frac = np.arange(1, e2.size + 1) / r.errors_enu.shape[0]  # unavailable epochs never reach 1
-        ax.step(e2, frac, where="post", color=c, linewidth=1.5,
-                label=f"{r.name} (median {np.median(e2):.1f} m, p95 {np.percentile(e2, 95):.1f} m)")
+        ax.step(
+            e2,
+            frac,
+            where="post",
+            color=c,
+            linewidth=1.5,
+            label=f"{r.name} (median {np.median(e2):.1f} m, p95 {np.percentile(e2, 95):.1f} m)",
+        )
     clip, vmax = _clip_value(e2s)
     for q in (0.5, 0.95):
         ax.axhline(q, color="grey", linestyle="--", linewidth=0.8)
@@ -460,10 +601,15 @@ def satellite_counts(sats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     def count(mask):
         return np.bincount(inv, weights=mask.astype(float), minlength=len(uniq)).astype(int)
 
-    return {"week": sats["gps_week"][first], "tow_s": sats["tow_s"][first],
-            "tracked": count(np.ones_like(w, bool)), "used": count(used),
-            "NLOS": count(sats["visibility"] == "NLOS"), "EDGE": count(sats["visibility"] == "EDGE"),
-            "excluded": count(excluded)}
+    return {
+        "week": sats["gps_week"][first],
+        "tow_s": sats["tow_s"][first],
+        "tracked": count(np.ones_like(w, bool)),
+        "used": count(used),
+        "NLOS": count(sats["visibility"] == "NLOS"),
+        "EDGE": count(sats["visibility"] == "EDGE"),
+        "excluded": count(excluded),
+    }
 
 
 def plot_satellites(path: Path, runs: list[RunData], t0: GpsTime) -> Path | None:
@@ -476,23 +622,51 @@ def plot_satellites(path: Path, runs: list[RunData], t0: GpsTime) -> Path | None
     plt = _plt()
     from matplotlib.ticker import MaxNLocator
 
-    fig, axes = plt.subplots(len(sel), 1, figsize=(11.0, 3.4 * len(sel) + 0.6), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(
+        len(sel), 1, figsize=(11.0, 3.4 * len(sel) + 0.6), sharex=True, squeeze=False
+    )
     for ax, r in zip(axes[:, 0], sel):
         c = satellite_counts(r.satellites)
-        t = np.array([float(GpsTime(int(wk), float(tw)) - t0) for wk, tw in zip(c["week"], c["tow_s"])])
+        t = np.array(
+            [float(GpsTime(int(wk), float(tw)) - t0) for wk, tw in zip(c["week"], c["tow_s"])]
+        )
         other = c["tracked"] - c["used"] - c["excluded"]
-        ax.stackplot(t, c["used"], c["excluded"], other, step="mid",
-                     colors=("#9ecae1", "#fc9272", "#d9d9d9"), alpha=0.95,
-                     labels=(f"used (mean {np.mean(c['used']):.1f})",
-                             f"excluded by the map (mean {np.mean(c['excluded']):.1f})",
-                             f"not used otherwise (mean {np.mean(other):.1f})"))
-        ax.step(t, c["NLOS"], where="mid", color="#a50f15", linewidth=1.2,
-                label=f"labelled NLOS (mean {np.mean(c['NLOS']):.1f})")
-        ax.step(t, c["EDGE"], where="mid", color="#e6550d", linestyle=":", linewidth=1.4,
-                label=f"labelled EDGE (mean {np.mean(c['EDGE']):.1f})")
+        ax.stackplot(
+            t,
+            c["used"],
+            c["excluded"],
+            other,
+            step="mid",
+            colors=("#9ecae1", "#fc9272", "#d9d9d9"),
+            alpha=0.95,
+            labels=(
+                f"used (mean {np.mean(c['used']):.1f})",
+                f"excluded by the map (mean {np.mean(c['excluded']):.1f})",
+                f"not used otherwise (mean {np.mean(other):.1f})",
+            ),
+        )
+        ax.step(
+            t,
+            c["NLOS"],
+            where="mid",
+            color="#a50f15",
+            linewidth=1.2,
+            label=f"labelled NLOS (mean {np.mean(c['NLOS']):.1f})",
+        )
+        ax.step(
+            t,
+            c["EDGE"],
+            where="mid",
+            color="#e6550d",
+            linestyle=":",
+            linewidth=1.4,
+            label=f"labelled EDGE (mean {np.mean(c['EDGE']):.1f})",
+        )
         ax.set_ylabel("satellites per epoch")
-        ax.set_title(f"{r.name}: satellites per epoch by building-map visibility and action "
-                     f"(stack top = tracked, mean {np.mean(c['tracked']):.1f})")
+        ax.set_title(
+            f"{r.name}: satellites per epoch by building-map visibility and action "
+            f"(stack top = tracked, mean {np.mean(c['tracked']):.1f})"
+        )
         ax.set_ylim(0, max(1, int(c["tracked"].max())) + 1)
         ax.set_xlim(float(t.min()), float(t.max()))
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
@@ -513,14 +687,22 @@ def _html_report(ev: Evaluation) -> str:
         cls = ' class="region"' if r[1] != "all" else ""
         body.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>")
     imgs = []
-    captions = {"top_view.png": "Top view", "error_vs_time.png": "Horizontal error vs time",
-                "error_cdf.png": "CDF of the horizontal error", "satellites.png": "Satellites per epoch"}
+    captions = {
+        "top_view.png": "Top view",
+        "error_vs_time.png": "Horizontal error vs time",
+        "error_cdf.png": "CDF of the horizontal error",
+        "satellites.png": "Satellites per epoch",
+    }
     for name, p in ev.plots.items():
         data = base64.b64encode(p.read_bytes()).decode("ascii")
-        imgs.append(f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
-                    f"<figcaption>{html.escape(captions.get(name, name))}</figcaption></figure>")
+        imgs.append(
+            f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{html.escape(captions.get(name, name))}</figcaption></figure>"
+        )
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in ev.notes)
-    runs = "".join(f"<li><b>{html.escape(r.name)}</b>: {html.escape(str(r.path))}</li>" for r in ev.runs)
+    runs = "".join(
+        f"<li><b>{html.escape(r.name)}</b>: {html.escape(str(r.path))}</li>" for r in ev.runs
+    )
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>urbannav-gtsam evaluation</title>
 <style>
@@ -534,11 +716,11 @@ figcaption {{ font-size: 0.9em; color: #555; }}
 </style></head><body>
 <h1>Evaluation of {len(ev.runs)} run(s)</h1>
 <p>Metrics from each run's metrics.json; errors in metres at the truth epochs (2D = horizontal).</p>
-<table><thead><tr>{th}</tr></thead><tbody>{''.join(body)}</tbody></table>
-{f'<h2>Notes</h2><ul>{notes}</ul>' if notes else ''}
+<table><thead><tr>{th}</tr></thead><tbody>{"".join(body)}</tbody></table>
+{f"<h2>Notes</h2><ul>{notes}</ul>" if notes else ""}
 <h2>Runs</h2><ul>{runs}</ul>
 <h2>Plots</h2>
-{''.join(imgs)}
+{"".join(imgs)}
 </body></html>
 """
 
@@ -552,8 +734,11 @@ def _unique_names(runs: list[RunData]) -> None:
             r.name = f"{r.config} ({r.path.name})"
 
 
-def evaluate(run_dirs: list[Path | str], out: Path | str | None = None,
-             dataset: Path | str | Dataset | None = None) -> Evaluation:
+def evaluate(
+    run_dirs: list[Path | str],
+    out: Path | str | None = None,
+    dataset: Path | str | Dataset | None = None,
+) -> Evaluation:
     """Compare the runs in ``run_dirs`` (see the module docstring); returns an :class:`Evaluation`.
 
     ``out``: output folder (default ``run_dirs[0].parent / "evaluation"``); ``dataset``: a dataset
@@ -567,32 +752,43 @@ def evaluate(run_dirs: list[Path | str], out: Path | str | None = None,
     runs = [load_run(p) for p in run_dirs]
     _unique_names(runs)
     notes: list[str] = []
-    for r in runs:  # run.json status (written "running" first, then complete / interrupted / failed)
+    for (
+        r
+    ) in runs:  # run.json status (written "running" first, then complete / interrupted / failed)
         status = (r.run_info or {}).get("status")
         if status is not None and status != "complete":
-            notes.append(f"{r.name} ({r.path}): run.json status is {status!r}, not 'complete': its outputs may be "
-                         "partial")
+            notes.append(
+                f"{r.name} ({r.path}): run.json status is {status!r}, not 'complete': its outputs may be "
+                "partial"
+            )
     ds = _open_dataset(dataset, runs, notes)
     truth = ds.truth if ds is not None and ds.truth is not None and len(ds.truth) else None
     regions = _truth_regions(truth, runs) if truth is not None else None
 
     for r in runs:
         if r.metrics is None:
-            notes.append(f"{r.name} ({r.path}): no metrics.json (run without truth): drawn in the top view "
-                         "only, left out of the error plots")
+            notes.append(
+                f"{r.name} ({r.path}): no metrics.json (run without truth): drawn in the top view "
+                "only, left out of the error plots"
+            )
             continue
         if truth is None:
             continue
         r.errors_enu = epoch_errors_enu(r.estimates, truth)
         again = accuracy_stats(r.errors_enu)
         m = r.metrics
-        bad = [k for k in ("availability", "rmse_2d_m", "max_2d_m")
-               if (again.get(k) is None) != (m.get(k) is None)
-               or (again.get(k) is not None and abs(again[k] - m[k]) > 0.01 + 1e-3 * abs(m[k]))]
+        bad = [
+            k
+            for k in ("availability", "rmse_2d_m", "max_2d_m")
+            if (again.get(k) is None) != (m.get(k) is None)
+            or (again.get(k) is not None and abs(again[k] - m[k]) > 0.01 + 1e-3 * abs(m[k]))
+        ]
         if bad or again["epochs"] != m.get("epochs"):
-            notes.append(f"{r.name}: errors recomputed with the dataset's truth differ from its metrics.json "
-                         f"({', '.join(bad) or 'epochs'}: {', '.join(f'{again.get(k)} vs {m.get(k)}' for k in (bad or ['epochs']))}); "
-                         "the truth may not be the one the run was scored with")
+            notes.append(
+                f"{r.name}: errors recomputed with the dataset's truth differ from its metrics.json "
+                f"({', '.join(bad) or 'epochs'}: {', '.join(f'{again.get(k)} vs {m.get(k)}' for k in (bad or ['epochs']))}); "
+                "the truth may not be the one the run was scored with"
+            )
     if truth is None and any(r.metrics is not None for r in runs):
         notes.append("no truth available (dataset not found or without truth): error plots skipped")
     if truth is not None and regions is None:
@@ -618,18 +814,24 @@ def evaluate(run_dirs: list[Path | str], out: Path | str | None = None,
         try:
             from urbannav_gtsam.maps import BuildingMap
 
-            footprints = BuildingMap.from_file(Path(ds.buildings), frame.origin_ecef_m).footprints_enu
-        except Exception as exc:  # noqa: BLE001 - a broken building file must not stop the report
+            footprints = BuildingMap.from_file(
+                Path(ds.buildings), frame.origin_ecef_m
+            ).footprints_enu
+        except Exception as exc:
             notes.append(f"building model {ds.buildings} not drawn: {exc}")
     elif ds is not None:
         notes.append(f"dataset {ds.name} has no building model: top view without footprints")
 
     plots: dict[str, Path] = {}
-    plots["top_view.png"] = plot_top_view(out_dir / "top_view.png", runs, frame, truth, footprints, colours)
+    plots["top_view.png"] = plot_top_view(
+        out_dir / "top_view.png", runs, frame, truth, footprints, colours
+    )
     scored = [(r, c) for r, c in zip(runs, colours) if r.errors_enu is not None]
     if scored:
         rs, cs = [r for r, _ in scored], [c for _, c in scored]
-        plots["error_vs_time.png"] = plot_error_vs_time(out_dir / "error_vs_time.png", rs, truth, regions, cs)
+        plots["error_vs_time.png"] = plot_error_vs_time(
+            out_dir / "error_vs_time.png", rs, truth, regions, cs
+        )
         plots["error_cdf.png"] = plot_error_cdf(out_dir / "error_cdf.png", rs, cs)
     if truth is not None:
         t0 = truth.times[0]
@@ -639,16 +841,28 @@ def evaluate(run_dirs: list[Path | str], out: Path | str | None = None,
     sat = plot_satellites(out_dir / "satellites.png", runs, t0)
     if sat is not None:
         plots["satellites.png"] = sat
-    no_vis = [r.name for r in runs if r.satellites is None or not np.any(r.satellites["visibility"] != "")]
+    no_vis = [
+        r.name for r in runs if r.satellites is None or not np.any(r.satellites["visibility"] != "")
+    ]
     if no_vis:
-        notes.append("no building-map visibility labels (no satellites panel): " + ", ".join(no_vis))
+        notes.append(
+            "no building-map visibility labels (no satellites panel): " + ", ".join(no_vis)
+        )
     for stale in PLOT_FILES:
         if stale not in plots and (out_dir / stale).exists():
             (out_dir / stale).unlink()
 
     table = markdown_table(runs)
-    md = ["# Evaluation", "", f"Runs: {', '.join(f'{r.name} ({r.path})' for r in runs)}", "",
-          "Errors in metres at the truth epochs (2D = horizontal), from each run's metrics.json.", "", table, ""]
+    md = [
+        "# Evaluation",
+        "",
+        f"Runs: {', '.join(f'{r.name} ({r.path})' for r in runs)}",
+        "",
+        "Errors in metres at the truth epochs (2D = horizontal), from each run's metrics.json.",
+        "",
+        table,
+        "",
+    ]
     if notes:
         md += ["## Notes", "", *(f"- {n}" for n in notes), ""]
     md += ["## Plots", "", *(f"![{name}]({name})" for name in plots), ""]

@@ -63,7 +63,9 @@ class LocalFrame:
         return np.asarray(enu_m, float) @ self.rotation + self.origin_ecef_m
 
 
-def elevation_azimuth(rx_ecef_m: np.ndarray, sat_ecef_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def elevation_azimuth(
+    rx_ecef_m: np.ndarray, sat_ecef_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Elevation and azimuth [rad] (azimuth from north, clockwise) of satellites seen from rx."""
     lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float).reshape(3))
     los = np.asarray(sat_ecef_m, float).reshape(-1, 3) - np.asarray(rx_ecef_m, float).reshape(3)

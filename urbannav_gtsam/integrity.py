@@ -29,20 +29,31 @@ class IntegrityConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     enabled: bool = True
-    platform: str = Field("auto", pattern="^(auto|car|uav)$",
-                          description="speed limits to apply; auto: the dataset's platform (UrbanNav drives: car, "
-                                      "the simulator: uav), else the looser of both")
+    platform: str = Field(
+        "auto",
+        pattern="^(auto|car|uav)$",
+        description="speed limits to apply; auto: the dataset's platform (UrbanNav drives: car, "
+        "the simulator: uav), else the looser of both",
+    )
     min_height_m: float = Field(-500.0, description="lowest ellipsoidal height of a fix [m]")
     max_height_m: float = Field(10_000.0, description="highest ellipsoidal height of a fix [m]")
     car_max_horizontal_speed_mps: float = Field(70.0, gt=0)
     car_max_vertical_speed_mps: float = Field(10.0, gt=0)
     uav_max_horizontal_speed_mps: float = Field(40.0, gt=0)
     uav_max_vertical_speed_mps: float = Field(15.0, gt=0)
-    position_slack_m: float = Field(10.0, ge=0, description="added to the speed limit times the time step [m]")
-    max_residual_ratio: float = Field(20.0, gt=0, description="spread of the pseudorange residuals (median "
-                                      "distance from their system's median) over the claimed horizontal 1-sigma "
-                                      "(at least residual_floor_m) that fails a fix")
-    residual_floor_m: float = Field(10.0, gt=0, description="sigma [m] used when the claimed one is smaller or unknown")
+    position_slack_m: float = Field(
+        10.0, ge=0, description="added to the speed limit times the time step [m]"
+    )
+    max_residual_ratio: float = Field(
+        20.0,
+        gt=0,
+        description="spread of the pseudorange residuals (median "
+        "distance from their system's median) over the claimed horizontal 1-sigma "
+        "(at least residual_floor_m) that fails a fix",
+    )
+    residual_floor_m: float = Field(
+        10.0, gt=0, description="sigma [m] used when the claimed one is smaller or unknown"
+    )
 
 
 #: Fault names (metrics.json ``faults``, prefixed by ``skipped: ``) of the reasons an epoch fails.
@@ -85,7 +96,11 @@ class IntegrityGate:
 
     def __init__(self, cfg: IntegrityConfig, platform: str | None = None) -> None:
         self.cfg = cfg
-        kind = cfg.platform if cfg.platform != "auto" else (platform if platform in ("car", "uav") else None)
+        kind = (
+            cfg.platform
+            if cfg.platform != "auto"
+            else (platform if platform in ("car", "uav") else None)
+        )
         if kind is None:  # unknown platform: the looser limits of both
             self.max_h_mps = max(cfg.car_max_horizontal_speed_mps, cfg.uav_max_horizontal_speed_mps)
             self.max_v_mps = max(cfg.car_max_vertical_speed_mps, cfg.uav_max_vertical_speed_mps)
@@ -98,8 +113,12 @@ class IntegrityGate:
     def reset(self) -> None:
         self.last = None
 
-    def check(self, est: Estimate, residuals_m: Sequence[float] | None = None,
-              systems: Sequence[str] | None = None) -> tuple[str, str] | None:
+    def check(
+        self,
+        est: Estimate,
+        residuals_m: Sequence[float] | None = None,
+        systems: Sequence[str] | None = None,
+    ) -> tuple[str, str] | None:
         """(fault name, detail) when ``est`` must not be published, else None (and it becomes the
         reference for the next speed check). ``residuals_m``: its pseudorange residuals [m],
         ``systems`` their system letters (None: one system)."""
@@ -110,30 +129,40 @@ class IntegrityGate:
             return HEIGHT, "non-finite position"
         lat, lon, h = (float(v) for v in ecef_to_lla(pos))
         if not self.cfg.min_height_m <= h <= self.cfg.max_height_m:
-            return HEIGHT, (f"height {h / 1e3:.1f} km outside {self.cfg.min_height_m:g} .. "
-                            f"{self.cfg.max_height_m:g} m")
+            return HEIGHT, (
+                f"height {h / 1e3:.1f} km outside {self.cfg.min_height_m:g} .. "
+                f"{self.cfg.max_height_m:g} m"
+            )
         sig = np.asarray(est.sigma_enu_m, float).reshape(3)
         sig_h = float(np.hypot(sig[0], sig[1])) if np.all(np.isfinite(sig[:2])) else 0.0
         if residuals_m is not None:
             spread = residual_spread_m(residuals_m, systems)
             scale = max(sig_h, self.cfg.residual_floor_m)
             if spread > self.cfg.max_residual_ratio * scale:
-                return RESIDUALS, (f"pseudorange residuals spread {spread:.0f} m (median distance from their "
-                                   f"system's median) against a claimed horizontal sigma of {sig_h:.1f} m")
+                return RESIDUALS, (
+                    f"pseudorange residuals spread {spread:.0f} m (median distance from their "
+                    f"system's median) against a claimed horizontal sigma of {sig_h:.1f} m"
+                )
         if self.last is not None:
             dt = float(est.time - self.last.time)
             if dt > 0:
                 d = enu_rotation(lat, lon) @ (pos - np.asarray(self.last.pos_ecef_m, float))
                 ls = np.asarray(self.last.sigma_enu_m, float).reshape(3)
                 slack = self.cfg.position_slack_m
-                both_h = 3.0 * (sig_h + (float(np.hypot(ls[0], ls[1])) if np.all(np.isfinite(ls[:2])) else 0.0))
+                both_h = 3.0 * (
+                    sig_h + (float(np.hypot(ls[0], ls[1])) if np.all(np.isfinite(ls[:2])) else 0.0)
+                )
                 both_v = 3.0 * sum(float(x) for x in (sig[2], ls[2]) if np.isfinite(x))
                 moved_h, moved_v = float(np.hypot(d[0], d[1])), abs(float(d[2]))
                 if moved_h > self.max_h_mps * dt + both_h + slack:
-                    return SPEED_H, (f"moved {moved_h:.0f} m horizontally in {dt:.1f} s (limit "
-                                     f"{self.max_h_mps:g} m/s for a {self.platform})")
+                    return SPEED_H, (
+                        f"moved {moved_h:.0f} m horizontally in {dt:.1f} s (limit "
+                        f"{self.max_h_mps:g} m/s for a {self.platform})"
+                    )
                 if moved_v > self.max_v_mps * dt + both_v + slack:
-                    return SPEED_V, (f"moved {moved_v:.0f} m vertically in {dt:.1f} s (limit "
-                                     f"{self.max_v_mps:g} m/s for a {self.platform})")
+                    return SPEED_V, (
+                        f"moved {moved_v:.0f} m vertically in {dt:.1f} s (limit "
+                        f"{self.max_v_mps:g} m/s for a {self.platform})"
+                    )
         self.last = est
         return None

@@ -34,7 +34,15 @@ from urbannav_gtsam.datasets.truth import times_to_seconds
 from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
 from urbannav_gtsam.records import Estimate, Truth
 
-ACCURACY_KEYS = ("rmse_2d_m", "rmse_3d_m", "mean_2d_m", "median_2d_m", "p95_2d_m", "max_2d_m", "max_3d_m")
+ACCURACY_KEYS = (
+    "rmse_2d_m",
+    "rmse_3d_m",
+    "mean_2d_m",
+    "median_2d_m",
+    "p95_2d_m",
+    "max_2d_m",
+    "max_3d_m",
+)
 
 
 def estimates_at_truth(
@@ -55,7 +63,9 @@ def sigmas_at_truth(
     return _at_truth(estimates, truth, lambda e: e.sigma_enu_m, match_tol_s, interp_max_gap_s)
 
 
-def _at_truth(estimates: list[Estimate], truth: Truth, value, match_tol_s: float, interp_max_gap_s: float) -> np.ndarray:
+def _at_truth(
+    estimates: list[Estimate], truth: Truth, value, match_tol_s: float, interp_max_gap_s: float
+) -> np.ndarray:
     """``value(estimate)`` (a 3-vector) at each truth epoch by the matching rule of the module docstring."""
     out = np.full((len(truth), 3), np.nan)
     good = [e for e in estimates if np.all(np.isfinite(np.asarray(e.pos_ecef_m, float)))]
@@ -161,7 +171,10 @@ def compute_metrics(
         labels = np.asarray(truth.region).astype(str)
         for label in dict.fromkeys(labels.tolist()):
             here = labels == label
-            regions[label] = {**accuracy_stats(err[here]), "beyond_3sigma": beyond_sigma_share(err[here], sig[here])}
+            regions[label] = {
+                **accuracy_stats(err[here]),
+                "beyond_3sigma": beyond_sigma_share(err[here], sig[here]),
+            }
     rtf = (float(data_span_s) / float(runtime_s)) if runtime_s and runtime_s > 0 else None
     metrics: dict[str, Any] = {
         "dataset": dataset,
@@ -177,8 +190,9 @@ def compute_metrics(
     return _json_safe(metrics)
 
 
-def nlos_classification(predicted: dict[tuple[int, float, str], str],
-                        truth: dict[tuple[int, float, str], str]) -> dict[str, Any]:
+def nlos_classification(
+    predicted: dict[tuple[int, float, str], str], truth: dict[tuple[int, float, str], str]
+) -> dict[str, Any]:
     """Precision and recall of a building-map NLOS classifier against simulator labels.
 
     ``predicted``: (week, tow rounded to 1 ms, sat id) -> the map's class (LOS, NLOS, EDGE,
@@ -204,7 +218,13 @@ def nlos_classification(predicted: dict[tuple[int, float, str], str],
     return {
         "precision": tp / (tp + fp) if tp + fp else None,
         "recall": tp / (tp + fn) if tp + fn else None,
-        "tp": tp, "fp": fp, "fn": fn, "tn": tn, "edge": edge, "unknown": unknown, "unmatched": unmatched,
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "tn": tn,
+        "edge": edge,
+        "unknown": unknown,
+        "unmatched": unmatched,
     }
 
 

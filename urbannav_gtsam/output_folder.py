@@ -29,14 +29,36 @@ MARKER_NAME = ".urbannav-output"
 #: Files (glob patterns relative to the folder) each command writes; nothing else is ever removed.
 OWN_FILES: dict[str, tuple[str, ...]] = {
     "replay": (
-        "trajectory.csv", "trajectory_online.csv", "trajectory_tum.txt", "trajectory_kitti.txt",
-        "trajectory.kml", "trajectory.geojson", "satellites.csv", "loop_closures.csv", "pointcloud_map.ply",
-        "pointcloud_map.las", "buildings_updated.geojson", "metrics.json", "run.json", "replay.log", ".*.tmp",
+        "trajectory.csv",
+        "trajectory_online.csv",
+        "trajectory_tum.txt",
+        "trajectory_kitti.txt",
+        "trajectory.kml",
+        "trajectory.geojson",
+        "satellites.csv",
+        "loop_closures.csv",
+        "pointcloud_map.ply",
+        "pointcloud_map.las",
+        "buildings_updated.geojson",
+        "metrics.json",
+        "run.json",
+        "replay.log",
+        ".*.tmp",
     ),
     "simulate": (
-        "scenario.json", "gnss/sim.obs", "gnss/sim.nav", "groundtruth/truth_llh.csv", "groundtruth/truth_tum.txt",
-        "groundtruth/satellites.csv", "compass/heading.csv", "buildings/city.geojson", "lidar/sensor.json",
-        "lidar/scans_*.npz", "run.json", ".*.tmp", "*/.*.tmp",
+        "scenario.json",
+        "gnss/sim.obs",
+        "gnss/sim.nav",
+        "groundtruth/truth_llh.csv",
+        "groundtruth/truth_tum.txt",
+        "groundtruth/satellites.csv",
+        "compass/heading.csv",
+        "buildings/city.geojson",
+        "lidar/sensor.json",
+        "lidar/scans_*.npz",
+        "run.json",
+        ".*.tmp",
+        "*/.*.tmp",
     ),
 }
 
@@ -94,30 +116,43 @@ def claim_output_folder(folder: Path, command: str, force: bool = False) -> list
         raise ValueError(f"unknown command {command!r}")
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
-        raise OutputFolderError("--out names an existing file, not a folder: give a new or empty folder", path=folder)
+        raise OutputFolderError(
+            "--out names an existing file, not a folder: give a new or empty folder", path=folder
+        )
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise OutputFolderError(f"cannot create the output folder ({exc.strerror or exc})", path=folder) from exc
+        raise OutputFolderError(
+            f"cannot create the output folder ({exc.strerror or exc})", path=folder
+        ) from exc
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise OutputFolderError("the output folder is not writable: give a folder you can write to", path=folder)
+        raise OutputFolderError(
+            "the output folder is not writable: give a folder you can write to", path=folder
+        )
     marker = read_marker(folder)
     entries = sorted(p.name for p in folder.iterdir() if p.name != MARKER_NAME)
     ours = marker is not None and command in marker["commands"]
     if entries and not ours and not force:
-        what = (f"the output of `urbannav {', '.join(sorted(marker['commands']))}`" if marker is not None
-                else "files urbannav did not write")
+        what = (
+            f"the output of `urbannav {', '.join(sorted(marker['commands']))}`"
+            if marker is not None
+            else "files urbannav did not write"
+        )
         shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
         raise OutputFolderError(
             f"not empty and holds {what} ({shown}); nothing was changed. Choose a new or empty --out, or pass "
-            f"--force to write there anyway (only files of `{command}`'s own names are replaced)", path=folder)
+            f"--force to write there anyway (only files of `{command}`'s own names are replaced)",
+            path=folder,
+        )
     removed = remove_own_files(folder, command) if entries else []
     doc = marker or {"commands": {}}
     doc["commands"][command] = {"files": []}
     try:
         _write_marker(folder, doc)
     except OSError as exc:
-        raise OutputFolderError(f"cannot write in the output folder ({exc.strerror or exc})", path=folder) from exc
+        raise OutputFolderError(
+            f"cannot write in the output folder ({exc.strerror or exc})", path=folder
+        ) from exc
     return removed
 
 
@@ -127,6 +162,9 @@ def record_files(folder: Path, command: str, files: Iterable[Path | str]) -> Non
     folder = Path(folder)
     doc = read_marker(folder) or {"commands": {}}
     entry = doc["commands"].setdefault(command, {"files": []})
-    rel = {os.path.relpath(Path(f).resolve(), folder.resolve()) if Path(f).is_absolute() else str(f) for f in files}
+    rel = {
+        os.path.relpath(Path(f).resolve(), folder.resolve()) if Path(f).is_absolute() else str(f)
+        for f in files
+    }
     entry["files"] = sorted(set(entry.get("files", [])) | rel)
     _write_marker(folder, doc)

@@ -29,7 +29,9 @@ import numpy as np
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 from urbannav_gtsam.records import SECONDS_PER_WEEK, Estimate, GpsTime, SatelliteLabels
 
-CSV_HEADER = "gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m"
+CSV_HEADER = (
+    "gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m"
+)
 
 
 def _prepare(path: Path) -> Path:
@@ -93,15 +95,19 @@ class LiveTrajectoryWriter:
 def write_trajectory_csv(path: Path, estimates: list[Estimate]) -> Path:
     """Write estimates as CSV (header :data:`CSV_HEADER`); creates parent folders."""
     path = _prepare(path)
-    return atomic_write_text(path, "\n".join([CSV_HEADER] + [_csv_line(e) for e in estimates]) + "\n")
+    return atomic_write_text(
+        path, "\n".join([CSV_HEADER] + [_csv_line(e) for e in estimates]) + "\n"
+    )
 
 
 def _csv_line(est: Estimate) -> str:
     xyz = np.asarray(est.pos_ecef_m, float).reshape(3)
     lat, lon, h = ecef_to_lla(xyz)
     sig = np.asarray(est.sigma_enu_m, float).reshape(3)
-    return (f"{est.time.week:d},{est.time.tow:.6f},{xyz[0]:.3f},{xyz[1]:.3f},{xyz[2]:.3f},"
-            f"{np.degrees(lat):.9f},{np.degrees(lon):.9f},{h:.3f},{sig[0]:.3f},{sig[1]:.3f},{sig[2]:.3f}")
+    return (
+        f"{est.time.week:d},{est.time.tow:.6f},{xyz[0]:.3f},{xyz[1]:.3f},{xyz[2]:.3f},"
+        f"{np.degrees(lat):.9f},{np.degrees(lon):.9f},{h:.3f},{sig[0]:.3f},{sig[1]:.3f},{sig[2]:.3f}"
+    )
 
 
 def read_trajectory_csv(path: Path) -> list[Estimate]:
@@ -142,7 +148,9 @@ def write_trajectory_tum(path: Path, estimates: list[Estimate], origin_ecef_m: n
     return path
 
 
-SATELLITES_HEADER = "gps_week,tow_s,sat_id,system,elevation_deg,cn0_dbhz,residual_m,weight,visibility,action"
+SATELLITES_HEADER = (
+    "gps_week,tow_s,sat_id,system,elevation_deg,cn0_dbhz,residual_m,weight,visibility,action"
+)
 
 
 def write_satellites_csv(path: Path, labels: list[SatelliteLabels]) -> Path:
@@ -164,8 +172,10 @@ def write_satellites_csv(path: Path, labels: list[SatelliteLabels]) -> Path:
     return path
 
 
-LOOP_CLOSURES_HEADER = ("week_new,tow_new,week_old,tow_old,epoch_new,epoch_old,distance_m,fitness,rmse_m,"
-                        "correction_m,delta_e_m,delta_n_m,delta_u_m,accepted,reason")
+LOOP_CLOSURES_HEADER = (
+    "week_new,tow_new,week_old,tow_old,epoch_new,epoch_old,distance_m,fitness,rmse_m,"
+    "correction_m,delta_e_m,delta_n_m,delta_u_m,accepted,reason"
+)
 
 
 def write_loop_closures_csv(path: Path, candidates: list) -> Path:
@@ -177,9 +187,11 @@ def write_loop_closures_csv(path: Path, candidates: list) -> Path:
     for c in candidates:
         d = c.delta_enu_m if c.delta_enu_m is not None else np.full(3, np.nan)
         reason = c.reason.replace(",", ";")
-        lines.append(f"{c.t_new.week:d},{c.t_new.tow:.6f},{c.t_old.week:d},{c.t_old.tow:.6f},{c.k_new},{c.k_old},"
-                     f"{c.distance_m:.3f},{c.fitness:.3f},{c.rmse_m:.3f},{c.correction_m:.3f},{d[0]:.3f},{d[1]:.3f},"
-                     f"{d[2]:.3f},{int(c.accepted)},{reason}")
+        lines.append(
+            f"{c.t_new.week:d},{c.t_new.tow:.6f},{c.t_old.week:d},{c.t_old.tow:.6f},{c.k_new},{c.k_old},"
+            f"{c.distance_m:.3f},{c.fitness:.3f},{c.rmse_m:.3f},{c.correction_m:.3f},{d[0]:.3f},{d[1]:.3f},"
+            f"{d[2]:.3f},{int(c.accepted)},{reason}"
+        )
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
@@ -216,7 +228,9 @@ def _lla_deg(estimates: list[Estimate]) -> np.ndarray:
     return np.column_stack([np.degrees(lla[:, 1]), np.degrees(lla[:, 0]), lla[:, 2]])
 
 
-def write_trajectory_kitti(path: Path, estimates: list[Estimate], origin_ecef_m: np.ndarray) -> Path:
+def write_trajectory_kitti(
+    path: Path, estimates: list[Estimate], origin_ecef_m: np.ndarray
+) -> Path:
     """Write KITTI pose rows ``1 0 0 e 0 1 0 n 0 0 1 u`` (ENU [m] at ``origin_ecef_m``, ECEF [m])."""
     path = _prepare(path)
     frame = LocalFrame(origin_ecef_m)
@@ -235,9 +249,11 @@ def write_trajectory_kml(path: Path, estimates: list[Estimate], name: str = "tra
     coords = " ".join(f"{lon:.9f},{lat:.9f},{h:.3f}" for lon, lat, h in _lla_deg(good))
     when = ""
     if good:
-        when = (f"<description>{len(good)} epochs, GPS week {good[0].time.week} tow {good[0].time.tow:.3f} s "
-                f"to week {good[-1].time.week} tow {good[-1].time.tow:.3f} s; heights are WGS84 ellipsoidal [m]"
-                "</description>")
+        when = (
+            f"<description>{len(good)} epochs, GPS week {good[0].time.week} tow {good[0].time.tow:.3f} s "
+            f"to week {good[-1].time.week} tow {good[-1].time.tow:.3f} s; heights are WGS84 ellipsoidal [m]"
+            "</description>"
+        )
     text = (
         '<?xml version="1.0" encoding="UTF-8"?>\n'
         f'<kml xmlns="{KML_NS}">\n'
@@ -275,19 +291,39 @@ def write_trajectory_geojson(path: Path, estimates: list[Estimate]) -> Path:
     pos = [[round(float(lon), 9), round(float(lat), 9), round(float(h), 3)] for lon, lat, h in lla]
     features: list[dict] = []
     if len(pos) >= 2:
-        features.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": pos},
-                         "properties": {"kind": "trajectory", "epochs": len(pos)}})
+        features.append(
+            {
+                "type": "Feature",
+                "geometry": {"type": "LineString", "coordinates": pos},
+                "properties": {"kind": "trajectory", "epochs": len(pos)},
+            }
+        )
     for est, p in zip(good, pos):
         sig = np.asarray(est.sigma_enu_m, float).reshape(3)
-        features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": p},
-                         "properties": {"kind": "epoch", "gps_week": int(est.time.week),
-                                        "tow_s": round(float(est.time.tow), 6),
-                                        "sigma_e_m": _num(sig[0], 3), "sigma_n_m": _num(sig[1], 3),
-                                        "sigma_u_m": _num(sig[2], 3)}})
+        features.append(
+            {
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": p},
+                "properties": {
+                    "kind": "epoch",
+                    "gps_week": int(est.time.week),
+                    "tow_s": round(float(est.time.tow), 6),
+                    "sigma_e_m": _num(sig[0], 3),
+                    "sigma_n_m": _num(sig[1], 3),
+                    "sigma_u_m": _num(sig[2], 3),
+                },
+            }
+        )
     doc = {"type": "FeatureCollection", "features": features}
     if len(lla):
-        doc["bbox"] = [float(lla[:, 0].min()), float(lla[:, 1].min()), float(lla[:, 2].min()),
-                       float(lla[:, 0].max()), float(lla[:, 1].max()), float(lla[:, 2].max())]
+        doc["bbox"] = [
+            float(lla[:, 0].min()),
+            float(lla[:, 1].min()),
+            float(lla[:, 2].min()),
+            float(lla[:, 0].max()),
+            float(lla[:, 1].max()),
+            float(lla[:, 2].max()),
+        ]
     atomic_write_text(path, json.dumps(doc, allow_nan=False, separators=(",", ":")) + "\n")
     return path
 
@@ -304,7 +340,11 @@ def file_checksum(path: Path, max_bytes: int = CHECKSUM_MAX_BYTES) -> dict:
     except OSError as exc:
         return {"bytes": None, "sha256": None, "note": f"unreadable: {exc.strerror or exc}"}
     if st.st_size >= max_bytes:
-        return {"bytes": st.st_size, "sha256": None, "note": f"not hashed (>= {max_bytes // 2**20} MB)"}
+        return {
+            "bytes": st.st_size,
+            "sha256": None,
+            "note": f"not hashed (>= {max_bytes // 2**20} MB)",
+        }
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
     if key not in _SHA_CACHE:
         h = hashlib.sha256()
@@ -439,20 +479,29 @@ def write_run_json(
         "kind": type(dataset).__name__,
         "path": str(Path(ds_path).resolve()) if ds_path is not None else None,
         "origin_ecef_m": None if origin is None else np.asarray(origin, float).reshape(3).round(4),
-        "buildings": str(Path(dataset.buildings).resolve()) if getattr(dataset, "buildings", None) else None,
+        "buildings": str(Path(dataset.buildings).resolve())
+        if getattr(dataset, "buildings", None)
+        else None,
         "epochs": len(dataset) if hasattr(dataset, "__len__") else None,
         "span_s": getattr(dataset, "span_s", None),
-        "truth": None if truth is None else {"source": truth.source, "epochs": len(truth),
-                                             "regions": region_segments(truth)},
+        "truth": None
+        if truth is None
+        else {"source": truth.source, "epochs": len(truth), "regions": region_segments(truth)},
         "files": {str(p.resolve()): file_checksum(p) for p in dataset_files(dataset)},
     }
     scen = getattr(dataset, "scenario", None)
     if scen is not None:  # the built-in synthetic scenario: enough to rebuild it
-        info["synthetic"] = {"n_epochs": len(scen.epochs), "rate_hz": scen.rate_hz,
-                             "systems": list(scen.systems), "pr_sigma_m": scen.pr_sigma_m}
+        info["synthetic"] = {
+            "n_epochs": len(scen.epochs),
+            "rate_hz": scen.rate_hz,
+            "systems": list(scen.systems),
+            "pr_sigma_m": scen.pr_sigma_m,
+        }
     meta = getattr(dataset, "scenario_meta", None)
     if meta is not None:  # a simulator folder: seed and settings rebuild it (`urbannav simulate`)
-        info["simulated"] = {k: meta.get(k) for k in ("seed", "sim_version", "city", "path", "nav", "config")}
+        info["simulated"] = {
+            k: meta.get(k) for k in ("seed", "sim_version", "city", "path", "nav", "config")
+        }
     start = start_time or datetime.now(UTC)
     doc = {
         "schema": 1,

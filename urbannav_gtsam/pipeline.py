@@ -54,7 +54,9 @@ class EpochRecord:
     visibility: tuple | None
     step_time_s: float
     lidar: Any = None
-    spp_ecef_m: np.ndarray | None = None  # the epoch's GPS-only single-point fix (ECEF [m]), if computed
+    spp_ecef_m: np.ndarray | None = (
+        None  # the epoch's GPS-only single-point fix (ECEF [m]), if computed
+    )
 
 
 class Sink(Protocol):
@@ -81,12 +83,22 @@ class ReplayResult:
     interrupted: bool = False  # stopped by Ctrl-C: the outputs cover the epochs processed
     lidar: Any = None  # the LidarInputs of the replay (for the point-cloud map), or None
     faults: dict = field(default_factory=dict)  # fault -> count, see fault_report()
-    building_map: Any = None  # the building map after the LiDAR wall updates (maps.BuildingMap), or None
-    map_matches: list = field(default_factory=list)  # accepted LiDAR map matches: (GpsTime, ECEF [m])
-    loop_candidates: list = field(default_factory=list)  # every loop-closure attempt (lidar.loop_closure)
+    building_map: Any = (
+        None  # the building map after the LiDAR wall updates (maps.BuildingMap), or None
+    )
+    map_matches: list = field(
+        default_factory=list
+    )  # accepted LiDAR map matches: (GpsTime, ECEF [m])
+    loop_candidates: list = field(
+        default_factory=list
+    )  # every loop-closure attempt (lidar.loop_closure)
     keyframes: Any = None  # the replay's LiDAR keyframes (lidar.keyframes.KeyframeIndex), or None
-    failures: list = field(default_factory=list)  # epochs not published (integrity.Failure), in time order
-    warnings: list[str] = field(default_factory=list)  # results silently degraded (metrics.json "warnings")
+    failures: list = field(
+        default_factory=list
+    )  # epochs not published (integrity.Failure), in time order
+    warnings: list[str] = field(
+        default_factory=list
+    )  # results silently degraded (metrics.json "warnings")
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
@@ -95,17 +107,27 @@ def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
 
     path = cfg.nlos.buildings or dataset.buildings
     if path is None:
-        raise DatasetError(f"{dataset.name}: NLOS handling is enabled but there is no building map "
-                           "(set nlos.buildings in the config, or add buildings/*.kml to the dataset)")
+        raise DatasetError(
+            f"{dataset.name}: NLOS handling is enabled but there is no building map "
+            "(set nlos.buildings in the config, or add buildings/*.kml to the dataset)"
+        )
     if dataset.origin_ecef_m is None:
         raise DatasetError(f"{dataset.name}: no local origin for the building map")
-    bmap = BuildingMap.from_file(Path(path), dataset.origin_ecef_m, height_offset_m=cfg.nlos.height_offset_m,
-                                 ground_height_m=getattr(dataset, "building_ground_height_m", None),
-                                 crop_radius_m=cfg.nlos.crop_radius_m)
+    bmap = BuildingMap.from_file(
+        Path(path),
+        dataset.origin_ecef_m,
+        height_offset_m=cfg.nlos.height_offset_m,
+        ground_height_m=getattr(dataset, "building_ground_height_m", None),
+        crop_radius_m=cfg.nlos.crop_radius_m,
+    )
     log.info("building map %s: %d buildings around the origin", path, len(bmap))
     if len(bmap) == 0:
-        log.warning("building map %s: no building within %s m of the dataset's origin: NLOS handling will change "
-                    "nothing (is it the map of another place?)", path, cfg.nlos.crop_radius_m)
+        log.warning(
+            "building map %s: no building within %s m of the dataset's origin: NLOS handling will change "
+            "nothing (is it the map of another place?)",
+            path,
+            cfg.nlos.crop_radius_m,
+        )
     return NlosStage(cfg.nlos, bmap)
 
 
@@ -129,7 +151,9 @@ class LidarInputs:
     level: bool
     vertical_sigma_m: float
     kind: str
-    scans: Path | None = None  # the raw scans used by map matching / loop closure (perhaps ray-cast)
+    scans: Path | None = (
+        None  # the raw scans used by map matching / loop closure (perhaps ray-cast)
+    )
 
 
 def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
@@ -151,12 +175,18 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         kind = "precomputed" if precomputed is not None else "kiss_icp"
     if kind == "precomputed":
         if precomputed is None or folder is None:
-            raise DatasetError(f"{dataset.name}: LiDAR odometry 'precomputed' but the dataset has no lidar_odometry/")
-        odom = PrecomputedOdometry.from_urbannav(Path(folder), time_offset_s=lc.odometry_time_offset_s)
+            raise DatasetError(
+                f"{dataset.name}: LiDAR odometry 'precomputed' but the dataset has no lidar_odometry/"
+            )
+        odom = PrecomputedOdometry.from_urbannav(
+            Path(folder), time_offset_s=lc.odometry_time_offset_s
+        )
     else:
         if scans is None:
-            raise DatasetError(f"{dataset.name}: LiDAR is enabled but the dataset has neither lidar_odometry/ nor "
-                               "raw scans (lidar/sensor.json)")
+            raise DatasetError(
+                f"{dataset.name}: LiDAR is enabled but the dataset has neither lidar_odometry/ nor "
+                "raw scans (lidar/sensor.json)"
+            )
         from .lidar.icp_odometry import SegmentedOdometry, kiss_icp_odometry
         from .sim.lidar import ScanFileError
 
@@ -167,16 +197,27 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         if not segments:
             raise DatasetError(f"{scans}: no usable LiDAR scans ({report.skipped})")
         odom = SegmentedOdometry(segments, report)
-        log.info("KISS-ICP odometry: %d scans in %d segment(s), %.1f ms per scan, skipped %s",
-                 report.used, report.segments, report.ms_per_scan, report.skipped or "none")
+        log.info(
+            "KISS-ICP odometry: %d scans in %d segment(s), %.1f ms per scan, skipped %s",
+            report.used,
+            report.segments,
+            report.ms_per_scan,
+            report.skipped or "none",
+        )
     compass_file = getattr(dataset, "compass", None)
     ckind = lc.compass
     if ckind == "auto":
         ckind = "dataset" if compass_file is not None else "simulated_from_truth"
-    mount = lc.mount_yaw_deg if lc.mount_yaw_deg is not None else getattr(dataset, "lidar_mount_yaw_deg", 0.0)
+    mount = (
+        lc.mount_yaw_deg
+        if lc.mount_yaw_deg is not None
+        else getattr(dataset, "lidar_mount_yaw_deg", 0.0)
+    )
     level = lc.odometry_frame == "level" or (lc.odometry_frame == "auto" and kind == "kiss_icp")
     vertical = lc.icp.vertical_sigma_m if kind == "kiss_icp" else lc.vertical_sigma_m
-    if ckind == "gnss_aligned":  # no compass: the odometry's yaw, aligned online to clean GNSS fixes
+    if (
+        ckind == "gnss_aligned"
+    ):  # no compass: the odometry's yaw, aligned online to clean GNSS fixes
         from .lidar.heading_alignment import GnssAlignedHeading
 
         heading = GnssAlignedHeading(odom, mount_yaw_rad=float(np.radians(mount)), level=level)
@@ -184,14 +225,25 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         return LidarInputs(odom, heading, float(np.radians(mount)), level, vertical, kind)
     if ckind == "dataset":
         if compass_file is None:
-            raise DatasetError(f"{dataset.name}: compass 'dataset' but the dataset has no compass file")
+            raise DatasetError(
+                f"{dataset.name}: compass 'dataset' but the dataset has no compass file"
+            )
         compass = CompassFile(Path(compass_file))
     else:
-        if folder is None or not (Path(folder) / "groundtruth" / "span_cpt_local_tum.txt").is_file():
-            raise DatasetError(f"{dataset.name}: no compass recorded and no truth orientation to simulate one from")
+        if (
+            folder is None
+            or not (Path(folder) / "groundtruth" / "span_cpt_local_tum.txt").is_file()
+        ):
+            raise DatasetError(
+                f"{dataset.name}: no compass recorded and no truth orientation to simulate one from"
+            )
         compass = SimulatedCompass.from_urbannav_truth(
-            Path(folder), time_offset_s=lc.odometry_time_offset_s, noise_deg=lc.compass_noise_deg,
-            bias_walk_deg_per_sqrt_s=lc.compass_bias_walk_deg_per_sqrt_s, seed=lc.compass_seed)
+            Path(folder),
+            time_offset_s=lc.odometry_time_offset_s,
+            noise_deg=lc.compass_noise_deg,
+            bias_walk_deg_per_sqrt_s=lc.compass_bias_walk_deg_per_sqrt_s,
+            seed=lc.compass_seed,
+        )
     if getattr(compass, "simulated", False):
         log.warning("heading: %s", compass.description)
     if lc.compass_check_deg is not None:
@@ -211,20 +263,29 @@ def scan_folder(cfg: RunConfig, dataset: Dataset, nlos: NlosStage | None) -> Pat
     if scans is not None and mode in ("auto", "dataset"):
         return Path(scans)
     if mode == "dataset":
-        raise DatasetError(f"{dataset.name}: map matching and loop closure need raw LiDAR scans and the dataset has "
-                           "none (lidar.scans: auto or raycast_truth simulates them along the truth)")
+        raise DatasetError(
+            f"{dataset.name}: map matching and loop closure need raw LiDAR scans and the dataset has "
+            "none (lidar.scans: auto or raycast_truth simulates them along the truth)"
+        )
     if dataset.truth is None or not len(dataset.truth):
-        raise DatasetError(f"{dataset.name}: no raw LiDAR scans, and no truth path to ray-cast them along")
+        raise DatasetError(
+            f"{dataset.name}: no raw LiDAR scans, and no truth path to ray-cast them along"
+        )
     from .lidar.raycast_scans import raycast_truth_scans
 
     bmap = nlos.map if nlos is not None else make_nlos_stage(cfg.model_copy(deep=True), dataset).map
     folder = raycast_truth_scans(dataset, bmap, rate_hz=cfg.lidar.raycast_rate_hz)
-    log.warning("LiDAR scans: SIMULATED by ray casting against the building map along the truth path (%s); the "
-                "dataset has no raw scans", folder)
+    log.warning(
+        "LiDAR scans: SIMULATED by ray casting against the building map along the truth path (%s); the "
+        "dataset has no raw scans",
+        folder,
+    )
     return folder
 
 
-def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: NlosStage | None = None):
+def make_keyframes(
+    cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: NlosStage | None = None
+):
     """One levelled scan per second (``lidar.keyframes``, turned to ENU by the heading at use) when
     map matching or loop closure needs them, else None. Sets ``lidar.scans`` to the folder read."""
     lc = cfg.lidar
@@ -235,11 +296,18 @@ def make_keyframes(cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: N
 
     scans = scan_folder(cfg, dataset, nlos)
     lidar.scans = scans
-    heading = getattr(lidar.compass, "compass", lidar.compass)  # the raw compass, or the online alignment
+    heading = getattr(
+        lidar.compass, "compass", lidar.compass
+    )  # the raw compass, or the online alignment
     off = lc.map_matching.max_time_offset_s
     try:
-        kfs = build_keyframes(open_scan_source(Path(scans)), mount_yaw_rad=lidar.mount_yaw_rad,
-                              every_s=cfg.dataset.bridge_step_s, max_offset_s=off, voxel_m=lc.keyframe_voxel_m)
+        kfs = build_keyframes(
+            open_scan_source(Path(scans)),
+            mount_yaw_rad=lidar.mount_yaw_rad,
+            every_s=cfg.dataset.bridge_step_s,
+            max_offset_s=off,
+            voxel_m=lc.keyframe_voxel_m,
+        )
     except ScanFileError as exc:
         raise DatasetError(str(exc)) from exc
     return KeyframeIndex(kfs, off, heading)
@@ -257,14 +325,17 @@ def make_map_frontend(cfg: RunConfig, dataset: Dataset, keyframes, nlos: NlosSta
     return MapMatchingFrontEnd(keyframes, bmap, mc)
 
 
-def _horizontal_miss(step_ecef_m: np.ndarray, reference_ecef_m: np.ndarray, at_ecef_m: np.ndarray
-                     ) -> tuple[float, float]:
+def _horizontal_miss(
+    step_ecef_m: np.ndarray, reference_ecef_m: np.ndarray, at_ecef_m: np.ndarray
+) -> tuple[float, float]:
     """Horizontal length [m] of ``step - reference`` and of ``reference`` (ECEF vectors), the
     vertical taken as the geocentric direction of ``at`` (ample for a gate of metres)."""
     up = np.asarray(at_ecef_m, float) / np.linalg.norm(at_ecef_m)
     miss = np.asarray(step_ecef_m, float) - np.asarray(reference_ecef_m, float)
     ref = np.asarray(reference_ecef_m, float)
-    return float(np.linalg.norm(miss - (miss @ up) * up)), float(np.linalg.norm(ref - (ref @ up) * up))
+    return float(np.linalg.norm(miss - (miss @ up) * up)), float(
+        np.linalg.norm(ref - (ref @ up) * up)
+    )
 
 
 def calibration_warnings(cfg: RunConfig, dataset: Dataset) -> list[str]:
@@ -285,9 +356,15 @@ def calibration_warnings(cfg: RunConfig, dataset: Dataset) -> list[str]:
         if cfg.lidar.enabled:  # the LiDAR setup of a dataset whose calibration is broken is suspect
             raise
         return [f"{exc} (ignored: this replay uses no LiDAR)"]
-    mount = cfg.lidar.mount_yaw_deg if cfg.lidar.mount_yaw_deg is not None else dataset.lidar_mount_yaw_deg
-    msg = (f"{path}: valid ({names}) but not used: the LiDAR is turned to ENU by the heading and "
-           f"lidar.mount_yaw_deg ({mount:g} deg), and no camera or IMU is fused")
+    mount = (
+        cfg.lidar.mount_yaw_deg
+        if cfg.lidar.mount_yaw_deg is not None
+        else dataset.lidar_mount_yaw_deg
+    )
+    msg = (
+        f"{path}: valid ({names}) but not used: the LiDAR is turned to ENU by the heading and "
+        f"lidar.mount_yaw_deg ({mount:g} deg), and no camera or IMU is fused"
+    )
     if not cfg.lidar.enabled:
         log.info("%s", msg)
         return []
@@ -309,37 +386,62 @@ class Replay:
         gnss_cfg = cfg.gnss
         if getattr(dataset, "atmosphere_free", False):
             gnss_cfg = gnss_cfg.model_copy(update={"tropo": "none", "iono": "none"})
-            log.info("dataset %s has no atmosphere in its pseudoranges: iono and tropo models off", dataset.name)
+            log.info(
+                "dataset %s has no atmosphere in its pseudoranges: iono and tropo models off",
+                dataset.name,
+            )
         self.frontend = GnssFrontEnd(gnss_cfg, dataset.iono_params)
         t0 = time.perf_counter()
         self.nlos = make_nlos_stage(cfg, dataset) if cfg.nlos.enabled else None
         self.lidar = make_lidar_odometry(cfg, dataset) if cfg.lidar.enabled else None
-        self.keyframes = make_keyframes(cfg, dataset, self.lidar, self.nlos) if self.lidar is not None else None
-        self.map_frontend = make_map_frontend(cfg, dataset, self.keyframes, self.nlos) if self.keyframes else None
+        self.keyframes = (
+            make_keyframes(cfg, dataset, self.lidar, self.nlos) if self.lidar is not None else None
+        )
+        self.map_frontend = (
+            make_map_frontend(cfg, dataset, self.keyframes, self.nlos) if self.keyframes else None
+        )
         self.loops = None
         if self.keyframes is not None and cfg.lidar.loop_closure.enabled:
             from .lidar.loop_closure import LoopCloser
 
             self.loops = LoopCloser(self.keyframes, cfg.lidar.loop_closure)
-        self.setup_s = time.perf_counter() - t0  # building map and LiDAR odometry (KISS-ICP runs here)
-        self._doppler_check = None  # odometry covariance matched to the Doppler velocity (lidar.doppler_check)
+        self.setup_s = (
+            time.perf_counter() - t0
+        )  # building map and LiDAR odometry (KISS-ICP runs here)
+        self._doppler_check = (
+            None  # odometry covariance matched to the Doppler velocity (lidar.doppler_check)
+        )
         check = cfg.lidar.doppler_check
         if self.lidar is not None and (check or (check is None and self.lidar.kind == "kiss_icp")):
             from .lidar.doppler_check import DopplerConsistency
 
-            self._doppler_check = DopplerConsistency(cfg.lidar.doppler_check_memory_s, cfg.lidar.doppler_check_sigmas)
-        self._map_positions: dict | None = None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
+            self._doppler_check = DopplerConsistency(
+                cfg.lidar.doppler_check_memory_s, cfg.lidar.doppler_check_sigmas
+            )
+        self._map_positions: dict | None = (
+            None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
+        )
         self._diverged_run = 0  # consecutive epochs a clean fix disagreed with the estimate
         self._degenerate_steps = 0  # odometry steps with an axis ICP could not observe
         self._gated_odometry = 0  # odometry steps dropped by the gate against clean fixes
-        self._segment_agreed: dict[int, int] = {}  # restarted odometry segment -> steps in a row that agreed
-        self._last_fix = self._prev_fix = None  # (time, ECEF [m]) of the clean fixes of this / the last epoch
+        self._segment_agreed: dict[
+            int, int
+        ] = {}  # restarted odometry segment -> steps in a row that agreed
+        self._last_fix = self._prev_fix = (
+            None  # (time, ECEF [m]) of the clean fixes of this / the last epoch
+        )
         self._spp = None  # (time, ECEF [m]) of this epoch's single-point fix, clean or not (the viewer's baseline)
-        self._lidar_view = None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
+        self._lidar_view = (
+            None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
+        )
         self._frame = None  # local ENU frame of the loop closures, set on first use
-        self.gate = IntegrityGate(cfg.integrity, getattr(dataset, "platform", None))  # before publication
+        self.gate = IntegrityGate(
+            cfg.integrity, getattr(dataset, "platform", None)
+        )  # before publication
         self._setup_warnings = calibration_warnings(cfg, dataset)
-        self._failed: set[tuple[int, float]] = set()  # (week, tow) of the epochs that failed the gate
+        self._failed: set[tuple[int, float]] = (
+            set()
+        )  # (week, tow) of the epochs that failed the gate
         self._failed_reason: str | None = None  # why the last checked estimate failed, or None
 
     def run(self, progress: bool = False) -> ReplayResult:
@@ -353,11 +455,17 @@ class Replay:
             if hasattr(sink, "on_start"):
                 sink.on_start(self)
         result = self._run_once(progress)
-        passes = self.cfg.nlos.smoothed_passes if (self.nlos is not None and self.cfg.method == "fgo") else 0
+        passes = (
+            self.cfg.nlos.smoothed_passes
+            if (self.nlos is not None and self.cfg.method == "fgo")
+            else 0
+        )
         passes = 0 if result.interrupted else passes
         for i in range(passes):
-            self._map_positions = {(e.time.week, round(e.time.tow, 6)): (e.pos_ecef_m, e.sigma_enu_m)
-                                   for e in result.estimates}
+            self._map_positions = {
+                (e.time.week, round(e.time.tow, 6)): (e.pos_ecef_m, e.sigma_enu_m)
+                for e in result.estimates
+            }
             log.info("map pass %d: re-classifying satellites from the smoothed trajectory", i + 2)
             again = self._run_once(progress)
             again.online, again.stats["map_passes"] = result.online, i + 2
@@ -366,14 +474,19 @@ class Replay:
         result.keyframes = self.keyframes
         if self.map_frontend is not None:
             result.building_map = self.map_frontend.map
-        result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the front-ends' setup is processing too
+        result.runtime_s = (
+            time.perf_counter() - t0 + self.setup_s
+        )  # the front-ends' setup is processing too
         result.stats["setup_s"] = self.setup_s
         result.faults = fault_report(result, self.frontend)
         result.warnings.extend(self._setup_warnings + self._degradation_warnings(result))
         for w in result.warnings:
             log.warning("%s", w)
         if result.faults:
-            log.warning("faults in this replay: %s", ", ".join(f"{k} x{v}" for k, v in result.faults.items()))
+            log.warning(
+                "faults in this replay: %s",
+                ", ".join(f"{k} x{v}" for k, v in result.faults.items()),
+            )
         for sink in self.sinks:
             if hasattr(sink, "on_finish"):
                 sink.on_finish(result)
@@ -404,21 +517,27 @@ class Replay:
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(epochs), unit="epoch", desc=f"{self.cfg.name} on {self.dataset.name}")
+            bar = tqdm(
+                total=len(epochs), unit="epoch", desc=f"{self.cfg.name} on {self.dataset.name}"
+            )
         method = self.cfg.method
         try:
             est, _ = self._loop(epochs, method, result, bar)
         except KeyboardInterrupt:
             est = self._interrupted_estimator
             result.interrupted = True
-            log.warning("interrupted after %d epochs: finishing with what was processed", len(result.online))
+            log.warning(
+                "interrupted after %d epochs: finishing with what was processed", len(result.online)
+            )
         if est is not None:
             try:
                 self._finish(est, result)
             except (RuntimeError, KeyboardInterrupt) as exc:
                 if not result.interrupted:
                     raise
-                log.warning("final solve after the interrupt failed (%s): writing the online estimates", exc)
+                log.warning(
+                    "final solve after the interrupt failed (%s): writing the online estimates", exc
+                )
                 result.estimates = list(result.online)
         if bar is not None:
             bar.close()
@@ -437,12 +556,16 @@ class Replay:
         """What made this replay silently weaker than its config says (for the log and metrics.json)."""
         out = []
         if self.nlos is not None and result.visibility:
-            known = sum(int(np.sum(lab.visibility != "UNKNOWN")) for _, lab in result.visibility.values())
+            known = sum(
+                int(np.sum(lab.visibility != "UNKNOWN")) for _, lab in result.visibility.values()
+            )
             if known == 0:
                 path = self.cfg.nlos.buildings or self.dataset.buildings
-                out.append(f"{path}: no mapped building within {self.cfg.nlos.coverage_radius_m:g} m of the trajectory "
-                           f"at any epoch: the building map changed nothing ({self.cfg.name} ran as without a map); is "
-                           "it the map of another place?")
+                out.append(
+                    f"{path}: no mapped building within {self.cfg.nlos.coverage_radius_m:g} m of the trajectory "
+                    f"at any epoch: the building map changed nothing ({self.cfg.name} ran as without a map); is "
+                    "it the map of another place?"
+                )
         return out
 
     def _lidar_faults(self) -> dict[str, int]:
@@ -454,11 +577,13 @@ class Replay:
             for reason, n in report.skipped.items():
                 out[f"lidar scans: {reason}"] = n
             out["lidar: degenerate steps (ICP blind along an axis)"] = self._degenerate_steps
-        out["lidar: odometry steps dropped (disagree with clean fixes or, after a restart, the motion model)"] = (
-            self._gated_odometry)
+        out[
+            "lidar: odometry steps dropped (disagree with clean fixes or, after a restart, the motion model)"
+        ] = self._gated_odometry
         out["compass: readings rejected"] = getattr(li.compass, "rejected", 0)
         out["lidar: odometry steps widened to match the Doppler velocity"] = (
-            self._doppler_check.widened_steps if self._doppler_check is not None else 0)
+            self._doppler_check.widened_steps if self._doppler_check is not None else 0
+        )
         return {k: v for k, v in out.items() if v}
 
     def _loop(self, epochs, method, result, bar):
@@ -470,12 +595,21 @@ class Replay:
                 bar.update(1)
             if last_time is not None and epoch.time - last_time <= 0:
                 result.skipped.append((str(epoch.time), "time does not increase"))
-                log.warning("epoch %s skipped: time does not increase (previous %s)", epoch.time, last_time)
+                log.warning(
+                    "epoch %s skipped: time does not increase (previous %s)", epoch.time, last_time
+                )
                 continue
             try:
                 estimate, est, last_time = self._epoch(method, est, epoch, last_time, result)
-            except RuntimeError as exc:  # gtsam's IndeterminantLinearSystem and kin: restart, do not crash
-                self._fail(epoch.time, SOLVER, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}", result)
+            except (
+                RuntimeError
+            ) as exc:  # gtsam's IndeterminantLinearSystem and kin: restart, do not crash
+                self._fail(
+                    epoch.time,
+                    SOLVER,
+                    f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}",
+                    result,
+                )
                 self._finish(self._interrupted_estimator, result)  # the estimator that was stepping
                 estimate, est = None, None
             self._interrupted_estimator = est
@@ -487,18 +621,37 @@ class Replay:
     def _epoch(self, method, est, epoch: GnssEpoch, last_time, result: ReplayResult):
         """One GNSS epoch: bridge a gap before it, restart after a long gap or a divergence, step.
         Returns (estimate or None, estimator, last time)."""
-        if est is not None and last_time is not None and self._bridge_gap(est, last_time, epoch.time, result):
+        if (
+            est is not None
+            and last_time is not None
+            and self._bridge_gap(est, last_time, epoch.time, result)
+        ):
             last_time = result.online[-1].time
-        if last_time is not None and epoch.time - last_time > self.cfg.dataset.max_gap_s and est is not None:
-            log.warning("time jump of %.1f s before %s: estimator restarted", epoch.time - last_time, epoch.time)
-            result.stats["restarts_after_time_gap"] = result.stats.get("restarts_after_time_gap", 0) + 1
+        if (
+            last_time is not None
+            and epoch.time - last_time > self.cfg.dataset.max_gap_s
+            and est is not None
+        ):
+            log.warning(
+                "time jump of %.1f s before %s: estimator restarted",
+                epoch.time - last_time,
+                epoch.time,
+            )
+            result.stats["restarts_after_time_gap"] = (
+                result.stats.get("restarts_after_time_gap", 0) + 1
+            )
             self._finish(est, result)
             est = None
         self._step_t0 = time.perf_counter()
         if est is not None and method != "wls" and self._diverged(est, epoch):
-            log.warning("estimate at %s diverged from %d clean single-point fixes in a row: estimator restarted",
-                        epoch.time, self.cfg.divergence.epochs)
-            result.stats["restarts_after_divergence"] = result.stats.get("restarts_after_divergence", 0) + 1
+            log.warning(
+                "estimate at %s diverged from %d clean single-point fixes in a row: estimator restarted",
+                epoch.time,
+                self.cfg.divergence.epochs,
+            )
+            result.stats["restarts_after_divergence"] = (
+                result.stats.get("restarts_after_divergence", 0) + 1
+            )
             self._finish(est, result)
             est = None
         self._interrupted_estimator = est
@@ -517,9 +670,13 @@ class Replay:
             rms = float(np.sqrt(np.mean(np.square(f.residuals_m)))) if f is not None else np.inf
             if f is not None and f.n_sats >= dc.min_satellites and rms < dc.max_fix_rms_m:
                 fix = f
-        self._last_fix = (epoch.time, fix.pos_ecef_m, int(fix.n_sats), rms) if fix is not None else None
+        self._last_fix = (
+            (epoch.time, fix.pos_ecef_m, int(fix.n_sats), rms) if fix is not None else None
+        )
         add_fix = getattr(self.lidar.compass, "add_fix", None) if self.lidar is not None else None
-        if fix is not None and add_fix is not None:  # the online heading alignment learns from clean fixes
+        if (
+            fix is not None and add_fix is not None
+        ):  # the online heading alignment learns from clean fixes
             sig = sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
             add_fix(epoch.time, self._enu(fix.pos_ecef_m), float(np.mean(sig[:2])))
         return fix
@@ -532,7 +689,10 @@ class Replay:
         if not dc.enabled or fix is None:
             self._diverged_run = 0
             return False
-        far = float(np.linalg.norm(fix.pos_ecef_m - self._predicted_position(est, epoch))) > dc.distance_m
+        far = (
+            float(np.linalg.norm(fix.pos_ecef_m - self._predicted_position(est, epoch)))
+            > dc.distance_m
+        )
         self._diverged_run = self._diverged_run + 1 if far else 0
         if self._diverged_run >= dc.epochs:
             self._diverged_run = 0
@@ -545,24 +705,38 @@ class Replay:
         restarting; through a LiDAR gap as well, on the motion model alone, for up to
         ``lidar.max_coast_s``. True if any epoch was added."""
         step = self.cfg.dataset.bridge_step_s
-        if (self.lidar is None or not self.cfg.lidar.bridge_gaps or self.cfg.method != "fgo"
-                or nxt - last <= 1.5 * step):
+        if (
+            self.lidar is None
+            or not self.cfg.lidar.bridge_gaps
+            or self.cfg.method != "fgo"
+            or nxt - last <= 1.5 * step
+        ):
             return False
         added, coast = 0, 0.0
         t = last.add(step)
         while nxt - t > 0.5 * step:
-            odo = self._gate_odometry(est, t, self._odometry(est.estimate().time, t, est.estimate().pos_ecef_m))
+            odo = self._gate_odometry(
+                est, t, self._odometry(est.estimate().time, t, est.estimate().pos_ecef_m)
+            )
             coast = 0.0 if odo is not None else coast + step
-            if coast > self.cfg.lidar.max_coast_s:  # no odometry either: stop and let the gap rule decide
+            if (
+                coast > self.cfg.lidar.max_coast_s
+            ):  # no odometry either: stop and let the gap rule decide
                 break
             self._lidar_view = None
-            estimate = est.add_epoch(PseudorangeSet.empty(t), odometry=odo, position=self._map_match(est, t, odo),
-                                     loops=self._loop_closure(est, t, odo))
+            estimate = est.add_epoch(
+                PseudorangeSet.empty(t),
+                odometry=odo,
+                position=self._map_match(est, t, odo),
+                loops=self._loop_closure(est, t, odo),
+            )
             result.online.append(estimate)
             added += 1
             t = t.add(step)
         if added:
-            result.stats["odometry_only_epochs"] = result.stats.get("odometry_only_epochs", 0) + added
+            result.stats["odometry_only_epochs"] = (
+                result.stats.get("odometry_only_epochs", 0) + added
+            )
             log.info("GNSS gap %s .. %s bridged with %d odometry-only epochs", last, nxt, added)
         return added > 0
 
@@ -584,9 +758,14 @@ class Replay:
                 refit = solve_wls(prs, x0=fix.pos_ecef_m) if method == "wls" else None
                 fix = refit if refit is not None else fix
             if method == "wls":
-                estimate = Estimate(epoch.time, fix.pos_ecef_m, np.zeros(3),
-                                    sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
-                                    dict(fix.clock_bias_m), int(fix.n_sats))
+                estimate = Estimate(
+                    epoch.time,
+                    fix.pos_ecef_m,
+                    np.zeros(3),
+                    sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
+                    dict(fix.clock_bias_m),
+                    int(fix.n_sats),
+                )
                 if not self._passes(estimate, (fix.residuals_m, None), result):
                     return None, est
                 result.estimates.append(estimate)
@@ -606,26 +785,40 @@ class Replay:
             self.gate.reset()  # a new estimator: its first fix may jump from the last one
         else:
             rx = self._predicted_position(est, epoch)
-            prs = self.frontend.measurements(epoch, rx, min_satellites=self.cfg.gnss.min_satellites_tracking)
+            prs = self.frontend.measurements(
+                epoch, rx, min_satellites=self.cfg.gnss.min_satellites_tracking
+            )
             if prs is None:
                 result.skipped.append((str(epoch.time), "too few satellites"))
                 return None, est
             if len(prs) < 4:
-                result.stats["epochs_below_4_satellites"] = result.stats.get("epochs_below_4_satellites", 0) + 1
+                result.stats["epochs_below_4_satellites"] = (
+                    result.stats.get("epochs_below_4_satellites", 0) + 1
+                )
             if self.nlos is not None:
-                prs = self._map_stage(prs, rx, result.online[-1].sigma_enu_m if result.online else None, result)
+                prs = self._map_stage(
+                    prs, rx, result.online[-1].sigma_enu_m if result.online else None, result
+                )
             if method == "ekf":
                 estimate = est.step(prs)
             else:
                 t0 = est.estimate().time
                 doppler = self._doppler_velocity(prs, rx, t0)
-                odo = self._gate_odometry(est, epoch.time, self._odometry(t0, epoch.time, rx, doppler))
-                estimate = est.add_epoch(prs, odometry=odo, position=self._map_match(est, epoch.time, odo),
-                                         loops=self._loop_closure(est, epoch.time, odo))
+                odo = self._gate_odometry(
+                    est, epoch.time, self._odometry(t0, epoch.time, rx, doppler)
+                )
+                estimate = est.add_epoch(
+                    prs,
+                    odometry=odo,
+                    position=self._map_match(est, epoch.time, odo),
+                    loops=self._loop_closure(est, epoch.time, odo),
+                )
         residuals = est.residuals_m() if isinstance(est, FactorGraphEstimator) else None
         if not self._passes(estimate, residuals, result):
             if self._failed_reason != RESIDUALS:
-                self._finish(est, result)  # keep its earlier epochs; the failed one is left out of them
+                self._finish(
+                    est, result
+                )  # keep its earlier epochs; the failed one is left out of them
                 return None, None  # the next epoch restarts from a fresh single-point fix
             return None, est  # residuals alone: not published; the estimator carries on
         if method == "ekf":
@@ -665,8 +858,13 @@ class Replay:
             return None
         last = est.estimate()
         step = odometry[0] if odometry is not None else last.vel_ecef_mps * (t - last.time)
-        sig = np.hypot(np.asarray(last.sigma_enu_m, float), self.cfg.lidar.map_matching.matching.search_sigma_min_m)
-        meas, self._lidar_view = self.map_frontend.match(t, last.pos_ecef_m + step, last.vel_ecef_mps, sig)
+        sig = np.hypot(
+            np.asarray(last.sigma_enu_m, float),
+            self.cfg.lidar.map_matching.matching.search_sigma_min_m,
+        )
+        meas, self._lidar_view = self.map_frontend.match(
+            t, last.pos_ecef_m + step, last.vel_ecef_mps, sig
+        )
         return meas
 
     def _enu(self, pos_ecef_m: np.ndarray) -> np.ndarray:
@@ -674,8 +872,14 @@ class Replay:
         if self._frame is None:
             from .geodesy import LocalFrame
 
-            origin = self.dataset.origin_ecef_m if self.dataset.origin_ecef_m is not None else pos_ecef_m
-            self._frame = self.nlos.map.frame if self.nlos is not None else LocalFrame(np.asarray(origin, float))
+            origin = (
+                self.dataset.origin_ecef_m if self.dataset.origin_ecef_m is not None else pos_ecef_m
+            )
+            self._frame = (
+                self.nlos.map.frame
+                if self.nlos is not None
+                else LocalFrame(np.asarray(origin, float))
+            )
         return self._frame.to_enu(np.asarray(pos_ecef_m, float))
 
     def _loop_closure(self, est, t: GpsTime, odometry) -> list | None:
@@ -683,7 +887,9 @@ class Replay:
         if self.loops is None:
             return None
         last = est.estimate()
-        pred = last.pos_ecef_m + (odometry[0] if odometry is not None else last.vel_ecef_mps * (t - last.time))
+        pred = last.pos_ecef_m + (
+            odometry[0] if odometry is not None else last.vel_ecef_mps * (t - last.time)
+        )
 
         def old_positions(ks: list[int]) -> np.ndarray:
             return self._enu(est.positions(ks))
@@ -710,23 +916,38 @@ class Replay:
             # KISS-ICP restarted after a gap (on far, sparse facades it can report no motion for
             # long): its steps must agree with the estimate's own velocity until a few in a row do
             last = est.estimate()
-            miss_h, moved_h = _horizontal_miss(odometry[0], last.vel_ecef_mps * (t - last.time), last.pos_ecef_m)
+            miss_h, moved_h = _horizontal_miss(
+                odometry[0], last.vel_ecef_mps * (t - last.time), last.pos_ecef_m
+            )
             if miss_h > lc.odometry_gate_m + lc.odometry_gate_fraction * moved_h:
                 self._segment_agreed[seg] = 0
                 self._gated_odometry += 1
-                log.info("odometry step to %s dropped: KISS-ICP restarted and its step is %.1f m from the motion "
-                         "model (%.1f m)", t, miss_h, moved_h)
+                log.info(
+                    "odometry step to %s dropped: KISS-ICP restarted and its step is %.1f m from the motion "
+                    "model (%.1f m)",
+                    t,
+                    miss_h,
+                    moved_h,
+                )
                 return None
             self._segment_agreed[seg] = self._segment_agreed.get(seg, 0) + 1
         if prev is None or cur is None or abs(cur[0] - t) > 1e-3 or abs(prev[0] - t0) > 1e-3:
             return odometry  # no clean pair of fixes over this step: nothing to check against
-        if min(prev[2], cur[2]) < lc.odometry_gate_min_satellites or max(prev[3], cur[3]) > lc.odometry_gate_max_rms_m:
+        if (
+            min(prev[2], cur[2]) < lc.odometry_gate_min_satellites
+            or max(prev[3], cur[3]) > lc.odometry_gate_max_rms_m
+        ):
             return odometry  # canyon fixes (NLOS) would drop good odometry: only open-sky fixes judge it
         miss_h, moved_h = _horizontal_miss(odometry[0], cur[1] - prev[1], cur[1])
         if miss_h <= lc.odometry_gate_m + lc.odometry_gate_fraction * moved_h:
             return odometry
         self._gated_odometry += 1
-        log.info("odometry step to %s dropped: %.1f m from the motion of two clean fixes (%.1f m)", t, miss_h, moved_h)
+        log.info(
+            "odometry step to %s dropped: %.1f m from the motion of two clean fixes (%.1f m)",
+            t,
+            miss_h,
+            moved_h,
+        )
         return None
 
     def _doppler_velocity(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, step_start: GpsTime):
@@ -736,19 +957,30 @@ class Replay:
             return None
         from .lidar.doppler_check import DopplerVelocity, doppler_velocity_enu
 
-        dk = self.cfg.fgo.doppler_kernel  # the graph's own kernel: an NLOS range rate weighs as little here
+        dk = (
+            self.cfg.fgo.doppler_kernel
+        )  # the graph's own kernel: an NLOS range rate weighs as little here
         fix = wls_velocity(prs, rx_ecef_m, cauchy_k=dk.k if dk.kind != "none" else None)
         cur = None
         if fix is not None:
             lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
-            cur = doppler_velocity_enu(fix.vel_ecef_mps, fix.covariance, fix.residuals_mps, fix.sigmas_mps,
-                                       enu_rotation(float(lat), float(lon)))
+            cur = doppler_velocity_enu(
+                fix.vel_ecef_mps,
+                fix.covariance,
+                fix.residuals_mps,
+                fix.sigmas_mps,
+                enu_rotation(float(lat), float(lon)),
+            )
         prev, self._doppler = self._doppler, (prs.time, cur)
         if cur is None or prev is None or prev[1] is None or abs(step_start - prev[0]) > 1e-3:
             return cur
-        return DopplerVelocity(0.5 * (cur.vel_enu_mps + prev[1].vel_enu_mps), 0.25 * (cur.cov_enu + prev[1].cov_enu))
+        return DopplerVelocity(
+            0.5 * (cur.vel_enu_mps + prev[1].vel_enu_mps), 0.25 * (cur.cov_enu + prev[1].cov_enu)
+        )
 
-    def _odometry(self, t0, t1, rx_ecef_m: np.ndarray, doppler=None) -> tuple[np.ndarray, np.ndarray] | None:
+    def _odometry(
+        self, t0, t1, rx_ecef_m: np.ndarray, doppler=None
+    ) -> tuple[np.ndarray, np.ndarray] | None:
         """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.
 
         The odometry's translation is rotated to ENU with the heading at t0 (the paper's eq. 10)
@@ -765,8 +997,9 @@ class Replay:
         if not li.odometry.covers(t0, t1):
             return None
         lc = self.cfg.lidar
-        delta_enu, _ = odometry_delta_enu(li.odometry, li.compass, t0, t1, mount_yaw_rad=li.mount_yaw_rad,
-                                          level=li.level)
+        delta_enu, _ = odometry_delta_enu(
+            li.odometry, li.compass, t0, t1, mount_yaw_rad=li.mount_yaw_rad, level=li.level
+        )
         if not np.all(np.isfinite(delta_enu)):
             return None
         path_m = li.odometry.delta(t0, t1)[2]
@@ -775,19 +1008,28 @@ class Replay:
         if hasattr(li.odometry, "degenerate_axes"):  # ICP that could not see motion along some axis
             axes = li.odometry.degenerate_axes(t0, t1, lc.icp.degeneracy_ratio)
             if len(axes):
-                yaw_offset = odometry_delta_enu(li.odometry, li.compass, t0, t1, li.mount_yaw_rad)[1]
+                yaw_offset = odometry_delta_enu(li.odometry, li.compass, t0, t1, li.mount_yaw_rad)[
+                    1
+                ]
                 for a in axes:
                     u = rot_z(yaw_offset) @ a
                     cov_enu = cov_enu + lc.icp.degenerate_sigma_m**2 * np.outer(u, u)
                 self._degenerate_steps += 1
         if self._doppler_check is not None:
-            cov_enu = self._doppler_check.widen(t1.week * SECONDS_PER_WEEK + t1.tow, delta_enu, cov_enu, t1 - t0, doppler)
+            cov_enu = self._doppler_check.widen(
+                t1.week * SECONDS_PER_WEEK + t1.tow, delta_enu, cov_enu, t1 - t0, doppler
+            )
         lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
         r = enu_rotation(float(lat), float(lon))  # ECEF -> ENU
         return r.T @ delta_enu, r.T @ cov_enu @ r
 
-    def _map_stage(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu: np.ndarray | None,
-                   result: ReplayResult) -> PseudorangeSet:
+    def _map_stage(
+        self,
+        prs: PseudorangeSet,
+        rx_ecef_m: np.ndarray,
+        sigma_enu: np.ndarray | None,
+        result: ReplayResult,
+    ) -> PseudorangeSet:
         """Building-map NLOS handling at the position the front-end linearised around."""
         looked_from = (self._map_positions or {}).get((prs.time.week, round(prs.time.tow, 6)))
         if looked_from is not None:
@@ -814,11 +1056,20 @@ class Replay:
         result.estimators.append(est)
         try:
             est.finish()
-            traj = est.smoothed_trajectory() if self.cfg.fgo.output == "smoothed" else est.online_trajectory()
-            labels = {(lab.time.week, round(lab.time.tow, 6)): (lab.residual_m, lab.system)
-                      for lab in est.satellite_labels()}
+            traj = (
+                est.smoothed_trajectory()
+                if self.cfg.fgo.output == "smoothed"
+                else est.online_trajectory()
+            )
+            labels = {
+                (lab.time.week, round(lab.time.tow, 6)): (lab.residual_m, lab.system)
+                for lab in est.satellite_labels()
+            }
         except RuntimeError as exc:
-            log.warning("final solve failed (%s): keeping the epochs published online", str(exc).splitlines()[0])
+            log.warning(
+                "final solve failed (%s): keeping the epochs published online",
+                str(exc).splitlines()[0],
+            )
             result.stats["final_solve_failures"] = result.stats.get("final_solve_failures", 0) + 1
             traj, labels = est.online_trajectory(), {}
         gate = IntegrityGate(self.cfg.integrity, getattr(self.dataset, "platform", None))
@@ -836,8 +1087,14 @@ class Replay:
         if not self.sinks or self._map_positions is not None:  # sinks see the online pass only
             return
         vis = self._current_result.visibility.get((prs.time.week, round(prs.time.tow, 6)))
-        spp = self._spp[1] if self._spp is not None and abs(self._spp[0] - epoch.time) < 1e-6 else None
-        rec = EpochRecord(epoch, prs, estimate, vis, time.perf_counter() - self._step_t0, self._lidar_view, spp)
+        spp = (
+            self._spp[1]
+            if self._spp is not None and abs(self._spp[0] - epoch.time) < 1e-6
+            else None
+        )
+        rec = EpochRecord(
+            epoch, prs, estimate, vis, time.perf_counter() - self._step_t0, self._lidar_view, spp
+        )
         for sink in self.sinks:
             sink.on_epoch(rec)
 
@@ -867,10 +1124,13 @@ def fault_report(result: ReplayResult, frontend: GnssFrontEnd | None = None) -> 
         faults.update({f"dropped: {k}": v for k, v in frontend.dropped.items()})
     faults["restarts after a time gap"] += int(result.stats.get("restarts_after_time_gap", 0))
     faults["restarts after divergence"] += int(result.stats.get("restarts_after_divergence", 0))
-    faults["final solve failed (the online estimates kept)"] += int(result.stats.get("final_solve_failures", 0))
+    faults["final solve failed (the online estimates kept)"] += int(
+        result.stats.get("final_solve_failures", 0)
+    )
     faults.update(result.stats.get("lidar_faults", {}))
     faults["epochs with fewer than 4 satellites (motion model carries them)"] += int(
-        result.stats.get("epochs_below_4_satellites", 0))
+        result.stats.get("epochs_below_4_satellites", 0)
+    )
     faults["epochs with most pseudoranges rejected as outliers"] += _outlier_epochs(result)
     if result.interrupted:
         faults["interrupted"] = 1

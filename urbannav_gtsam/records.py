@@ -135,7 +135,22 @@ class PseudorangeSet:
         """No measurements at ``time``: an epoch carried by the motion model and LiDAR odometry."""
         z = np.zeros(0)
         z3 = np.zeros((0, 3))
-        return cls(time, np.zeros(0, dtype="<U1"), np.zeros(0, dtype="<U3"), z, z, z3, z3, z, z, z, z, z, z, z)
+        return cls(
+            time,
+            np.zeros(0, dtype="<U1"),
+            np.zeros(0, dtype="<U3"),
+            z,
+            z,
+            z3,
+            z3,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+        )
 
     @property
     def systems(self) -> list[str]:

@@ -22,7 +22,11 @@ log = logging.getLogger("urbannav_gtsam.results")
 def satellite_labels(result: ReplayResult) -> list[SatelliteLabels]:
     """Per epoch and satellite: the estimator's residual and weight joined with the building
     map's visibility and action (excluded satellites appear with weight 0)."""
-    graph_labels = {(lab.time.week, round(lab.time.tow, 6)): lab for e in result.estimators for lab in e.satellite_labels()}
+    graph_labels = {
+        (lab.time.week, round(lab.time.tow, 6)): lab
+        for e in result.estimators
+        for lab in e.satellite_labels()
+    }
     if not result.visibility:
         return list(graph_labels.values())
     out = []
@@ -36,8 +40,19 @@ def satellite_labels(result: ReplayResult) -> list[SatelliteLabels]:
                 if sid in where:
                     resid[i], weight[i] = glab.residual_m[where[sid]], glab.weight[where[sid]]
         weight[vis.action == "excluded"] = 0.0
-        out.append(SatelliteLabels(prs.time, np.asarray(prs.sat_id), np.asarray(prs.system), prs.elevation_rad,
-                                   prs.cn0_dbhz, resid, weight, vis.visibility, vis.action))
+        out.append(
+            SatelliteLabels(
+                prs.time,
+                np.asarray(prs.sat_id),
+                np.asarray(prs.system),
+                prs.elevation_rad,
+                prs.cn0_dbhz,
+                resid,
+                weight,
+                vis.visibility,
+                vis.action,
+            )
+        )
     return out
 
 
@@ -77,7 +92,9 @@ def run_stats(result: ReplayResult) -> dict:
         stats["isam2_vs_batch_m_p95"] = float(np.percentile(d, 95))
         stats["isam2_vs_batch_m_max"] = float(np.max(d))
         bcfg = result.estimators[0].cfg.batch
-        stats["final_solver"] = bcfg.final_solver or bcfg.solver  # gnc: a different cost, so not a check
+        stats["final_solver"] = (
+            bcfg.final_solver or bcfg.solver
+        )  # gnc: a different cost, so not a check
     return stats
 
 
@@ -96,15 +113,24 @@ def truth_mismatch(estimates: list, truth, far_m: float = TRUTH_FAR_M) -> list[s
     t0, t1 = min(truth.times), max(truth.times)
     e0, e1 = estimates[0].time, estimates[-1].time
     if (e1 - t0) < 0 or (e0 - t1) > 0:
-        weeks = "" if {t0.week, t1.week} == {e0.week, e1.week} else (
-            f" (another GPS week: truth week {t0.week}, solutions week {e0.week})")
-        return [f"{src}: covers {t0} .. {t1} and the solutions {e0} .. {e1}: no time overlap{weeks}, nothing scored"]
+        weeks = (
+            ""
+            if {t0.week, t1.week} == {e0.week, e1.week}
+            else (f" (another GPS week: truth week {t0.week}, solutions week {e0.week})")
+        )
+        return [
+            f"{src}: covers {t0} .. {t1} and the solutions {e0} .. {e1}: no time overlap{weeks}, nothing scored"
+        ]
     err = epoch_errors_enu(estimates, truth, 0.5, 1.5)
     d = np.linalg.norm(err, axis=1) if err.ndim == 2 else np.asarray(err, float)
     d = d[np.isfinite(d)]
     if len(d) and float(np.median(d)) > far_m:
-        return [(f"{src}: {np.median(d) / 1e3:.0f} km from the solutions (median): the truth of another place or "
-                 "frame? The errors in metrics.json measure that distance, not the navigation")]
+        return [
+            (
+                f"{src}: {np.median(d) / 1e3:.0f} km from the solutions (median): the truth of another place or "
+                "frame? The errors in metrics.json measure that distance, not the navigation"
+            )
+        ]
     return []
 
 
@@ -115,8 +141,15 @@ MAX_FAILED_LISTED = 1000
 def failed_epochs(result: ReplayResult) -> list[dict]:
     """The epochs the integrity gate did not publish: GPS week, tow [s], reason (the fault
     name counted in ``faults``) and detail, in time order (at most :data:`MAX_FAILED_LISTED`)."""
-    return [{"gps_week": int(f.time.week), "tow_s": round(float(f.time.tow), 6), "reason": f.reason,
-             "detail": f.detail} for f in result.failures[:MAX_FAILED_LISTED]]
+    return [
+        {
+            "gps_week": int(f.time.week),
+            "tow_s": round(float(f.time.tow), 6),
+            "reason": f.reason,
+            "detail": f.detail,
+        }
+        for f in result.failures[:MAX_FAILED_LISTED]
+    ]
 
 
 def map_match_errors(matches: list, truth) -> dict:
@@ -132,9 +165,13 @@ def map_match_errors(matches: list, truth) -> dict:
     frame = LocalFrame(ref[ok][0])
     pos = np.array([p for _, p in matches])[ok]
     err = np.linalg.norm((frame.to_enu(pos) - frame.to_enu(ref[ok]))[:, :2], axis=1)
-    return {"scored": int(ok.sum()), "median_error_2d_m": float(np.median(err)),
-            "p95_error_2d_m": float(np.percentile(err, 95)), "max_error_2d_m": float(err.max()),
-            "share_within_1m": float(np.mean(err <= 1.0))}
+    return {
+        "scored": int(ok.sum()),
+        "median_error_2d_m": float(np.median(err)),
+        "p95_error_2d_m": float(np.percentile(err, 95)),
+        "max_error_2d_m": float(err.max()),
+        "share_within_1m": float(np.mean(err <= 1.0)),
+    }
 
 
 def loop_closure_errors(candidates: list, truth, true_within_m: float = 1.0) -> dict:
@@ -163,7 +200,9 @@ def loop_closure_errors(candidates: list, truth, true_within_m: float = 1.0) -> 
     return out
 
 
-def write_pointcloud_map(path: Path, result: ReplayResult, scans: Path, origin_ecef_m: np.ndarray) -> Path:
+def write_pointcloud_map(
+    path: Path, result: ReplayResult, scans: Path, origin_ecef_m: np.ndarray
+) -> Path:
     """The scans anchored at the final trajectory, as PLY at ``path`` and as LAS 1.4 beside it
     (same name, ``.las``; same points, local ENU [m] at ``origin_ecef_m``, which the LAS header
     records); see ``lidar.pointcloud_map``. Returns the PLY path."""
@@ -180,16 +219,27 @@ def write_pointcloud_map(path: Path, result: ReplayResult, scans: Path, origin_e
     if kfs is not None and len(kfs):  # already read, levelled and downsampled
         points = build_map_from_keyframes(kfs, result.estimates, origin_ecef_m)
     else:
-        heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of the replay's order
-        points = build_map(open_scan_source(Path(scans)), result.estimates, heading, origin_ecef_m,
-                           mount_yaw_rad=li.mount_yaw_rad)
-    points = points[np.all(np.isfinite(points), axis=1)]  # the LAS writer drops them too: keep both files equal
+        heading = getattr(
+            li.compass, "compass", li.compass
+        )  # the raw compass: queried out of the replay's order
+        points = build_map(
+            open_scan_source(Path(scans)),
+            result.estimates,
+            heading,
+            origin_ecef_m,
+            mount_yaw_rad=li.mount_yaw_rad,
+        )
+    points = points[
+        np.all(np.isfinite(points), axis=1)
+    ]  # the LAS writer drops them too: keep both files equal
     ply = write_ply(path, points)
     write_las(Path(path).with_suffix(".las"), points, origin_ecef_m)
     return ply
 
 
-def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_dir: Path) -> dict | None:
+def write_outputs(
+    result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_dir: Path
+) -> dict | None:
     """Write trajectory.csv, trajectory_tum.txt, trajectory_kitti.txt, trajectory.kml,
     trajectory.geojson, pointcloud_map.ply and pointcloud_map.las (with raw LiDAR scans; local
     ENU [m] at the origin, not a projected CRS), buildings_updated.geojson (when the result
@@ -214,11 +264,16 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_trajectory_csv(out_dir / "trajectory.csv", result.estimates)
-    origin = dataset.origin_ecef_m if dataset.origin_ecef_m is not None else (
-        result.estimates[0].pos_ecef_m if result.estimates else np.zeros(3))
+    origin = (
+        dataset.origin_ecef_m
+        if dataset.origin_ecef_m is not None
+        else (result.estimates[0].pos_ecef_m if result.estimates else np.zeros(3))
+    )
     write_trajectory_tum(out_dir / "trajectory_tum.txt", result.estimates, origin)
     write_trajectory_kitti(out_dir / "trajectory_kitti.txt", result.estimates, origin)
-    write_trajectory_kml(out_dir / "trajectory.kml", result.estimates, name=f"{dataset.name} {cfg.name}")
+    write_trajectory_kml(
+        out_dir / "trajectory.kml", result.estimates, name=f"{dataset.name} {cfg.name}"
+    )
     write_trajectory_geojson(out_dir / "trajectory.geojson", result.estimates)
     labels = satellite_labels(result)
     if labels:
@@ -238,33 +293,69 @@ def write_outputs(result: ReplayResult, dataset: Dataset, cfg: RunConfig, out_di
     span = dataset.span_s
     metrics = None
     if dataset.truth is not None:
-        metrics = compute_metrics(result.estimates, dataset.truth, dataset=dataset.name, config=cfg.name,
-                                  runtime_s=result.runtime_s, data_span_s=span)
+        metrics = compute_metrics(
+            result.estimates,
+            dataset.truth,
+            dataset=dataset.name,
+            config=cfg.name,
+            runtime_s=result.runtime_s,
+            data_span_s=span,
+        )
         if result.online is not result.estimates and result.estimators:
-            online = compute_metrics(result.online, dataset.truth, dataset=dataset.name, config=cfg.name,
-                                     runtime_s=result.runtime_s, data_span_s=span)
-            metrics["online"] = {k: online[k] for k in ("availability", "rmse_2d_m", "rmse_3d_m", "median_2d_m", "p95_2d_m", "max_2d_m")}
+            online = compute_metrics(
+                result.online,
+                dataset.truth,
+                dataset=dataset.name,
+                config=cfg.name,
+                runtime_s=result.runtime_s,
+                data_span_s=span,
+            )
+            metrics["online"] = {
+                k: online[k]
+                for k in (
+                    "availability",
+                    "rmse_2d_m",
+                    "rmse_3d_m",
+                    "median_2d_m",
+                    "p95_2d_m",
+                    "max_2d_m",
+                )
+            }
         metrics["stats"] = run_stats(result)
         metrics["faults"] = result.faults
         metrics["failed_epochs"] = failed_epochs(result)
         warnings = list(result.warnings) + truth_mismatch(result.estimates, dataset.truth)
-        for w in warnings[len(result.warnings):]:
+        for w in warnings[len(result.warnings) :]:
             log.warning("%s", w)
         metrics["warnings"] = warnings
         if result.map_matches:
             metrics.setdefault("stats", {}).setdefault("map_matching", {}).update(
-                map_match_errors(result.map_matches, dataset.truth))
+                map_match_errors(result.map_matches, dataset.truth)
+            )
         if result.loop_candidates:
             metrics.setdefault("stats", {}).setdefault("loop_closure", {}).update(
-                loop_closure_errors(result.loop_candidates, dataset.truth))
+                loop_closure_errors(result.loop_candidates, dataset.truth)
+            )
         sat_truth = getattr(dataset, "satellite_truth", None)
         if sat_truth and result.visibility:
-            metrics["nlos_classification"] = nlos_classification(predicted_visibility(result), sat_truth)
+            metrics["nlos_classification"] = nlos_classification(
+                predicted_visibility(result), sat_truth
+            )
         write_metrics(out_dir / "metrics.json", metrics)
-    write_run_json(out_dir / "run.json", config=cfg.model_dump(mode="json"), dataset=dataset, origin_ecef_m=origin,
-                   start_time=datetime.now(UTC) - timedelta(seconds=result.runtime_s),
-                   status="interrupted" if result.interrupted else "complete",
-                   extra={"config": cfg.name, "runtime_s": result.runtime_s, "epochs": len(result.estimates),
-                          "skipped": len(result.skipped),
-                          "failed_epochs": len(result.failures), "stats": run_stats(result)})
+    write_run_json(
+        out_dir / "run.json",
+        config=cfg.model_dump(mode="json"),
+        dataset=dataset,
+        origin_ecef_m=origin,
+        start_time=datetime.now(UTC) - timedelta(seconds=result.runtime_s),
+        status="interrupted" if result.interrupted else "complete",
+        extra={
+            "config": cfg.name,
+            "runtime_s": result.runtime_s,
+            "epochs": len(result.estimates),
+            "skipped": len(result.skipped),
+            "failed_epochs": len(result.failures),
+            "stats": run_stats(result),
+        },
+    )
     return metrics

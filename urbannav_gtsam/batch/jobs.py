@@ -83,7 +83,10 @@ def _simulated_sources(spec: LoadedSpec, i: int, entry, out: Path) -> list[Datas
     out_sources = []
     for seed in sim.seeds:
         cfg = sim.sim_config(seed).model_dump(mode="json")
-        desc = {"simulate": {"city": city, "path": path, "nav": nav, "config": cfg}, "sim_version": SIM_VERSION}
+        desc = {
+            "simulate": {"city": city, "path": path, "nav": nav, "config": cfg},
+            "sim_version": SIM_VERSION,
+        }
         folder = Path(out) / "datasets" / f"{_slug(label)}-s{seed}-{_hash(desc, 10)}"
         out_sources.append(DatasetSource(label, seed, desc, folder, simulate=desc["simulate"]))
     return out_sources
@@ -106,8 +109,15 @@ def expand(spec: LoadedSpec, out: Path, version: dict | None = None) -> list[Job
         for name, cfg in spec.configs.items():
             cdump = cfg.model_dump(mode="json")
             seed = f"-s{src.seed}" if src.seed is not None else ""
-            jid = f"{_slug(src.label)}{seed}__{_slug(Path(name).stem)}__{_hash([src.entry, name], 8)}"
-            key = {"entry": src.entry, "config": name, "config_hash": config_hash(cdump), "code": version}
+            jid = (
+                f"{_slug(src.label)}{seed}__{_slug(Path(name).stem)}__{_hash([src.entry, name], 8)}"
+            )
+            key = {
+                "entry": src.entry,
+                "config": name,
+                "config_hash": config_hash(cdump),
+                "code": version,
+            }
             jobs.append(Job(jid, src, name, cdump, key))
     return jobs
 
@@ -128,12 +138,18 @@ def code_version() -> dict:
         paths = ["urbannav_gtsam", "factors", "configs", "pyproject.toml"]
 
         def git(*args: str) -> bytes:
-            return subprocess.run(["git", "-C", str(root), *args], capture_output=True, check=True, timeout=30).stdout
+            return subprocess.run(
+                ["git", "-C", str(root), *args], capture_output=True, check=True, timeout=30
+            ).stdout
 
         try:
             commit = git("rev-parse", "HEAD").decode().strip()
             h = hashlib.sha256(git("diff", "HEAD", "--binary", "--", *paths))
-            for name in sorted(git("ls-files", "--others", "--exclude-standard", "--", *paths).decode().splitlines()):
+            for name in sorted(
+                git("ls-files", "--others", "--exclude-standard", "--", *paths)
+                .decode()
+                .splitlines()
+            ):
                 h.update(name.encode())
                 h.update((root / name).read_bytes())
             dirty = h.hexdigest()[:16]
@@ -164,11 +180,19 @@ def replay_status(job_dir: Path) -> str:
         return status
     # Fallback for runs written before run.json had a status: write_outputs writes run.json
     # last, after the trajectory and (with truth) metrics.json, so those beside it mean complete.
-    return "complete" if (job_dir / "metrics.json").is_file() or (job_dir / "trajectory.csv").is_file() else "failed"
+    return (
+        "complete"
+        if (job_dir / "metrics.json").is_file() or (job_dir / "trajectory.csv").is_file()
+        else "failed"
+    )
 
 
 def is_done(job: Job, out: Path) -> bool:
     """A finished job of the same key: skip it on resume."""
     rec = read_job_record(job.dir(out))
-    return rec is not None and rec.get("status") == "ok" and rec.get("key") == json.loads(json.dumps(job.key, default=str)) \
+    return (
+        rec is not None
+        and rec.get("status") == "ok"
+        and rec.get("key") == json.loads(json.dumps(job.key, default=str))
         and replay_status(job.dir(out)) == "complete"
+    )

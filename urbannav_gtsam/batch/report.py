@@ -27,8 +27,22 @@ from .jobs import Job
 
 log = logging.getLogger("urbannav_gtsam.batch")
 
-COLUMNS = ["dataset", "seed", "config", "status", "error", "rmse_2d_m", "rmse_3d_m", "max_3d_m", "p95_2d_m",
-           "online_rmse_2d_m", "beyond_3sigma", "runtime_s", "availability", "job_id"]
+COLUMNS = [
+    "dataset",
+    "seed",
+    "config",
+    "status",
+    "error",
+    "rmse_2d_m",
+    "rmse_3d_m",
+    "max_3d_m",
+    "p95_2d_m",
+    "online_rmse_2d_m",
+    "beyond_3sigma",
+    "runtime_s",
+    "availability",
+    "job_id",
+]
 
 
 def _metrics(job_dir: Path) -> dict | None:
@@ -42,11 +56,26 @@ def job_row(job: Job, out: Path, record: dict | None) -> dict:
     """One batch.csv row (values, not yet formatted) plus ``_regions``: region -> its metrics."""
     rec = record or {}
     status = rec.get("status", "not run")
-    row = {"dataset": job.dataset.label, "seed": job.dataset.seed, "config": job.config_name, "status": status,
-           "error": rec.get("error"), "runtime_s": rec.get("runtime_s"), "job_id": job.id, "_regions": {}}
+    row = {
+        "dataset": job.dataset.label,
+        "seed": job.dataset.seed,
+        "config": job.config_name,
+        "status": status,
+        "error": rec.get("error"),
+        "runtime_s": rec.get("runtime_s"),
+        "job_id": job.id,
+        "_regions": {},
+    }
     m = _metrics(job.dir(out)) if status == "ok" else None
     if m is not None:
-        for k in ("rmse_2d_m", "rmse_3d_m", "max_3d_m", "p95_2d_m", "beyond_3sigma", "availability"):
+        for k in (
+            "rmse_2d_m",
+            "rmse_3d_m",
+            "max_3d_m",
+            "p95_2d_m",
+            "beyond_3sigma",
+            "availability",
+        ):
             row[k] = m.get(k)
         row["online_rmse_2d_m"] = (m.get("online") or {}).get("rmse_2d_m", m.get("rmse_2d_m"))
         row["_regions"] = m.get("regions") or {}
@@ -68,7 +97,9 @@ def write_csv(path: Path, rows: list[dict]) -> Path:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     for row in rows:
-        vals = [row.get(c) for c in COLUMNS] + [(row["_regions"].get(r) or {}).get("rmse_3d_m") for r in regions]
+        vals = [row.get(c) for c in COLUMNS] + [
+            (row["_regions"].get(r) or {}).get("rmse_3d_m") for r in regions
+        ]
         w.writerow([_cell(v) for v in vals])
     return atomic_write_text(path, buf.getvalue())
 
@@ -88,17 +119,29 @@ def summary_tables(rows: list[dict]) -> tuple[str, str]:
     """(per config table, per config x dataset x region table) in Markdown."""
     ok = [r for r in rows if r["status"] == "ok"]
     configs = list(dict.fromkeys(r["config"] for r in rows))
-    t1 = [("| config | jobs ok / all | median 3D RMSE m | worst 3D RMSE m | spread 3D m | median 2D RMSE m | "
-           "worst 2D RMSE m | median beyond 3 sigma |"), "|---|---|---|---|---|---|---|---|"]
+    t1 = [
+        (
+            "| config | jobs ok / all | median 3D RMSE m | worst 3D RMSE m | spread 3D m | median 2D RMSE m | "
+            "worst 2D RMSE m | median beyond 3 sigma |"
+        ),
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for c in configs:
         rc = [r for r in ok if r["config"] == c]
         _, med3, w3, s3 = _stats([r.get("rmse_3d_m") for r in rc])
         _, med2, w2, _ = _stats([r.get("rmse_2d_m") for r in rc])
         _, mb, _, _ = _stats([r.get("beyond_3sigma") for r in rc])
-        t1.append(f"| {c} | {len(rc)} / {sum(r['config'] == c for r in rows)} | {_f(med3)} | {_f(w3)} | {_f(s3)} | "
-                  f"{_f(med2)} | {_f(w2)} | {'-' if mb is None else f'{100 * mb:.1f} %'} |")
-    t2 = [("| config | dataset | region | seeds | median 3D RMSE m | worst 3D RMSE m | spread 3D m | "
-           "median 2D RMSE m | worst 2D RMSE m |"), "|---|---|---|---|---|---|---|---|---|"]
+        t1.append(
+            f"| {c} | {len(rc)} / {sum(r['config'] == c for r in rows)} | {_f(med3)} | {_f(w3)} | {_f(s3)} | "
+            f"{_f(med2)} | {_f(w2)} | {'-' if mb is None else f'{100 * mb:.1f} %'} |"
+        )
+    t2 = [
+        (
+            "| config | dataset | region | seeds | median 3D RMSE m | worst 3D RMSE m | spread 3D m | "
+            "median 2D RMSE m | worst 2D RMSE m |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for c in configs:
         for d in dict.fromkeys(r["dataset"] for r in ok if r["config"] == c):
             rc = [r for r in ok if r["config"] == c and r["dataset"] == d]
@@ -107,7 +150,9 @@ def summary_tables(rows: list[dict]) -> tuple[str, str]:
                 src = rc if g == "all" else [r["_regions"].get(g) or {} for r in rc]
                 n, med3, w3, s3 = _stats([s.get("rmse_3d_m") for s in src])
                 _, med2, w2, _ = _stats([s.get("rmse_2d_m") for s in src])
-                t2.append(f"| {c} | {d} | {g} | {n} | {_f(med3)} | {_f(w3)} | {_f(s3)} | {_f(med2)} | {_f(w2)} |")
+                t2.append(
+                    f"| {c} | {d} | {g} | {n} | {_f(med3)} | {_f(w3)} | {_f(s3)} | {_f(med2)} | {_f(w2)} |"
+                )
     return "\n".join(t1), "\n".join(t2)
 
 
@@ -115,8 +160,14 @@ def _chosen(rows: list[dict]) -> list[tuple[str, str, dict]]:
     """Per config its worst and its median ok job by 3D RMSE: (config, which, row)."""
     out = []
     for c in dict.fromkeys(r["config"] for r in rows):
-        rc = sorted((r for r in rows if r["config"] == c and r["status"] == "ok" and r.get("rmse_3d_m") is not None),
-                    key=lambda r: r["rmse_3d_m"])
+        rc = sorted(
+            (
+                r
+                for r in rows
+                if r["config"] == c and r["status"] == "ok" and r.get("rmse_3d_m") is not None
+            ),
+            key=lambda r: r["rmse_3d_m"],
+        )
         if not rc:
             continue
         out.append((c, "worst", rc[-1]))
@@ -139,30 +190,63 @@ def _plots(out: Path, rows: list[dict], notes: list[str]) -> list[str]:
             continue
         rel = dest.relative_to(out)
         seed = "" if row["seed"] is None else f" seed {row['seed']}"
-        lines.append(f"- {config}, {which} job ({row['dataset']}{seed}, 3D RMSE {_f(row['rmse_3d_m'])} m): "
-                     f"[report]({rel}/report.html), [table]({rel}/evaluation.md)")
+        lines.append(
+            f"- {config}, {which} job ({row['dataset']}{seed}, 3D RMSE {_f(row['rmse_3d_m'])} m): "
+            f"[report]({rel}/report.html), [table]({rel}/evaluation.md)"
+        )
         if "error_vs_time.png" in ev.plots:
             lines.append(f"\n  ![{row['job_id']} error vs time]({rel}/error_vs_time.png)\n")
     return lines
 
 
-def write_report(out: Path, jobs: list[Job], records: dict[str, dict], *, plots: bool = True,
-                 notes: list[str] | None = None) -> tuple[Path, Path]:
+def write_report(
+    out: Path,
+    jobs: list[Job],
+    records: dict[str, dict],
+    *,
+    plots: bool = True,
+    notes: list[str] | None = None,
+) -> tuple[Path, Path]:
     """Write DIR/batch.csv and DIR/summary.md; returns their paths."""
     notes = notes if notes is not None else []
     rows = [job_row(j, out, records.get(j.id)) for j in jobs]
     csv_path = write_csv(out / "batch.csv", rows)
     by_config, by_region = summary_tables(rows)
-    counts = {s: sum(r["status"] == s for r in rows) for s in dict.fromkeys(r["status"] for r in rows)}
-    md = ["# Batch summary", "", f"{len(rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + ".",
-          ("Per-job numbers in [batch.csv](batch.csv); each job's outputs in jobs/<id>/. Errors in metres at the "
-           "truth epochs (2D = horizontal); spread = worst minus best over the jobs; beyond 3 sigma = share of "
-           "epochs with an E, N or U error over 3 reported sigmas."), "", "## Per config", "", by_config, "",
-          "## Per config, dataset and region (over seeds)", "", by_region, ""]
+    counts = {
+        s: sum(r["status"] == s for r in rows) for s in dict.fromkeys(r["status"] for r in rows)
+    }
+    md = [
+        "# Batch summary",
+        "",
+        f"{len(rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()) + ".",
+        (
+            "Per-job numbers in [batch.csv](batch.csv); each job's outputs in jobs/<id>/. Errors in metres at the "
+            "truth epochs (2D = horizontal); spread = worst minus best over the jobs; beyond 3 sigma = share of "
+            "epochs with an E, N or U error over 3 reported sigmas."
+        ),
+        "",
+        "## Per config",
+        "",
+        by_config,
+        "",
+        "## Per config, dataset and region (over seeds)",
+        "",
+        by_region,
+        "",
+    ]
     bad = [r for r in rows if r["status"] != "ok"]
     if bad:
-        md += ["## Jobs not ok", "", "| job | status | error |", "|---|---|---|",
-               *(f"| {r['job_id']} | {r['status']} | {(r['error'] or '').replace('|', '/')} |" for r in bad), ""]
+        md += [
+            "## Jobs not ok",
+            "",
+            "| job | status | error |",
+            "|---|---|---|",
+            *(
+                f"| {r['job_id']} | {r['status']} | {(r['error'] or '').replace('|', '/')} |"
+                for r in bad
+            ),
+            "",
+        ]
     if plots:
         lines = _plots(out, rows, notes)
         if lines:

@@ -64,14 +64,30 @@ def _now() -> str:
 
 
 def _record(job: Job, out: Path, status: str, error: str | None = None, **extra) -> dict:
-    rec = {"id": job.id, "status": status, "error": error, "dataset": job.dataset.label, "seed": job.dataset.seed,
-           "config": job.config_name, "key": job.key, **extra}
+    rec = {
+        "id": job.id,
+        "status": status,
+        "error": error,
+        "dataset": job.dataset.label,
+        "seed": job.dataset.seed,
+        "config": job.config_name,
+        "key": job.key,
+        **extra,
+    }
     atomic_write_text(job.dir(out) / JOB_FILE, json.dumps(rec, indent=2, default=str) + "\n")
     return json.loads(json.dumps(rec, default=str))
 
 
-def run_batch(spec: LoadedSpec, out: Path, *, address: str | None = None, workers: int | None = None,
-              job_timeout_s: float | None = None, progress: bool = True, plots: bool = True) -> BatchOutcome:
+def run_batch(
+    spec: LoadedSpec,
+    out: Path,
+    *,
+    address: str | None = None,
+    workers: int | None = None,
+    job_timeout_s: float | None = None,
+    progress: bool = True,
+    plots: bool = True,
+) -> BatchOutcome:
     """Run every job of ``spec`` not already done into ``out``; write batch.csv and summary.md."""
     from tqdm import tqdm
 
@@ -81,9 +97,20 @@ def run_batch(spec: LoadedSpec, out: Path, *, address: str | None = None, worker
     out.mkdir(parents=True, exist_ok=True)
     version = code_version()
     jobs = expand(spec, out, version)
-    atomic_write_text(out / "batch.json", json.dumps({
-        "spec": str(spec.path.resolve()), "spec_text": spec.path.read_text(encoding="utf-8"), "code": version,
-        "started": _now(), "jobs": [j.id for j in jobs]}, indent=2) + "\n")
+    atomic_write_text(
+        out / "batch.json",
+        json.dumps(
+            {
+                "spec": str(spec.path.resolve()),
+                "spec_text": spec.path.read_text(encoding="utf-8"),
+                "code": version,
+                "started": _now(),
+                "jobs": [j.id for j in jobs],
+            },
+            indent=2,
+        )
+        + "\n",
+    )
     records: dict[str, dict] = {}
     pending: deque[Job] = deque()
     for j in jobs:
@@ -94,11 +121,22 @@ def run_batch(spec: LoadedSpec, out: Path, *, address: str | None = None, worker
     outcome = BatchOutcome(jobs, records, len(jobs) - len(pending), out)
     if pending:
         _run(pending, out, outcome, address, workers, job_timeout_s, progress, tqdm)
-    outcome.csv_path, outcome.summary_path = write_report(out, jobs, records, plots=plots, notes=outcome.notes)
+    outcome.csv_path, outcome.summary_path = write_report(
+        out, jobs, records, plots=plots, notes=outcome.notes
+    )
     return outcome
 
 
-def _run(pending: deque[Job], out: Path, outcome: BatchOutcome, address, workers, job_timeout_s, progress, tqdm) -> None:
+def _run(
+    pending: deque[Job],
+    out: Path,
+    outcome: BatchOutcome,
+    address,
+    workers,
+    job_timeout_s,
+    progress,
+    tqdm,
+) -> None:
     import ray
 
     started = ensure_ray(address, workers)
@@ -111,15 +149,29 @@ def _run(pending: deque[Job], out: Path, outcome: BatchOutcome, address, workers
         for j in pending:
             if j.dataset.simulate is not None and str(j.dataset.folder) not in sims:
                 sims[str(j.dataset.folder)] = sim_task.remote(j.dataset)
-        inflight: dict[object, list] = {}  # ref -> [job, dataset ref or None, started (monotonic) or None]
+        inflight: dict[
+            object, list
+        ] = {}  # ref -> [job, dataset ref or None, started (monotonic) or None]
         counts = {"ok": 0, "failed": 0, "timeout": 0}
-        bar = tqdm(total=len(outcome.jobs), initial=outcome.skipped, disable=not progress, unit="job", desc="batch",
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=len(outcome.jobs),
+            initial=outcome.skipped,
+            disable=not progress,
+            unit="job",
+            desc="batch",
+            dynamic_ncols=True,
+        )
 
-        def finish(job: Job, status: str, error: str | None, t_start: float | None, **extra) -> None:
+        def finish(
+            job: Job, status: str, error: str | None, t_start: float | None, **extra
+        ) -> None:
             wall = time.monotonic() - t_start if t_start is not None else None
-            records[job.id] = _record(job, out, status, error, wall_s=wall, finished=_now(), **extra)
-            counts["ok" if status == "ok" else ("timeout" if status == "timeout" else "failed")] += 1
+            records[job.id] = _record(
+                job, out, status, error, wall_s=wall, finished=_now(), **extra
+            )
+            counts[
+                "ok" if status == "ok" else ("timeout" if status == "timeout" else "failed")
+            ] += 1
             bar.update(1)
 
         shown = ""
@@ -139,7 +191,9 @@ def _run(pending: deque[Job], out: Path, outcome: BatchOutcome, address, workers
                     j, _dep, t0 = inflight.pop(ref)
                     try:
                         res = ray.get(ref)
-                    except ray.exceptions.RayError as exc:  # the worker died or the task could not run
+                    except (
+                        ray.exceptions.RayError
+                    ) as exc:  # the worker died or the task could not run
                         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
                         finish(j, "failed", f"{type(exc).__name__}: {first}"[:500], t0)
                         continue
@@ -148,7 +202,9 @@ def _run(pending: deque[Job], out: Path, outcome: BatchOutcome, address, workers
                         rs = replay_status(j.dir(out))
                         if rs != "complete":
                             status, error = "failed", f"the replay's run.json status is {rs!r}"
-                    finish(j, status, error, t0, runtime_s=res.get("runtime_s"), cpu_s=res.get("cpu_s"))
+                    finish(
+                        j, status, error, t0, runtime_s=res.get("runtime_s"), cpu_s=res.get("cpu_s")
+                    )
                 now = time.monotonic()
                 for ref, item in list(inflight.items()):
                     j, dep, t0 = item
@@ -157,18 +213,26 @@ def _run(pending: deque[Job], out: Path, outcome: BatchOutcome, address, workers
                     if job_timeout_s is not None and t0 is not None and now - t0 > job_timeout_s:
                         ray.cancel(ref, force=True)
                         del inflight[ref]
-                        finish(j, "timeout", f"over --job-timeout-s {job_timeout_s:g} s: cancelled", t0)
-                text = (f"ok {counts['ok']}, failed {counts['failed'] + counts['timeout']}, "
-                        f"running {sum(1 for it in inflight.values() if it[2] is not None)}")
+                        finish(
+                            j, "timeout", f"over --job-timeout-s {job_timeout_s:g} s: cancelled", t0
+                        )
+                text = (
+                    f"ok {counts['ok']}, failed {counts['failed'] + counts['timeout']}, "
+                    f"running {sum(1 for it in inflight.values() if it[2] is not None)}"
+                )
                 if text != shown:
                     bar.set_postfix_str(text)
                     shown = text
         except KeyboardInterrupt:
-            for ref, (j, _dep, t0) in inflight.items():
+            for ref, (j, _dep, _t0) in inflight.items():
                 ray.cancel(ref, force=True)
-                records[j.id] = _record(j, out, "interrupted", "interrupted by Ctrl-C", finished=_now())
-            outcome.notes.append(f"interrupted: {len(inflight)} jobs cancelled, {len(pending)} not started; "
-                                 "run the same command again to resume")
+                records[j.id] = _record(
+                    j, out, "interrupted", "interrupted by Ctrl-C", finished=_now()
+                )
+            outcome.notes.append(
+                f"interrupted: {len(inflight)} jobs cancelled, {len(pending)} not started; "
+                "run the same command again to resume"
+            )
             from .report import write_report
 
             write_report(out, outcome.jobs, records, plots=False, notes=outcome.notes)

@@ -39,20 +39,37 @@ class SpecError(ValueError):
 
     def __init__(self, path: Path, problems: list[tuple[int | None, str]]) -> None:
         self.path, self.problems = Path(path), problems
-        super().__init__("\n".join(f"{path}:{line}: {msg}" if line else f"{path}: {msg}" for line, msg in problems))
+        super().__init__(
+            "\n".join(
+                f"{path}:{line}: {msg}" if line else f"{path}: {msg}" for line, msg in problems
+            )
+        )
 
 
 class SimulateEntry(BaseModel):
     """A simulated dataset, one per seed (the options of ``urbannav simulate``)."""
 
     model_config = ConfigDict(extra="forbid")
-    city: str = Field("procedural", description="'procedural' or a building file (KML/GeoJSON/GeoPackage)")
-    path: str | None = Field(None, description="flight path file (week,tow,lat,lon,h CSV or TUM); needed with a city file")
-    nav: list[str] | None = Field(None, description="RINEX navigation files (default: the built-in constellation)")
-    seeds: list[int] = Field([0], min_length=1, description="one dataset (and one job per config) per seed")
-    duration_s: float | None = Field(None, gt=0, description="truncate the flight to this many seconds")
+    city: str = Field(
+        "procedural", description="'procedural' or a building file (KML/GeoJSON/GeoPackage)"
+    )
+    path: str | None = Field(
+        None,
+        description="flight path file (week,tow,lat,lon,h CSV or TUM); needed with a city file",
+    )
+    nav: list[str] | None = Field(
+        None, description="RINEX navigation files (default: the built-in constellation)"
+    )
+    seeds: list[int] = Field(
+        [0], min_length=1, description="one dataset (and one job per config) per seed"
+    )
+    duration_s: float | None = Field(
+        None, gt=0, description="truncate the flight to this many seconds"
+    )
     systems: list[str] | None = Field(None, description="GNSS systems, RINEX letters among G, C, E")
-    ground_height_m: float | None = Field(None, description="ellipsoidal ground height at the origin [m]")
+    ground_height_m: float | None = Field(
+        None, description="ellipsoidal ground height at the origin [m]"
+    )
     lidar: bool = Field(True, description="simulate the VLP-16 scans")
     sim: dict[str, Any] = Field(default_factory=dict, description="further SimConfig settings")
 
@@ -67,11 +84,17 @@ class SimulateEntry(BaseModel):
     def _sim_config_valid(self) -> SimulateEntry:
         bad = {"seed", "duration_s"} & set(self.sim)
         if bad:
-            raise ValueError(f"sim: {', '.join(sorted(bad))} belong in the entry itself (seeds, duration_s)")
+            raise ValueError(
+                f"sim: {', '.join(sorted(bad))} belong in the entry itself (seeds, duration_s)"
+            )
         try:
             self.sim_config(self.seeds[0])
         except ValidationError as exc:
-            raise ValueError("; ".join(f"sim.{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())) from None
+            raise ValueError(
+                "; ".join(
+                    f"sim.{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()
+                )
+            ) from None
         return self
 
     def sim_config(self, seed: int):
@@ -97,8 +120,12 @@ class DatasetEntry(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     path: str | None = None
-    truth: str | None = Field(None, description="truth file for a path entry (as `urbannav replay --truth`)")
-    name: str | None = Field(None, description="the dataset's name in batch.csv (default: folder name / city)")
+    truth: str | None = Field(
+        None, description="truth file for a path entry (as `urbannav replay --truth`)"
+    )
+    name: str | None = Field(
+        None, description="the dataset's name in batch.csv (default: folder name / city)"
+    )
     simulate: SimulateEntry | None = None
 
     @model_validator(mode="after")
@@ -141,7 +168,9 @@ def _line_of(root: yaml.Node | None, loc: tuple) -> int | None:
                 if isinstance(k, yaml.ScalarNode) and k.value == str(part):
                     nxt, at = v, k  # the key's line: a block mapping's value starts on the next one
                     break
-        elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
+        elif (
+            isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value)
+        ):
             nxt = at = node.value[part]
         if nxt is None:
             break
@@ -155,7 +184,9 @@ def _load_configs(path: Path, spec: BatchSpec, root: yaml.Node) -> dict[str, Run
     problems = []
     for i, name in enumerate(spec.configs):
         if name in configs:
-            problems.append((_line_of(root, ("configs", i)), f"configs.{i}: {name!r} is listed twice"))
+            problems.append(
+                (_line_of(root, ("configs", i)), f"configs.{i}: {name!r} is listed twice")
+            )
             continue
         local = base / name
         try:
@@ -181,7 +212,10 @@ def load_spec(path: Path) -> LoadedSpec:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
-        raise SpecError(path, [(mark.line + 1 if mark else None, f"not valid YAML: {getattr(exc, 'problem', exc)}")]) from exc
+        raise SpecError(
+            path,
+            [(mark.line + 1 if mark else None, f"not valid YAML: {getattr(exc, 'problem', exc)}")],
+        ) from exc
     if not isinstance(data, dict):
         raise SpecError(path, [(1, "expected a mapping with 'datasets' and 'configs'")])
     try:
@@ -198,6 +232,14 @@ def load_spec(path: Path) -> LoadedSpec:
     for i, entry in enumerate(spec.datasets):
         dump = entry.model_dump_json()
         if dump in seen:  # the same jobs twice would share one job folder
-            raise SpecError(path, [(_line_of(root, ("datasets", i)), f"datasets.{i}: the same entry as datasets.{seen[dump]}")])
+            raise SpecError(
+                path,
+                [
+                    (
+                        _line_of(root, ("datasets", i)),
+                        f"datasets.{i}: the same entry as datasets.{seen[dump]}",
+                    )
+                ],
+            )
         seen[dump] = i
     return LoadedSpec(path, spec, _load_configs(path, spec, root))

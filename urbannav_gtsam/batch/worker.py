@@ -44,15 +44,24 @@ def make_dataset(source: DatasetSource) -> dict:
         tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
         if tmp.exists():
             shutil.rmtree(tmp)
-        simulate(tmp, cfg, city="procedural" if sim["city"] == "procedural" else Path(sim["city"]),
-                 path=Path(sim["path"]) if sim["path"] else None,
-                 nav=[Path(n) for n in sim["nav"]] if sim["nav"] else None, name=target.name)
+        simulate(
+            tmp,
+            cfg,
+            city="procedural" if sim["city"] == "procedural" else Path(sim["city"]),
+            path=Path(sim["path"]) if sim["path"] else None,
+            nav=[Path(n) for n in sim["nav"]] if sim["nav"] else None,
+            name=target.name,
+        )
         if target.exists():  # an incomplete folder of an earlier, interrupted batch
             shutil.rmtree(target)
         os.replace(tmp, target)
-    except Exception as exc:  # noqa: BLE001 - reported as the jobs' error, the sweep goes on
-        return {"ok": False, "error": f"simulating the dataset: {_message(exc)}", "runtime_s": time.perf_counter() - t0,
-                "made": False}
+    except Exception as exc:
+        return {
+            "ok": False,
+            "error": f"simulating the dataset: {_message(exc)}",
+            "runtime_s": time.perf_counter() - t0,
+            "made": False,
+        }
     return {"ok": True, "error": None, "runtime_s": time.perf_counter() - t0, "made": True}
 
 
@@ -73,9 +82,15 @@ def run_job(job: Job, out: Path, dataset: dict | None = None) -> dict:
     root.addHandler(handler)
     root.setLevel(logging.INFO)
     try:
-        return {**_replay(job, job_dir), "runtime_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
-    except Exception as exc:  # noqa: BLE001 - a failing job is a row, the sweep goes on
-        logging.getLogger("urbannav_gtsam.batch").error("job %s failed:\n%s", job.id, traceback.format_exc())
+        return {
+            **_replay(job, job_dir),
+            "runtime_s": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0,
+        }
+    except Exception as exc:
+        logging.getLogger("urbannav_gtsam.batch").error(
+            "job %s failed:\n%s", job.id, traceback.format_exc()
+        )
         return {"status": "failed", "error": _message(exc), "runtime_s": time.perf_counter() - t0}
     finally:
         root.removeHandler(handler)
@@ -94,17 +109,31 @@ def _replay(job: Job, job_dir: Path) -> dict:
         os.environ.setdefault(k, v)
     cfg = RunConfig.model_validate(job.config)
     if cfg.lidar.icp.max_threads == 0:
-        cfg.lidar.icp.max_threads = 1  # one job, one CPU (a run-time setting, not part of the config's hash)
-    write_run_status(job_dir / "run.json", "running")  # as a replay does: a job that dies here is never 'complete'
+        cfg.lidar.icp.max_threads = (
+            1  # one job, one CPU (a run-time setting, not part of the config's hash)
+        )
+    write_run_status(
+        job_dir / "run.json", "running"
+    )  # as a replay does: a job that dies here is never 'complete'
     src = job.dataset
     path = Path(src.folder)
     if not path.exists():
         return {"status": "failed", "error": f"dataset {path} does not exist"}
-    dataset = open_dataset(path, truth=src.truth, systems=tuple(cfg.gnss.systems),
-                           clip_to_truth=cfg.dataset.clip_to_truth, truth_margin_s=cfg.dataset.truth_margin_s)
-    result = Replay(dataset, cfg, sinks=[LiveTrajectoryWriter(job_dir / "trajectory_online.csv")]).run(progress=False)
+    dataset = open_dataset(
+        path,
+        truth=src.truth,
+        systems=tuple(cfg.gnss.systems),
+        clip_to_truth=cfg.dataset.clip_to_truth,
+        truth_margin_s=cfg.dataset.truth_margin_s,
+    )
+    result = Replay(
+        dataset, cfg, sinks=[LiveTrajectoryWriter(job_dir / "trajectory_online.csv")]
+    ).run(progress=False)
     if not result.estimates:
-        return {"status": "failed", "error": f"no epoch of {dataset.name} could be solved ({len(result.skipped)} skipped)"}
+        return {
+            "status": "failed",
+            "error": f"no epoch of {dataset.name} could be solved ({len(result.skipped)} skipped)",
+        }
     write_outputs(result, dataset, cfg, job_dir)
     if result.interrupted:
         return {"status": "failed", "error": "the replay was interrupted"}

@@ -86,7 +86,9 @@ class Dataset:
         )
 
 
-def clip_epochs_to_truth(epochs: list[GnssEpoch], truth: Truth | None, margin_s: float) -> list[GnssEpoch]:
+def clip_epochs_to_truth(
+    epochs: list[GnssEpoch], truth: Truth | None, margin_s: float
+) -> list[GnssEpoch]:
     """GNSS epochs within [first truth - margin_s, last truth + margin_s] (all when no truth)."""
     if truth is None or len(truth) == 0:
         return list(epochs)

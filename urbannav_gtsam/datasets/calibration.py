@@ -42,28 +42,41 @@ def read_extrinsics(path: Path) -> dict[str, np.ndarray]:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
-        raise DatasetError(f"{where}: not valid (OpenCV) YAML: {getattr(exc, 'problem', exc)}") from exc
+        raise DatasetError(
+            f"{where}: not valid (OpenCV) YAML: {getattr(exc, 'problem', exc)}"
+        ) from exc
     except OSError as exc:
         raise DatasetError(f"{path}: cannot read ({exc.strerror or exc})") from exc
     if not isinstance(doc, dict) or not doc:
-        raise DatasetError(f"{path}: expected named 4x4 matrices (body_T_LiDAR, ...), got {type(doc).__name__}")
+        raise DatasetError(
+            f"{path}: expected named 4x4 matrices (body_T_LiDAR, ...), got {type(doc).__name__}"
+        )
     out: dict[str, np.ndarray] = {}
     for name, m in doc.items():
         if not isinstance(m, dict) or "data" not in m:
-            raise DatasetError(f"{path}: {name}: expected an opencv-matrix with rows, cols and data")
+            raise DatasetError(
+                f"{path}: {name}: expected an opencv-matrix with rows, cols and data"
+            )
         try:
             rows, cols = int(m.get("rows", 0)), int(m.get("cols", 0))
             data = np.asarray(m["data"], float)
         except (TypeError, ValueError) as exc:
             raise DatasetError(f"{path}: {name}: non-numeric rows, cols or data ({exc})") from exc
         if (rows, cols) != (4, 4) or data.shape != (16,) or not np.all(np.isfinite(data)):
-            raise DatasetError(f"{path}: {name}: expected a 4x4 matrix of 16 finite numbers, got rows {rows}, cols "
-                               f"{cols}, {data.size} values")
+            raise DatasetError(
+                f"{path}: {name}: expected a 4x4 matrix of 16 finite numbers, got rows {rows}, cols "
+                f"{cols}, {data.size} values"
+            )
         t = data.reshape(4, 4)
         r = t[:3, :3]
-        if not np.allclose(t[3], [0, 0, 0, 1], atol=1e-9) or not np.allclose(r @ r.T, np.eye(3), atol=1e-3) \
-                or np.linalg.det(r) < 0:
-            raise DatasetError(f"{path}: {name}: not a rigid transform (rotation not orthonormal with determinant +1, "
-                               "or last row not 0 0 0 1)")
+        if (
+            not np.allclose(t[3], [0, 0, 0, 1], atol=1e-9)
+            or not np.allclose(r @ r.T, np.eye(3), atol=1e-3)
+            or np.linalg.det(r) < 0
+        ):
+            raise DatasetError(
+                f"{path}: {name}: not a rigid transform (rotation not orthonormal with determinant +1, "
+                "or last row not 0 0 0 1)"
+            )
         out[str(name)] = t
     return out

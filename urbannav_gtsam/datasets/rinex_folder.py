@@ -98,7 +98,9 @@ def load_rinex_epochs(
     try:
         from urbannav_gtsam.gnss.rinex import RinexError, read_rinex
     except ImportError as exc:  # pragma: no cover - depends on the gnss package being present
-        raise DatasetError(f"{where}: the RINEX reader urbannav_gtsam.gnss.rinex is unavailable ({exc})") from exc
+        raise DatasetError(
+            f"{where}: the RINEX reader urbannav_gtsam.gnss.rinex is unavailable ({exc})"
+        ) from exc
     try:
         data = read_rinex(list(obs_paths), list(nav_paths), list(systems))
     except RinexError as exc:
@@ -118,25 +120,41 @@ def require_rinex_files(folder: Path) -> tuple[list[Path], list[Path]]:
     if not obs:
         raise DatasetError(f"{folder}: no RINEX observation files (*.obs, *.rnx, *.YYo)")
     if not nav:
-        raise DatasetError(f"{folder}: no RINEX navigation files (*.nav, *.YYn, *.YYg, *.YYl, *.YYb, *.YYp, *_MN.rnx)")
+        raise DatasetError(
+            f"{folder}: no RINEX navigation files (*.nav, *.YYn, *.YYg, *.YYl, *.YYb, *.YYp, *_MN.rnx)"
+        )
     return obs, nav
 
 
-def load_gnss(dataset: Dataset, obs: list[Path], nav: list[Path], systems: Sequence[str], where: Path,
-              clip_to_truth: bool, truth_margin_s: float) -> None:
+def load_gnss(
+    dataset: Dataset,
+    obs: list[Path],
+    nav: list[Path],
+    systems: Sequence[str],
+    where: Path,
+    clip_to_truth: bool,
+    truth_margin_s: float,
+) -> None:
     """Fill a dataset's GNSS epochs (clipped to its truth window if asked), iono and origin."""
     dataset.obs_paths, dataset.nav_paths = obs, nav
     dataset.systems = tuple(systems)
     epochs, dataset.iono_params = load_rinex_epochs(obs, nav, dataset.systems, where)
-    dataset.gnss_epochs = clip_epochs_to_truth(epochs, dataset.truth, truth_margin_s) if clip_to_truth else epochs
+    dataset.gnss_epochs = (
+        clip_epochs_to_truth(epochs, dataset.truth, truth_margin_s) if clip_to_truth else epochs
+    )
     if epochs and not dataset.gnss_epochs:
         t0, t1 = min(dataset.truth.times), max(dataset.truth.times)
         weeks = {t0.week, t1.week} - {epochs[0].time.week, epochs[-1].time.week}
-        other = (f" (another GPS week: truth week {t0.week}, observations week {epochs[0].time.week})" if weeks
-                 else "")
-        raise DatasetError(f"{dataset.truth.source or 'the truth'}: covers {t0} .. {t1} and the observations in {where} "
-                           f"{epochs[0].time} .. {epochs[-1].time}: no overlap{other}; give the truth of this "
-                           "recording (--truth) or set dataset.clip_to_truth: false")
+        other = (
+            f" (another GPS week: truth week {t0.week}, observations week {epochs[0].time.week})"
+            if weeks
+            else ""
+        )
+        raise DatasetError(
+            f"{dataset.truth.source or 'the truth'}: covers {t0} .. {t1} and the observations in {where} "
+            f"{epochs[0].time} .. {epochs[-1].time}: no overlap{other}; give the truth of this "
+            "recording (--truth) or set dataset.clip_to_truth: false"
+        )
     dataset.origin_ecef_m = read_approx_position(obs[0])
     dataset._origin_from_truth()
 
@@ -163,12 +181,16 @@ class RinexFolderDataset(Dataset):
         super().__init__()
         path = Path(path)
         if not path.exists():
-            raise DatasetError(f"{path}: does not exist (expected a folder of RINEX obs + nav files)")
+            raise DatasetError(
+                f"{path}: does not exist (expected a folder of RINEX obs + nav files)"
+            )
         if path.is_file():
             if not is_obs_file(path):
                 raise DatasetError(f"{path}: not a RINEX observation file (*.obs, *.rnx, *.YYo)")
             folder, obs = path.parent, [path]
-            nav = require_rinex_files(folder)[1]  # the folder holds this obs file, so only nav can be missing
+            nav = require_rinex_files(folder)[
+                1
+            ]  # the folder holds this obs file, so only nav can be missing
         else:
             folder = path
             obs, nav = require_rinex_files(folder)

@@ -51,13 +51,17 @@ def read_satellite_truth(path: Path) -> dict[tuple[int, float, str], str]:
         for lineno, line in enumerate(fh, start=2):
             parts = line.rstrip("\n").split(",")
             if len(parts) < len(need):
-                raise DatasetError(f"{path}:{lineno}: {len(parts)} fields, expected at least {len(need)}")
+                raise DatasetError(
+                    f"{path}:{lineno}: {len(parts)} fields, expected at least {len(need)}"
+                )
             try:
                 week, tow, measured = int(parts[0]), float(parts[1]), int(parts[4])
             except ValueError:
                 raise DatasetError(f"{path}:{lineno}: week/tow/measured are not numbers") from None
             if parts[3] not in SATELLITE_LABELS:
-                raise DatasetError(f"{path}:{lineno}: label {parts[3]!r} is not one of {SATELLITE_LABELS}")
+                raise DatasetError(
+                    f"{path}:{lineno}: label {parts[3]!r} is not one of {SATELLITE_LABELS}"
+                )
             if measured:
                 out[(week, round(tow, 3), parts[2])] = parts[3]
     return out
@@ -79,13 +83,17 @@ class SimulatedDataset(Dataset):
         super().__init__()
         path = Path(path)
         if not is_simulated_folder(path):
-            raise DatasetError(f"{path}: not a simulated scenario (no {SCENARIO_FILE} from the simulator)")
+            raise DatasetError(
+                f"{path}: not a simulated scenario (no {SCENARIO_FILE} from the simulator)"
+            )
         try:
             meta = json.loads((path / SCENARIO_FILE).read_text(encoding="utf-8"))
             origin = np.asarray(meta["origin_ecef_m"], float).reshape(3)
             ground = float(meta["ground_height_m"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise DatasetError(f"{path / SCENARIO_FILE}: missing or bad origin_ecef_m / ground_height_m ({exc})") from exc
+            raise DatasetError(
+                f"{path / SCENARIO_FILE}: missing or bad origin_ecef_m / ground_height_m ({exc})"
+            ) from exc
         self.scenario_meta = meta
         self.name = str(meta.get("name") or path.name)
         self.platform = "uav"  # the simulator flies a UAV
@@ -99,12 +107,20 @@ class SimulatedDataset(Dataset):
         self.origin_ecef_m = origin
         self.building_ground_height_m = ground
         bdir = path / "buildings"
-        found = sorted(p for p in bdir.glob("*") if p.suffix.lower() in (".geojson", ".json", ".kml", ".kmz", ".gpkg"))
+        found = sorted(
+            p
+            for p in bdir.glob("*")
+            if p.suffix.lower() in (".geojson", ".json", ".kml", ".kmz", ".gpkg")
+        )
         self.buildings = found[0] if found else None
         sat_file = path / "groundtruth" / "satellites.csv"
         self.satellite_truth_path = sat_file if sat_file.is_file() else None
         self.lidar_scans = path / "lidar" if (path / "lidar" / "sensor.json").is_file() else None
-        self.compass = path / "compass" / "heading.csv" if (path / "compass" / "heading.csv").is_file() else None
+        self.compass = (
+            path / "compass" / "heading.csv"
+            if (path / "compass" / "heading.csv").is_file()
+            else None
+        )
         self.lidar_odometry = None
         self._satellite_truth: dict | None = None
 

@@ -150,7 +150,9 @@ def pseudorange_model(
     if sagnac:
         rho = rho + sagnac_m(s, r)
     dt_rx = np.array([rx_clock_s[str(sys)] for sys in epoch.system])
-    delays = np.nan_to_num(epoch.iono_m) + np.nan_to_num(epoch.tropo_m) + np.asarray(epoch.group_delay_m)
+    delays = (
+        np.nan_to_num(epoch.iono_m) + np.nan_to_num(epoch.tropo_m) + np.asarray(epoch.group_delay_m)
+    )
     return rho + C * (dt_rx - np.asarray(epoch.sat_clock_s)) + delays
 
 
@@ -180,7 +182,9 @@ class SyntheticScenario:
     sat_clock_s: dict[str, float] = field(default_factory=dict)
 
 
-def _trajectory_enu(t: np.ndarray, speed_mps: float, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+def _trajectory_enu(
+    t: np.ndarray, speed_mps: float, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Circle starting at the ENU origin heading east; climbs 0 -> 20 m -> 0 per lap. Returns pos, vel."""
     w = speed_mps / radius_m
     phi = w * t
@@ -221,7 +225,9 @@ def make_open_sky_scenario(
     systems = tuple(systems)
     for sys in systems:
         if sys not in CONSTELLATIONS:
-            raise ValueError(f"synthetic scenario supports systems {tuple(CONSTELLATIONS)}, not {sys!r}")
+            raise ValueError(
+                f"synthetic scenario supports systems {tuple(CONSTELLATIONS)}, not {sys!r}"
+            )
     rng = np.random.default_rng(seed)
     isb = dict(DEFAULT_ISB_S)
     if inter_system_bias_s:
@@ -265,7 +271,12 @@ def make_open_sky_scenario(
             pr = rho + sagnac_m(s, r) + C * (rx_clock[sys][k] - dts)
             pr = pr + rng.normal(0.0, pr_sigma_m, pr.shape)
             rr = np.einsum("ij,ij->i", los_vec / rho[:, None], vs - vr)
-            rr = rr + OMEGA_E * (vs[:, 0] * r[1] + s[:, 0] * vr[1] - vs[:, 1] * r[0] - s[:, 1] * vr[0]) / C
+            rr = (
+                rr
+                + OMEGA_E
+                * (vs[:, 0] * r[1] + s[:, 0] * vr[1] - vs[:, 1] * r[0] - s[:, 1] * vr[0])
+                / C
+            )
             rr = rr + rng.normal(0.0, doppler_sigma_mps, rr.shape)
             doppler = -(rr + C * (rx_clock_drift_sps - 0.0)) / lam
             m = int(vis.sum())
@@ -297,7 +308,13 @@ def make_open_sky_scenario(
     sat_clock_map = {
         f"{sys}{p:02d}": float(c)
         for sys in systems
-        for p, c in zip(range(CONSTELLATIONS[sys].first_prn, CONSTELLATIONS[sys].first_prn + CONSTELLATIONS[sys].size), sat_clocks[sys])
+        for p, c in zip(
+            range(
+                CONSTELLATIONS[sys].first_prn,
+                CONSTELLATIONS[sys].first_prn + CONSTELLATIONS[sys].size,
+            ),
+            sat_clocks[sys],
+        )
     }
     return SyntheticScenario(
         epochs=epochs,

@@ -127,8 +127,12 @@ def read_truth(
         return _read_llh(path, rows)
     if fmt == "tum":
         if origin_ecef_m is None:
-            raise TruthError(f"{path}: TUM truth needs origin_ecef_m (ECEF origin of its local frame)")
-        return _read_tum(path, rows, np.asarray(origin_ecef_m, float), yaw_to_enu_rad, time_offset_s, leap_s)
+            raise TruthError(
+                f"{path}: TUM truth needs origin_ecef_m (ECEF origin of its local frame)"
+            )
+        return _read_tum(
+            path, rows, np.asarray(origin_ecef_m, float), yaw_to_enu_rad, time_offset_s, leap_s
+        )
     raise TruthError(f"{path}: unknown truth format {fmt!r} (expected 'llh' or 'tum')")
 
 
@@ -142,13 +146,19 @@ def _read_llh(path: Path, rows: list[tuple[int, list[str]]]) -> Truth:
             raise TruthError(f"{path}:{lineno}: {len(tokens)} columns, expected {ncol}")
         week, tow, lat, lon, h = _floats(path, lineno, tokens[:5])
         if week != int(week) or not 0 <= week <= MAX_GPS_WEEK:
-            raise TruthError(f"{path}:{lineno}: GPS week {tokens[0]!r} is not an integer in [0, {MAX_GPS_WEEK}]")
+            raise TruthError(
+                f"{path}:{lineno}: GPS week {tokens[0]!r} is not an integer in [0, {MAX_GPS_WEEK}]"
+            )
         if not 0.0 <= tow < SECONDS_PER_WEEK:
-            raise TruthError(f"{path}:{lineno}: time of week {tokens[1]!r} is outside [0, 604800) s")
+            raise TruthError(
+                f"{path}:{lineno}: time of week {tokens[1]!r} is outside [0, 604800) s"
+            )
         if not -1000.0 <= h <= 100000.0:
             raise TruthError(f"{path}:{lineno}: ellipsoidal height {tokens[4]!r} m is not physical")
         if not (-90.0 <= lat <= 90.0) or not (-180.0 <= lon <= 360.0):
-            raise TruthError(f"{path}:{lineno}: latitude/longitude out of range ({lat}, {lon}) [deg]")
+            raise TruthError(
+                f"{path}:{lineno}: latitude/longitude out of range ({lat}, {lon}) [deg]"
+            )
         times.append(GpsTime(int(week), tow))
         lla[i] = (lat, lon, h)
         if ncol == 6:
@@ -170,10 +180,12 @@ def _read_tum(
     local = np.empty((len(rows), 3))
     for i, (lineno, tokens) in enumerate(rows):
         if len(tokens) != 8:
-            raise TruthError(f"{path}:{lineno}: {len(tokens)} columns, expected 8 (t x y z qx qy qz qw)")
+            raise TruthError(
+                f"{path}:{lineno}: {len(tokens)} columns, expected 8 (t x y z qx qy qz qw)"
+            )
         values = _floats(path, lineno, tokens)
         since_gps_epoch = values[0] - UNIX_TO_GPS_EPOCH_S  # still UTC-based, leap added below
-        week = int(math.floor((since_gps_epoch + leap_s + time_offset_s) / SECONDS_PER_WEEK))
+        week = math.floor((since_gps_epoch + leap_s + time_offset_s) / SECONDS_PER_WEEK)
         tow = (since_gps_epoch - week * SECONDS_PER_WEEK) + leap_s + time_offset_s
         times.append(GpsTime(week, tow))
         local[i] = values[1:4]
@@ -184,7 +196,9 @@ def _read_tum(
     return _sorted_truth(times, pos, None, str(path))
 
 
-def _sorted_truth(times: list[GpsTime], pos: np.ndarray, region: np.ndarray | None, source: str) -> Truth:
+def _sorted_truth(
+    times: list[GpsTime], pos: np.ndarray, region: np.ndarray | None, source: str
+) -> Truth:
     order = sorted(range(len(times)), key=lambda k: times[k])
     if order != list(range(len(times))):
         times = [times[k] for k in order]

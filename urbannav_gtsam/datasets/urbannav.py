@@ -60,20 +60,28 @@ class UrbanNavDataset(Dataset):
         super().__init__()
         path = Path(path)
         if not is_urbannav_folder(path):
-            raise DatasetError(f"{path}: not an UrbanNav folder (expected gnss/ and groundtruth/ subfolders)")
+            raise DatasetError(
+                f"{path}: not an UrbanNav folder (expected gnss/ and groundtruth/ subfolders)"
+            )
         gnss = path / "gnss"
         obs, nav = require_rinex_files(gnss)
         self.name = path.name
         self.path = path
         truth_path = Path(truth) if truth is not None else _default_truth(path)
         if truth_path is None:
-            raise DatasetError(f"{path / 'groundtruth'}: no truth file ({DEFAULT_TRUTH_NAME} or one *_llh.csv)")
+            raise DatasetError(
+                f"{path / 'groundtruth'}: no truth file ({DEFAULT_TRUTH_NAME} or one *_llh.csv)"
+            )
         if not truth_path.is_file():
             raise DatasetError(f"{truth_path}: truth file does not exist")
         self.truth = read_truth(truth_path, **dict(truth_options or {}))
-        buildings = sorted((path / "buildings").glob("*.kml")) + sorted((path / "buildings").glob("*.gpkg"))
+        buildings = sorted((path / "buildings").glob("*.kml")) + sorted(
+            (path / "buildings").glob("*.gpkg")
+        )
         self.buildings = buildings[0] if buildings else None
-        self.lidar_odometry = path / "lidar_odometry" if (path / "lidar_odometry").is_dir() else None
+        self.lidar_odometry = (
+            path / "lidar_odometry" if (path / "lidar_odometry").is_dir() else None
+        )
         self.calibration = path / "calibration" if (path / "calibration").is_dir() else None
         # LiDAR x axis vs the SPAN-CPT heading on TST: +1 deg (1 s odometry steps against the truth,
         # see lidar.odometry.odometry_delta_enu)

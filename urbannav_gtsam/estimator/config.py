@@ -19,61 +19,103 @@ class KernelConfig(BaseModel):
 
 class Isam2Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    relinearize_threshold: float = Field(0.01, gt=0, description="relinearise a variable when its delta exceeds this")
+    relinearize_threshold: float = Field(
+        0.01, gt=0, description="relinearise a variable when its delta exceeds this"
+    )
     relinearize_skip: int = Field(10, ge=1, description="check for relinearisation every N updates")
     factorization: Literal["cholesky", "qr"] = "cholesky"
-    extra_steps: int = Field(0, ge=0, description="extra iSAM2 steps (forced relinearisation) after each epoch's update")
+    extra_steps: int = Field(
+        0, ge=0, description="extra iSAM2 steps (forced relinearisation) after each epoch's update"
+    )
     wildfire_threshold: float = Field(
-        0.001, gt=0, description="stop back-substitution where a variable's update is below this [m, m/s]")
+        0.001,
+        gt=0,
+        description="stop back-substitution where a variable's update is below this [m, m/s]",
+    )
 
 
 class BatchConfig(BaseModel):
     """The periodic full re-solve of the whole graph (the paper's cloud offload)."""
 
     model_config = ConfigDict(extra="forbid")
-    every_n_epochs: int = Field(100, ge=0, description="submit a full re-solve every N epochs; 0 = never during replay")
+    every_n_epochs: int = Field(
+        100, ge=0, description="submit a full re-solve every N epochs; 0 = never during replay"
+    )
     solver: Literal["lm", "gnc"] = Field("lm", description="solver of the periodic re-solves")
-    final_solver: Literal["lm", "gnc"] | None = Field(None, description="solver of the final re-solve (None: as solver)")
+    final_solver: Literal["lm", "gnc"] | None = Field(
+        None, description="solver of the final re-solve (None: as solver)"
+    )
     gnc_loss: Literal["tls", "gm"] = "tls"
-    gnc_inlier_probability: float = Field(0.99, gt=0, lt=1, description="chi2 probability of the GNC inlier threshold")
+    gnc_inlier_probability: float = Field(
+        0.99, gt=0, lt=1, description="chi2 probability of the GNC inlier threshold"
+    )
     max_iterations: int = Field(100, ge=1)
-    relative_error_tol: float = Field(1e-5, gt=0, description="LM stops when the cost falls by less than this fraction")
-    final: bool = Field(True, description="run one last re-solve at the end of the replay and report it")
+    relative_error_tol: float = Field(
+        1e-5, gt=0, description="LM stops when the cost falls by less than this fraction"
+    )
+    final: bool = Field(
+        True, description="run one last re-solve at the end of the replay and report it"
+    )
     merge_lag_epochs: int | None = Field(
-        10, ge=1, description="merge a background re-solve this many epochs after submitting it (waits if not done): "
-        "reproducible replays; None merges whenever it is done")
-    merge: bool = Field(True, description="merge background results back into iSAM2 (with GNC: drop its outliers)")
+        10,
+        ge=1,
+        description="merge a background re-solve this many epochs after submitting it (waits if not done): "
+        "reproducible replays; None merges whenever it is done",
+    )
+    merge: bool = Field(
+        True, description="merge background results back into iSAM2 (with GNC: drop its outliers)"
+    )
     executor: Literal["thread", "inline", "ray"] = Field(
-        "thread", description="where the periodic re-solve runs: a local thread, inline, or a Ray task")
+        "thread",
+        description="where the periodic re-solve runs: a local thread, inline, or a Ray task",
+    )
     ray_address: str | None = Field(
-        None, description="executor ray: the cluster to join ('auto', 'ray://host:port'); None = the running "
-        "Ray session, else a local one")
+        None,
+        description="executor ray: the cluster to join ('auto', 'ray://host:port'); None = the running "
+        "Ray session, else a local one",
+    )
 
 
 class FgoConfig(BaseModel):
     """Factor-graph estimator: process noise, priors, kernels, iSAM2 and the batch re-solve."""
 
     model_config = ConfigDict(extra="forbid")
-    accel_psd_m2s3: float = Field(1.0, gt=0, description="white-noise acceleration PSD per ECEF axis [m^2/s^3]")
-    clock_bias_psd_m2s: float = Field(1.0, gt=0, description="random-walk PSD of c*bias beyond the drift [m^2/s]")
-    clock_drift_psd_m2s3: float = Field(0.1, gt=0, description="random-walk PSD of the clock drift [m^2/s^3]")
-    prior_position_sigma_m: float = Field(10.0, gt=0, description="floor of the first-fix position sigma [m]")
+    accel_psd_m2s3: float = Field(
+        1.0, gt=0, description="white-noise acceleration PSD per ECEF axis [m^2/s^3]"
+    )
+    clock_bias_psd_m2s: float = Field(
+        1.0, gt=0, description="random-walk PSD of c*bias beyond the drift [m^2/s]"
+    )
+    clock_drift_psd_m2s3: float = Field(
+        0.1, gt=0, description="random-walk PSD of the clock drift [m^2/s^3]"
+    )
+    prior_position_sigma_m: float = Field(
+        10.0, gt=0, description="floor of the first-fix position sigma [m]"
+    )
     prior_velocity_sigma_mps: float = Field(5.0, gt=0)
-    prior_clock_sigma_m: float = Field(100.0, gt=0, description="first-fix clock sigma, as c*bias [m]")
+    prior_clock_sigma_m: float = Field(
+        100.0, gt=0, description="first-fix clock sigma, as c*bias [m]"
+    )
     prior_drift_sigma_mps: float = Field(100.0, gt=0)
     clock_jump_threshold_m: float = Field(
-        1000.0, gt=0, description="a median pseudorange residual beyond this at the prediction is a receiver "
-        "clock step (1 ms = 300 km): the clock chain is loosened for that epoch [m]")
+        1000.0,
+        gt=0,
+        description="a median pseudorange residual beyond this at the prediction is a receiver "
+        "clock step (1 ms = 300 km): the clock chain is loosened for that epoch [m]",
+    )
     pseudorange_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
     doppler_kernel: KernelConfig = KernelConfig(kind="cauchy", k=2.0)
     odometry_kernel: KernelConfig = KernelConfig(kind="none")
     map_match_kernel: KernelConfig = KernelConfig(kind="cauchy", k=3.0)
     loop_closure_kernel: KernelConfig = KernelConfig(kind="cauchy", k=3.0)
-    linear_motion: bool | None = Field(None, description="constant velocity as a linear container (None: only when GNC needs it)")
+    linear_motion: bool | None = Field(
+        None, description="constant velocity as a linear container (None: only when GNC needs it)"
+    )
     isam2: Isam2Config = Isam2Config()
     batch: BatchConfig = BatchConfig()
     output: Literal["smoothed", "online"] = Field(
-        "smoothed", description="trajectory written and scored: the final smoothed graph, or each epoch as it was known then"
+        "smoothed",
+        description="trajectory written and scored: the final smoothed graph, or each epoch as it was known then",
     )
 
     @property
@@ -90,4 +132,8 @@ class EkfConfig(BaseModel):
     accel_psd_m2s3: float = Field(1.0, gt=0)
     clock_bias_psd_m2s: float = Field(1.0, gt=0)
     clock_drift_psd_m2s3: float = Field(0.1, gt=0)
-    innovation_gate_sigma: float = Field(0.0, ge=0, description="reject pseudoranges whose innovation exceeds this many sigmas; 0 = off")
+    innovation_gate_sigma: float = Field(
+        0.0,
+        ge=0,
+        description="reject pseudoranges whose innovation exceeds this many sigmas; 0 = off",
+    )

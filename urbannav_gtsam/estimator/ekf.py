@@ -50,8 +50,12 @@ class GnssEkf:
         self.systems.append(system)
         self.x, self.P = x, Pn
 
-    def step(self, prs: PseudorangeSet, init_pos_ecef_m: np.ndarray | None = None,
-             init_clock_m: dict[str, float] | None = None) -> Estimate:
+    def step(
+        self,
+        prs: PseudorangeSet,
+        init_pos_ecef_m: np.ndarray | None = None,
+        init_clock_m: dict[str, float] | None = None,
+    ) -> Estimate:
         """Predict to this epoch and update with its measurements; returns the filtered state."""
         init_clock_m = init_clock_m or {}
         if self.x is None:
@@ -100,7 +104,13 @@ class GnssEkf:
     def _clock_guess(self, prs: PseudorangeSet, s: str) -> float:
         m = prs.system == s
         rng = np.linalg.norm(prs.sat_pos_ecef_m[m] - self.x[:3], axis=1)
-        return float(np.median(prs.pseudorange_m[m] - rng + SPEED_OF_LIGHT * (prs.sat_clock_s[m] - prs.clock_tag_offset_s)))
+        return float(
+            np.median(
+                prs.pseudorange_m[m]
+                - rng
+                + SPEED_OF_LIGHT * (prs.sat_clock_s[m] - prs.clock_tag_offset_s)
+            )
+        )
 
     def _update_pseudoranges(self, prs: PseudorangeSet) -> None:
         n = self.x.shape[0]
@@ -127,7 +137,6 @@ class GnssEkf:
         H, innov, R = H[keep], innov[keep], R[np.ix_(keep, keep)]
         self._kalman(H, innov, R)
 
-
     def _update_doppler(self, prs: PseudorangeSet) -> None:
         m = np.isfinite(prs.doppler_hz) & np.isfinite(prs.doppler_sigma_mps)
         if m.sum() < 4:
@@ -136,7 +145,11 @@ class GnssEkf:
         los = prs.sat_pos_ecef_m[m] - self.x[:3]
         u = los / np.linalg.norm(los, axis=1)[:, None]
         rr = -prs.wavelength_m[m] * prs.doppler_hz[m]
-        pred = np.einsum("ij,ij->i", u, prs.sat_vel_ecef_mps[m] - self.x[3:6]) + self.x[-1] - SPEED_OF_LIGHT * prs.sat_clock_drift_sps[m]
+        pred = (
+            np.einsum("ij,ij->i", u, prs.sat_vel_ecef_mps[m] - self.x[3:6])
+            + self.x[-1]
+            - SPEED_OF_LIGHT * prs.sat_clock_drift_sps[m]
+        )
         H = np.zeros((int(m.sum()), n))
         H[:, 3:6] = -u
         H[:, -1] = 1.0

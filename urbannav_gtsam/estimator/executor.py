@@ -68,7 +68,15 @@ def solve(job: BatchJob) -> BatchResult:
         opt = gtsam.LevenbergMarquardtOptimizer(job.graph, job.initial, lm)
         values = opt.optimize()
         iterations = opt.iterations()
-    return BatchResult(values, job.last_epoch, time.perf_counter() - t0, err0, job.graph.error(values), iterations, weights)
+    return BatchResult(
+        values,
+        job.last_epoch,
+        time.perf_counter() - t0,
+        err0,
+        job.graph.error(values),
+        iterations,
+        weights,
+    )
 
 
 class BatchExecutor(Protocol):
@@ -96,7 +104,7 @@ class InlineExecutor:
         fut: Future = Future()
         try:
             fut.set_result(solve(job))
-        except Exception as exc:  # noqa: BLE001 - handed to the caller through the future
+        except Exception as exc:
             fut.set_exception(exc)
         return fut
 

@@ -12,6 +12,7 @@ Only this class touches the graph, the values and iSAM2. Front-ends hand it
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from concurrent.futures import Future
@@ -68,7 +69,9 @@ class FactorGraphEstimator:
 
     def __init__(self, cfg: FgoConfig | None = None, executor: BatchExecutor | None = None) -> None:
         self.cfg = cfg or FgoConfig()
-        self._executor = executor or make_executor(self.cfg.batch.executor, self.cfg.batch.ray_address)
+        self._executor = executor or make_executor(
+            self.cfg.batch.executor, self.cfg.batch.ray_address
+        )
         self.graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()  # latest estimate of every key
         self._isam = self._new_isam(self.cfg.isam2.factorization)
@@ -120,15 +123,33 @@ class FactorGraphEstimator:
         k = len(self._epochs)
         t_s = 0.0 if k == 0 else prs.time - self._epochs[0].time
         if k > 0 and t_s <= self._epochs[-1].t_s:
-            raise ValueError(f"epoch at {prs.time} is not after the previous one at {self._epochs[-1].time}")
-        ep = _Epoch(k, prs.time, t_s, prs.systems, np.asarray(prs.sat_id), np.asarray(prs.system),
-                    np.asarray(prs.elevation_rad), np.asarray(prs.cn0_dbhz))
+            raise ValueError(
+                f"epoch at {prs.time} is not after the previous one at {self._epochs[-1].time}"
+            )
+        ep = _Epoch(
+            k,
+            prs.time,
+            t_s,
+            prs.systems,
+            np.asarray(prs.sat_id),
+            np.asarray(prs.system),
+            np.asarray(prs.elevation_rad),
+            np.asarray(prs.cn0_dbhz),
+        )
         new_f = gtsam.NonlinearFactorGraph()
         new_v = gtsam.Values()
         if k == 0:
             if init_pos_ecef_m is None:
                 raise ValueError("the first epoch needs a first fix (init_pos_ecef_m)")
-            self._init_first(prs, ep, np.asarray(init_pos_ecef_m, float), init_clock_m or {}, init_pos_cov, new_f, new_v)
+            self._init_first(
+                prs,
+                ep,
+                np.asarray(init_pos_ecef_m, float),
+                init_clock_m or {},
+                init_pos_cov,
+                new_f,
+                new_v,
+            )
         else:
             self._predict(prs, ep, new_f, new_v, init_clock_m or {}, odometry)
         self._add_gnss_factors(prs, ep, new_f, new_v)
@@ -139,7 +160,9 @@ class FactorGraphEstimator:
             self.map_matches += 1
         for j, delta, cov in loops or []:
             if not 0 <= j < k:
-                raise ValueError(f"loop closure to epoch {j}: not an earlier epoch of this graph (k = {k})")
+                raise ValueError(
+                    f"loop closure to epoch {j}: not an earlier epoch of this graph (k = {k})"
+                )
             lk = self.cfg.loop_closure_kernel
             self._robust_idx.append(self.graph.size() + new_f.size())
             new_f.add(F.between_point3(F.X(j), F.X(k), delta, cov, lk.kind, lk.k))
@@ -183,12 +206,16 @@ class FactorGraphEstimator:
             try:
                 marg = gtsam.Marginals(self._active_graph(), self._values)
             except RuntimeError as exc:
-                log.warning("marginals of the smoothed trajectory failed (%s); sigmas left NaN", exc)
+                log.warning(
+                    "marginals of the smoothed trajectory failed (%s); sigmas left NaN", exc
+                )
         out = []
         for ep in self._epochs:
             est = self._estimate_from(self._values, ep.k)
             if marg is not None:
-                est.sigma_enu_m = sigma_enu(np.asarray(marg.marginalCovariance(F.X(ep.k))), est.pos_ecef_m)
+                est.sigma_enu_m = sigma_enu(
+                    np.asarray(marg.marginalCovariance(F.X(ep.k))), est.pos_ecef_m
+                )
             out.append(est)
         return out
 
@@ -207,8 +234,14 @@ class FactorGraphEstimator:
             if ep.weights is not None:
                 w = ep.weights
             else:
-                w = F.robust_weight(self.cfg.pseudorange_kernel.kind, self.cfg.pseudorange_kernel.k, whitened)
-            out.append(SatelliteLabels(ep.time, ep.sat_id, ep.system, ep.elevation_rad, ep.cn0_dbhz, resid, w))
+                w = F.robust_weight(
+                    self.cfg.pseudorange_kernel.kind, self.cfg.pseudorange_kernel.k, whitened
+                )
+            out.append(
+                SatelliteLabels(
+                    ep.time, ep.sat_id, ep.system, ep.elevation_rad, ep.cn0_dbhz, resid, w
+                )
+            )
         return out
 
     def batch_resolve(self, solver: str | None = None) -> Future:
@@ -258,9 +291,12 @@ class FactorGraphEstimator:
         kb = result.last_epoch
         merged = gtsam.Values(result.values)
         dx = result.values.atPoint3(F.X(kb)) - self._values.atPoint3(F.X(kb))
-        dbs = {s: result.values.atDouble(F.B(s, kb)) - self._values.atDouble(F.B(s, kb))
-               for s in self._bias_systems if result.values.exists(F.B(s, kb))}
-        for ep in self._epochs[kb + 1:]:
+        dbs = {
+            s: result.values.atDouble(F.B(s, kb)) - self._values.atDouble(F.B(s, kb))
+            for s in self._bias_systems
+            if result.values.exists(F.B(s, kb))
+        }
+        for ep in self._epochs[kb + 1 :]:
             for key in self._epoch_keys(ep.k):
                 if merged.exists(key):
                     continue
@@ -289,10 +325,12 @@ class FactorGraphEstimator:
         iSAM2 takes one Gauss-Newton step per update; with robust kernels the newest epochs can
         lag the optimum. Returns the number of steps taken.
         """
-        for step in range(1, max_steps + 1):
+        for step in range(1, max_steps + 1):  # noqa: B007 (returned after the loop)
             self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             delta = self._isam.getDelta()
-            biggest = max((float(np.max(np.abs(delta.at(F.X(e.k))))) for e in self._epochs), default=0.0)
+            biggest = max(
+                (float(np.max(np.abs(delta.at(F.X(e.k))))) for e in self._epochs), default=0.0
+            )
             if biggest < tol_m:
                 break
         self._refresh_values()
@@ -309,8 +347,12 @@ class FactorGraphEstimator:
             self._collect(wait=True)
             if self.batch_results:
                 final = self.batch_results[-1].values
-                self.isam2_vs_batch_m = np.array([
-                    np.linalg.norm(isam_values.atPoint3(F.X(e.k)) - final.atPoint3(F.X(e.k))) for e in self._epochs])
+                self.isam2_vs_batch_m = np.array(
+                    [
+                        np.linalg.norm(isam_values.atPoint3(F.X(e.k)) - final.atPoint3(F.X(e.k)))
+                        for e in self._epochs
+                    ]
+                )
         self._executor.shutdown()
 
     # ------------------------------------------------------------------ building the graph
@@ -353,8 +395,14 @@ class FactorGraphEstimator:
         new_v.insert(F.X(k), x)
         new_v.insert(F.V(k), v0)
         new_v.insert(F.D(k), d0)
-        jump_m = self._clock_jump(prs, x, {s: self._values.atDouble(F.B(s, k0)) + d0 * dt / SPEED_OF_LIGHT
-                                           for s in self._bias_systems})
+        jump_m = self._clock_jump(
+            prs,
+            x,
+            {
+                s: self._values.atDouble(F.B(s, k0)) + d0 * dt / SPEED_OF_LIGHT
+                for s in self._bias_systems
+            },
+        )
         bias_psd = cfg.clock_bias_psd_m2s
         if jump_m != 0.0:
             # One oscillator: every system's bias steps together. The step is taken from the
@@ -362,11 +410,18 @@ class FactorGraphEstimator:
             ep.clock_jump = True
             bias_psd = max(abs(jump_m), 1e4) ** 2 / dt
             self.faults["clock_jumps"] = self.faults.get("clock_jumps", 0) + 1
-            log.warning("epoch %d (%s): receiver clock jump of %.3f ms (%.0f m); clock chain loosened, Doppler skipped",
-                        k, ep.time, jump_m / SPEED_OF_LIGHT * 1e3, jump_m)
+            log.warning(
+                "epoch %d (%s): receiver clock jump of %.3f ms (%.0f m); clock chain loosened, Doppler skipped",
+                k,
+                ep.time,
+                jump_m / SPEED_OF_LIGHT * 1e3,
+                jump_m,
+            )
         pairs = []
         for s in self._bias_systems:
-            new_v.insert(F.B(s, k), self._values.atDouble(F.B(s, k0)) + (d0 * dt + jump_m) / SPEED_OF_LIGHT)
+            new_v.insert(
+                F.B(s, k), self._values.atDouble(F.B(s, k0)) + (d0 * dt + jump_m) / SPEED_OF_LIGHT
+            )
             pairs.append((F.B(s, k0), F.B(s, k)))
         for s in prs.systems:  # a system seen for the first time starts its own clock chain
             if s not in self._bias_systems:
@@ -382,7 +437,11 @@ class FactorGraphEstimator:
         lin = gtsam.Values(self._last_new_values)
         lin.insert(new_v)
         psd = np.full(3, cfg.accel_psd_m2s3)
-        new_f.add(F.constant_velocity(k0, k, prev.t_s, ep.t_s, psd, linear=cfg.use_linear_motion, linearization=lin))
+        new_f.add(
+            F.constant_velocity(
+                k0, k, prev.t_s, ep.t_s, psd, linear=cfg.use_linear_motion, linearization=lin
+            )
+        )
         for f in F.clock(pairs, k0, k, dt, bias_psd, cfg.clock_drift_psd_m2s3, lin):
             new_f.add(f)
 
@@ -394,7 +453,10 @@ class FactorGraphEstimator:
         if m.sum() < 2:
             return 0.0
         sat = prs.sat_pos_ecef_m[m]
-        rng = np.linalg.norm(sat - x, axis=1) + OMEGA_E * (sat[:, 0] * x[1] - sat[:, 1] * x[0]) / SPEED_OF_LIGHT
+        rng = (
+            np.linalg.norm(sat - x, axis=1)
+            + OMEGA_E * (sat[:, 0] * x[1] - sat[:, 1] * x[0]) / SPEED_OF_LIGHT
+        )
         b = np.array([b_pred_s[str(sy)] for sy in prs.system[m]])
         pred = rng + SPEED_OF_LIGHT * (b - (prs.sat_clock_s[m] - prs.clock_tag_offset_s))
         jump = float(np.median(prs.pseudorange_m[m] - pred))
@@ -407,8 +469,18 @@ class FactorGraphEstimator:
         tag = prs.clock_tag_offset_s
         for i in range(len(prs)):
             s = str(prs.system[i])
-            new_f.add(F.pseudorange(F.X(ep.k), F.B(s, ep.k), prs.pseudorange_m[i], prs.sat_pos_ecef_m[i],
-                                    prs.sat_clock_s[i] - tag, prs.sigma_m[i], pk.kind, pk.k))
+            new_f.add(
+                F.pseudorange(
+                    F.X(ep.k),
+                    F.B(s, ep.k),
+                    prs.pseudorange_m[i],
+                    prs.sat_pos_ecef_m[i],
+                    prs.sat_clock_s[i] - tag,
+                    prs.sigma_m[i],
+                    pk.kind,
+                    pk.k,
+                )
+            )
         ep.pr_factor_idx = [base + i for i in range(len(prs))]
         self._robust_idx.extend(ep.pr_factor_idx)
         if ep.k == 0 or ep.clock_jump:  # Doppler reads the drift from the bias change
@@ -422,9 +494,23 @@ class FactorGraphEstimator:
                 continue
             if not self._key_known(F.B(s, prev.k)):
                 continue
-            new_f.add(F.doppler(F.V(ep.k), F.B(s, prev.k), F.B(s, ep.k), prs.doppler_hz[i], prs.wavelength_m[i],
-                                prs.sat_pos_ecef_m[i], prs.sat_vel_ecef_mps[i], rx, dt, prs.sat_clock_drift_sps[i],
-                                prs.doppler_sigma_mps[i], dk.kind, dk.k))
+            new_f.add(
+                F.doppler(
+                    F.V(ep.k),
+                    F.B(s, prev.k),
+                    F.B(s, ep.k),
+                    prs.doppler_hz[i],
+                    prs.wavelength_m[i],
+                    prs.sat_pos_ecef_m[i],
+                    prs.sat_vel_ecef_mps[i],
+                    rx,
+                    dt,
+                    prs.sat_clock_drift_sps[i],
+                    prs.doppler_sigma_mps[i],
+                    dk.kind,
+                    dk.k,
+                )
+            )
             self._robust_idx.append(self.graph.size() + new_f.size() - 1)
 
     # ------------------------------------------------------------------ iSAM2
@@ -450,22 +536,35 @@ class FactorGraphEstimator:
             m.insert((chr(gtsam.Symbol(F.B(s, 0)).chr()), np.full(1, th / SPEED_OF_LIGHT)))
         return m
 
-    def _update_isam(self, new_f: gtsam.NonlinearFactorGraph, new_v: gtsam.Values, ep: _Epoch) -> None:
+    def _update_isam(
+        self, new_f: gtsam.NonlinearFactorGraph, new_v: gtsam.Values, ep: _Epoch
+    ) -> None:
         for i in range(new_f.size()):
             self.graph.add(new_f.at(i))
         try:
             self._isam.update(new_f, new_v)
             for _ in range(self.cfg.isam2.extra_steps):
-                self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
-            self._latest_into_values(ep.k)  # older epochs are refreshed when needed (_refresh_values)
+                self._isam.update(
+                    gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True
+                )
+            self._latest_into_values(
+                ep.k
+            )  # older epochs are refreshed when needed (_refresh_values)
         except RuntimeError as exc:
             msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            log.warning("epoch %d (%s): iSAM2 update failed: %s; rebuilding with QR", ep.k, ep.time, msg)
+            log.warning(
+                "epoch %d (%s): iSAM2 update failed: %s; rebuilding with QR", ep.k, ep.time, msg
+            )
             self.recoveries.append(f"epoch {ep.k}: {msg}")
             try:
                 self._rebuild_isam("qr")
             except RuntimeError as exc2:
-                log.warning("epoch %d: QR rebuild failed too (%s); adding loose priors on epoch %d", ep.k, exc2, ep.k)
+                log.warning(
+                    "epoch %d: QR rebuild failed too (%s); adding loose priors on epoch %d",
+                    ep.k,
+                    exc2,
+                    ep.k,
+                )
                 self._add_loose_priors(ep.k)
                 self._rebuild_isam("qr")
 
@@ -480,7 +579,11 @@ class FactorGraphEstimator:
             if not self._isam.valueExists(key):
                 continue
             ch = chr(gtsam.Symbol(key).chr())
-            new = self._isam.calculateEstimatePoint3(key) if ch in "xv" else self._isam.calculateEstimateDouble(key)
+            new = (
+                self._isam.calculateEstimatePoint3(key)
+                if ch in "xv"
+                else self._isam.calculateEstimateDouble(key)
+            )
             vals.update(key, new)
         return vals
 
@@ -510,8 +613,14 @@ class FactorGraphEstimator:
         self.graph.add(F.prior_point3(F.V(k), self._values.atPoint3(F.V(k)), np.eye(3) * 1e4))
         for s in self._bias_systems:
             if self._values.exists(F.B(s, k)):
-                self.graph.add(F.prior_scalar(F.B(s, k), self._values.atDouble(F.B(s, k)), 1e5 / SPEED_OF_LIGHT))
-        log.warning("loose priors added on %s", ", ".join(F.describe(key) for key in self._epoch_keys(k)))
+                self.graph.add(
+                    F.prior_scalar(
+                        F.B(s, k), self._values.atDouble(F.B(s, k)), 1e5 / SPEED_OF_LIGHT
+                    )
+                )
+        log.warning(
+            "loose priors added on %s", ", ".join(F.describe(key) for key in self._epoch_keys(k))
+        )
         self.recoveries.append(f"epoch {k}: loose priors")
 
     # ------------------------------------------------------------------ batch
@@ -547,14 +656,18 @@ class FactorGraphEstimator:
     def _apply_gnc_weights(self, weights: np.ndarray, last_epoch: int) -> None:
         self._rejected = {i for i in self._robust_idx if i < weights.shape[0] and weights[i] < 0.5}
         for ep in self._epochs[: last_epoch + 1]:
-            ep.weights = np.array([weights[i] if i < weights.shape[0] else 1.0 for i in ep.pr_factor_idx])
+            ep.weights = np.array(
+                [weights[i] if i < weights.shape[0] else 1.0 for i in ep.pr_factor_idx]
+            )
 
     def _pseudorange_residuals(self, ep: _Epoch) -> tuple[np.ndarray, np.ndarray]:
         """Measured minus predicted pseudorange [m] and the same over its sigma."""
         resid, whitened = [], []
         for i in ep.pr_factor_idx:
             f = self.graph.at(i)
-            r = -float(np.asarray(f.unwhitenedError(self._values))[0])  # the factor gives predicted - measured
+            r = -float(
+                np.asarray(f.unwhitenedError(self._values))[0]
+            )  # the factor gives predicted - measured
             model = f.noiseModel()
             if isinstance(model, gtsam.noiseModel.Robust):
                 model = model.noise()
@@ -576,24 +689,36 @@ class FactorGraphEstimator:
         """Receiver clock [s] of one system from its pseudoranges at a known position."""
         m = prs.system == system
         sat = prs.sat_pos_ecef_m[m]
-        rng = np.linalg.norm(sat - pos, axis=1) + OMEGA_E * (sat[:, 0] * pos[1] - sat[:, 1] * pos[0]) / SPEED_OF_LIGHT
-        return float(np.median((prs.pseudorange_m[m] - rng) / SPEED_OF_LIGHT + prs.sat_clock_s[m]) - prs.clock_tag_offset_s)
+        rng = (
+            np.linalg.norm(sat - pos, axis=1)
+            + OMEGA_E * (sat[:, 0] * pos[1] - sat[:, 1] * pos[0]) / SPEED_OF_LIGHT
+        )
+        return float(
+            np.median((prs.pseudorange_m[m] - rng) / SPEED_OF_LIGHT + prs.sat_clock_s[m])
+            - prs.clock_tag_offset_s
+        )
 
     def _current_estimate(self, k: int, n_sats: int) -> Estimate:
         est = self._estimate_from(self._values, k)
-        try:
+        with contextlib.suppress(RuntimeError):
             est.sigma_enu_m = sigma_enu(self.covariance(k), est.pos_ecef_m)
-        except RuntimeError:
-            pass
         est.n_sats = n_sats
         return est
 
     def _estimate_from(self, values: gtsam.Values, k: int) -> Estimate:
         ep = self._epochs[k]
-        clocks = {s: values.atDouble(F.B(s, k)) * SPEED_OF_LIGHT for s in self._bias_systems if values.exists(F.B(s, k))}
-        return Estimate(ep.time, np.asarray(values.atPoint3(F.X(k))), np.asarray(values.atPoint3(F.V(k))),
-                        clock_bias_m=clocks, n_sats=len(ep.sat_id))
-
+        clocks = {
+            s: values.atDouble(F.B(s, k)) * SPEED_OF_LIGHT
+            for s in self._bias_systems
+            if values.exists(F.B(s, k))
+        }
+        return Estimate(
+            ep.time,
+            np.asarray(values.atPoint3(F.X(k))),
+            np.asarray(values.atPoint3(F.V(k))),
+            clock_bias_m=clocks,
+            n_sats=len(ep.sat_id),
+        )
 
 
 __all__ = ["FactorGraphEstimator", "solve"]

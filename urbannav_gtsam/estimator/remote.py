@@ -41,8 +41,13 @@ from .executor import BatchJob, BatchResult, solve
 log = logging.getLogger("urbannav_gtsam.estimator")
 
 #: Single-threaded numeric libraries in a Ray worker (one task = one CPU).
-SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                     "TBB_NUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
+SINGLE_THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "TBB_NUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+}
 
 _LINEAR_KINDS = ("LinearContainerFactor", "WnoaMotionFactorPoint3")
 
@@ -61,7 +66,7 @@ def encode_values(values: gtsam.Values) -> dict:
     p_keys, p_vals, d_keys, d_vals = [], [], [], []
     for key in values.keys():  # noqa: SIM118 - gtsam.Values is not iterable
         point_first = chr(gtsam.Symbol(key).chr()) in "xv"  # positions, velocities (factors.keys)
-        for is_point in ((True, False) if point_first else (False, True)):
+        for is_point in (True, False) if point_first else (False, True):
             try:
                 if is_point:
                     p_vals.append(values.atPoint3(key))
@@ -73,9 +78,15 @@ def encode_values(values: gtsam.Values) -> dict:
             except RuntimeError:
                 continue
         else:
-            raise RemoteSolveError(f"value {gtsam.Symbol(key).string()} is neither a Point3 nor a double")
-    return {"p_keys": np.array(p_keys, np.uint64), "p_vals": np.array(p_vals, float).reshape(-1, 3),
-            "d_keys": np.array(d_keys, np.uint64), "d_vals": np.array(d_vals, float)}
+            raise RemoteSolveError(
+                f"value {gtsam.Symbol(key).string()} is neither a Point3 nor a double"
+            )
+    return {
+        "p_keys": np.array(p_keys, np.uint64),
+        "p_vals": np.array(p_vals, float).reshape(-1, 3),
+        "d_keys": np.array(d_keys, np.uint64),
+        "d_vals": np.array(d_vals, float),
+    }
 
 
 def decode_values(data: dict) -> gtsam.Values:
@@ -107,8 +118,12 @@ def encode_graph(graph: gtsam.NonlinearFactorGraph, at: gtsam.Values) -> dict:
             _check_round_trip(f, at)
             order.append(("p", plain.size()))
             plain.add(f)
-    return {"plain": plain.serialize(), "jacobian": jac.serialize() if jac.size() else "",
-            "hessian": hes.serialize() if hes.size() else "", "order": order}
+    return {
+        "plain": plain.serialize(),
+        "jacobian": jac.serialize() if jac.size() else "",
+        "hessian": hes.serialize() if hes.size() else "",
+        "order": order,
+    }
 
 
 #: factor kind (class, noise model, M-estimator) -> None if it round-trips, else why not
@@ -133,12 +148,18 @@ def _check_round_trip(f, at: gtsam.Values) -> None:
             back = gtsam.NonlinearFactorGraph()
             back.deserialize(one.serialize())
             e0, e1 = f.error(at), back.at(0).error(at)
-            _ROUND_TRIP[sig] = None if abs(e0 - e1) <= 1e-9 * max(1.0, abs(e0)) else f"error {e0:g} comes back as {e1:g}"
+            _ROUND_TRIP[sig] = (
+                None
+                if abs(e0 - e1) <= 1e-9 * max(1.0, abs(e0))
+                else f"error {e0:g} comes back as {e1:g}"
+            )
         except RuntimeError as exc:
             _ROUND_TRIP[sig] = str(exc)
     why = _ROUND_TRIP[sig]
     if why is not None:
-        raise RemoteSolveError(f"{' / '.join(x for x in sig if x)} does not serialise faithfully: {why}")
+        raise RemoteSolveError(
+            f"{' / '.join(x for x in sig if x)} does not serialise faithfully: {why}"
+        )
 
 
 def decode_graph(data: dict, at: gtsam.Values) -> gtsam.NonlinearFactorGraph:
@@ -161,8 +182,14 @@ def decode_graph(data: dict, at: gtsam.Values) -> gtsam.NonlinearFactorGraph:
 
 
 def encode_job(job: BatchJob) -> dict:
-    settings = {f.name: getattr(job, f.name) for f in fields(job) if f.name not in ("graph", "initial")}
-    return {"graph": encode_graph(job.graph, job.initial), "initial": encode_values(job.initial), "settings": settings}
+    settings = {
+        f.name: getattr(job, f.name) for f in fields(job) if f.name not in ("graph", "initial")
+    }
+    return {
+        "graph": encode_graph(job.graph, job.initial),
+        "initial": encode_values(job.initial),
+        "settings": settings,
+    }
 
 
 def decode_job(data: dict) -> BatchJob:
@@ -171,14 +198,27 @@ def decode_job(data: dict) -> BatchJob:
 
 
 def encode_result(r: BatchResult) -> dict:
-    return {"values": encode_values(r.values), "last_epoch": r.last_epoch, "runtime_s": r.runtime_s,
-            "error_before": r.error_before, "error_after": r.error_after, "iterations": r.iterations,
-            "weights": r.weights}
+    return {
+        "values": encode_values(r.values),
+        "last_epoch": r.last_epoch,
+        "runtime_s": r.runtime_s,
+        "error_before": r.error_before,
+        "error_after": r.error_after,
+        "iterations": r.iterations,
+        "weights": r.weights,
+    }
 
 
 def decode_result(data: dict) -> BatchResult:
-    return BatchResult(decode_values(data["values"]), data["last_epoch"], data["runtime_s"], data["error_before"],
-                       data["error_after"], data["iterations"], data["weights"])
+    return BatchResult(
+        decode_values(data["values"]),
+        data["last_epoch"],
+        data["runtime_s"],
+        data["error_before"],
+        data["error_after"],
+        data["iterations"],
+        data["weights"],
+    )
 
 
 def solve_encoded(data: dict) -> dict:
@@ -204,11 +244,19 @@ def ensure_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
         kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
     try:
-        ray.init(address=address or "local", runtime_env={"env_vars": env}, include_dashboard=False,
-                 logging_level=logging.WARNING, log_to_driver=False, **kwargs)
+        ray.init(
+            address=address or "local",
+            runtime_env={"env_vars": env},
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            log_to_driver=False,
+            **kwargs,
+        )
     except (ConnectionError, RuntimeError, ValueError) as exc:
-        raise RayUnavailableError(f"cannot {'join Ray at ' + repr(address) if address else 'start a local Ray'}: "
-                                  f"{' '.join(str(exc).split())}") from exc
+        raise RayUnavailableError(
+            f"cannot {'join Ray at ' + repr(address) if address else 'start a local Ray'}: "
+            f"{' '.join(str(exc).split())}"
+        ) from exc
     return True
 
 

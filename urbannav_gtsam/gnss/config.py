@@ -50,12 +50,16 @@ class GnssConfig(BaseModel):
         "10^((cn0_ref - cn0)/cn0_scale_db) (variance x10 per cn0_scale_db dB below cn0_ref).",
     )
     iono: Literal["klobuchar", "none"] = Field(
-        "klobuchar", description="Ionosphere model: broadcast GPS Klobuchar scaled to each frequency."
+        "klobuchar",
+        description="Ionosphere model: broadcast GPS Klobuchar scaled to each frequency.",
     )
     tropo: Literal["saastamoinen", "none"] = Field(
-        "saastamoinen", description="Troposphere model: Saastamoinen, standard atmosphere, 70% humidity."
+        "saastamoinen",
+        description="Troposphere model: Saastamoinen, standard atmosphere, 70% humidity.",
     )
-    use_doppler: bool = Field(True, description="Pass Doppler [Hz] to the estimator (else all NaN).")
+    use_doppler: bool = Field(
+        True, description="Pass Doppler [Hz] to the estimator (else all NaN)."
+    )
     doppler_sigma_mps: float = Field(
         0.5, gt=0.0, description="1-sigma of the Doppler range rate (-lambda*D) [m/s]."
     )
@@ -71,8 +75,10 @@ class GnssConfig(BaseModel):
     )
 
     min_satellites_tracking: int = Field(
-        1, ge=1, description="Once an estimator runs (EKF, factor graph), an epoch with at least this many "
-        "satellites still adds them; the motion model carries the rest."
+        1,
+        ge=1,
+        description="Once an estimator runs (EKF, factor graph), an epoch with at least this many "
+        "satellites still adds them; the motion model carries the rest.",
     )
 
     @field_validator("systems")
@@ -82,7 +88,9 @@ class GnssConfig(BaseModel):
         for s in value:
             s = s.strip().upper()
             if s not in ALLOWED_SYSTEMS:
-                raise ValueError(f"unknown GNSS system {s!r}; allowed: {', '.join(ALLOWED_SYSTEMS)}")
+                raise ValueError(
+                    f"unknown GNSS system {s!r}; allowed: {', '.join(ALLOWED_SYSTEMS)}"
+                )
             if s not in out:
                 out.append(s)
         if not out:

@@ -27,7 +27,9 @@ KLOBUCHAR_DEFAULT = np.array(
 REL_HUMIDITY = 0.7
 
 
-def elevation_azimuth(rx_ecef_m: np.ndarray, sat_ecef_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def elevation_azimuth(
+    rx_ecef_m: np.ndarray, sat_ecef_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Elevation and azimuth [rad] (azimuth clockwise from north) of satellites (N,3) ECEF [m].
 
     Like RTKLIB ``satazel``: if the receiver is at (or near) the Earth's centre (ellipsoidal height
@@ -85,7 +87,9 @@ def klobuchar_delay_m(
     amp = np.maximum(amp, 0.0)
     per = np.maximum(per, 72000.0)
     x = 2.0 * np.pi * (tt - 50400.0) / per
-    delay_s = f * np.where(np.abs(x) < 1.57, 5e-9 + amp * (1.0 + x * x * (-0.5 + x * x / 24.0)), 5e-9)
+    delay_s = f * np.where(
+        np.abs(x) < 1.57, 5e-9 + amp * (1.0 + x * x * (-0.5 + x * x / 24.0)), 5e-9
+    )
     delay_l1 = SPEED_OF_LIGHT * delay_s
     out = delay_l1 * (lam / WAVELENGTH_L1_M) ** 2
     return np.where(el > 0.0, out, 0.0)

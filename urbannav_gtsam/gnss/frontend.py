@@ -46,10 +46,16 @@ class GnssFrontEnd:
 
     def __init__(self, cfg: GnssConfig, iono_params: np.ndarray | None) -> None:
         self.cfg = cfg
-        self.iono_params = None if iono_params is None else np.asarray(iono_params, float).reshape(8)
+        self.iono_params = (
+            None if iono_params is None else np.asarray(iono_params, float).reshape(8)
+        )
         self._elev_mask_rad = float(np.deg2rad(cfg.elevation_mask_deg))
-        self.dropped: Counter[str] = Counter()  # reason -> measurements dropped, for the fault report
-        self._dropped_seen: set[tuple[int, float, str, str]] = set()  # each measurement counted once
+        self.dropped: Counter[str] = (
+            Counter()
+        )  # reason -> measurements dropped, for the fault report
+        self._dropped_seen: set[tuple[int, float, str, str]] = (
+            set()
+        )  # each measurement counted once
 
     def corrected(self, epoch: GnssEpoch, rx_ecef_m: np.ndarray) -> GnssEpoch:
         """A copy of ``epoch`` (configured systems only) with elevation, azimuth [rad], iono and
@@ -81,8 +87,9 @@ class GnssFrontEnd:
         self.dropped.clear()
         self._dropped_seen.clear()
 
-    def measurements(self, epoch: GnssEpoch, rx_ecef_m: np.ndarray,
-                     min_satellites: int | None = None) -> PseudorangeSet | None:
+    def measurements(
+        self, epoch: GnssEpoch, rx_ecef_m: np.ndarray, min_satellites: int | None = None
+    ) -> PseudorangeSet | None:
         """Corrected pseudoranges [m] and sigmas [m] for one epoch at the estimate ``rx_ecef_m``.
 
         Returns None (info log with the epoch time and the reason) if fewer than
@@ -97,10 +104,19 @@ class GnssFrontEnd:
         for sid in ep.sat_id[~valid]:
             logger.debug("%s %s: NaN pseudorange or satellite state, dropped", epoch.time, sid)
         with np.errstate(invalid="ignore"):
-            absurd = valid & ((ep.pseudorange_m < PSEUDORANGE_MIN_M) | (ep.pseudorange_m > PSEUDORANGE_MAX_M))
+            absurd = valid & (
+                (ep.pseudorange_m < PSEUDORANGE_MIN_M) | (ep.pseudorange_m > PSEUDORANGE_MAX_M)
+            )
         for sid, pr in zip(ep.sat_id[absurd], ep.pseudorange_m[absurd]):
-            logger.warning("GNSS epoch %d/%.3f %s: pseudorange %.6g m outside [%.0e, %.0e] m, dropped",
-                           epoch.time.week, epoch.time.tow, sid, pr, PSEUDORANGE_MIN_M, PSEUDORANGE_MAX_M)
+            logger.warning(
+                "GNSS epoch %d/%.3f %s: pseudorange %.6g m outside [%.0e, %.0e] m, dropped",
+                epoch.time.week,
+                epoch.time.tow,
+                sid,
+                pr,
+                PSEUDORANGE_MIN_M,
+                PSEUDORANGE_MAX_M,
+            )
         valid &= ~absurd
         nan = ~np.isfinite(ep.pseudorange_m) | ~np.isfinite(ep.sat_clock_s)
         self._count_dropped(epoch, "absurd_pseudorange", ep.sat_id[absurd])

@@ -38,25 +38,51 @@ class NlosConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     enabled: bool = False
-    buildings: str | None = Field(None, description="building file; None: the dataset's own (e.g. buildings/*.kml)")
+    buildings: str | None = Field(
+        None, description="building file; None: the dataset's own (e.g. buildings/*.kml)"
+    )
     height_offset_m: float = Field(
-        0.0, description="added to the file's absolute heights to get WGS84 ellipsoidal heights [m]")
-    crop_radius_m: float = Field(1500.0, gt=0, description="load buildings within this distance of the origin [m]")
+        0.0, description="added to the file's absolute heights to get WGS84 ellipsoidal heights [m]"
+    )
+    crop_radius_m: float = Field(
+        1500.0, gt=0, description="load buildings within this distance of the origin [m]"
+    )
     coverage_radius_m: float = Field(
-        60.0, gt=0, description="a receiver farther than this from every mapped building is outside coverage [m]")
+        60.0,
+        gt=0,
+        description="a receiver farther than this from every mapped building is outside coverage [m]",
+    )
     policy: Literal["exclude", "deweight", "none"] = "exclude"
-    nlos_sigma_scale: float = Field(5.0, ge=1, description="sigma multiplier for NLOS (deweight) and the EDGE ramp")
-    nlos_fraction: float = Field(0.5, gt=0, le=1, description="share of sample points blocked to call a satellite NLOS")
-    sample_sigma: float = Field(1.0, ge=0, description="sample points at +-this many 1-sigma in E and N (0: estimate only)")
+    nlos_sigma_scale: float = Field(
+        5.0, ge=1, description="sigma multiplier for NLOS (deweight) and the EDGE ramp"
+    )
+    nlos_fraction: float = Field(
+        0.5, gt=0, le=1, description="share of sample points blocked to call a satellite NLOS"
+    )
+    sample_sigma: float = Field(
+        1.0, ge=0, description="sample points at +-this many 1-sigma in E and N (0: estimate only)"
+    )
     max_sample_offset_m: float = Field(10.0, ge=0, description="cap of the sample offsets [m]")
-    multipath_gain: float = Field(1.0, ge=0, description="LOS variance x (1 + gain * blocked sky fraction)")
-    min_satellites: int = Field(5, ge=4, description="exclusion never leaves fewer satellites than this")
+    multipath_gain: float = Field(
+        1.0, ge=0, description="LOS variance x (1 + gain * blocked sky fraction)"
+    )
+    min_satellites: int = Field(
+        5, ge=4, description="exclusion never leaves fewer satellites than this"
+    )
     smoothed_passes: int = Field(
-        0, ge=0, le=3, description="replays after the first, the map looking from the previous smoothed trajectory "
-        "(offline refinement; the online estimate is the first pass's)")
+        0,
+        ge=0,
+        le=3,
+        description="replays after the first, the map looking from the previous smoothed trajectory "
+        "(offline refinement; the online estimate is the first pass's)",
+    )
     min_nlos_share: float = Field(
-        0.0, ge=0, le=1, description="act only on epochs where at least this share of the classified satellites is "
-        "NLOS (robust kernels handle a minority of outliers, not a majority); 0 = every epoch")
+        0.0,
+        ge=0,
+        le=1,
+        description="act only on epochs where at least this share of the classified satellites is "
+        "NLOS (robust kernels handle a minority of outliers, not a majority); 0 = every epoch",
+    )
 
 
 @dataclass
@@ -83,13 +109,21 @@ class NlosStage:
     def sample_points_enu(self, rx_enu: np.ndarray, sigma_enu: np.ndarray | None) -> np.ndarray:
         """The estimate and four points at +-k sigma in E and N (capped), ENU [m]."""
         pts = [rx_enu]
-        if sigma_enu is not None and self.cfg.sample_sigma > 0 and np.all(np.isfinite(sigma_enu[:2])):
-            se, sn = np.minimum(self.cfg.sample_sigma * np.asarray(sigma_enu[:2]), self.cfg.max_sample_offset_m)
+        if (
+            sigma_enu is not None
+            and self.cfg.sample_sigma > 0
+            and np.all(np.isfinite(sigma_enu[:2]))
+        ):
+            se, sn = np.minimum(
+                self.cfg.sample_sigma * np.asarray(sigma_enu[:2]), self.cfg.max_sample_offset_m
+            )
             for de, dn in ((se, 0.0), (-se, 0.0), (0.0, sn), (0.0, -sn)):
                 pts.append(rx_enu + np.array([de, dn, 0.0]))
         return np.asarray(pts)
 
-    def classify(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu: np.ndarray | None) -> VisibilityLabels:
+    def classify(
+        self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu: np.ndarray | None
+    ) -> VisibilityLabels:
         """LOS / NLOS / EDGE / UNKNOWN for each satellite of ``prs`` seen from ``rx_ecef_m``."""
         frame = self.map.frame
         rx_enu = frame.to_enu(np.asarray(rx_ecef_m, float))
@@ -97,17 +131,28 @@ class NlosStage:
         los = prs.sat_pos_ecef_m - np.asarray(rx_ecef_m, float)
         dirs = (los / np.linalg.norm(los, axis=1)[:, None]) @ frame.rotation.T
         if not self.map.covers(rx_enu, self.cfg.coverage_radius_m):
-            return VisibilityLabels(np.asarray(prs.sat_id), np.full(n, UNKNOWN, dtype=object), np.full(n, np.nan),
-                                    np.full(n, "kept", dtype=object), np.ones(n), float("nan"))
+            return VisibilityLabels(
+                np.asarray(prs.sat_id),
+                np.full(n, UNKNOWN, dtype=object),
+                np.full(n, np.nan),
+                np.full(n, "kept", dtype=object),
+                np.ones(n),
+                float("nan"),
+            )
         pts = self.sample_points_enu(rx_enu, sigma_enu)
         blocked = np.asarray(self.map.los_blocked(pts, dirs), bool).reshape(len(pts), n)
         share = blocked.mean(axis=0)
-        vis = np.where(share >= self.cfg.nlos_fraction, NLOS, np.where(share > 0, EDGE, LOS)).astype(object)
+        vis = np.where(
+            share >= self.cfg.nlos_fraction, NLOS, np.where(share > 0, EDGE, LOS)
+        ).astype(object)
         sky = float(self.map.blocked_sky_fraction(rx_enu))
-        return VisibilityLabels(np.asarray(prs.sat_id), vis, share, np.full(n, "kept", dtype=object), np.ones(n), sky)
+        return VisibilityLabels(
+            np.asarray(prs.sat_id), vis, share, np.full(n, "kept", dtype=object), np.ones(n), sky
+        )
 
-    def apply(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray,
-              sigma_enu: np.ndarray | None) -> tuple[PseudorangeSet, VisibilityLabels]:
+    def apply(
+        self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu: np.ndarray | None
+    ) -> tuple[PseudorangeSet, VisibilityLabels]:
         """The measurements the estimator should see, and the labels of every input satellite."""
         cfg = self.cfg
         lab = self.classify(prs, rx_ecef_m, sigma_enu)
@@ -136,7 +181,9 @@ class NlosStage:
                 scale[is_nlos] = cfg.nlos_sigma_scale
                 self.counts["kept_for_geometry"] += int(is_nlos.sum())
         lab.sigma_scale = scale
-        lab.action = np.where(~keep, "excluded", np.where(scale > 1.0 + 1e-9, "deweighted", "kept")).astype(object)
+        lab.action = np.where(
+            ~keep, "excluded", np.where(scale > 1.0 + 1e-9, "deweighted", "kept")
+        ).astype(object)
         self.counts["excluded"] += int((~keep).sum())
         out = replace(prs, sigma_m=prs.sigma_m * scale)
         if not np.all(keep):

@@ -109,9 +109,12 @@ class _LineStream:
             raise RinexError(path, "not a regular file")
         size = path.stat().st_size
         if size > max_bytes:
-            raise RinexError(path, f"file of {size / 2**20:.0f} MB is larger than the {max_bytes / 2**20:.0f} MB a "
-                                   "replay reads: split it by time (e.g. gfzrnx or RTKLIB convbin/rnx2rtkp -ts/-te) "
-                                   "or pass a larger max_file_bytes")
+            raise RinexError(
+                path,
+                f"file of {size / 2**20:.0f} MB is larger than the {max_bytes / 2**20:.0f} MB a "
+                "replay reads: split it by time (e.g. gfzrnx or RTKLIB convbin/rnx2rtkp -ts/-te) "
+                "or pass a larger max_file_bytes",
+            )
         try:
             self._f = path.open("rb")
         except OSError as exc:
@@ -133,8 +136,11 @@ class _LineStream:
         if not raw:
             return None
         if not raw.endswith(b"\n") and len(raw) > MAX_LINE_CHARS:
-            raise RinexError(self.path, f"line longer than {MAX_LINE_CHARS} characters: not a RINEX text file",
-                             self.lineno + 1 + (self._next is not None))
+            raise RinexError(
+                self.path,
+                f"line longer than {MAX_LINE_CHARS} characters: not a RINEX text file",
+                self.lineno + 1 + (self._next is not None),
+            )
         return raw.decode("latin-1").rstrip("\r\n")
 
     def next(self) -> str | None:
@@ -162,7 +168,7 @@ class _LineStream:
     def close(self) -> None:
         self._f.close()
 
-    def __enter__(self) -> _LineStream:  # noqa: PYI034
+    def __enter__(self) -> _LineStream:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -240,7 +246,9 @@ def _check_obs_line(path: Path, line: str, lineno: int, start: int, nfields: int
             try:
                 number = float(value)
             except ValueError:
-                raise RinexError(path, f"non-numeric observation field {value.strip()!r}", lineno) from None
+                raise RinexError(
+                    path, f"non-numeric observation field {value.strip()!r}", lineno
+                ) from None
             if not math.isfinite(number):
                 raise RinexError(path, f"non-finite observation field {value.strip()!r}", lineno)
         flags = line[a + 14 : a + 16]
@@ -255,7 +263,9 @@ def _check_epoch_time(path: Path, fields: list[str], lineno: int) -> None:
         sec = float(fields[5])
     except (ValueError, IndexError):
         raise RinexError(path, "garbled epoch record (time fields not numeric)", lineno) from None
-    if not (1 <= mo <= 12 and 1 <= d <= 31 and 0 <= h <= 24 and 0 <= mi <= 60 and 0.0 <= sec < 61.0):
+    if not (
+        1 <= mo <= 12 and 1 <= d <= 31 and 0 <= h <= 24 and 0 <= mi <= 60 and 0.0 <= sec < 61.0
+    ):
         raise RinexError(path, f"epoch time out of range: {' '.join(fields[:6])}", lineno)
 
 
@@ -275,19 +285,25 @@ def _scan_obs_v3(path: Path, lines: _LineStream, hdr: _Header, allow_tail: bool)
             continue
         lineno = lines.lineno
         if not line.startswith(">"):
-            raise RinexError(path, f"expected an epoch record starting with '>', got {line[:20]!r}", lineno)
+            raise RinexError(
+                path, f"expected an epoch record starting with '>', got {line[:20]!r}", lineno
+            )
         fields = line[1:].split()
         try:
             flag = int(line[31:32])
             nsat = int(line[32:35])
         except ValueError:
-            raise RinexError(path, "garbled epoch record (flag / number of satellites)", lineno) from None
+            raise RinexError(
+                path, "garbled epoch record (flag / number of satellites)", lineno
+            ) from None
         if flag <= 1 or flag == 6:
             _check_epoch_time(path, fields, lineno)
             _note_epoch(hdr, fields)
         body = lines.take(nsat)
         if len(body) < nsat:
-            _truncated(path, lineno, f"epoch announces {nsat} records, {len(body)} follow", allow_tail)
+            _truncated(
+                path, lineno, f"epoch announces {nsat} records, {len(body)} follow", allow_tail
+            )
             dropped.append(_sod(fields))
             break
         if flag <= 1 or flag == 6:
@@ -300,9 +316,13 @@ def _scan_obs_v3(path: Path, lines: _LineStream, hdr: _Header, allow_tail: bool)
                         _truncated(path, ln, "last satellite record garbled", allow_tail)
                         dropped.append(_sod(fields))
                         break
-                    raise RinexError(path, f"expected a satellite record like 'G05', got {obs_line[:20]!r}", ln)
+                    raise RinexError(
+                        path, f"expected a satellite record like 'G05', got {obs_line[:20]!r}", ln
+                    )
                 if sys_ not in hdr.obs_types:
-                    raise RinexError(path, f"system {sys_!r} has no 'SYS / # / OBS TYPES' in the header", ln)
+                    raise RinexError(
+                        path, f"system {sys_!r} has no 'SYS / # / OBS TYPES' in the header", ln
+                    )
                 try:
                     _check_obs_line(path, obs_line, ln, 3, hdr.obs_types[sys_])
                 except RinexError:
@@ -385,7 +405,9 @@ def _scan_obs_v2(path: Path, lines: _LineStream, hdr: _Header, allow_tail: bool)
         need = nsat * lines_per_sat
         body = lines.take(need)
         if len(body) < need:
-            _truncated(path, lineno, f"epoch announces {nsat} satellites, data incomplete", allow_tail)
+            _truncated(
+                path, lineno, f"epoch announces {nsat} satellites, data incomplete", allow_tail
+            )
             dropped.append(_sod(fields))
             break
         for k, obs_line in enumerate(body):
@@ -417,7 +439,9 @@ def _check_nav_fields(path: Path, line: str, lineno: int, starts: Sequence[int])
         try:
             number = float(value.replace("D", "E").replace("d", "e"))
         except ValueError:
-            raise RinexError(path, f"non-numeric navigation field {value.strip()!r}", lineno) from None
+            raise RinexError(
+                path, f"non-numeric navigation field {value.strip()!r}", lineno
+            ) from None
         if not math.isfinite(number):
             raise RinexError(path, f"non-finite navigation field {value.strip()!r}", lineno)
 
@@ -436,11 +460,17 @@ def _scan_nav(path: Path, lines: _LineStream, hdr: _Header) -> None:
         if v3:
             sys_ = line[0:1].upper()
             if sys_ not in _OBS_SYSTEMS or not line[1:3].strip().isdigit():
-                raise RinexError(path, f"expected a navigation record like 'G05 2019 ...', got {line[:20]!r}", lineno)
+                raise RinexError(
+                    path,
+                    f"expected a navigation record like 'G05 2019 ...', got {line[:20]!r}",
+                    lineno,
+                )
         else:
             sys_ = hdr.system
             if not line[0:2].strip().isdigit():
-                raise RinexError(path, f"expected a navigation record (PRN, epoch), got {line[:20]!r}", lineno)
+                raise RinexError(
+                    path, f"expected a navigation record (PRN, epoch), got {line[:20]!r}", lineno
+                )
         if sys_ in ("R", "S"):
             ncont = 4 if (sys_ == "R" and hdr.version >= 3.05) else 3
         else:
@@ -449,7 +479,11 @@ def _scan_nav(path: Path, lines: _LineStream, hdr: _Header) -> None:
         _check_nav_fields(path, line, lineno, [off + 19, off + 38, off + 57])
         body = lines.take(ncont)
         if len(body) < ncont:
-            raise RinexError(path, f"file truncated: navigation record has {len(body) + 1} of {ncont + 1} lines", lineno)
+            raise RinexError(
+                path,
+                f"file truncated: navigation record has {len(body) + 1} of {ncont + 1} lines",
+                lineno,
+            )
         for k, cont in enumerate(body):
             ln = lineno + 1 + k
             if cont[:off].strip():
@@ -460,8 +494,9 @@ def _scan_nav(path: Path, lines: _LineStream, hdr: _Header) -> None:
         raise RinexError(path, "no navigation records after the header")
 
 
-def _validate(path: Path, kind: str, allow_tail: bool,
-              max_bytes: int = MAX_RINEX_FILE_BYTES) -> tuple[_Header, list[float]]:
+def _validate(
+    path: Path, kind: str, allow_tail: bool, max_bytes: int = MAX_RINEX_FILE_BYTES
+) -> tuple[_Header, list[float]]:
     """Pre-scan one file as a stream (memory bounded, stops at the first bad line); ``kind`` is
     'obs' or 'nav'. A file above ``max_bytes`` is refused unread. Returns its header and dropped
     epoch times."""
@@ -644,9 +679,12 @@ def _check_no_overlap(spans: list[tuple[tuple, tuple, Path]]) -> None:
 
     for (a0, a1, pa), (b0, b1, pb) in pairwise(spans):
         if b0 <= a1:
-            raise RinexError(pb, f"its epochs {fmt(b0)} .. {fmt(b1)} overlap those of {pa.name} ({fmt(a0)} .. "
-                                 f"{fmt(a1)}): two receivers, or the same data twice? Keep one observation file in "
-                                 "the folder, or replay one file (urbannav replay FILE.obs)")
+            raise RinexError(
+                pb,
+                f"its epochs {fmt(b0)} .. {fmt(b1)} overlap those of {pa.name} ({fmt(a0)} .. "
+                f"{fmt(a1)}): two receivers, or the same data twice? Keep one observation file in "
+                "the folder, or replay one file (urbannav replay FILE.obs)",
+            )
 
 
 def _build_epochs(
@@ -706,15 +744,21 @@ def _build_epochs(
                 continue
             health = int(svh[k]) & (0xFE if letter == "J" else 0xFFFFFFFF)
             if health != 0:
-                logger.debug("%s %s: unhealthy (svh=%d), satellite dropped", gtime, sat_id, int(svh[k]))
+                logger.debug(
+                    "%s %s: unhealthy (svh=%d), satellite dropped", gtime, sat_id, int(svh[k])
+                )
                 continue
             if var[k] > MAX_VAR_EPH_M2:
-                logger.debug("%s %s: ephemeris variance %.0f m^2 too large, dropped", gtime, sat_id, var[k])
+                logger.debug(
+                    "%s %s: ephemeris variance %.0f m^2 too large, dropped", gtime, sat_id, var[k]
+                )
                 continue
             code = int(d.code[slot])
             freq = float(rtk.sat2freq(sat, code, nav))
             if freq <= 0.0:
-                logger.debug("%s %s: unknown carrier frequency (code %d), dropped", gtime, sat_id, code)
+                logger.debug(
+                    "%s %s: unknown carrier frequency (code %d), dropped", gtime, sat_id, code
+                )
                 continue
             dop = float(d.D[slot])
             snr = float(d.SNR[slot]) * float(rtk.SNR_UNIT)

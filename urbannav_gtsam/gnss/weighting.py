@@ -39,7 +39,9 @@ def cn0_factor(cn0_dbhz: np.ndarray, cn0_ref_dbhz: float, cn0_scale_db: float) -
     return np.power(10.0, deficit / cn0_scale_db)
 
 
-def pseudorange_sigma(elevation_rad: np.ndarray, cn0_dbhz: np.ndarray, cfg: GnssConfig) -> np.ndarray:
+def pseudorange_sigma(
+    elevation_rad: np.ndarray, cn0_dbhz: np.ndarray, cfg: GnssConfig
+) -> np.ndarray:
     """Per-satellite pseudorange 1-sigma [m] from elevation [rad] and C/N0 [dB-Hz].
 
     Vectorised over equal-length (or broadcastable) arrays; see the module docstring for the model.

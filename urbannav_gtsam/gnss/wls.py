@@ -77,7 +77,12 @@ def predicted_pseudorange_m(
     s = np.asarray(sat_ecef_m, float).reshape(-1, 3)
     rng = np.linalg.norm(s - r, axis=1)
     sagnac = OMEGA_E * (s[:, 0] * r[1] - s[:, 1] * r[0]) / SPEED_OF_LIGHT
-    return rng + sagnac + np.asarray(clock_bias_m, float) - SPEED_OF_LIGHT * np.asarray(sat_clock_s, float)
+    return (
+        rng
+        + sagnac
+        + np.asarray(clock_bias_m, float)
+        - SPEED_OF_LIGHT * np.asarray(sat_clock_s, float)
+    )
 
 
 def _usable(prs: PseudorangeSet) -> np.ndarray:
@@ -115,7 +120,7 @@ def solve_wls(
     converged = False
     cov = np.full((nx, nx), np.nan)
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (reported after the loop)
         pred = predicted_pseudorange_m(x[:3], sat, x[3 + sys_idx], dts)
         v = rho - pred
         los = sat - x[:3]
@@ -181,8 +186,9 @@ def first_fix(
     return sol
 
 
-def wls_velocity(prs: PseudorangeSet, rx_ecef_m: np.ndarray, cauchy_k: float | None = None,
-                 iterations: int = 8) -> WlsVelocity | None:
+def wls_velocity(
+    prs: PseudorangeSet, rx_ecef_m: np.ndarray, cauchy_k: float | None = None, iterations: int = 8
+) -> WlsVelocity | None:
     """Receiver velocity [m/s ECEF] and clock drift [m/s] from Doppler at a known position [m].
 
     Range rate = -lambda * D [m/s] = e.(v_sat - v_rx) + Sagnac rate + drift_rx - c*drift_sat,

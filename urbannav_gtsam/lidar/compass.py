@@ -82,7 +82,11 @@ class SimulatedCompass(SampledHeading):
         self.yaw_true_rad = np.unwrap(np.asarray(yaw_enu_rad, float))
         self.sigma_rad = math.radians(noise_deg)
         rng = np.random.default_rng(seed)
-        walk = math.radians(bias_walk_deg_per_sqrt_s) * np.sqrt(np.diff(self.t_s)) * rng.standard_normal(len(self.t_s) - 1)
+        walk = (
+            math.radians(bias_walk_deg_per_sqrt_s)
+            * np.sqrt(np.diff(self.t_s))
+            * rng.standard_normal(len(self.t_s) - 1)
+        )
         self.bias_rad = np.concatenate([[0.0], np.cumsum(walk)])
         self.noise_rad = self.sigma_rad * rng.standard_normal(len(self.t_s))
         self.samples_rad = self.yaw_true_rad + self.bias_rad + self.noise_rad
@@ -118,12 +122,22 @@ class SimulatedCompass(SampledHeading):
         unix = np.array([v[0] for _, v in rows])
         bad = np.flatnonzero(np.diff(unix) <= 0.0)
         if bad.size:
-            raise OdometryFileError(f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
+            raise OdometryFileError(
+                f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time"
+            )
         q = unit_quaternions(path, rows, 4)
         qx, qy, qz, qw = q.T
         yaw_local = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         ref = unix_to_gps(float(unix[0]), time_offset_s)
-        return cls(ref, unix - unix[0], yaw_local + yaw_to_enu_rad, noise_deg, bias_walk_deg_per_sqrt_s, seed, str(path))
+        return cls(
+            ref,
+            unix - unix[0],
+            yaw_local + yaw_to_enu_rad,
+            noise_deg,
+            bias_walk_deg_per_sqrt_s,
+            seed,
+            str(path),
+        )
 
     def heading_north_rad(self, t: GpsTime) -> float:
         """Simulated heading from North, clockwise [rad] in [0, 2pi): ``pi/2 - ENU yaw``; NaN outside."""
@@ -152,13 +166,16 @@ class CompassFile(SampledHeading):
         self.t_s = (week - week[0]) * 604800.0 + (tow - tow[0])
         bad = np.flatnonzero(np.diff(self.t_s) <= 0.0)
         if bad.size:
-            raise OdometryFileError(f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
+            raise OdometryFileError(
+                f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time"
+            )
         heading = np.array([v[2] for _, v in rows])  # finite: read_numeric_rows checks
         self.samples_rad = np.unwrap(np.radians(90.0 - heading))
         self.sigma_rad = float(np.radians(np.median([v[3] for _, v in rows])))
         kind = "SIMULATED compass" if self.simulated else "compass"
-        self.description = f"{kind} from {path} ({len(rows)} samples, sigma {np.degrees(self.sigma_rad):.2f} deg)"
-
+        self.description = (
+            f"{kind} from {path} ({len(rows)} samples, sigma {np.degrees(self.sigma_rad):.2f} deg)"
+        )
 
 
 class HeadingMonitor:
@@ -171,7 +188,9 @@ class HeadingMonitor:
     Queries must come in non-decreasing time (the replay's order).
     """
 
-    def __init__(self, compass, odometry, threshold_deg: float = 5.0, max_reject_s: float = 20.0) -> None:
+    def __init__(
+        self, compass, odometry, threshold_deg: float = 5.0, max_reject_s: float = 20.0
+    ) -> None:
         self.compass, self.odometry = compass, odometry
         self.threshold_rad = math.radians(threshold_deg)
         self.max_reject_s = float(max_reject_s)

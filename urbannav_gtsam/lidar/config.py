@@ -17,65 +17,117 @@ class LidarConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     enabled: bool = False
     odometry: Literal["auto", "precomputed", "kiss_icp"] = Field(
-        "auto", description="precomputed poses (a dataset's lidar_odometry/), KISS-ICP on the dataset's raw scans, or "
-        "auto: precomputed when the dataset has them, else KISS-ICP on its scans")
-    odometry_time_offset_s: float = Field(-2.75, description="added to the precomputed odometry's GPS-converted "
-                                          "stamps [s] (UrbanNav TST)")
+        "auto",
+        description="precomputed poses (a dataset's lidar_odometry/), KISS-ICP on the dataset's raw scans, or "
+        "auto: precomputed when the dataset has them, else KISS-ICP on its scans",
+    )
+    odometry_time_offset_s: float = Field(
+        -2.75,
+        description="added to the precomputed odometry's GPS-converted stamps [s] (UrbanNav TST)",
+    )
     compass: Literal["auto", "dataset", "simulated_from_truth", "gnss_aligned"] = Field(
-        "auto", description="the dataset's compass file, or one simulated from the truth orientation plus noise and a "
+        "auto",
+        description="the dataset's compass file, or one simulated from the truth orientation plus noise and a "
         "slow bias (the TST drive recorded no compass; stated in every report), or none: the odometry's own yaw aligned "
-        "online to clean GNSS fixes (gnss_aligned; odometry only); auto: the dataset's when it has one")
+        "online to clean GNSS fixes (gnss_aligned; odometry only); auto: the dataset's when it has one",
+    )
     icp: IcpConfig = Field(default_factory=IcpConfig)
     odometry_frame: Literal["auto", "world", "level"] = Field(
-        "auto", description="rotate each step to ENU from the odometry's world frame by the heading offset at its "
+        "auto",
+        description="rotate each step to ENU from the odometry's world frame by the heading offset at its "
         "start (world), or first take out the world frame's accumulated roll/pitch, for a level sensor (level); "
-        "auto: world for precomputed poses (TST, a car), level for KISS-ICP (its roll/pitch drift on the simulator)")
+        "auto: world for precomputed poses (TST, a car), level for KISS-ICP (its roll/pitch drift on the simulator)",
+    )
     compass_check_deg: float | None = Field(
-        5.0, gt=0, description="reject compass readings this far from the heading propagated by the odometry's yaw "
-        "increments (a spike, a disturbance) [deg]; None: trust the compass")
-    bridge_gaps: bool = Field(True, description="carry the factor graph through GNSS gaps with odometry-only epochs")
-    max_coast_s: float = Field(15.0, ge=0, description="inside a GNSS gap, bridge a LiDAR gap this long on the motion "
-                               "model alone [s]")
+        5.0,
+        gt=0,
+        description="reject compass readings this far from the heading propagated by the odometry's yaw "
+        "increments (a spike, a disturbance) [deg]; None: trust the compass",
+    )
+    bridge_gaps: bool = Field(
+        True, description="carry the factor graph through GNSS gaps with odometry-only epochs"
+    )
+    max_coast_s: float = Field(
+        15.0,
+        ge=0,
+        description="inside a GNSS gap, bridge a LiDAR gap this long on the motion model alone [s]",
+    )
     compass_noise_deg: float = Field(1.0, ge=0, description="white heading noise, 1-sigma [deg]")
-    compass_bias_walk_deg_per_sqrt_s: float = Field(0.05, ge=0, description="random-walk heading bias [deg/sqrt(s)]")
+    compass_bias_walk_deg_per_sqrt_s: float = Field(
+        0.05, ge=0, description="random-walk heading bias [deg/sqrt(s)]"
+    )
     compass_seed: int = 0
     mount_yaw_deg: float | None = Field(
-        None, description="LiDAR x axis minus the compass heading [deg]; None: the dataset's (TST +1, simulator 0)")
+        None,
+        description="LiDAR x axis minus the compass heading [deg]; None: the dataset's (TST +1, simulator 0)",
+    )
     sigma_m: float = Field(0.05, gt=0, description="odometry translation sigma per step, floor [m]")
-    sigma_fraction: float = Field(0.02, ge=0, description="plus this fraction of the step's path length (drift, heading)")
-    vertical_sigma_m: float = Field(0.2, gt=0, description="vertical sigma per step [m] (the odometry's z drifts)")
+    sigma_fraction: float = Field(
+        0.02, ge=0, description="plus this fraction of the step's path length (drift, heading)"
+    )
+    vertical_sigma_m: float = Field(
+        0.2, gt=0, description="vertical sigma per step [m] (the odometry's z drifts)"
+    )
     doppler_check: bool | None = Field(
-        None, description="match each odometry step's covariance to the GNSS Doppler velocity over the step: the part "
+        None,
+        description="match each odometry step's covariance to the GNSS Doppler velocity over the step: the part "
         "of their disagreement that neither sigma explains becomes odometry variance along it (KISS-ICP can misread a "
         "corridor's motion by half while claiming centimetres); no Doppler, no change. None (auto): on for KISS-ICP "
         "odometry, off for precomputed poses (on TST's real odometry the canyon Doppler's NLOS tails widen good steps: "
-        "lidar_gnss with the heading aligned online 3.01 -> 3.13 m 2D RMSE)")
+        "lidar_gnss with the heading aligned online 3.01 -> 3.13 m 2D RMSE)",
+    )
     doppler_check_sigmas: float = Field(
-        3.0, gt=0, description="the Doppler check widens a step only by the disagreement beyond this many sigmas of what "
-        "odometry and Doppler claim together: an ordinary NLOS tail in the Doppler leaves a good step alone")
+        3.0,
+        gt=0,
+        description="the Doppler check widens a step only by the disagreement beyond this many sigmas of what "
+        "odometry and Doppler claim together: an ordinary NLOS tail in the Doppler leaves a good step alone",
+    )
     doppler_check_memory_s: float = Field(
-        10.0, ge=0, description="the Doppler check's last unexplained variance fades with this time constant [s]: ICP's "
-        "misreading lasts as long as the scene, past the point where the sky closes and the Doppler thins out")
+        10.0,
+        ge=0,
+        description="the Doppler check's last unexplained variance fades with this time constant [s]: ICP's "
+        "misreading lasts as long as the scene, past the point where the sky closes and the Doppler thins out",
+    )
     map_matching: MapFrontEndConfig = Field(
-        default_factory=MapFrontEndConfig, description="walls fitted in the scans, matched by particles against the "
-        "building map (eq. 14): a position factor per accepted match; needs raw scans and a building map")
+        default_factory=MapFrontEndConfig,
+        description="walls fitted in the scans, matched by particles against the "
+        "building map (eq. 14): a position factor per accepted match; needs raw scans and a building map",
+    )
     loop_closure: LoopClosureConfig = Field(
-        default_factory=LoopClosureConfig, description="ICP between keyframes of states that come back near each "
-        "other: a BetweenFactorPoint3 per accepted closure; needs raw scans")
-    keyframe_voxel_m: float = Field(0.5, gt=0, description="keyframe downsample (map matching, loop closure) [m]")
+        default_factory=LoopClosureConfig,
+        description="ICP between keyframes of states that come back near each "
+        "other: a BetweenFactorPoint3 per accepted closure; needs raw scans",
+    )
+    keyframe_voxel_m: float = Field(
+        0.5, gt=0, description="keyframe downsample (map matching, loop closure) [m]"
+    )
     odometry_gate_m: float | None = Field(
-        2.0, gt=0, description="drop an odometry step whose horizontal translation misses the motion of two clean single-point "
+        2.0,
+        gt=0,
+        description="drop an odometry step whose horizontal translation misses the motion of two clean single-point "
         "fixes (before and after the step) by more than this [m], plus odometry_gate_fraction of that motion; None: keep "
-        "every step")
+        "every step",
+    )
     odometry_gate_fraction: float = Field(0.2, ge=0)
     restart_agree_steps: int = Field(
-        3, ge=0, description="after KISS-ICP restarts (a new segment after a scan gap) its steps must also agree with "
+        3,
+        ge=0,
+        description="after KISS-ICP restarts (a new segment after a scan gap) its steps must also agree with "
         "the estimate's own velocity (same gate) until this many in a row do: a restart on far, sparse facades can "
-        "report no motion for long")
-    odometry_gate_min_satellites: int = Field(12, ge=4, description="the gate's fixes use at least this many satellites")
-    odometry_gate_max_rms_m: float = Field(3.0, gt=0, description="the gate's fixes have residual RMS below this [m]")
+        "report no motion for long",
+    )
+    odometry_gate_min_satellites: int = Field(
+        12, ge=4, description="the gate's fixes use at least this many satellites"
+    )
+    odometry_gate_max_rms_m: float = Field(
+        3.0, gt=0, description="the gate's fixes have residual RMS below this [m]"
+    )
     scans: Literal["auto", "dataset", "raycast_truth"] = Field(
-        "dataset", description="raw scans for map matching and loop closure: the dataset's (dataset); scans SIMULATED "
+        "dataset",
+        description="raw scans for map matching and loop closure: the dataset's (dataset); scans SIMULATED "
         "by ray casting against the building map along the truth path (raycast_truth; the TST drive has no raw scans); "
-        "auto: the dataset's, else ray-cast")
-    raycast_rate_hz: float = Field(2.0, gt=0, description="rate of ray-cast scans [Hz] (keyframes need one per second)")
+        "auto: the dataset's, else ray-cast",
+    )
+    raycast_rate_hz: float = Field(
+        2.0, gt=0, description="rate of ray-cast scans [Hz] (keyframes need one per second)"
+    )

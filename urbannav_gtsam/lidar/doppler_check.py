@@ -41,8 +41,13 @@ class DopplerVelocity:
     cov_enu: np.ndarray
 
 
-def doppler_velocity_enu(vel_ecef_mps: np.ndarray, cov_ecef: np.ndarray, residuals_mps: np.ndarray,
-                         sigmas_mps: np.ndarray, rotation_ecef_to_enu: np.ndarray) -> DopplerVelocity | None:
+def doppler_velocity_enu(
+    vel_ecef_mps: np.ndarray,
+    cov_ecef: np.ndarray,
+    residuals_mps: np.ndarray,
+    sigmas_mps: np.ndarray,
+    rotation_ecef_to_enu: np.ndarray,
+) -> DopplerVelocity | None:
     """A WLS Doppler velocity (ECEF) in ENU, its covariance scaled up by the a-posteriori variance
     of unit weight when the residuals exceed their sigmas (with 4 range rates there is no
     redundancy and the covariance is taken as it is); None with fewer than 4."""
@@ -53,11 +58,19 @@ def doppler_velocity_enu(vel_ecef_mps: np.ndarray, cov_ecef: np.ndarray, residua
         return None
     variance_factor = max(1.0, float(np.sum((res / sig) ** 2)) / dof) if dof > 0 else 1.0
     r = np.asarray(rotation_ecef_to_enu, float)
-    return DopplerVelocity(r @ np.asarray(vel_ecef_mps, float), variance_factor * (r @ np.asarray(cov_ecef, float) @ r.T))
+    return DopplerVelocity(
+        r @ np.asarray(vel_ecef_mps, float),
+        variance_factor * (r @ np.asarray(cov_ecef, float) @ r.T),
+    )
 
 
-def match_to_doppler(delta_enu_m: np.ndarray, cov_enu_m2: np.ndarray, dt_s: float,
-                     doppler: DopplerVelocity, sigmas: float = 3.0) -> tuple[np.ndarray, float]:
+def match_to_doppler(
+    delta_enu_m: np.ndarray,
+    cov_enu_m2: np.ndarray,
+    dt_s: float,
+    doppler: DopplerVelocity,
+    sigmas: float = 3.0,
+) -> tuple[np.ndarray, float]:
     """The step's ENU covariance [m^2], inflated along the horizontal innovation against the Doppler
     velocity by the part of the innovation that ``sigmas`` times its claimed sigma does not
     explain; and that extra sigma [m] (0 when the two agree within that band).
@@ -102,8 +115,14 @@ class DopplerConsistency:
         self.widened_steps = 0
         self.extra_sigma_m: list[float] = []
 
-    def widen(self, t1_s: float, delta_enu_m: np.ndarray, cov_enu_m2: np.ndarray, dt_s: float,
-              doppler: DopplerVelocity | None) -> np.ndarray:
+    def widen(
+        self,
+        t1_s: float,
+        delta_enu_m: np.ndarray,
+        cov_enu_m2: np.ndarray,
+        dt_s: float,
+        doppler: DopplerVelocity | None,
+    ) -> np.ndarray:
         """The step's ENU covariance [m^2], widened (see module). ``t1_s``: the step's end [s], any
         monotonic time base; ``dt_s``: its length [s]."""
         cov = np.asarray(cov_enu_m2, float)

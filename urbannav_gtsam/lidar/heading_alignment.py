@@ -56,8 +56,12 @@ from urbannav_gtsam.records import GpsTime
 
 log = logging.getLogger("urbannav_gtsam.lidar")
 
-_RAYLEIGH_MEDIAN = math.sqrt(2.0 * math.log(2.0))  # median of |r|/sigma for a 2D N(0, sigma^2 I) residual
-_INLIER_NSIGMA = 3.5  # a fix further than this many (scaled) sigmas from the window's fit is an outlier
+_RAYLEIGH_MEDIAN = math.sqrt(
+    2.0 * math.log(2.0)
+)  # median of |r|/sigma for a 2D N(0, sigma^2 I) residual
+_INLIER_NSIGMA = (
+    3.5  # a fix further than this many (scaled) sigmas from the window's fit is an outlier
+)
 _GATE_NSIGMA = 3.0  # a window this many sigmas from a confident estimate is rejected
 _RESTART_AFTER = 3  # ... and this many rejected in a row restart the segment's filter
 
@@ -81,11 +85,15 @@ class _Fit:
 
 @dataclass
 class _Segment:
-    window: list[_Fix] = field(default_factory=list)  # the open window (fixes not yet in the filter)
+    window: list[_Fix] = field(
+        default_factory=list
+    )  # the open window (fixes not yet in the filter)
     x: float | None = None  # filter offset [rad] from the closed windows
     var: float = math.inf  # its variance [rad^2]
     t_filter: GpsTime | None = None  # time of its last update
-    estimate: tuple[float, float] | None = None  # current (offset, sigma) [rad], filter + open window
+    estimate: tuple[float, float] | None = (
+        None  # current (offset, sigma) [rad], filter + open window
+    )
     windows: int = 0  # closed windows used
     rejected_windows: int = 0
     rejected_in_row: int = 0
@@ -133,8 +141,15 @@ class GnssAlignedHeading:
         level: bool = False,
         offset_walk_deg_per_sqrt_s: float = 0.1,
     ) -> None:
-        if min_baseline_m <= 0 or max_window_s <= 0 or max_offset_sigma_deg <= 0 or offset_walk_deg_per_sqrt_s < 0:
-            raise ValueError("min_baseline_m, max_window_s, max_offset_sigma_deg must be > 0, the walk >= 0")
+        if (
+            min_baseline_m <= 0
+            or max_window_s <= 0
+            or max_offset_sigma_deg <= 0
+            or offset_walk_deg_per_sqrt_s < 0
+        ):
+            raise ValueError(
+                "min_baseline_m, max_window_s, max_offset_sigma_deg must be > 0, the walk >= 0"
+            )
         if min_fixes < 3:
             raise ValueError("min_fixes must be >= 3 (a 2D rigid fit has 3 unknowns)")
         self.odometry = odometry
@@ -214,7 +229,12 @@ class GnssAlignedHeading:
         non-finite)."""
         p = np.asarray(pos_enu_m, float).reshape(-1)[:2]
         i = self._segment_index(t)
-        if i is None or p.shape != (2,) or not np.all(np.isfinite(p)) or not (math.isfinite(sigma_m) and sigma_m > 0):
+        if (
+            i is None
+            or p.shape != (2,)
+            or not np.all(np.isfinite(p))
+            or not (math.isfinite(sigma_m) and sigma_m > 0)
+        ):
             self.fixes_ignored += 1
             return False
         seg = self.segments[i]
@@ -228,7 +248,9 @@ class GnssAlignedHeading:
             return False
         if st.window and t - st.window[0].t > self.max_window_s:
             fit = self._fit(seg, st.window)
-            if fit is not None:  # close the window: it goes into the filter, the next one starts empty
+            if (
+                fit is not None
+            ):  # close the window: it goes into the filter, the next one starts empty
                 self._update(st, fit)
                 st.outlier_fixes += fit.n_outliers
                 st.window = []
@@ -248,7 +270,9 @@ class GnssAlignedHeading:
         """(accepted, innovation [rad]) of a window's fit against the filter's prediction."""
         innov = wrap_pi(fit.theta - prior[0])
         confident = math.sqrt(prior[1]) < self.max_offset_sigma_rad
-        return not (confident and abs(innov) > _GATE_NSIGMA * math.sqrt(prior[1] + fit.sigma**2)), innov
+        return not (
+            confident and abs(innov) > _GATE_NSIGMA * math.sqrt(prior[1] + fit.sigma**2)
+        ), innov
 
     def _update(self, st: _Segment, fit: _Fit) -> None:
         """Feed a closed window's fit to the segment's filter (gated, restarted after repeated rejections)."""
@@ -260,12 +284,20 @@ class GnssAlignedHeading:
             if not ok:
                 st.rejected_windows += 1
                 st.rejected_in_row += 1
-                log.info("GNSS heading alignment: window to %s rejected (offset %.2f deg, %.1f deg from %.2f)",
-                         fit.t, math.degrees(fit.theta), math.degrees(innov), math.degrees(prior[0]))
+                log.info(
+                    "GNSS heading alignment: window to %s rejected (offset %.2f deg, %.1f deg from %.2f)",
+                    fit.t,
+                    math.degrees(fit.theta),
+                    math.degrees(innov),
+                    math.degrees(prior[0]),
+                )
                 if st.rejected_in_row < _RESTART_AFTER:
                     return
-                log.warning("GNSS heading alignment: %d windows in a row disagree, offset restarted at %.2f deg",
-                            st.rejected_in_row, math.degrees(fit.theta))
+                log.warning(
+                    "GNSS heading alignment: %d windows in a row disagree, offset restarted at %.2f deg",
+                    st.rejected_in_row,
+                    math.degrees(fit.theta),
+                )
                 st.x, st.var = fit.theta, fit.sigma**2
             else:
                 gain = prior[1] / (prior[1] + fit.sigma**2)
@@ -293,7 +325,9 @@ class GnssAlignedHeading:
             return None
         p = np.array([f.p for f in window])
         q = np.array([f.q for f in window])
-        if self.level:  # the world frame's roll/pitch at the window start out (see odometry_delta_enu)
+        if (
+            self.level
+        ):  # the world frame's roll/pitch at the window start out (see odometry_delta_enu)
             r0 = seg.rotation_at(window[0].t)
             q = (rot_z(math.atan2(r0[1, 0], r0[0, 0])) @ r0.T @ (q - q[0]).T).T
         q = q[:, :2]
@@ -330,14 +364,19 @@ class GnssAlignedHeading:
         return _Fit(wrap_pi(theta), scale / math.sqrt(info), len(k), n - len(k), window[-1].t)
 
 
-def _procrustes(p: np.ndarray, q: np.ndarray, sig: np.ndarray, inl: np.ndarray) -> tuple[float, float, np.ndarray, float]:
+def _procrustes(
+    p: np.ndarray, q: np.ndarray, sig: np.ndarray, inl: np.ndarray
+) -> tuple[float, float, np.ndarray, float]:
     """Weighted 2D rigid fit ``p ~ Rz(theta) q + c`` on the rows ``inl``: (theta [rad], angle
     information sum w |q - q_mean|^2 [1/rad^2 at unit scale], normalised residuals |r|/sigma of
     every row, residual scale sqrt(chi2 / dof) floored at 1)."""
     w = 1.0 / sig[inl] ** 2
     pc, qc = np.average(p[inl], axis=0, weights=w), np.average(q[inl], axis=0, weights=w)
     a, b = q[inl] - qc, p[inl] - pc
-    theta = math.atan2(float(np.sum(w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))), float(np.sum(w * np.sum(a * b, axis=1))))
+    theta = math.atan2(
+        float(np.sum(w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))),
+        float(np.sum(w * np.sum(a * b, axis=1))),
+    )
     r = np.linalg.norm(p - (q - qc) @ rot_z(theta)[:2, :2].T - pc, axis=1) / sig
     dof = 2 * int(inl.sum()) - 3
     scale = max(1.0, math.sqrt(float(np.sum(r[inl] ** 2)) / dof))

@@ -35,29 +35,58 @@ class IcpConfig(BaseModel):
     voxel_size_m: float = Field(1.5, gt=0, description="KISS-ICP map voxel size [m]")
     max_range_m: float = Field(100.0, gt=0)
     min_range_m: float = Field(0.5, ge=0)
-    min_points: int = Field(2000, ge=10, description="scans with fewer finite points are skipped (too little "
-                            "structure in range to register)")
+    min_points: int = Field(
+        2000,
+        ge=10,
+        description="scans with fewer finite points are skipped (too little "
+        "structure in range to register)",
+    )
     scan_interval_s: float = Field(
-        0.45, ge=0, description="use the first good scan at least this long after the last one used (0.45: 2 Hz from "
+        0.45,
+        ge=0,
+        description="use the first good scan at least this long after the last one used (0.45: 2 Hz from "
         "a 10 Hz LiDAR; on the simulator 1 s steps are better at 2 Hz than at 5 Hz: 4 cm against 5 cm median). By time, "
-        "not by count: KISS-ICP predicts with the last step, so the steps must stay regular when scans are skipped")
+        "not by count: KISS-ICP predicts with the last step, so the steps must stay regular when scans are skipped",
+    )
     warmup_scans: int = Field(
-        10, ge=0, description="scans used at the full rate when a segment starts: from rest, KISS-ICP's constant-velocity "
-        "guess is zero and a 2.5 m step along a self-similar street locks onto the wrong facade recess")
-    max_gap_s: float = Field(1.5, gt=0, description="a longer gap between used scans starts a new segment [s]")
-    max_speed_mps: float = Field(25.0, gt=0, description="a faster step between used scans is a failed registration")
-    max_iterations: int = Field(50, ge=5, description="ICP iterations per scan (KISS-ICP's default is 500)")
+        10,
+        ge=0,
+        description="scans used at the full rate when a segment starts: from rest, KISS-ICP's constant-velocity "
+        "guess is zero and a 2.5 m step along a self-similar street locks onto the wrong facade recess",
+    )
+    max_gap_s: float = Field(
+        1.5, gt=0, description="a longer gap between used scans starts a new segment [s]"
+    )
+    max_speed_mps: float = Field(
+        25.0, gt=0, description="a faster step between used scans is a failed registration"
+    )
+    max_iterations: int = Field(
+        50, ge=5, description="ICP iterations per scan (KISS-ICP's default is 500)"
+    )
     max_points_per_voxel: int = Field(20, ge=1)
-    max_threads: int = Field(0, ge=0, description="KISS-ICP registration threads; 0 = every core (a sweep job sets 1)")
+    max_threads: int = Field(
+        0, ge=0, description="KISS-ICP registration threads; 0 = every core (a sweep job sets 1)"
+    )
     vertical_sigma_m: float = Field(
-        3.0, gt=0, description="vertical sigma per odometry step [m]: a level VLP-16 at 30 m sees no ground, and "
+        3.0,
+        gt=0,
+        description="vertical sigma per odometry step [m]: a level VLP-16 at 30 m sees no ground, and "
         "KISS-ICP's vertical steps on the simulator are poor (0.4-1.7 m RMS per 1 s) whatever the scan's vertical "
-        "information, so the vertical is left to GNSS and the motion model")
+        "information, so the vertical is left to GNSS and the motion model",
+    )
     degeneracy_ratio: float = Field(
-        0.03, gt=0, lt=1, description="a horizontal direction whose point-to-plane information (sum of n n^T over the "
-        "scan's normals) is below this share of the strongest is degenerate: ICP cannot see motion along it (a corridor)")
-    degenerate_sigma_m: float = Field(5.0, gt=0, description="odometry sigma per step along a degenerate direction [m]")
-    normals_voxel_m: float = Field(1.0, gt=0, description="voxel size for the degeneracy normals [m]")
+        0.03,
+        gt=0,
+        lt=1,
+        description="a horizontal direction whose point-to-plane information (sum of n n^T over the "
+        "scan's normals) is below this share of the strongest is degenerate: ICP cannot see motion along it (a corridor)",
+    )
+    degenerate_sigma_m: float = Field(
+        5.0, gt=0, description="odometry sigma per step along a degenerate direction [m]"
+    )
+    normals_voxel_m: float = Field(
+        1.0, gt=0, description="voxel size for the degeneracy normals [m]"
+    )
 
 
 @dataclass
@@ -104,7 +133,9 @@ def _new_icp(cfg: IcpConfig):
     return KissICP(kc)
 
 
-def kiss_icp_odometry(scans: Iterable, cfg: IcpConfig | None = None) -> tuple[list[PrecomputedOdometry], IcpReport]:
+def kiss_icp_odometry(
+    scans: Iterable, cfg: IcpConfig | None = None
+) -> tuple[list[PrecomputedOdometry], IcpReport]:
     """Run KISS-ICP over ``scans`` (objects with ``week``, ``tow``, ``points``); returns one
     odometry per continuous segment (at least two scans) and the report."""
     cfg = cfg or IcpConfig()
@@ -130,9 +161,16 @@ def kiss_icp_odometry(scans: Iterable, cfg: IcpConfig | None = None) -> tuple[li
                 carry[2] = 0.0
         if len(times) >= 2:
             mats = np.asarray(poses)
-            seg = PrecomputedOdometry(ref, np.asarray(times), mats[:, :3, 3], mats[:, :3, :3],
-                                      source=f"KISS-ICP segment {len(segments) + 1}")
-            seg.information_ratio = np.array([r for r, _ in ratios])  # (N,3) ascending, of the strongest
+            seg = PrecomputedOdometry(
+                ref,
+                np.asarray(times),
+                mats[:, :3, 3],
+                mats[:, :3, :3],
+                source=f"KISS-ICP segment {len(segments) + 1}",
+            )
+            seg.information_ratio = np.array(
+                [r for r, _ in ratios]
+            )  # (N,3) ascending, of the strongest
             seg.information_axes = np.array([v for _, v in ratios])  # (N,3,3) columns, sensor frame
             n_deg = int(np.sum(seg.information_ratio[:, 0] < cfg.degeneracy_ratio))
             report.degenerate_scans += n_deg
@@ -141,7 +179,11 @@ def kiss_icp_odometry(scans: Iterable, cfg: IcpConfig | None = None) -> tuple[li
 
     for scan in scans:
         t = GpsTime(int(scan.week), float(scan.tow))
-        if last_t is not None and len(times) >= cfg.warmup_scans and t - last_t < cfg.scan_interval_s - 1e-6:
+        if (
+            last_t is not None
+            and len(times) >= cfg.warmup_scans
+            and t - last_t < cfg.scan_interval_s - 1e-6
+        ):
             continue
         pts = np.asarray(scan.points, float).reshape(-1, 3)
         finite = np.all(np.isfinite(pts), axis=1)
@@ -170,8 +212,12 @@ def kiss_icp_odometry(scans: Iterable, cfg: IcpConfig | None = None) -> tuple[li
         t_cpu += time.perf_counter() - c0
         step_m = np.linalg.norm(pose[:3, 3] - poses[-1][:3, 3]) if poses else 0.0
         if poses and step_m > cfg.max_speed_mps * max(t - last_t, 1e-3):
-            log.warning("LiDAR scan at %s: ICP step of %.1f m in %.2f s: registration failed, new segment",
-                        t, step_m, t - last_t)
+            log.warning(
+                "LiDAR scan at %s: ICP step of %.1f m in %.2f s: registration failed, new segment",
+                t,
+                step_m,
+                t - last_t,
+            )
             report.skip("failed registration: new segment")
             close_segment()
             icp, ref = _new_icp(cfg), t
@@ -192,7 +238,9 @@ class SegmentedOdometry:
     """Several :class:`PrecomputedOdometry` segments behind the one-odometry interface
     (``covers``, ``delta``, ``pose_at``): a query is answered by the segment covering both times."""
 
-    def __init__(self, segments: list[PrecomputedOdometry], report: IcpReport | None = None) -> None:
+    def __init__(
+        self, segments: list[PrecomputedOdometry], report: IcpReport | None = None
+    ) -> None:
         if not segments:
             raise ValueError("no odometry segment (every scan was skipped)")
         self.segments = segments
@@ -212,7 +260,11 @@ class SegmentedOdometry:
 
     def delta(self, t0: GpsTime, t1: GpsTime):
         seg = self._segment(t0, t1)
-        return seg.delta(t0, t1) if seg is not None else (np.full(3, np.nan), float("nan"), float("nan"))
+        return (
+            seg.delta(t0, t1)
+            if seg is not None
+            else (np.full(3, np.nan), float("nan"), float("nan"))
+        )
 
     def pose_at(self, t: GpsTime):
         seg = self._segment(t, t)
@@ -230,9 +282,20 @@ class SegmentedOdometry:
         if seg is None or info is None:
             return np.zeros((0, 3))
         k = np.flatnonzero((seg.t_s >= (t0 - seg.ref) - 1e-9) & (seg.t_s <= (t1 - seg.ref) + 1e-9))
-        k = k if len(k) else [int(np.clip(np.searchsorted(seg.t_s, t0 - seg.ref), 0, len(seg.t_s) - 1))]
-        axes = [seg.rotations[i] @ seg.information_axes[i][:, j] for i in k for j in range(3) if info[i, j] < ratio]
-        axes = [a for a in axes if abs(a[2]) < 0.7]  # horizontal ones: the vertical has its own sigma
+        k = (
+            k
+            if len(k)
+            else [int(np.clip(np.searchsorted(seg.t_s, t0 - seg.ref), 0, len(seg.t_s) - 1))]
+        )
+        axes = [
+            seg.rotations[i] @ seg.information_axes[i][:, j]
+            for i in k
+            for j in range(3)
+            if info[i, j] < ratio
+        ]
+        axes = [
+            a for a in axes if abs(a[2]) < 0.7
+        ]  # horizontal ones: the vertical has its own sigma
         if not axes:
             return np.zeros((0, 3))
         # merge near-parallel directions (one per axis is enough)

@@ -48,8 +48,15 @@ def rot_z(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def build_keyframes(scans: Iterable, *, mount_yaw_rad: float = 0.0, every_s: float = 1.0,
-                    max_offset_s: float = 0.06, voxel_m: float = 0.5, max_range_m: float = 100.0) -> list[Keyframe]:
+def build_keyframes(
+    scans: Iterable,
+    *,
+    mount_yaw_rad: float = 0.0,
+    every_s: float = 1.0,
+    max_offset_s: float = 0.06,
+    voxel_m: float = 0.5,
+    max_range_m: float = 100.0,
+) -> list[Keyframe]:
     """Keyframes from ``scans`` (``week``, ``tow``, sensor-frame ``points``), see the module
     docstring. Scans with no finite point in range are left out."""
     out: list[Keyframe] = []
@@ -58,7 +65,10 @@ def build_keyframes(scans: Iterable, *, mount_yaw_rad: float = 0.0, every_s: flo
     for scan in scans:
         t = GpsTime(int(scan.week), float(scan.tow))
         s = t.total_seconds
-        if abs(s - every_s * round(s / every_s)) > max_offset_s or s - last < every_s - max_offset_s:
+        if (
+            abs(s - every_s * round(s / every_s)) > max_offset_s
+            or s - last < every_s - max_offset_s
+        ):
             continue
         pts = np.asarray(scan.points, float).reshape(-1, 3)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
@@ -95,7 +105,11 @@ class KeyframeIndex:
         yaw = self.yaw(kf)
         if not math.isfinite(yaw):
             return None
-        return kf.points if yaw == 0.0 and self.heading is None else (kf.points @ rot_z(yaw).T.astype(np.float32))
+        return (
+            kf.points
+            if yaw == 0.0 and self.heading is None
+            else (kf.points @ rot_z(yaw).T.astype(np.float32))
+        )
 
     def __len__(self) -> int:
         return len(self.keyframes)
@@ -105,5 +119,7 @@ class KeyframeIndex:
             return None
         s = t.total_seconds
         i = int(np.searchsorted(self._t, s))
-        best = min((j for j in (i - 1, i) if 0 <= j < len(self._t)), key=lambda j: abs(self._t[j] - s))
+        best = min(
+            (j for j in (i - 1, i) if 0 <= j < len(self._t)), key=lambda j: abs(self._t[j] - s)
+        )
         return self.keyframes[best] if abs(self._t[best] - s) <= self.max_offset_s else None

@@ -47,19 +47,38 @@ class MapFrontEndConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     enabled: bool = False
-    max_time_offset_s: float = Field(0.06, ge=0, description="a keyframe this close to an epoch serves it [s]")
+    max_time_offset_s: float = Field(
+        0.06, ge=0, description="a keyframe this close to an epoch serves it [s]"
+    )
     walls: WallConfig = Field(default_factory=WallConfig)
     matching: MapMatchConfig = Field(default_factory=MapMatchConfig)
-    gate_chi2: float | None = Field(18.4, gt=0, description="drop a match whose 2D Mahalanobis distance squared "
-                                    "from the estimate exceeds this (estimate + match covariance); None: keep all")
-    match_height: bool = Field(True, description="also match the height against horizontal map surfaces seen in "
-                               "the scan (a deck's underside, roofs)")
-    update_map: bool = Field(True, description="add walls the map lacks (seen at new_wall_min_views epochs)")
+    gate_chi2: float | None = Field(
+        18.4,
+        gt=0,
+        description="drop a match whose 2D Mahalanobis distance squared "
+        "from the estimate exceeds this (estimate + match covariance); None: keep all",
+    )
+    match_height: bool = Field(
+        True,
+        description="also match the height against horizontal map surfaces seen in "
+        "the scan (a deck's underside, roofs)",
+    )
+    update_map: bool = Field(
+        True, description="add walls the map lacks (seen at new_wall_min_views epochs)"
+    )
     new_wall_min_views: int = Field(3, ge=1)
-    new_wall_residual_m: float = Field(1.5, gt=0, description="a fitted wall whose points lie farther than this (median, "
-                                       "2D) from every mapped wall at the accepted match is new [m]")
-    new_wall_max_range_m: float = Field(40.0, gt=0, description="only points this close to the sensor count (a heading "
-                                        "error of 1 deg moves a point 50 m away by almost 1 m) [m]")
+    new_wall_residual_m: float = Field(
+        1.5,
+        gt=0,
+        description="a fitted wall whose points lie farther than this (median, "
+        "2D) from every mapped wall at the accepted match is new [m]",
+    )
+    new_wall_max_range_m: float = Field(
+        40.0,
+        gt=0,
+        description="only points this close to the sensor count (a heading "
+        "error of 1 deg moves a point 50 m away by almost 1 m) [m]",
+    )
     view_points: int = Field(4000, ge=0, description="scan points handed to the viewer per epoch")
 
 
@@ -92,12 +111,20 @@ class MapMatchStats:
     gated: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     walls_added: int = 0
-    matches: list[tuple[GpsTime, np.ndarray]] = field(default_factory=list)  # accepted: (time, ECEF [m])
+    matches: list[tuple[GpsTime, np.ndarray]] = field(
+        default_factory=list
+    )  # accepted: (time, ECEF [m])
 
     def as_dict(self) -> dict:
         """Counts for metrics.json (the matches themselves are scored there against the truth)."""
-        return {"scans_fitted": self.scans, "tried": self.tried, "accepted": self.accepted, "gated": self.gated,
-                "rejected": dict(sorted(self.rejected.items())), "walls_added": self.walls_added}
+        return {
+            "scans_fitted": self.scans,
+            "tried": self.tried,
+            "accepted": self.accepted,
+            "gated": self.gated,
+            "rejected": dict(sorted(self.rejected.items())),
+            "walls_added": self.walls_added,
+        }
 
 
 class MapMatchingFrontEnd:
@@ -118,11 +145,19 @@ class MapMatchingFrontEnd:
             walls, floors = fit_planes(body, cfg.walls, rng)
             step = max(1, len(body) // max(cfg.view_points, 1))
             zs = sample_wall_points(walls, cfg.walls.samples_per_wall, rng)
-            floor_pts = sample_floor_points(floors, cfg.walls.samples_per_wall, rng) if cfg.match_height else None
+            floor_pts = (
+                sample_floor_points(floors, cfg.walls.samples_per_wall, rng)
+                if cfg.match_height
+                else None
+            )
             self._scans[id(kf)] = _ScanWalls(kf.time, walls, zs, floor_pts, kf.points[::step])
         self.stats.scans = len(self._scans)
-        log.info("map matching: %d scans fitted, %d with at least %d walls", len(self._scans),
-                 sum(len(s.walls) >= cfg.matching.min_walls for s in self._scans.values()), cfg.matching.min_walls)
+        log.info(
+            "map matching: %d scans fitted, %d with at least %d walls",
+            len(self._scans),
+            sum(len(s.walls) >= cfg.matching.min_walls for s in self._scans.values()),
+            cfg.matching.min_walls,
+        )
 
     def reset(self) -> None:
         """Start a new pass: counts and the particle generator from the start (walls added to the map stay)."""
@@ -149,12 +184,29 @@ class MapMatchingFrontEnd:
         def turn(p):
             return None if p is None else np.asarray(p, float) @ r3.T
 
-        walls = [Wall(r2 @ w.normal, w.offset_m, w.segment @ r2.T, w.bottom_m, w.top_m, w.points @ r3.T, w.rmse_m)
-                 for w in sw.walls]
-        return _ScanWalls(sw.time, walls, turn(sw.points), turn(sw.floor_points), turn(sw.scan).astype(np.float32))
+        walls = [
+            Wall(
+                r2 @ w.normal,
+                w.offset_m,
+                w.segment @ r2.T,
+                w.bottom_m,
+                w.top_m,
+                w.points @ r3.T,
+                w.rmse_m,
+            )
+            for w in sw.walls
+        ]
+        return _ScanWalls(
+            sw.time, walls, turn(sw.points), turn(sw.floor_points), turn(sw.scan).astype(np.float32)
+        )
 
-    def match(self, t: GpsTime, pos_ecef_m: np.ndarray, vel_ecef_mps: np.ndarray, sigma_enu_m: np.ndarray | None
-              ) -> tuple[tuple[np.ndarray, np.ndarray] | None, LidarView | None]:
+    def match(
+        self,
+        t: GpsTime,
+        pos_ecef_m: np.ndarray,
+        vel_ecef_mps: np.ndarray,
+        sigma_enu_m: np.ndarray | None,
+    ) -> tuple[tuple[np.ndarray, np.ndarray] | None, LidarView | None]:
         """Map-match the scan at ``t`` around ``pos_ecef_m`` [m] (moving at ``vel_ecef_mps``,
         with ENU 1-sigma ``sigma_enu_m`` [m]). Returns ((position ECEF [m], 3x3 covariance ECEF
         [m^2]) at ``t`` or None, and what the viewer should show, or None without a scan)."""
@@ -179,8 +231,13 @@ class MapMatchingFrontEnd:
             d2 = float(d @ np.linalg.solve(s, d))
             if d2 > self.cfg.gate_chi2:
                 self.stats.gated += 1
-                log.info("map match at %s dropped: %.1f m from the estimate (chi2 %.0f > %.1f)", t,
-                         float(np.linalg.norm(d)), d2, self.cfg.gate_chi2)
+                log.info(
+                    "map match at %s dropped: %.1f m from the estimate (chi2 %.0f > %.1f)",
+                    t,
+                    float(np.linalg.norm(d)),
+                    d2,
+                    self.cfg.gate_chi2,
+                )
                 view.best_enu_m, view.reason = None, "gated: too far from the estimate"
                 return None, view
         self.stats.accepted += 1
@@ -191,11 +248,20 @@ class MapMatchingFrontEnd:
         self.stats.matches.append((t, pos_ecef))
         return (pos_ecef, r.T @ m.covariance_enu_m2 @ r), view
 
-    def _view(self, pos_ecef_m: np.ndarray, sw: _ScanWalls, m: MapMatch, center: np.ndarray) -> LidarView:
+    def _view(
+        self, pos_ecef_m: np.ndarray, sw: _ScanWalls, m: MapMatch, center: np.ndarray
+    ) -> LidarView:
         parts = m.particles_enu_m - center if len(m.particles_enu_m) else None
         best = (m.position_enu_m - center) if m.accepted else None
-        return LidarView(np.asarray(pos_ecef_m, float), sw.scan, sw.points, parts,
-                         m.weights if len(m.weights) else None, best, m.reason)
+        return LidarView(
+            np.asarray(pos_ecef_m, float),
+            sw.scan,
+            sw.points,
+            parts,
+            m.weights if len(m.weights) else None,
+            best,
+            m.reason,
+        )
 
     # ------------------------------------------------------------------ map update
     def _track_new_walls(self, sw: _ScanWalls, m: MapMatch) -> None:
@@ -206,7 +272,10 @@ class MapMatchingFrontEnd:
             pts = w.points[np.linalg.norm(w.points[:, :2], axis=1) <= cfg.new_wall_max_range_m]
             if len(pts) < 5:
                 continue
-            if np.median(self.map.distance_to_walls(pts[:, :2] + pos[:2])) <= cfg.new_wall_residual_m:
+            if (
+                np.median(self.map.distance_to_walls(pts[:, :2] + pos[:2]))
+                <= cfg.new_wall_residual_m
+            ):
                 continue  # the map has this wall
             p0, p1 = w.segment[0] + pos[:2], w.segment[1] + pos[:2]
             bottom, top = w.bottom_m + pos[2], w.top_m + pos[2]
@@ -219,14 +288,20 @@ class MapMatchingFrontEnd:
                         self.map.add_wall(nw.p0, nw.p1, nw.bottom, nw.top)
                         nw.added = True
                         self.stats.walls_added += 1
-                        log.info("building map: new wall %.1f m long at E %.1f N %.1f (seen %d times) added",
-                                 float(np.linalg.norm(nw.p1 - nw.p0)), *(0.5 * (nw.p0 + nw.p1)), nw.views)
+                        log.info(
+                            "building map: new wall %.1f m long at E %.1f N %.1f (seen %d times) added",
+                            float(np.linalg.norm(nw.p1 - nw.p0)),
+                            *(0.5 * (nw.p0 + nw.p1)),
+                            nw.views,
+                        )
                     break
             else:
                 self._new_walls.append(_NewWall(p0, p1, bottom, top))
 
 
-def _same_wall(nw: _NewWall, p0: np.ndarray, p1: np.ndarray, dist_m: float = 1.0, angle_deg: float = 10.0) -> bool:
+def _same_wall(
+    nw: _NewWall, p0: np.ndarray, p1: np.ndarray, dist_m: float = 1.0, angle_deg: float = 10.0
+) -> bool:
     """Whether segment p0-p1 lies along the tracked wall (direction and line distance)."""
     a, b = nw.p1 - nw.p0, p1 - p0
     la, lb = np.linalg.norm(a), np.linalg.norm(b)
@@ -242,7 +317,9 @@ def _same_wall(nw: _NewWall, p0: np.ndarray, p1: np.ndarray, dist_m: float = 1.0
     return -lb <= s <= la + lb  # overlapping or adjacent along the line
 
 
-def _longer(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _longer(
+    a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The extent of two collinear segments along the first one's direction."""
     u = (a1 - a0) / np.linalg.norm(a1 - a0)
     pts = [a0, a1, b0, b1]

@@ -32,23 +32,47 @@ class MapMatchConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     particles: int = Field(400, ge=10, description="particles of the coarse search")
-    fine_particles: int = Field(120, ge=10, description="particles of the fine search around each seed")
-    seeds: int = Field(5, ge=1, description="coarse winners refined (distinct modes: repeated facades, a canyon)")
-    seed_margin: float = Field(10.0, gt=0, description="a seed's tempered log posterior is within this of the best")
-    search_sigma_min_m: float = Field(1.5, gt=0, description="coarse spread floor, 1-sigma per horizontal axis [m]")
+    fine_particles: int = Field(
+        120, ge=10, description="particles of the fine search around each seed"
+    )
+    seeds: int = Field(
+        5, ge=1, description="coarse winners refined (distinct modes: repeated facades, a canyon)"
+    )
+    seed_margin: float = Field(
+        10.0, gt=0, description="a seed's tempered log posterior is within this of the best"
+    )
+    search_sigma_min_m: float = Field(
+        1.5, gt=0, description="coarse spread floor, 1-sigma per horizontal axis [m]"
+    )
     search_sigma_max_m: float = Field(12.0, gt=0, description="coarse spread cap [m]")
-    fine_half_width_m: float = Field(1.5, gt=0, description="half width of the fine search square [m]")
+    fine_half_width_m: float = Field(
+        1.5, gt=0, description="half width of the fine search square [m]"
+    )
     range_sigma_m: float = Field(0.5, gt=0, description="range sigma of eq. 14, fine search [m]")
-    coarse_range_sigma_m: float = Field(1.5, gt=0, description="range sigma of the coarse search [m]")
+    coarse_range_sigma_m: float = Field(
+        1.5, gt=0, description="range sigma of the coarse search [m]"
+    )
     max_range_m: float = Field(100.0, gt=0, description="virtual rays end here [m]")
-    points_per_wall_effective: float = Field(3.0, gt=0, description="independent points per wall eq. 14 is "
-                                             "tempered to (a wall's points share its errors)")
+    points_per_wall_effective: float = Field(
+        3.0,
+        gt=0,
+        description="independent points per wall eq. 14 is "
+        "tempered to (a wall's points share its errors)",
+    )
     min_points: int = Field(30, ge=3, description="wall points a match needs")
     min_walls: int = Field(2, ge=1, description="walls a match needs")
-    min_inlier_fraction: float = Field(0.6, gt=0, le=1, description="share of points the best particle must explain")
-    sigma_floor_m: float = Field(0.5, gt=0, description="horizontal sigma floor of the measurement [m]")
-    max_sigma_m: float = Field(5.0, gt=0, description="no measurement when even its best axis is worse [m]")
-    vertical_sigma_m: float = Field(100.0, gt=0, description="vertical sigma of the measurement [m] (walls fix no height)")
+    min_inlier_fraction: float = Field(
+        0.6, gt=0, le=1, description="share of points the best particle must explain"
+    )
+    sigma_floor_m: float = Field(
+        0.5, gt=0, description="horizontal sigma floor of the measurement [m]"
+    )
+    max_sigma_m: float = Field(
+        5.0, gt=0, description="no measurement when even its best axis is worse [m]"
+    )
+    vertical_sigma_m: float = Field(
+        100.0, gt=0, description="vertical sigma of the measurement [m] (walls fix no height)"
+    )
     seed: int = 0
 
 
@@ -99,17 +123,22 @@ class ParticleMapMatcher:
         keep[todo] = False
         return out[keep]
 
-    def _log_likelihood(self, particles: np.ndarray, ranges: np.ndarray, dirs: np.ndarray, sigma: float
-                        ) -> tuple[np.ndarray, np.ndarray]:
+    def _log_likelihood(
+        self, particles: np.ndarray, ranges: np.ndarray, dirs: np.ndarray, sigma: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Eq. 14 with each point's term floored at 3 sigma: (P,) log likelihood, (P,) inlier share."""
-        virtual = self.map.ray_ranges(particles, dirs, max_range_m=self.cfg.max_range_m)  # (P, M), inf: none
+        virtual = self.map.ray_ranges(
+            particles, dirs, max_range_m=self.cfg.max_range_m
+        )  # (P, M), inf: none
         r = (ranges[None, :] - virtual) / sigma
         r2 = np.where(np.isfinite(r), r * r, np.inf)
         cost = np.minimum(r2, 9.0)
         return -0.5 * cost.sum(axis=1), (r2 < 9.0).mean(axis=1)
 
     @staticmethod
-    def _spread(particles: np.ndarray, logl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _spread(
+        particles: np.ndarray, logl: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised weights, weighted mean (2,) and covariance (2, 2) of the particles."""
         w = np.exp(logl - logl.max())
         w /= w.sum()
@@ -126,13 +155,17 @@ class ParticleMapMatcher:
         for i in order:
             if score[i] < score[order[0]] - cfg.seed_margin or len(chosen) == cfg.seeds:
                 break
-            if all(np.linalg.norm(particles[i, :2] - particles[j, :2]) > 2 * cfg.fine_half_width_m for j in chosen):
+            if all(
+                np.linalg.norm(particles[i, :2] - particles[j, :2]) > 2 * cfg.fine_half_width_m
+                for j in chosen
+            ):
                 chosen.append(int(i))
         return particles[chosen]
 
     @staticmethod
-    def _unobservable(cov_c: np.ndarray, cov_search: np.ndarray, share: float = 0.5, sigma_m: float = 1e3
-                      ) -> np.ndarray:
+    def _unobservable(
+        cov_c: np.ndarray, cov_search: np.ndarray, share: float = 0.5, sigma_m: float = 1e3
+    ) -> np.ndarray:
         """The coarse spread, with every direction where it reaches ``share`` of the search's own
         sigma set to ``sigma_m``: there the walls did not tell positions apart, and keeping the
         search spread would hand the estimate its own prior back as a measurement."""
@@ -144,8 +177,14 @@ class ParticleMapMatcher:
                 ev[i] = sigma_m**2
         return (evec * ev) @ evec.T
 
-    def match(self, points_enu: np.ndarray, center_enu: np.ndarray, cov_enu: np.ndarray | None,
-              n_walls: int, floor_points_enu: np.ndarray | None = None) -> MapMatch:
+    def match(
+        self,
+        points_enu: np.ndarray,
+        center_enu: np.ndarray,
+        cov_enu: np.ndarray | None,
+        n_walls: int,
+        floor_points_enu: np.ndarray | None = None,
+    ) -> MapMatch:
         """Match wall points (offsets [m] from the sensor, ENU axes) around ``center_enu`` (3,)
         [m, map ENU] with its 3x3 ``cov_enu`` [m^2] (None: the coarse floor). With
         ``floor_points_enu`` (points on horizontal surfaces, same frame), the height is matched
@@ -163,8 +202,14 @@ class ParticleMapMatcher:
             return rejected("no finite estimate to search around")
         if len(pts) < cfg.min_points or n_walls < cfg.min_walls:
             return rejected(f"too few walls ({n_walls}) or wall points ({len(pts)})")
-        sz = np.sqrt(cov_enu[2, 2]) if cov_enu is not None and np.isfinite(cov_enu[2, 2]) else cfg.search_sigma_max_m
-        if floor_points_enu is not None:  # horizontal surfaces fix the height whatever the (E, N) error
+        sz = (
+            np.sqrt(cov_enu[2, 2])
+            if cov_enu is not None and np.isfinite(cov_enu[2, 2])
+            else cfg.search_sigma_max_m
+        )
+        if (
+            floor_points_enu is not None
+        ):  # horizontal surfaces fix the height whatever the (E, N) error
             z0, var0 = self._match_height(floor_points_enu, center, float(sz))
             if var0 < cfg.vertical_sigma_m**2:
                 center = np.array([center[0], center[1], z0])
@@ -179,7 +224,9 @@ class ParticleMapMatcher:
             ev = np.clip(ev, cfg.search_sigma_min_m**2, cfg.search_sigma_max_m**2)
             cov2 = (evec * ev) @ evec.T
         coarse = self._draw(center, cov2, cfg.particles)
-        coarse = np.vstack([center[None], coarse]) if not self.map.inside(center[None])[0] else coarse
+        coarse = (
+            np.vstack([center[None], coarse]) if not self.map.inside(center[None])[0] else coarse
+        )
         if len(coarse) == 0:
             return rejected("every particle fell inside a building")
         # The points of one wall share its errors (heading, the map's own error): temper eq. 14 to
@@ -201,7 +248,11 @@ class ParticleMapMatcher:
         fine[:, :2] += jitter
         fine = fine[~self.map.inside(fine)]
         if len(fine) == 0:
-            return rejected("the fine search fell inside a building", coarse, np.full(len(coarse), 1 / len(coarse)))
+            return rejected(
+                "the fine search fell inside a building",
+                coarse,
+                np.full(len(coarse), 1 / len(coarse)),
+            )
         logl_f, frac_f = self._log_likelihood(fine, ranges, dirs, cfg.range_sigma_m)
         logl_f = logl_f / temper
         ib = int(np.argmax(logl_f + log_prior(fine)))
@@ -210,19 +261,27 @@ class ParticleMapMatcher:
         # over every searched square; directions it cannot tell apart get no information.
         w_f, mean_f, cov_f = self._spread(fine, logl_f)
         if frac < cfg.min_inlier_fraction:
-            return rejected(f"best particle explains {frac:.0%} of the wall points (< {cfg.min_inlier_fraction:.0%})",
-                            fine, w_f, frac)
+            return rejected(
+                f"best particle explains {frac:.0%} of the wall points (< {cfg.min_inlier_fraction:.0%})",
+                fine,
+                w_f,
+                frac,
+            )
         cov = self._unobservable(cov_f, cov2) + np.eye(2) * cfg.sigma_floor_m**2
         if np.sqrt(np.linalg.eigvalsh(cov)[0]) > cfg.max_sigma_m:
             return rejected("the match is ambiguous in every direction", fine, w_f, frac)
-        z, var_z = self._match_height(floor_points_enu, np.array([mean_f[0], mean_f[1], center[2]]), float(sz))
+        z, var_z = self._match_height(
+            floor_points_enu, np.array([mean_f[0], mean_f[1], center[2]]), float(sz)
+        )
         pos = np.array([mean_f[0], mean_f[1], z])
         cov3 = np.zeros((3, 3))
         cov3[:2, :2] = cov
         cov3[2, 2] = var_z
         return MapMatch(pos, cov3, frac, fine, w_f, "", len(pts), n_walls)
 
-    def _match_height(self, floor_points: np.ndarray | None, at: np.ndarray, sigma_z: float) -> tuple[float, float]:
+    def _match_height(
+        self, floor_points: np.ndarray | None, at: np.ndarray, sigma_z: float
+    ) -> tuple[float, float]:
         """Height [m, map ENU] and its variance [m^2] from points on horizontal surfaces (a deck's
         underside, roofs; points whose ray meets no map surface from ``at``, such as the ground,
         are left out): eq. 14 over a grid of heights at the horizontal match. Without such
@@ -236,7 +295,9 @@ class ParticleMapMatcher:
         ranges = np.linalg.norm(fp, axis=1)
         fp, ranges = fp[ranges > 0.5], ranges[ranges > 0.5]
         # only surfaces the map has (a deck's underside, a roof): the ground is not in a building map
-        hit = np.isfinite(self.map.ray_ranges(at, fp / ranges[:, None], max_range_m=cfg.max_range_m))
+        hit = np.isfinite(
+            self.map.ray_ranges(at, fp / ranges[:, None], max_range_m=cfg.max_range_m)
+        )
         fp, ranges = fp[hit], ranges[hit]
         if len(fp) < cfg.min_points // 2:
             return none

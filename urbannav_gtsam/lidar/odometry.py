@@ -43,7 +43,9 @@ class HeadingSource(Protocol):
     def heading_enu(self, t: GpsTime) -> float: ...
 
 
-def unix_to_gps(unix_s: float, time_offset_s: float = 0.0, leap_s: float = GPS_UTC_LEAP_S) -> GpsTime:
+def unix_to_gps(
+    unix_s: float, time_offset_s: float = 0.0, leap_s: float = GPS_UTC_LEAP_S
+) -> GpsTime:
     """UNIX time [s, UTC] to :class:`GpsTime` (adds the leap seconds and ``time_offset_s`` [s])."""
     since = unix_s - UNIX_TO_GPS_EPOCH_S + leap_s + time_offset_s
     week = math.floor(since / SECONDS_PER_WEEK)
@@ -68,7 +70,9 @@ def read_numeric_rows(path: Path, ncol: int, what: str) -> list[tuple[int, list[
             continue
         tokens = line.replace(",", " ").split()
         if len(tokens) != ncol:
-            raise OdometryFileError(f"{path}:{lineno}: {len(tokens)} columns, expected {ncol} ({what})")
+            raise OdometryFileError(
+                f"{path}:{lineno}: {len(tokens)} columns, expected {ncol} ({what})"
+            )
         try:
             values = [float(tok) for tok in tokens]
         except ValueError:
@@ -94,8 +98,10 @@ def unit_quaternions(path: Path, rows: list[tuple[int, list[float]]], start: int
     bad = np.flatnonzero(np.abs(n - 1.0) > QUATERNION_NORM_TOLERANCE)
     if bad.size:
         lineno = rows[int(bad[0])][0]
-        raise OdometryFileError(f"{path}:{lineno}: degenerate orientation quaternion (norm {n[bad[0]]:.3g}, "
-                                f"{bad.size} such rows): expected unit quaternions qx qy qz qw")
+        raise OdometryFileError(
+            f"{path}:{lineno}: degenerate orientation quaternion (norm {n[bad[0]]:.3g}, "
+            f"{bad.size} such rows): expected unit quaternions qx qy qz qw"
+        )
     return q / n[:, None]
 
 
@@ -139,19 +145,32 @@ class PrecomputedOdometry:
     """
 
     def __init__(
-        self, ref: GpsTime, t_s: np.ndarray, positions_m: np.ndarray, rotations: np.ndarray, source: str = ""
+        self,
+        ref: GpsTime,
+        t_s: np.ndarray,
+        positions_m: np.ndarray,
+        rotations: np.ndarray,
+        source: str = "",
     ) -> None:
         t_s = np.asarray(t_s, float)
         positions_m = np.asarray(positions_m, float)
         rotations = np.asarray(rotations, float)
         n = len(t_s)
         if n < 2 or positions_m.shape != (n, 3) or rotations.shape != (n, 3, 3):
-            raise OdometryFileError(f"{source}: need N>=2 times, (N,3) positions, (N,3,3) rotations")
-        if not (np.all(np.isfinite(t_s)) and np.all(np.isfinite(positions_m)) and np.all(np.isfinite(rotations))):
+            raise OdometryFileError(
+                f"{source}: need N>=2 times, (N,3) positions, (N,3,3) rotations"
+            )
+        if not (
+            np.all(np.isfinite(t_s))
+            and np.all(np.isfinite(positions_m))
+            and np.all(np.isfinite(rotations))
+        ):
             raise OdometryFileError(f"{source}: non-finite times or poses")
         bad = np.flatnonzero(np.diff(t_s) <= 0.0)
         if bad.size:
-            raise OdometryFileError(f"{source}: pose times not increasing at row {bad[0] + 1} (0-based)")
+            raise OdometryFileError(
+                f"{source}: pose times not increasing at row {bad[0] + 1} (0-based)"
+            )
         self.ref = ref
         self.t_s = t_s
         self.positions_m = positions_m
@@ -185,7 +204,9 @@ class PrecomputedOdometry:
         t_s = np.array([t - ref for t in times], float)
         bad = np.flatnonzero(np.diff(t_s) <= 0.0)
         if bad.size:
-            raise OdometryFileError(f"{path}:{lines[bad[0] + 1]}: time not after the previous pose's time")
+            raise OdometryFileError(
+                f"{path}:{lines[bad[0] + 1]}: time not after the previous pose's time"
+            )
         return cls(ref, t_s, pos, rot, source=str(path))
 
     @classmethod
@@ -199,7 +220,9 @@ class PrecomputedOdometry:
         unix = np.array([v[0] for _, v in rows])
         bad = np.flatnonzero(np.diff(unix) <= 0.0)
         if bad.size:
-            raise OdometryFileError(f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
+            raise OdometryFileError(
+                f"{path}:{rows[bad[0] + 1][0]}: time not after the previous line's time"
+            )
         ref = unix_to_gps(float(unix[0]), time_offset_s)
         pos = np.array([v[1:4] for _, v in rows])
         rot = np.array([quat_to_rot(*q) for q in unit_quaternions(path, rows, 4)])
@@ -222,10 +245,14 @@ class PrecomputedOdometry:
         unix = np.array([v[0] for _, v in rows])
         bad = np.flatnonzero(np.diff(unix) <= 0.0)
         if bad.size:
-            raise OdometryFileError(f"{tum}:{rows[bad[0] + 1][0]}: time not after the previous line's time")
+            raise OdometryFileError(
+                f"{tum}:{rows[bad[0] + 1][0]}: time not after the previous line's time"
+            )
         n = len(lines)
         if n < 10 * (len(unix) - 1) + 1:
-            raise OdometryFileError(f"{kitti}: {n} poses, too few for {len(unix)} 1 Hz stamps in {tum}")
+            raise OdometryFileError(
+                f"{kitti}: {n} poses, too few for {len(unix)} 1 Hz stamps in {tum}"
+            )
         rel = unix - unix[0]
         idx = np.arange(n, dtype=float)
         t_s = np.interp(idx, 10.0 * np.arange(len(unix)), rel)
@@ -258,7 +285,13 @@ class PrecomputedOdometry:
     def rotation_at(self, t: GpsTime) -> np.ndarray:
         """Sensor-to-world rotation (3,3) of the last pose at or before ``t`` (the first pose before
         the span, the last after it)."""
-        i = int(np.clip(np.searchsorted(self.t_s, (t - self.ref) + 1e-9, side="right") - 1, 0, len(self.t_s) - 1))
+        i = int(
+            np.clip(
+                np.searchsorted(self.t_s, (t - self.ref) + 1e-9, side="right") - 1,
+                0,
+                len(self.t_s) - 1,
+            )
+        )
         return self.rotations[i]
 
     def delta(self, t0: GpsTime, t1: GpsTime) -> tuple[np.ndarray, float, float]:
@@ -305,7 +338,9 @@ def odometry_delta_enu(
     """
     dp, _, _ = odom.delta(t0, t1)
     _, yaw0 = odom.pose_at(t0)
-    yaw_offset = wrap_pi(compass.heading_enu(t0) + mount_yaw_rad - yaw0) if math.isfinite(yaw0) else math.nan
+    yaw_offset = (
+        wrap_pi(compass.heading_enu(t0) + mount_yaw_rad - yaw0) if math.isfinite(yaw0) else math.nan
+    )
     if not math.isfinite(yaw_offset):
         return np.full(3, np.nan), math.nan
     if level:

@@ -20,9 +20,17 @@ from urbannav_gtsam.geodesy import LocalFrame
 from urbannav_gtsam.records import Estimate, GpsTime
 
 
-def build_map(scans: Iterable, estimates: Sequence[Estimate], heading, origin_ecef_m: np.ndarray, *,
-              mount_yaw_rad: float = 0.0, every_s: float = 1.0, voxel_m: float = 0.5,
-              max_range_m: float = 60.0) -> np.ndarray:
+def build_map(
+    scans: Iterable,
+    estimates: Sequence[Estimate],
+    heading,
+    origin_ecef_m: np.ndarray,
+    *,
+    mount_yaw_rad: float = 0.0,
+    every_s: float = 1.0,
+    voxel_m: float = 0.5,
+    max_range_m: float = 60.0,
+) -> np.ndarray:
     """(N,3) float32 ENU points [m] of the map (see the module docstring).
 
     ``scans``: objects with ``week``, ``tow``, ``points`` (sensor frame); ``estimates``: the
@@ -55,7 +63,9 @@ def build_map(scans: Iterable, estimates: Sequence[Estimate], heading, origin_ec
         c, sn = math.cos(yaw + mount_yaw_rad), math.sin(yaw + mount_yaw_rad)
         rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
         pos = np.array([np.interp(s, t_est, enu[:, k]) for k in range(3)])
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts @ rz.T + pos)).voxel_down_sample(voxel_m)
+        pc = o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(pts @ rz.T + pos)
+        ).voxel_down_sample(voxel_m)
         parts.append(np.asarray(pc.points))
     if not parts:
         return np.zeros((0, 3), np.float32)
@@ -63,8 +73,14 @@ def build_map(scans: Iterable, estimates: Sequence[Estimate], heading, origin_ec
     return np.asarray(merged.voxel_down_sample(voxel_m).points, np.float32)
 
 
-def build_map_from_keyframes(keyframes, estimates: Sequence[Estimate], origin_ecef_m: np.ndarray, *,
-                             voxel_m: float = 0.5, max_range_m: float = 60.0) -> np.ndarray:
+def build_map_from_keyframes(
+    keyframes,
+    estimates: Sequence[Estimate],
+    origin_ecef_m: np.ndarray,
+    *,
+    voxel_m: float = 0.5,
+    max_range_m: float = 60.0,
+) -> np.ndarray:
     """(N,3) float32 ENU points [m] of the map from the replay's keyframes (``lidar.keyframes.
     KeyframeIndex``: one levelled scan per second, already downsampled, turned by its heading),
     each placed at the estimated position at its time: the same map as ``build_map`` without
@@ -98,9 +114,11 @@ def write_ply(path: Path, points: np.ndarray) -> Path:
     from urbannav_gtsam.outputs import atomic_write_bytes
 
     pts = np.ascontiguousarray(np.asarray(points, "<f4").reshape(-1, 3))
-    head = (f"ply\nformat binary_little_endian 1.0\ncomment urbannav-gtsam point-cloud map, ENU [m] at the "
-            f"dataset origin\nelement vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
-            "end_header\n").encode("ascii")
+    head = (
+        f"ply\nformat binary_little_endian 1.0\ncomment urbannav-gtsam point-cloud map, ENU [m] at the "
+        f"dataset origin\nelement vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "end_header\n"
+    ).encode("ascii")
     return atomic_write_bytes(Path(path), head + pts.tobytes())
 
 
@@ -148,12 +166,22 @@ def write_las(path: Path, points: np.ndarray, origin_ecef_m: np.ndarray | None =
     if origin_ecef_m is not None:
         origin = np.asarray(origin_ecef_m, float).reshape(3)
         lat, lon, h = (float(v) for v in ecef_to_lla(origin))
-        doc = {"frame": "ENU", "units": "m", "origin_ecef_m": [round(float(v), 4) for v in origin],
-               "origin_lat_deg": round(math.degrees(lat), 10), "origin_lon_deg": round(math.degrees(lon), 10),
-               "origin_h_m": round(h, 4)}
-        header.vlrs.append(laspy.VLR(user_id=LAS_FRAME_VLR_USER_ID, record_id=LAS_FRAME_VLR_RECORD_ID,
-                                     description="local ENU frame origin",
-                                     record_data=json.dumps(doc, allow_nan=False).encode("utf-8")))
+        doc = {
+            "frame": "ENU",
+            "units": "m",
+            "origin_ecef_m": [round(float(v), 4) for v in origin],
+            "origin_lat_deg": round(math.degrees(lat), 10),
+            "origin_lon_deg": round(math.degrees(lon), 10),
+            "origin_h_m": round(h, 4),
+        }
+        header.vlrs.append(
+            laspy.VLR(
+                user_id=LAS_FRAME_VLR_USER_ID,
+                record_id=LAS_FRAME_VLR_RECORD_ID,
+                description="local ENU frame origin",
+                record_data=json.dumps(doc, allow_nan=False).encode("utf-8"),
+            )
+        )
     las = laspy.LasData(header)
     las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
     if len(pts):

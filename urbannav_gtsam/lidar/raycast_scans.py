@@ -99,14 +99,18 @@ def _as_times(times: Any) -> tuple[np.ndarray, np.ndarray]:
         weeks, tows = np.asarray(times[0]), np.asarray(times[1], dtype=np.float64)
         if weeks.ndim != 1 or tows.shape != weeks.shape:
             raise ValueError("times: (weeks, tows) must be two (N,) arrays")
-        if weeks.dtype.kind not in "iu" and not (weeks.dtype.kind == "f" and np.all(weeks == np.round(weeks))):
+        if weeks.dtype.kind not in "iu" and not (
+            weeks.dtype.kind == "f" and np.all(weeks == np.round(weeks))
+        ):
             raise ValueError("times: GPS weeks must be integers")
         return weeks.astype(np.int64), tows
     seq = list(times)
     if not all(isinstance(t, GpsTime) for t in seq):
         raise TypeError("times: a sequence of GpsTime or a (weeks, tows) pair of arrays")
-    return (np.array([t.week for t in seq], np.int64).reshape(-1),
-            np.array([t.tow for t in seq], np.float64).reshape(-1))
+    return (
+        np.array([t.week for t in seq], np.int64).reshape(-1),
+        np.array([t.tow for t in seq], np.float64).reshape(-1),
+    )
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -147,7 +151,9 @@ def raycast_scans(
     p = np.asarray(positions_enu, dtype=np.float64)
     y = np.asarray(yaws_rad, dtype=np.float64)
     if p.shape != (n, 3) or y.shape != (n,):
-        raise ValueError(f"positions_enu {p.shape} / yaws_rad {y.shape}: expected ({n},3) / ({n},) for {n} times")
+        raise ValueError(
+            f"positions_enu {p.shape} / yaws_rad {y.shape}: expected ({n},3) / ({n},) for {n} times"
+        )
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(y))):
         raise ValueError("positions_enu / yaws_rad: must be finite")
     per_scan = ground_z_m is None or np.ndim(ground_z_m) > 0
@@ -155,7 +161,9 @@ def raycast_scans(
         if not 0.0 <= mount_height_m < math.inf:
             raise ValueError(f"mount_height_m {mount_height_m!r}: must be a finite height >= 0 [m]")
         ground = p[:, 2] - float(mount_height_m)
-        ground_desc = f"level plane per scan, {float(mount_height_m):g} m below the sensor (mount height)"
+        ground_desc = (
+            f"level plane per scan, {float(mount_height_m):g} m below the sensor (mount height)"
+        )
     else:
         ground = np.broadcast_to(np.asarray(ground_z_m, dtype=np.float64), (n,)).copy()
         if np.ndim(ground_z_m) == 0:
@@ -171,7 +179,11 @@ def raycast_scans(
     vertices, triangles = np.asarray(bmap.vertices), np.asarray(bmap.triangles)
     rng = np.random.default_rng(seed)
     writer = ScanWriter(out, model, scans_per_file)
-    shared = None if per_scan else LidarSimulator(vertices, triangles, float(ground[0]) if n else 0.0, model)
+    shared = (
+        None
+        if per_scan
+        else LidarSimulator(vertices, triangles, float(ground[0]) if n else 0.0, model)
+    )
     n_points = np.zeros(n, np.int64)
     t_cast = 0.0
     # compress/write block k (zlib, one core) while block k+1 is cast (Embree, all cores)
@@ -197,25 +209,37 @@ def raycast_scans(
     writer.close()
 
     # poses.csv: what each scan was cast from (deterministic text)
-    lines = [f"# {SIMULATED_NOTE}",
-             ("# pose of each scan: GPS week, tow [s], sensor position in the map's local ENU frame [m], "
-              "sensor x-axis yaw [rad, CCW from East], ground plane ENU z [m]"),
-             "week,tow,east_m,north_m,up_m,yaw_rad,ground_z_m"]
-    lines += [f"{int(w)},{t:.6f},{pe:.4f},{pn:.4f},{pu:.4f},{yy:.9f},{g:.4f}"
-              for w, t, (pe, pn, pu), yy, g in zip(weeks, tows, p, y, ground, strict=True)]
+    lines = [
+        f"# {SIMULATED_NOTE}",
+        (
+            "# pose of each scan: GPS week, tow [s], sensor position in the map's local ENU frame [m], "
+            "sensor x-axis yaw [rad, CCW from East], ground plane ENU z [m]"
+        ),
+        "week,tow,east_m,north_m,up_m,yaw_rad,ground_z_m",
+    ]
+    lines += [
+        f"{int(w)},{t:.6f},{pe:.4f},{pn:.4f},{pu:.4f},{yy:.9f},{g:.4f}"
+        for w, t, (pe, pn, pu), yy, g in zip(weeks, tows, p, y, ground, strict=True)
+    ]
     _atomic_text(out / POSES_FILE, "\n".join(lines) + "\n")
 
     # sensor.json: the writer's description plus the simulated/provenance note
     sensor = out / SENSOR_FILE
     meta = json.loads(sensor.read_text(encoding="utf-8"))
-    meta["description"] = "SIMULATED (ray-cast against a building model, not recorded). " + meta["description"]
+    meta["description"] = (
+        "SIMULATED (ray-cast against a building model, not recorded). " + meta["description"]
+    )
     meta["simulated"] = True
     origin = getattr(bmap, "origin_ecef_m", None)
     meta["provenance"] = {
         "note": SIMULATED_NOTE,
         "generator": f"urbannav_gtsam.lidar.raycast_scans v{VERSION}",
-        "frame": "local ENU [m] of the building map" + (
-            f", origin ECEF {[round(float(v), 4) for v in np.asarray(origin).reshape(3)]} m" if origin is not None else ""),
+        "frame": "local ENU [m] of the building map"
+        + (
+            f", origin ECEF {[round(float(v), 4) for v in np.asarray(origin).reshape(3)]} m"
+            if origin is not None
+            else ""
+        ),
         "ground": ground_desc,
         "seed": int(seed),
         "poses_file": POSES_FILE,
@@ -232,7 +256,9 @@ def raycast_scans(
     return out
 
 
-def read_poses(folder: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def read_poses(
+    folder: str | os.PathLike,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``poses.csv`` of a ray-cast folder: (weeks (N,) int, tows (N,) [s], positions (N,3) [m ENU],
     yaws (N,) [rad], ground z (N,) [m])."""
     path = Path(folder) / POSES_FILE
@@ -263,8 +289,9 @@ def _file_stamp(path: Any) -> dict[str, Any] | None:
     return {"name": p.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
-def _truth_poses(dataset: Any, bmap: Any, rate_hz: float, max_duration_s: float | None
-                 ) -> tuple[list[GpsTime], np.ndarray, np.ndarray, float]:
+def _truth_poses(
+    dataset: Any, bmap: Any, rate_hz: float, max_duration_s: float | None
+) -> tuple[list[GpsTime], np.ndarray, np.ndarray, float]:
     """Sample times, ENU positions [m], heading (truth body x yaw) [rad] and mount yaw [rad]."""
     from urbannav_gtsam.datasets.truth import truth_at
     from urbannav_gtsam.lidar.compass import SimulatedCompass
@@ -272,25 +299,41 @@ def _truth_poses(dataset: Any, bmap: Any, rate_hz: float, max_duration_s: float 
     truth = getattr(dataset, "truth", None)
     folder = getattr(dataset, "path", None)
     if truth is None or len(truth) < 2 or folder is None:
-        raise ValueError(f"{getattr(dataset, 'name', dataset)}: needs a truth trajectory and a dataset folder")
+        raise ValueError(
+            f"{getattr(dataset, 'name', dataset)}: needs a truth trajectory and a dataset folder"
+        )
     # the truth orientation, exactly as the simulated compass reads it, WITHOUT its noise
-    heading = SimulatedCompass.from_urbannav_truth(Path(folder), noise_deg=0.0, bias_walk_deg_per_sqrt_s=0.0)
-    t_first, t_last = min(truth.times, key=lambda t: t.total_seconds), max(truth.times, key=lambda t: t.total_seconds)
-    h_first, h_last = heading.ref.add(float(heading.t_s[0])), heading.ref.add(float(heading.t_s[-1]))
+    heading = SimulatedCompass.from_urbannav_truth(
+        Path(folder), noise_deg=0.0, bias_walk_deg_per_sqrt_s=0.0
+    )
+    t_first, t_last = (
+        min(truth.times, key=lambda t: t.total_seconds),
+        max(truth.times, key=lambda t: t.total_seconds),
+    )
+    h_first, h_last = (
+        heading.ref.add(float(heading.t_s[0])),
+        heading.ref.add(float(heading.t_s[-1])),
+    )
     start = t_first if t_first - h_first >= 0.0 else h_first
     span = min(t_last - start, h_last - start)
     if max_duration_s is not None:
         span = min(span, float(max_duration_s))
     if not span >= 0.0:
-        raise ValueError(f"{getattr(dataset, 'name', dataset)}: truth positions and orientation do not overlap")
+        raise ValueError(
+            f"{getattr(dataset, 'name', dataset)}: truth positions and orientation do not overlap"
+        )
     k = np.arange(math.floor(span * rate_hz + 1e-9) + 1)
     times = [start.add(float(x) / rate_hz) for x in k]
     ecef = truth_at(truth, times)
     yaw = np.array([heading.heading_enu(t) for t in times])
     ok = np.isfinite(ecef).all(axis=1) & np.isfinite(yaw)
     if not ok.all():
-        log.warning("%s: %d of %d ray-cast sample times fall in truth gaps and are skipped",
-                    getattr(dataset, "name", "dataset"), int((~ok).sum()), len(ok))
+        log.warning(
+            "%s: %d of %d ray-cast sample times fall in truth gaps and are skipped",
+            getattr(dataset, "name", "dataset"),
+            int((~ok).sum()),
+            len(ok),
+        )
     times = [t for t, good in zip(times, ok, strict=True) if good]
     enu = bmap.frame.to_enu(ecef[ok]).reshape(-1, 3)
     mount = math.radians(float(getattr(dataset, "lidar_mount_yaw_deg", 0.0) or 0.0))
@@ -345,9 +388,13 @@ def raycast_truth_scans(
         "dataset": name,
         "buildings": _file_stamp(getattr(dataset, "buildings", None)),
         "truth": getattr(getattr(dataset, "truth", None), "source", ""),
-        "truth_files": [_file_stamp(p) for p in sorted(gt.glob("*"))] if gt is not None and gt.is_dir() else [],
+        "truth_files": [_file_stamp(p) for p in sorted(gt.glob("*"))]
+        if gt is not None and gt.is_dir()
+        else [],
         "map": {
-            "origin_mm": [round(float(v) * 1000.0) for v in np.asarray(bmap.origin_ecef_m).reshape(3)],
+            "origin_mm": [
+                round(float(v) * 1000.0) for v in np.asarray(bmap.origin_ecef_m).reshape(3)
+            ],
             "height_offset_m": getattr(bmap, "height_offset_m", None),
             "ground_height_m": getattr(bmap, "ground_height_m", None),
             "crop_radius_m": getattr(bmap, "crop_radius_m", None),
@@ -367,22 +414,34 @@ def raycast_truth_scans(
         try:
             reader = SimScanReader(final)
             meta = json.loads((final / SENSOR_FILE).read_text(encoding="utf-8"))
-            if meta.get("simulated") is True and meta.get("provenance", {}).get("cache_key") == key \
-                    and len(reader) == meta["provenance"].get("n_scans_expected"):
-                log.info("%s: reusing %d SIMULATED ray-cast scans from %s", name, len(reader), final)
+            if (
+                meta.get("simulated") is True
+                and meta.get("provenance", {}).get("cache_key") == key
+                and len(reader) == meta["provenance"].get("n_scans_expected")
+            ):
+                log.info(
+                    "%s: reusing %d SIMULATED ray-cast scans from %s", name, len(reader), final
+                )
                 return final
         except (ScanFileError, OSError, ValueError, KeyError, AttributeError) as exc:
-            log.warning("%s: cached ray-cast scans %s unusable (%s); regenerating", name, final, exc)
+            log.warning(
+                "%s: cached ray-cast scans %s unusable (%s); regenerating", name, final, exc
+            )
         shutil.rmtree(final, ignore_errors=True)
 
     t0 = time.perf_counter()
     times, enu, heading, mount = _truth_poses(dataset, bmap, rate_hz, max_duration_s)
     if not times:
         raise ValueError(f"{name}: no truth samples to ray-cast from")
-    inside = np.asarray(bmap.inside(enu), bool) if hasattr(bmap, "inside") else np.zeros(len(enu), bool)
+    inside = (
+        np.asarray(bmap.inside(enu), bool) if hasattr(bmap, "inside") else np.zeros(len(enu), bool)
+    )
     if inside.any():
-        log.warning("%s: %d truth poses lie inside building footprints (their scans see walls from inside)",
-                    name, int(inside.sum()))
+        log.warning(
+            "%s: %d truth poses lie inside building footprints (their scans see walls from inside)",
+            name,
+            int(inside.sum()),
+        )
     yaws = (heading + mount + math.pi) % (2.0 * math.pi) - math.pi
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{final.name}.tmp-"))
@@ -392,10 +451,10 @@ def raycast_truth_scans(
             "dataset_path": str(folder) if folder is not None else None,
             "buildings": str(getattr(dataset, "buildings", None)),
             "path_source": "truth positions (dataset.truth, linear interpolation) and SPAN-CPT body-x "
-                           "yaw (groundtruth/span_cpt_local_tum.txt via SimulatedCompass.from_urbannav_truth, "
-                           "no noise); sensor at the truth point, level",
+            "yaw (groundtruth/span_cpt_local_tum.txt via SimulatedCompass.from_urbannav_truth, "
+            "no noise); sensor at the truth point, level",
             "yaw": f"sensor x yaw = truth heading + mount yaw {mount_yaw_deg:g} deg (on TST the truth body x "
-                   "and the real LiDAR's x point to the vehicle's rear)",
+            "and the real LiDAR's x point to the vehicle's rear)",
             "rate_hz": float(rate_hz),
             "max_duration_s": params["max_duration_s"],
             "map": params["map"],
@@ -403,8 +462,17 @@ def raycast_truth_scans(
             "cache_key": key,
             "n_scans_expected": len(times),
         }
-        raycast_scans(bmap, times, enu, yaws, tmp, model=model, seed=seed,
-                      mount_height_m=mount_height_m, provenance=provenance)
+        raycast_scans(
+            bmap,
+            times,
+            enu,
+            yaws,
+            tmp,
+            model=model,
+            seed=seed,
+            mount_height_m=mount_height_m,
+            provenance=provenance,
+        )
         os.chmod(tmp, 0o755)
         try:
             os.rename(tmp, final)
@@ -416,6 +484,14 @@ def raycast_truth_scans(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     dt = time.perf_counter() - t0
-    log.info("%s: ray-cast %d SIMULATED scans (%.1f Hz, %.0f s of truth) in %.1f s (%.1f ms/scan) -> %s",
-             name, len(times), rate_hz, times[-1] - times[0], dt, 1e3 * dt / len(times), final)
+    log.info(
+        "%s: ray-cast %d SIMULATED scans (%.1f Hz, %.0f s of truth) in %.1f s (%.1f ms/scan) -> %s",
+        name,
+        len(times),
+        rate_hz,
+        times[-1] - times[0],
+        dt,
+        1e3 * dt / len(times),
+        final,
+    )
     return final

@@ -43,10 +43,36 @@ SCAN_SUFFIXES = (".pcd", ".ply", ".bin")
 TIMES_FILE = "times.txt"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 _UINT = re.compile(r"\d{1,12}")
-_PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_PCD_KEYS = (
+    "VERSION",
+    "FIELDS",
+    "SIZE",
+    "TYPE",
+    "COUNT",
+    "WIDTH",
+    "HEIGHT",
+    "VIEWPOINT",
+    "POINTS",
+    "DATA",
+)
+_PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 _PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
 
 
@@ -70,12 +96,20 @@ def _header(fh: BinaryIO, path: Path) -> Iterator[tuple[int, list[str]]]:
     for lineno in range(1, MAX_HEADER_LINES + 1):
         raw = fh.readline(MAX_LINE_BYTES)
         if not raw:
-            raise _err(path, "empty file" if lineno == 1 else "file ends inside the header (truncated?)", lineno)
+            raise _err(
+                path,
+                "empty file" if lineno == 1 else "file ends inside the header (truncated?)",
+                lineno,
+            )
         if len(raw) == MAX_LINE_BYTES and not raw.endswith(b"\n"):
-            raise _err(path, f"header line longer than {MAX_LINE_BYTES} bytes (not a scan file?)", lineno)
+            raise _err(
+                path, f"header line longer than {MAX_LINE_BYTES} bytes (not a scan file?)", lineno
+            )
         text = raw.decode("ascii", "replace")
         tok = text.split()
-        if "\ufffd" in text and not (tok and (tok[0].startswith("#") or tok[0] in ("comment", "obj_info"))):
+        if "\ufffd" in text and not (
+            tok and (tok[0].startswith("#") or tok[0] in ("comment", "obj_info"))
+        ):
             raise _err(path, "non-ASCII bytes in the header (not a scan file?)", lineno)
         yield lineno, tok
     raise _err(path, f"no end of header within {MAX_HEADER_LINES} lines")
@@ -87,8 +121,16 @@ def _uint(path: Path, line: int, what: str, token: str, cap: int = MAX_POINTS) -
     return int(token)
 
 
-def _ascii_rows(fh: BinaryIO, path: Path, line0: int, skip: int, rows: int, ncols: int, cols: list[int],
-                trailing_ok: bool) -> np.ndarray:
+def _ascii_rows(
+    fh: BinaryIO,
+    path: Path,
+    line0: int,
+    skip: int,
+    rows: int,
+    ncols: int,
+    cols: list[int],
+    trailing_ok: bool,
+) -> np.ndarray:
     """(rows, len(cols)) float64 columns ``cols`` of the ``rows`` non-blank lines after ``skip`` ones.
 
     Reads the rest of ``fh``, whose first line is line ``line0`` of the file; every value must be a number.
@@ -117,7 +159,9 @@ def _ascii_rows(fh: BinaryIO, path: Path, line0: int, skip: int, rows: int, ncol
         kept.append(tok)
         linenos.append(lineno)
     if skip or len(kept) < rows:
-        raise _err(path, f"only {len(kept)} of the {rows} points the header declares (truncated?)", lineno)
+        raise _err(
+            path, f"only {len(kept)} of the {rows} points the header declares (truncated?)", lineno
+        )
     try:
         vals = np.array([float(t) for tok in kept for t in tok], np.float64).reshape(rows, ncols)
     except ValueError:
@@ -126,7 +170,9 @@ def _ascii_rows(fh: BinaryIO, path: Path, line0: int, skip: int, rows: int, ncol
                 try:
                     float(t)
                 except ValueError:
-                    raise _err(path, f"non-numeric value {t[:40].decode('ascii', 'replace')!r}", linenos[k]) from None
+                    raise _err(
+                        path, f"non-numeric value {t[:40].decode('ascii', 'replace')!r}", linenos[k]
+                    ) from None
         raise
     return vals[:, cols]
 
@@ -141,17 +187,25 @@ def _open(path: Path) -> Iterator[BinaryIO]:
         yield fh
 
 
-def _binary(fh: BinaryIO, path: Path, dtype: np.dtype, count: int, skip: int, exact: bool) -> np.ndarray:
+def _binary(
+    fh: BinaryIO, path: Path, dtype: np.dtype, count: int, skip: int, exact: bool
+) -> np.ndarray:
     """``count`` records of ``dtype`` after ``skip`` bytes from the current offset, size-checked first."""
     left = os.fstat(fh.fileno()).st_size - fh.tell()
     need = skip + count * dtype.itemsize
     if left < need:
-        raise _err(path, f"binary data holds {left} bytes, the header declares {count} points x "
-                   f"{dtype.itemsize} bytes{f' + {skip}' if skip else ''} = {need} (truncated: about "
-                   f"{(need - left + dtype.itemsize - 1) // dtype.itemsize} points missing)")
+        raise _err(
+            path,
+            f"binary data holds {left} bytes, the header declares {count} points x "
+            f"{dtype.itemsize} bytes{f' + {skip}' if skip else ''} = {need} (truncated: about "
+            f"{(need - left + dtype.itemsize - 1) // dtype.itemsize} points missing)",
+        )
     if exact and left > need:
-        raise _err(path, f"{left - need} bytes of binary data after the {count} points the header declares "
-                   "(wrong point count?)")
+        raise _err(
+            path,
+            f"{left - need} bytes of binary data after the {count} points the header declares "
+            "(wrong point count?)",
+        )
     fh.seek(skip, os.SEEK_CUR)
     buf = fh.read(count * dtype.itemsize)
     if len(buf) != count * dtype.itemsize:
@@ -162,7 +216,11 @@ def _binary(fh: BinaryIO, path: Path, dtype: np.dtype, count: int, skip: int, ex
 def _xyz(rec: np.ndarray) -> np.ndarray:
     """(N,3) float64 x/y/z of a structured array (signalling NaNs cast quietly)."""
     with np.errstate(invalid="ignore", over="ignore"):
-        return np.column_stack([rec[a].astype(np.float64) for a in "xyz"]) if len(rec) else np.zeros((0, 3))
+        return (
+            np.column_stack([rec[a].astype(np.float64) for a in "xyz"])
+            if len(rec)
+            else np.zeros((0, 3))
+        )
 
 
 def _read_pcd(path: Path) -> np.ndarray:
@@ -172,26 +230,44 @@ def _read_pcd(path: Path) -> np.ndarray:
             if not tok or tok[0].startswith("#"):
                 continue
             if tok[0] not in _PCD_KEYS:
-                raise _err(path, f"unknown PCD header keyword {tok[0][:40]!r} (not a PCD file?)", lineno)
+                raise _err(
+                    path, f"unknown PCD header keyword {tok[0][:40]!r} (not a PCD file?)", lineno
+                )
             if tok[0] in head or len(tok) < 2:
-                raise _err(path, f"{tok[0]} {'repeated' if tok[0] in head else 'has no value'}", lineno)
+                raise _err(
+                    path, f"{tok[0]} {'repeated' if tok[0] in head else 'has no value'}", lineno
+                )
             head[tok[0]] = (lineno, tok[1:])
             if tok[0] == "DATA":
                 break
-        if missing := [k for k in ("FIELDS", "SIZE", "TYPE", "WIDTH", "HEIGHT", "POINTS") if k not in head]:
+        if missing := [
+            k for k in ("FIELDS", "SIZE", "TYPE", "WIDTH", "HEIGHT", "POINTS") if k not in head
+        ]:
             raise _err(path, f"PCD header lacks {', '.join(missing)}", head["DATA"][0])
         fields = head["FIELDS"][1]
         n = len(fields)
-        head.setdefault("COUNT", (head["FIELDS"][0], ["1"] * n))  # PCL's default when COUNT is absent
+        head.setdefault(
+            "COUNT", (head["FIELDS"][0], ["1"] * n)
+        )  # PCL's default when COUNT is absent
         for key in ("SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "POINTS", "VIEWPOINT", "DATA"):
             want = {"SIZE": n, "TYPE": n, "COUNT": n, "VIEWPOINT": 7}.get(key, 1)
             if key in head and len(head[key][1]) != want:
-                raise _err(path, f"{key} has {len(head[key][1])} values, expected {want} (FIELDS has {n})", head[key][0])
+                raise _err(
+                    path,
+                    f"{key} has {len(head[key][1])} values, expected {want} (FIELDS has {n})",
+                    head[key][0],
+                )
         (ls, sizes), (lt, types), (lc, counts) = head["SIZE"], head["TYPE"], head["COUNT"]
         sizes = [_uint(path, ls, "SIZE", s, 8) for s in sizes]
         counts = [_uint(path, lc, "COUNT", c, 10_000) for c in counts]
         for s, t, c in zip(sizes, types, counts, strict=True):
-            if t not in "IUF" or len(t) != 1 or s not in (1, 2, 4, 8) or (t == "F" and s < 4) or c < 1:
+            if (
+                t not in "IUF"
+                or len(t) != 1
+                or s not in (1, 2, 4, 8)
+                or (t == "F" and s < 4)
+                or c < 1
+            ):
                 raise _err(path, f"unsupported field type {t[:8]!r} size {s} count {c}", lt)
         if sum(np.multiply(sizes, counts)) > MAX_POINT_BYTES:
             raise _err(path, f"points of more than {MAX_POINT_BYTES} bytes (SIZE x COUNT)", lc)
@@ -200,32 +276,62 @@ def _read_pcd(path: Path) -> np.ndarray:
                 [float(v) for v in head["VIEWPOINT"][1]]
             except ValueError:
                 raise _err(path, "VIEWPOINT values must be numbers", head["VIEWPOINT"][0]) from None
-        w, h, pts = (_uint(path, head[k][0], k, head[k][1][0]) for k in ("WIDTH", "HEIGHT", "POINTS"))
+        w, h, pts = (
+            _uint(path, head[k][0], k, head[k][1][0]) for k in ("WIDTH", "HEIGHT", "POINTS")
+        )
         if w * h != pts:
             raise _err(path, f"POINTS {pts} != WIDTH {w} x HEIGHT {h}", head["POINTS"][0])
-        if any(fields.count(a) != 1 for a in "xyz") or any(counts[fields.index(a)] != 1 for a in "xyz"):
-            raise _err(path, f"FIELDS {' '.join(fields)[:200]!r} must hold x, y and z once each (COUNT 1)",
-                       head["FIELDS"][0])
+        if any(fields.count(a) != 1 for a in "xyz") or any(
+            counts[fields.index(a)] != 1 for a in "xyz"
+        ):
+            raise _err(
+                path,
+                f"FIELDS {' '.join(fields)[:200]!r} must hold x, y and z once each (COUNT 1)",
+                head["FIELDS"][0],
+            )
         line, (mode,) = head["DATA"]
         idx = [fields.index(a) for a in "xyz"]
         if mode == "ascii":
             starts = np.concatenate([[0], np.cumsum(counts)]).astype(int)
-            return _finite_rows(path, _ascii_rows(fh, path, line + 1, 0, pts, int(starts[-1]),
-                                                  [int(starts[i]) for i in idx], False))[0]
+            return _finite_rows(
+                path,
+                _ascii_rows(
+                    fh,
+                    path,
+                    line + 1,
+                    0,
+                    pts,
+                    int(starts[-1]),
+                    [int(starts[i]) for i in idx],
+                    False,
+                ),
+            )[0]
         if mode == "binary_compressed":
-            raise _err(path, "DATA binary_compressed is not supported (convert with pcl_convert_pcd_ascii_binary)", line)
+            raise _err(
+                path,
+                "DATA binary_compressed is not supported (convert with pcl_convert_pcd_ascii_binary)",
+                line,
+            )
         if mode != "binary":
             raise _err(path, f"DATA {mode[:40]!r} is not ascii or binary", line)
         offsets = np.concatenate([[0], np.cumsum(np.multiply(sizes, counts))]).astype(int)
-        dtype = np.dtype({"names": list("xyz"), "formats": [f"<{types[i].lower()}{sizes[i]}" for i in idx],
-                          "offsets": [int(offsets[i]) for i in idx], "itemsize": int(offsets[-1])})
+        dtype = np.dtype(
+            {
+                "names": list("xyz"),
+                "formats": [f"<{types[i].lower()}{sizes[i]}" for i in idx],
+                "offsets": [int(offsets[i]) for i in idx],
+                "itemsize": int(offsets[-1]),
+            }
+        )
         return _finite_rows(path, _xyz(_binary(fh, path, dtype, pts, 0, True)))[0]
 
 
 def _read_ply(path: Path) -> np.ndarray:
     with _open(path) as fh:
         fmt: str | None = None
-        elements: list[tuple[str, int, list[tuple[str, str | None]]]] = []  # name, count, (prop, dtype|None=list)
+        elements: list[
+            tuple[str, int, list[tuple[str, str | None]]]
+        ] = []  # name, count, (prop, dtype|None=list)
         for lineno, tok in _header(fh, path):
             if lineno == 1:
                 if tok != ["ply"]:
@@ -240,13 +346,28 @@ def _read_ply(path: Path) -> np.ndarray:
                     raise _err(path, f"unsupported PLY format {' '.join(tok)[:80]!r}", lineno)
                 fmt = tok[1]
             elif tok[0] == "element" and len(tok) == 3 and all(e[0] != tok[1] for e in elements):
-                elements.append((tok[1], _uint(path, lineno, f"element {tok[1]!r} count", tok[2]), []))
-            elif tok[0] == "property" and elements and tok[-1] not in [p[0] for p in elements[-1][2]] and (
+                elements.append(
+                    (tok[1], _uint(path, lineno, f"element {tok[1]!r} count", tok[2]), [])
+                )
+            elif (
+                tok[0] == "property"
+                and elements
+                and tok[-1] not in [p[0] for p in elements[-1][2]]
+                and (
                     (len(tok) == 3 and tok[1] in _PLY_TYPES)
-                    or (len(tok) == 5 and tok[1] == "list" and tok[2] in _PLY_TYPES and tok[3] in _PLY_TYPES)):
+                    or (
+                        len(tok) == 5
+                        and tok[1] == "list"
+                        and tok[2] in _PLY_TYPES
+                        and tok[3] in _PLY_TYPES
+                    )
+                )
+            ):
                 elements[-1][2].append((tok[-1], _PLY_TYPES[tok[1]] if len(tok) == 3 else None))
             else:
-                raise _err(path, f"invalid or misplaced PLY header line {' '.join(tok)[:80]!r}", lineno)
+                raise _err(
+                    path, f"invalid or misplaced PLY header line {' '.join(tok)[:80]!r}", lineno
+                )
         if fmt is None:
             raise _err(path, "PLY header has no format line", lineno)
         names = [e[0] for e in elements]
@@ -258,24 +379,56 @@ def _read_ply(path: Path) -> np.ndarray:
         if any(t is None for _, t in props):
             raise _err(path, "list properties in the vertex element are not supported", lineno)
         if any(a not in pnames or dict(props)[a] not in ("f4", "f8") for a in "xyz"):
-            raise _err(path, f"vertex element needs float/double x, y, z properties (has {pnames})", lineno)
+            raise _err(
+                path, f"vertex element needs float/double x, y, z properties (has {pnames})", lineno
+            )
         idx = [pnames.index(a) for a in "xyz"]
-        fixed_after = all(t is not None for e in elements[k + 1:] for _, t in e[2])
+        fixed_after = all(t is not None for e in elements[k + 1 :] for _, t in e[2])
         if fmt == "ascii":
             skip = sum(e[1] for e in elements[:k])
-            return _finite_rows(path, _ascii_rows(fh, path, lineno + 1, skip, count, len(props), idx,
-                                                  trailing_ok=k + 1 < len(elements)))[0]
+            return _finite_rows(
+                path,
+                _ascii_rows(
+                    fh,
+                    path,
+                    lineno + 1,
+                    skip,
+                    count,
+                    len(props),
+                    idx,
+                    trailing_ok=k + 1 < len(elements),
+                ),
+            )[0]
         sizes = {e[0]: sum(np.dtype(t).itemsize for _, t in e[2] if t) for e in elements}
         if any(t is None for e in elements[:k] for _, t in e[2]):
-            raise _err(path, "binary PLY with list properties before the vertex element is not supported", lineno)
-        offsets = np.concatenate([[0], np.cumsum([np.dtype(t).itemsize for _, t in props])]).astype(int)
+            raise _err(
+                path,
+                "binary PLY with list properties before the vertex element is not supported",
+                lineno,
+            )
+        offsets = np.concatenate([[0], np.cumsum([np.dtype(t).itemsize for _, t in props])]).astype(
+            int
+        )
         end = _PLY_FORMATS[fmt]
-        dtype = np.dtype({"names": list("xyz"), "formats": [end + props[i][1] for i in idx],
-                          "offsets": [int(offsets[i]) for i in idx], "itemsize": int(offsets[-1])})
+        dtype = np.dtype(
+            {
+                "names": list("xyz"),
+                "formats": [end + props[i][1] for i in idx],
+                "offsets": [int(offsets[i]) for i in idx],
+                "itemsize": int(offsets[-1]),
+            }
+        )
         skip = sum(e[1] * sizes[e[0]] for e in elements[:k])
         rec = _binary(fh, path, dtype, count, skip, exact=False)
         if fixed_after:  # no list after the vertices: the rest must be exactly the later elements
-            _binary(fh, path, np.dtype("u1"), sum(e[1] * sizes[e[0]] for e in elements[k + 1:]), 0, True)
+            _binary(
+                fh,
+                path,
+                np.dtype("u1"),
+                sum(e[1] * sizes[e[0]] for e in elements[k + 1 :]),
+                0,
+                True,
+            )
         return _finite_rows(path, _xyz(rec))[0]
 
 
@@ -283,9 +436,21 @@ def _read_bin(path: Path) -> np.ndarray:
     with _open(path) as fh:
         size = os.fstat(fh.fileno()).st_size
         if size == 0 or size % 16 or size // 16 > MAX_POINTS:
-            raise _err(path, "empty file" if size == 0 else f"size {size} bytes is not a multiple of 16 "
-                       f"(float32 x, y, z, intensity rows) or above {MAX_POINTS} points: truncated or not a KITTI scan")
-        rec = _binary(fh, path, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4")]), size // 16, 0, True)
+            raise _err(
+                path,
+                "empty file"
+                if size == 0
+                else f"size {size} bytes is not a multiple of 16 "
+                f"(float32 x, y, z, intensity rows) or above {MAX_POINTS} points: truncated or not a KITTI scan",
+            )
+        rec = _binary(
+            fh,
+            path,
+            np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4")]),
+            size // 16,
+            0,
+            True,
+        )
         return _finite_rows(path, _xyz(rec))[0]
 
 
@@ -321,17 +486,28 @@ def cloud_xyz(msg: object) -> np.ndarray:
     h, w, step, row = (int(v) for v in (msg.height, msg.width, msg.point_step, msg.row_step))
     fmt = [(">" if msg.is_bigendian else "<") + kinds[fields[a].datatype] for a in "xyz"]
     offs = [int(fields[a].offset) for a in "xyz"]
-    if h * w > MAX_POINTS or step > MAX_POINT_BYTES or any(o + np.dtype(f).itemsize > step for o, f in zip(offs, fmt, strict=True)) or row < w * step:
-        raise ValueError(f"inconsistent layout: {h}x{w} points, point_step {step}, row_step {row}, offsets {offs}")
+    if (
+        h * w > MAX_POINTS
+        or step > MAX_POINT_BYTES
+        or any(o + np.dtype(f).itemsize > step for o, f in zip(offs, fmt, strict=True))
+        or row < w * step
+    ):
+        raise ValueError(
+            f"inconsistent layout: {h}x{w} points, point_step {step}, row_step {row}, offsets {offs}"
+        )
     data = np.asarray(msg.data, np.uint8).reshape(-1)
     if h * w == 0:
         return np.zeros((0, 3))
     if data.size < (h - 1) * row + w * step:
-        raise ValueError(f"data of {data.size} bytes for {h}x{w} points (row_step {row}): truncated")
+        raise ValueError(
+            f"data of {data.size} bytes for {h}x{w} points (row_step {row}): truncated"
+        )
     dtype = np.dtype({"names": list("xyz"), "formats": fmt, "offsets": offs, "itemsize": step})
     if row == w * step:
         return _xyz(np.frombuffer(data, dtype, count=h * w))
-    return np.concatenate([_xyz(np.frombuffer(data, dtype, count=w, offset=r * row)) for r in range(h)])
+    return np.concatenate(
+        [_xyz(np.frombuffer(data, dtype, count=w, offset=r * row)) for r in range(h)]
+    )
 
 
 class BagScans:
@@ -354,7 +530,9 @@ class BagScans:
                 why = "no topic" if topic not in tops else "not a PointCloud2 topic:"
                 raise _err(self.path, f"{why} {topic!r}; topics: {listing}")
             if topic is None and len(clouds) != 1:
-                raise _err(self.path, f"{len(clouds)} {POINTCLOUD2} topics, pass topic=; topics: {listing}")
+                raise _err(
+                    self.path, f"{len(clouds)} {POINTCLOUD2} topics, pass topic=; topics: {listing}"
+                )
             self.topic: str = topic or clouds[0]
             self._count = int(tops[self.topic].msgcount)
 
@@ -380,12 +558,17 @@ class BagScans:
     def __iter__(self) -> Iterator[LidarScan]:
         self.skipped, dropped, last = 0, 0, None
         with self._reader() as reader:
-            msgs = reader.messages(connections=[c for c in reader.connections if c.topic == self.topic])
+            msgs = reader.messages(
+                connections=[c for c in reader.connections if c.topic == self.topic]
+            )
             for k in itertools.count():
                 try:
                     item = next(msgs, None)
                 except Exception as exc:
-                    raise _err(self.path, f"{self.topic} message {k}: cannot read ({type(exc).__name__}: {exc})") from exc
+                    raise _err(
+                        self.path,
+                        f"{self.topic} message {k}: cannot read ({type(exc).__name__}: {exc})",
+                    ) from exc
                 if item is None:
                     break
                 conn, t_ns, raw = item
@@ -398,7 +581,7 @@ class BagScans:
                         raise ValueError(f"stamp {t} not after the previous one {last}")
                 except _LayoutError as exc:
                     raise _err(self.path, f"{self.topic} message {k}: {exc}") from exc
-                except Exception as exc:  # noqa: BLE001 - one bad message must not stop the replay
+                except Exception as exc:
                     self.skipped += 1
                     log.warning("%s: %s message %d skipped (%s)", self.path, self.topic, k, exc)
                     continue
@@ -406,7 +589,9 @@ class BagScans:
                 dropped, last = dropped + n, t
                 yield LidarScan(t.week, t.tow, pts)
         if dropped:
-            log.warning("%s: dropped %d points with non-finite x/y/z on %s", self.path, dropped, self.topic)
+            log.warning(
+                "%s: dropped %d points with non-finite x/y/z on %s", self.path, dropped, self.topic
+            )
 
 
 def read_bag_scans(path: str | os.PathLike, topic: str | None = None) -> Iterator[LidarScan]:
@@ -428,7 +613,11 @@ def _read_times(path: Path) -> list[tuple[int, GpsTime]]:
             continue
         ncol = ncol or len(tok)
         if len(tok) != ncol or ncol > 2:
-            raise _err(path, f"{len(tok)} columns, expected 1 (UNIX time [s]) or 2 (GPS week, tow [s]) on every line", lineno)
+            raise _err(
+                path,
+                f"{len(tok)} columns, expected 1 (UNIX time [s]) or 2 (GPS week, tow [s]) on every line",
+                lineno,
+            )
         try:
             v = float(tok[-1]) if "_" not in tok[-1] else math.nan
         except ValueError:
@@ -436,10 +625,14 @@ def _read_times(path: Path) -> list[tuple[int, GpsTime]]:
         if ncol == 2:
             week = _uint(path, lineno, "GPS week", tok[0], 100_000)
             if not 0.0 <= v < SECONDS_PER_WEEK:
-                raise _err(path, f"time of week {tok[-1][:40]!r} is not a number in [0, 604800) s", lineno)
+                raise _err(
+                    path, f"time of week {tok[-1][:40]!r} is not a number in [0, 604800) s", lineno
+                )
             t = GpsTime(week, v)
         elif not 0.0 < v < 1e11:
-            raise _err(path, f"UNIX time {tok[0][:40]!r} is not a positive number of seconds", lineno)
+            raise _err(
+                path, f"UNIX time {tok[0][:40]!r} is not a positive number of seconds", lineno
+            )
         else:
             t = unix_to_gps(v)
         if out and not t - out[-1][1] > 0.0:
@@ -461,15 +654,22 @@ class ScanFolder:
         self.folder = Path(folder)
         times = self.folder / TIMES_FILE
         try:
-            names = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in SCAN_SUFFIXES
-                           and not p.name.startswith(".") and p.is_file())
+            names = sorted(
+                p
+                for p in self.folder.iterdir()
+                if p.suffix.lower() in SCAN_SUFFIXES and not p.name.startswith(".") and p.is_file()
+            )
         except OSError as exc:
             raise _err(self.folder, f"cannot list the scan folder ({exc})") from exc
         self.files: list[Path] = names
         self._times = _read_times(times)
         if len(self._times) != len(names):
             line = self._times[min(len(names), len(self._times) - 1)][0]
-            raise _err(times, f"{len(self._times)} times for {len(names)} scan files in {self.folder}", line)
+            raise _err(
+                times,
+                f"{len(self._times)} times for {len(names)} scan files in {self.folder}",
+                line,
+            )
         self.skipped = 0
         self.skipped_files: list[tuple[Path, str]] = []
 
@@ -517,6 +717,9 @@ def open_scan_source(path: str | os.PathLike, topic: str | None = None) -> ScanS
             return BagScans(p, topic)
     elif p.is_file() and p.suffix == ".bag":
         return BagScans(p, topic)
-    raise _err(p, ("no such file or folder" if not p.exists() else "not a scan source") + "; accepted: a "
-               "simulator scan folder (sensor.json), a folder of .pcd/.ply/.bin scans with times.txt, a ROS1 "
-               ".bag file or a ROS2 bag folder (metadata.yaml)")
+    raise _err(
+        p,
+        ("no such file or folder" if not p.exists() else "not a scan source") + "; accepted: a "
+        "simulator scan folder (sensor.json), a folder of .pcd/.ply/.bin scans with times.txt, a ROS1 "
+        ".bag file or a ROS2 bag folder (metadata.yaml)",
+    )

@@ -28,20 +28,42 @@ class WallConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     voxel_m: float = Field(0.5, gt=0, description="voxel size of the downsample before fitting [m]")
     max_range_m: float = Field(80.0, gt=0, description="points farther than this are left out [m]")
-    min_height_m: float = Field(-60.0, description="points lower than this below the sensor are left out [m]")
+    min_height_m: float = Field(
+        -60.0, description="points lower than this below the sensor are left out [m]"
+    )
     threshold_m: float = Field(0.3, gt=0, description="MSAC inlier threshold (point to plane) [m]")
-    iterations: int = Field(60, ge=10, description="2-point hypotheses per plane (a point and one of its neighbours)")
-    neighbours: int = Field(24, ge=2, description="nearest points the second point of a hypothesis is drawn from")
-    score_points: int = Field(1000, ge=100, description="points scoring each hypothesis (a random subset)")
+    iterations: int = Field(
+        60, ge=10, description="2-point hypotheses per plane (a point and one of its neighbours)"
+    )
+    neighbours: int = Field(
+        24, ge=2, description="nearest points the second point of a hypothesis is drawn from"
+    )
+    score_points: int = Field(
+        1000, ge=100, description="points scoring each hypothesis (a random subset)"
+    )
     max_walls: int = Field(10, ge=1, description="planes extracted per scan")
     min_points: int = Field(40, ge=5, description="inliers a wall needs (after the downsample)")
-    min_length_m: float = Field(4.0, gt=0, description="a wall shorter than this along its length is dropped [m]")
-    min_height_span_m: float = Field(2.0, gt=0, description="a wall's inliers span at least this in height [m]")
-    max_gap_m: float = Field(3.0, gt=0, description="inliers farther apart than this along a wall split it [m]")
-    max_floors: int = Field(3, ge=0, description="horizontal surfaces extracted per scan (after the walls)")
-    min_floor_width_m: float = Field(2.0, gt=0, description="a horizontal surface's inliers spread at least this "
-                                     "across (1-sigma of their E, N along the narrow axis) [m]")
-    samples_per_wall: int = Field(15, ge=1, description="points sampled from each wall for map matching (Z_s)")
+    min_length_m: float = Field(
+        4.0, gt=0, description="a wall shorter than this along its length is dropped [m]"
+    )
+    min_height_span_m: float = Field(
+        2.0, gt=0, description="a wall's inliers span at least this in height [m]"
+    )
+    max_gap_m: float = Field(
+        3.0, gt=0, description="inliers farther apart than this along a wall split it [m]"
+    )
+    max_floors: int = Field(
+        3, ge=0, description="horizontal surfaces extracted per scan (after the walls)"
+    )
+    min_floor_width_m: float = Field(
+        2.0,
+        gt=0,
+        description="a horizontal surface's inliers spread at least this "
+        "across (1-sigma of their E, N along the narrow axis) [m]",
+    )
+    samples_per_wall: int = Field(
+        15, ge=1, description="points sampled from each wall for map matching (Z_s)"
+    )
 
 
 @dataclass
@@ -103,11 +125,16 @@ def _split(points: np.ndarray, normal: np.ndarray, offset: float, cfg: WallConfi
     cuts = np.flatnonzero(np.diff(s) > cfg.max_gap_m) + 1
     walls = []
     for part, sp in zip(np.split(pts, cuts), np.split(s, cuts), strict=True):
-        if (len(part) < cfg.min_points or sp[-1] - sp[0] < cfg.min_length_m
-                or np.ptp(part[:, 2]) < cfg.min_height_span_m):  # a ring of returns on a floor is no wall
+        if (
+            len(part) < cfg.min_points
+            or sp[-1] - sp[0] < cfg.min_length_m
+            or np.ptp(part[:, 2]) < cfg.min_height_span_m
+        ):  # a ring of returns on a floor is no wall
             continue
         n, d = _refit(part[:, :2])
-        if d < 0:  # the sensor (the origin) is at signed distance d: make it positive (normal faces it)
+        if (
+            d < 0
+        ):  # the sensor (the origin) is at signed distance d: make it positive (normal faces it)
             n, d = -n, -d
         a = np.array([-n[1], n[0]])
         t = part[:, :2] @ a
@@ -115,13 +142,23 @@ def _split(points: np.ndarray, normal: np.ndarray, offset: float, cfg: WallConfi
         lo, hi = np.percentile(t, [2, 98])
         seg = np.stack([foot + a * lo, foot + a * hi])
         r = part[:, :2] @ n + d
-        walls.append(Wall(n, float(d), seg, float(part[:, 2].min()), float(part[:, 2].max()), part,
-                          float(np.sqrt(np.mean(r**2)))))
+        walls.append(
+            Wall(
+                n,
+                float(d),
+                seg,
+                float(part[:, 2].min()),
+                float(part[:, 2].max()),
+                part,
+                float(np.sqrt(np.mean(r**2))),
+            )
+        )
     return walls
 
 
-def fit_walls(points_enu: np.ndarray, cfg: WallConfig | None = None, rng: np.random.Generator | None = None
-              ) -> list[Wall]:
+def fit_walls(
+    points_enu: np.ndarray, cfg: WallConfig | None = None, rng: np.random.Generator | None = None
+) -> list[Wall]:
     """Vertical walls in one scan (see the module docstring).
 
     ``points_enu`` (N, 3): offsets [m] from the sensor in ENU axes. Non-finite points are
@@ -131,8 +168,9 @@ def fit_walls(points_enu: np.ndarray, cfg: WallConfig | None = None, rng: np.ran
     return fit_planes(points_enu, cfg, rng)[0]
 
 
-def fit_planes(points_enu: np.ndarray, cfg: WallConfig | None = None, rng: np.random.Generator | None = None
-               ) -> tuple[list[Wall], list[Floor]]:
+def fit_planes(
+    points_enu: np.ndarray, cfg: WallConfig | None = None, rng: np.random.Generator | None = None
+) -> tuple[list[Wall], list[Floor]]:
     """Vertical walls (as ``fit_walls``), then horizontal surfaces among the points left (a deck's
     underside, a roof seen from above, the ground): 1-point MSAC on height, kept when the
     inliers spread over an area (not a line of points on one wall)."""
@@ -192,11 +230,15 @@ class _Knn:
 
         self._o3d = o3d
         self.k = max(2, min(k, len(p)))
-        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(p, np.float64)))
+        self._nns = o3d.core.nns.NearestNeighborSearch(
+            o3d.core.Tensor(np.ascontiguousarray(p, np.float64))
+        )
         self._nns.knn_index()
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
-        idx, _ = self._nns.knn_search(self._o3d.core.Tensor(np.ascontiguousarray(q, np.float64)), self.k)
+        idx, _ = self._nns.knn_search(
+            self._o3d.core.Tensor(np.ascontiguousarray(q, np.float64)), self.k
+        )
         out = idx.numpy().astype(np.int64)
         return out if out.shape[1] > 1 else np.repeat(out, 2, axis=1)
 
@@ -225,8 +267,12 @@ def _fit_floors(p: np.ndarray, cfg: WallConfig, rng: np.random.Generator) -> lis
     return floors
 
 
-def sample_wall_points(walls: list[Wall], per_wall: int, rng: np.random.Generator | None = None,
-                       min_incidence_cos: float = 0.4) -> np.ndarray:
+def sample_wall_points(
+    walls: list[Wall],
+    per_wall: int,
+    rng: np.random.Generator | None = None,
+    min_incidence_cos: float = 0.4,
+) -> np.ndarray:
     """(M, 3) points drawn from each wall's inliers (at most ``per_wall`` each): the set Z_s.
 
     Only points whose ray meets the wall at ``|cos(incidence)| >= min_incidence_cos`` are drawn:
@@ -245,8 +291,12 @@ def sample_wall_points(walls: list[Wall], per_wall: int, rng: np.random.Generato
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
-def sample_floor_points(floors: list[Floor], per_floor: int, rng: np.random.Generator | None = None,
-                        min_elevation_deg: float = 3.0) -> np.ndarray:
+def sample_floor_points(
+    floors: list[Floor],
+    per_floor: int,
+    rng: np.random.Generator | None = None,
+    min_elevation_deg: float = 3.0,
+) -> np.ndarray:
     """(M, 3) points drawn from each horizontal surface (rays steeper than ``min_elevation_deg``:
     a near-horizontal ray's range along a floor is metres per cm of height)."""
     rng = rng or np.random.default_rng(0)
@@ -266,7 +316,7 @@ def wall_heading_spread_deg(walls: list[Wall]) -> float:
     is parallel (a straight canyon, where matching cannot fix the position along it)."""
     best = 0.0
     for i, a in enumerate(walls):
-        for b in walls[i + 1:]:
+        for b in walls[i + 1 :]:
             c = abs(float(a.normal @ b.normal))
             best = max(best, math.degrees(math.acos(min(1.0, c))))
     return best

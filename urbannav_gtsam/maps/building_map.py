@@ -44,6 +44,7 @@ wrong estimate, which callers should detect separately with ``inside``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -103,8 +104,9 @@ def _triangulate_roof(poly: Polygon) -> np.ndarray:
     return np.asarray(out, float).reshape(-1, 3, 2)
 
 
-def _box_mesh(p0: np.ndarray, p1: np.ndarray, bottom: float, top: float, thickness: float
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _box_mesh(
+    p0: np.ndarray, p1: np.ndarray, bottom: float, top: float, thickness: float
+) -> tuple[np.ndarray, np.ndarray]:
     """A closed box around the 2D segment p0-p1: vertices (8, 3), triangles (12, 3) [m, ENU]."""
     d = p1 - p0
     length = float(np.hypot(*d))
@@ -112,7 +114,9 @@ def _box_mesh(p0: np.ndarray, p1: np.ndarray, bottom: float, top: float, thickne
         raise ValueError("add_wall: p0 and p1 coincide")
     n = np.array([-d[1], d[0]]) / length * (0.5 * thickness)
     c2 = np.array([p0 - n, p1 - n, p1 + n, p0 + n])  # CCW footprint of the slab
-    v = np.vstack([np.column_stack([c2, np.full(4, bottom)]), np.column_stack([c2, np.full(4, top)])])
+    v = np.vstack(
+        [np.column_stack([c2, np.full(4, bottom)]), np.column_stack([c2, np.full(4, top)])]
+    )
     t = [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7]]  # bottom, top
     for i in range(4):
         j = (i + 1) % 4
@@ -124,7 +128,9 @@ def _segment_distances(xy: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """(N, K) 2D distances [m] of points ``xy`` (N, 2) to segments (K, 2, 2)."""
     a, b = segments[:, 0], segments[:, 1]
     ab = b - a
-    t = np.einsum("nkj,kj->nk", xy[:, None, :] - a[None], ab) / np.maximum(np.einsum("kj,kj->k", ab, ab), 1e-18)
+    t = np.einsum("nkj,kj->nk", xy[:, None, :] - a[None], ab) / np.maximum(
+        np.einsum("kj,kj->k", ab, ab), 1e-18
+    )
     foot = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
     return np.linalg.norm(xy[:, None, :] - foot, axis=2)
 
@@ -144,9 +150,15 @@ class BuildingMap:
       (``walls[n_footprint_walls:]``) were added with ``add_wall``, in order.
     """
 
-    def __init__(self, buildings: Sequence[Building], origin_ecef_m: np.ndarray, *,
-                 height_offset_m: float = 0.0, ground_height_m: float | None = None,
-                 crop_radius_m: float | None = 1000.0) -> None:
+    def __init__(
+        self,
+        buildings: Sequence[Building],
+        origin_ecef_m: np.ndarray,
+        *,
+        height_offset_m: float = 0.0,
+        ground_height_m: float | None = None,
+        crop_radius_m: float | None = 1000.0,
+    ) -> None:
         """Build the map from ``buildings`` around ``origin_ecef_m`` (ECEF [m], the ENU anchor).
 
         ``height_offset_m``: file-datum to WGS84-ellipsoid offset [m] added to absolute heights.
@@ -169,11 +181,16 @@ class BuildingMap:
         for b in buildings:
             if b.relative:
                 top_h = ground + float(b.top_m)
-                base_h = ground - DEFAULT_BASE_DEPTH_M if b.base_m is None else ground + float(b.base_m)
+                base_h = (
+                    ground - DEFAULT_BASE_DEPTH_M if b.base_m is None else ground + float(b.base_m)
+                )
             else:
                 top_h = float(b.top_m) + self.height_offset_m
-                base_h = (ground - DEFAULT_BASE_DEPTH_M if b.base_m is None
-                          else float(b.base_m) + self.height_offset_m)
+                base_h = (
+                    ground - DEFAULT_BASE_DEPTH_M
+                    if b.base_m is None
+                    else float(b.base_m) + self.height_offset_m
+                )
             if not np.isfinite(top_h) or not np.isfinite(base_h) or top_h <= base_h:
                 self.n_skipped += 1
                 continue
@@ -206,6 +223,7 @@ class BuildingMap:
 
     def _lonlat_polygon_to_enu(self, poly: Polygon, h: float) -> Polygon | None:
         """A lon/lat [deg] polygon to ENU (E, N) [m], each vertex converted at ellipsoidal height h."""
+
         def ring(coords: Any) -> np.ndarray:
             ll = np.asarray(coords, float)[:, :2]
             ecef = lla_to_ecef(np.radians(ll[:, 1]), np.radians(ll[:, 0]), np.full(len(ll), h))
@@ -221,7 +239,9 @@ class BuildingMap:
         out = orient(out, 1.0)
         return out if out.area > 0.0 else None
 
-    def _heights_to_z(self, poly_lonlat: Polygon, top_h: float, base_h: float) -> tuple[float, float]:
+    def _heights_to_z(
+        self, poly_lonlat: Polygon, top_h: float, base_h: float
+    ) -> tuple[float, float]:
         """ENU z [m] of ellipsoidal heights top_h/base_h [m] at the footprint centroid."""
         c = poly_lonlat.centroid
         lat, lon = np.radians(c.y), np.radians(c.x)
@@ -229,8 +249,9 @@ class BuildingMap:
         z = self.frame.to_enu(ecef)[:, 2]
         return float(z[0]), float(z[1])
 
-    def _set_footprints(self, footprints: list[Polygon], tops: np.ndarray, bases: np.ndarray,
-                        names: Sequence[str]) -> None:
+    def _set_footprints(
+        self, footprints: list[Polygon], tops: np.ndarray, bases: np.ndarray, names: Sequence[str]
+    ) -> None:
         self.footprints_enu = footprints
         self.top_z = np.asarray(tops, float).reshape(-1)
         self.base_z = np.asarray(bases, float).reshape(-1)
@@ -273,7 +294,9 @@ class BuildingMap:
                 tris.append(nv + np.arange(len(rv)).reshape(-1, 3))
                 nv += len(rv)
         self.vertices = np.concatenate(verts) if verts else np.zeros((0, 3))
-        self.triangles = np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
+        self.triangles = (
+            np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
+        )
         self.walls = np.concatenate(segs) if segs else np.zeros((0, 2, 2))
         self.wall_heights = np.concatenate(seg_h) if seg_h else np.zeros((0, 2))
         self.n_footprint_walls = len(self.walls)  # add_wall appends after these
@@ -285,8 +308,10 @@ class BuildingMap:
         return len(self.footprints_enu)
 
     def __repr__(self) -> str:
-        return (f"BuildingMap({len(self)} buildings, {len(self.triangles)} triangles, "
-                f"{len(self.walls)} walls)")
+        return (
+            f"BuildingMap({len(self)} buildings, {len(self.triangles)} triangles, "
+            f"{len(self.walls)} walls)"
+        )
 
     @property
     def bounds_enu(self) -> np.ndarray:
@@ -344,7 +369,9 @@ class BuildingMap:
         p = np.atleast_2d(p)
         out = np.zeros(len(p), bool)
         if len(self.footprints_enu):
-            pi, _ = self._tree.query(shapely.points(p[:, :2]), predicate="dwithin", distance=float(radius_m))
+            pi, _ = self._tree.query(
+                shapely.points(p[:, :2]), predicate="dwithin", distance=float(radius_m)
+            )
             out[pi] = True
         return bool(out[0]) if single else out
 
@@ -377,7 +404,8 @@ class BuildingMap:
             if len(self.triangles):
                 scene.add_triangles(
                     o3d.core.Tensor(np.ascontiguousarray(self.vertices, np.float32)),
-                    o3d.core.Tensor(np.ascontiguousarray(self.triangles, np.uint32)))
+                    o3d.core.Tensor(np.ascontiguousarray(self.triangles, np.uint32)),
+                )
             self._scene = scene
             self._scene_dirty = False
         return self._scene
@@ -410,8 +438,9 @@ class BuildingMap:
         t = ans["t_hit"].numpy().reshape(m, n).astype(float)
         return t, single
 
-    def los_blocked(self, rx_enu: np.ndarray, directions_enu: np.ndarray,
-                    max_range_m: float = 2000.0) -> np.ndarray:
+    def los_blocked(
+        self, rx_enu: np.ndarray, directions_enu: np.ndarray, max_range_m: float = 2000.0
+    ) -> np.ndarray:
         """True where the ray from the receiver towards a satellite hits a building within range.
 
         ``rx_enu``: (M, 3) or (3,) receiver positions [m, ENU]; ``directions_enu``: (N, 3) unit
@@ -425,8 +454,9 @@ class BuildingMap:
         out = t <= max_range_m
         return out[0] if single else out
 
-    def ray_ranges(self, rx_enu: np.ndarray, directions_enu: np.ndarray,
-                   max_range_m: float = 200.0) -> np.ndarray:
+    def ray_ranges(
+        self, rx_enu: np.ndarray, directions_enu: np.ndarray, max_range_m: float = 200.0
+    ) -> np.ndarray:
         """Distance [m] along each ray to the first building surface; inf where none within range.
 
         Same shapes as ``los_blocked``. These are the virtual LiDAR ranges for map matching.
@@ -435,8 +465,12 @@ class BuildingMap:
         t = np.where(t <= max_range_m, t, np.inf)
         return t[0] if single else t
 
-    def sky_mask(self, rx_enu: np.ndarray, elevations_deg: Sequence[float] = tuple(range(5, 90, 10)),
-                 n_azimuth: int = 36) -> np.ndarray:
+    def sky_mask(
+        self,
+        rx_enu: np.ndarray,
+        elevations_deg: Sequence[float] = tuple(range(5, 90, 10)),
+        n_azimuth: int = 36,
+    ) -> np.ndarray:
         """Building skyline [rad] per azimuth, from ray casts on an elevation x azimuth grid.
 
         Azimuths are ``2 pi k / n_azimuth`` from north, clockwise (k = 0..n_azimuth-1). The mask value
@@ -449,9 +483,12 @@ class BuildingMap:
         mask = np.where(blocked, el[None, :, None], 0.0).max(axis=1)
         return mask[0] if single else mask
 
-    def blocked_sky_fraction(self, rx_enu: np.ndarray,
-                             elevations_deg: Sequence[float] = tuple(range(5, 90, 10)),
-                             n_azimuth: int = 36) -> float | np.ndarray:
+    def blocked_sky_fraction(
+        self,
+        rx_enu: np.ndarray,
+        elevations_deg: Sequence[float] = tuple(range(5, 90, 10)),
+        n_azimuth: int = 36,
+    ) -> float | np.ndarray:
         """Solid-angle-weighted fraction [0, 1] of the sampled sky that buildings block.
 
         A multipath/proximity measure: each grid ray is weighted by cos(elevation) (the solid angle
@@ -463,17 +500,27 @@ class BuildingMap:
         frac = (blocked * w).sum(axis=(1, 2)) / w.sum(axis=(1, 2))
         return float(frac[0]) if single else frac
 
-    def _sky_grid(self, rx_enu: np.ndarray, el: np.ndarray, n_azimuth: int) -> tuple[np.ndarray, bool]:
+    def _sky_grid(
+        self, rx_enu: np.ndarray, el: np.ndarray, n_azimuth: int
+    ) -> tuple[np.ndarray, bool]:
         az = 2.0 * np.pi * np.arange(n_azimuth) / n_azimuth
         e, a = np.meshgrid(el, az, indexing="ij")
-        d = np.stack([np.cos(e) * np.sin(a), np.cos(e) * np.cos(a), np.sin(e)], axis=-1).reshape(-1, 3)
+        d = np.stack([np.cos(e) * np.sin(a), np.cos(e) * np.cos(a), np.sin(e)], axis=-1).reshape(
+            -1, 3
+        )
         rx = np.asarray(rx_enu, float)
         t, _ = self._cast(rx.reshape(-1, 3), d)
         return np.isfinite(t).reshape(-1, len(el), n_azimuth), rx.ndim == 1
 
     # ------------------------------------------------------------------ updates
-    def add_wall(self, p0_enu: np.ndarray, p1_enu: np.ndarray, bottom_m: float, top_m: float,
-                 thickness_m: float = 0.3) -> int:
+    def add_wall(
+        self,
+        p0_enu: np.ndarray,
+        p1_enu: np.ndarray,
+        bottom_m: float,
+        top_m: float,
+        thickness_m: float = 0.3,
+    ) -> int:
         """Add a wall found later (e.g. by LiDAR plane fitting) as a thin closed box.
 
         ``p0_enu``, ``p1_enu``: (2,) segment ends (E, N) [m]; ``bottom_m``/``top_m``: ENU z [m];
@@ -495,10 +542,18 @@ class BuildingMap:
 
     # ------------------------------------------------------------------ file loading and cache
     @classmethod
-    def from_file(cls, path: str | Path, origin_ecef_m: np.ndarray, *, height_offset_m: float = 0.0,
-                  ground_height_m: float | None = None, crop_radius_m: float | None = 1000.0,
-                  cache_dir: Path | None = None, use_cache: bool = True,
-                  **reader_kw: Any) -> BuildingMap:
+    def from_file(
+        cls,
+        path: str | Path,
+        origin_ecef_m: np.ndarray,
+        *,
+        height_offset_m: float = 0.0,
+        ground_height_m: float | None = None,
+        crop_radius_m: float | None = 1000.0,
+        cache_dir: Path | None = None,
+        use_cache: bool = True,
+        **reader_kw: Any,
+    ) -> BuildingMap:
         """Read a building file (KML, GPKG, ...) with ``readers.read_buildings`` and build the map.
 
         The cropped mesh, footprints and walls are cached as an ``.npz`` (no pickle) under
@@ -511,8 +566,9 @@ class BuildingMap:
         cache_file: Path | None = None
         if use_cache:
             cache_dir = default_cache_dir() if cache_dir is None else Path(cache_dir)
-            key = _cache_key(path, origin_ecef_m, height_offset_m, ground_height_m, crop_radius_m,
-                             reader_kw)
+            key = _cache_key(
+                path, origin_ecef_m, height_offset_m, ground_height_m, crop_radius_m, reader_kw
+            )
             cache_file = cache_dir / f"{path.stem}-{key[:24]}.npz"
             if cache_file.is_file():
                 try:
@@ -526,14 +582,18 @@ class BuildingMap:
         )
 
         buildings = read_buildings(path, **reader_kw)
-        m = cls(buildings, origin_ecef_m, height_offset_m=height_offset_m,
-                ground_height_m=ground_height_m, crop_radius_m=crop_radius_m)
+        m = cls(
+            buildings,
+            origin_ecef_m,
+            height_offset_m=height_offset_m,
+            ground_height_m=ground_height_m,
+            crop_radius_m=crop_radius_m,
+        )
         m.loaded_from_cache = False
         if cache_file is not None:
-            try:
+            # A read-only cache location: caching is best-effort.
+            with contextlib.suppress(OSError):
                 m._save_npz(cache_file)
-            except OSError:
-                pass  # read-only cache location: caching is best-effort
         return m
 
     def _save_npz(self, file: Path) -> None:
@@ -550,15 +610,29 @@ class BuildingMap:
                 ring_len.append(len(c))
         file.parent.mkdir(parents=True, exist_ok=True)
         tmp = file.with_name(file.name + f".{os.getpid()}.{time.time_ns()}.tmp.npz")
-        np.savez(tmp, version=np.int64(_CACHE_VERSION), origin_ecef_m=self.origin_ecef_m,
-                 meta=np.array([self.height_offset_m, self.ground_height_m,
-                                np.nan if self.crop_radius_m is None else self.crop_radius_m,
-                                float(self.n_skipped)]),
-                 coords=np.concatenate(coords) if coords else np.zeros((0, 2)),
-                 ring_len=np.asarray(ring_len, np.int64), ring_count=np.asarray(ring_count, np.int64),
-                 top_z=self.top_z, base_z=self.base_z, names=self.names,
-                 vertices=self.vertices, triangles=self.triangles,
-                 walls=self.walls, wall_heights=self.wall_heights)
+        np.savez(
+            tmp,
+            version=np.int64(_CACHE_VERSION),
+            origin_ecef_m=self.origin_ecef_m,
+            meta=np.array(
+                [
+                    self.height_offset_m,
+                    self.ground_height_m,
+                    np.nan if self.crop_radius_m is None else self.crop_radius_m,
+                    float(self.n_skipped),
+                ]
+            ),
+            coords=np.concatenate(coords) if coords else np.zeros((0, 2)),
+            ring_len=np.asarray(ring_len, np.int64),
+            ring_count=np.asarray(ring_count, np.int64),
+            top_z=self.top_z,
+            base_z=self.base_z,
+            names=self.names,
+            vertices=self.vertices,
+            triangles=self.triangles,
+            walls=self.walls,
+            wall_heights=self.wall_heights,
+        )
         os.replace(tmp, file)
 
     @classmethod
@@ -566,8 +640,9 @@ class BuildingMap:
         with np.load(file, allow_pickle=False) as z:
             if int(z["version"]) != _CACHE_VERSION:
                 raise ValueError("cache version mismatch")
-            if not np.allclose(z["origin_ecef_m"], np.asarray(origin_ecef_m, float).reshape(3),
-                               atol=1e-3, rtol=0.0):
+            if not np.allclose(
+                z["origin_ecef_m"], np.asarray(origin_ecef_m, float).reshape(3), atol=1e-3, rtol=0.0
+            ):
                 raise ValueError("cache origin mismatch")
             m = cls.__new__(cls)
             m._init_frame(z["origin_ecef_m"])
@@ -580,7 +655,7 @@ class BuildingMap:
             polys: list[Polygon] = []
             r = 0
             for cnt in ring_count:
-                rings = [coords[starts[i]:starts[i + 1]] for i in range(r, r + int(cnt))]
+                rings = [coords[starts[i] : starts[i + 1]] for i in range(r, r + int(cnt))]
                 polys.append(Polygon(rings[0], rings[1:]))
                 r += int(cnt)
             m._set_footprints(polys, z["top_z"], z["base_z"], list(z["names"]))
@@ -588,13 +663,20 @@ class BuildingMap:
             m.triangles = np.array(z["triangles"], np.int64)
             m.walls = np.array(z["walls"], float)
             m.wall_heights = np.array(z["wall_heights"], float)
-            m.n_footprint_walls = len(m.walls)  # the cache is written before any add_wall (from_file)
+            m.n_footprint_walls = len(
+                m.walls
+            )  # the cache is written before any add_wall (from_file)
         return m
 
 
-def _cache_key(path: Path, origin_ecef_m: np.ndarray, height_offset_m: float,
-               ground_height_m: float | None, crop_radius_m: float | None,
-               reader_kw: dict[str, Any]) -> str:
+def _cache_key(
+    path: Path,
+    origin_ecef_m: np.ndarray,
+    height_offset_m: float,
+    ground_height_m: float | None,
+    crop_radius_m: float | None,
+    reader_kw: dict[str, Any],
+) -> str:
     """SHA-256 hex of the file bytes and every parameter that changes the built map."""
     h = hashlib.sha256()
     with open(path, "rb") as f:

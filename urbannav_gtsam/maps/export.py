@@ -66,7 +66,10 @@ def _enu_to_lonlat(frame: LocalFrame, xy: np.ndarray, h: float) -> list[list[flo
         lla = ecef_to_lla(frame.to_ecef(np.column_stack([xy, z])))
         z = frame.to_enu(lla_to_ecef(lla[:, 0], lla[:, 1], hh))[:, 2]
     lla = ecef_to_lla(frame.to_ecef(np.column_stack([xy, z])))
-    return [[round(float(np.degrees(lon)), 9), round(float(np.degrees(lat)), 9)] for lat, lon in lla[:, :2]]
+    return [
+        [round(float(np.degrees(lon)), 9), round(float(np.degrees(lat)), 9)]
+        for lat, lon in lla[:, :2]
+    ]
 
 
 def _height_at(frame: LocalFrame, e: float, n: float, z: float) -> float:
@@ -74,22 +77,32 @@ def _height_at(frame: LocalFrame, e: float, n: float, z: float) -> float:
     return float(ecef_to_lla(frame.to_ecef(np.array([e, n, z])))[2])
 
 
-def _heights(frame: LocalFrame, e: float, n: float, top_z: float, base_z: float, ground: float,
-             label: str) -> tuple[dict[str, Any], float, float]:
+def _heights(
+    frame: LocalFrame, e: float, n: float, top_z: float, base_z: float, ground: float, label: str
+) -> tuple[dict[str, Any], float, float]:
     """(height properties, roof h, base h) of an extent top_z/base_z [m ENU] at (e, n)."""
     top_h, base_h = _height_at(frame, e, n, top_z), _height_at(frame, e, n, base_z)
     rel_top, rel_base = top_h - ground, base_h - ground
     if rel_top <= 0.0:
-        logger.warning("%s: roof %.3f m is not above ground: the reader will skip it", label, rel_top)
-    props: dict[str, Any] = {"height": round(rel_top, 3), "roof_h_ellipsoid_m": round(top_h, 3),
-                             "base_h_ellipsoid_m": round(base_h, 3)}
+        logger.warning(
+            "%s: roof %.3f m is not above ground: the reader will skip it", label, rel_top
+        )
+    props: dict[str, Any] = {
+        "height": round(rel_top, 3),
+        "roof_h_ellipsoid_m": round(top_h, 3),
+        "base_h_ellipsoid_m": round(base_h, 3),
+    }
     if rel_base > _RAISED_M and rel_base < rel_top:
         props["min_height"] = round(rel_base, 3)
     return props, top_h, base_h
 
 
 def _feature(rings: list[list[list[float]]], props: dict[str, Any]) -> dict[str, Any]:
-    return {"type": "Feature", "properties": props, "geometry": {"type": "Polygon", "coordinates": rings}}
+    return {
+        "type": "Feature",
+        "properties": props,
+        "geometry": {"type": "Polygon", "coordinates": rings},
+    }
 
 
 def write_building_map_geojson(bmap: Any, path: Path) -> Path:
@@ -103,15 +116,25 @@ def write_building_map_geojson(bmap: Any, path: Path) -> Path:
     names = list(getattr(bmap, "names", []))
     for i, poly in enumerate(bmap.footprints_enu):
         top_z, base_z = float(bmap.top_z[i]), float(bmap.base_z[i])
-        xy = np.asarray(poly.exterior.coords, float)[:, :2] if not poly.is_empty else np.zeros((0, 2))
-        if len(xy) < 4 or not (np.all(np.isfinite(xy)) and np.isfinite(top_z) and np.isfinite(base_z)):
+        xy = (
+            np.asarray(poly.exterior.coords, float)[:, :2]
+            if not poly.is_empty
+            else np.zeros((0, 2))
+        )
+        if len(xy) < 4 or not (
+            np.all(np.isfinite(xy)) and np.isfinite(top_z) and np.isfinite(base_z)
+        ):
             continue
         name = str(names[i]) if i < len(names) else ""
         c = poly.centroid
-        props, top_h, base_h = _heights(frame, c.x, c.y, top_z, base_z, ground, name or f"footprint {i}")
+        props, top_h, base_h = _heights(
+            frame, c.x, c.y, top_z, base_z, ground, name or f"footprint {i}"
+        )
         conv_h = min(max(ground, base_h), top_h)  # as BuildingMap converts footprint vertices
-        rings = [_enu_to_lonlat(frame, np.asarray(r.coords, float)[:, :2], conv_h)
-                 for r in [poly.exterior, *poly.interiors]]
+        rings = [
+            _enu_to_lonlat(frame, np.asarray(r.coords, float)[:, :2], conv_h)
+            for r in [poly.exterior, *poly.interiors]
+        ]
         features.append(_feature(rings, {"name": name, "source": "map", **props}))
     walls = np.asarray(bmap.walls, float).reshape(-1, 2, 2)
     heights = np.asarray(bmap.wall_heights, float).reshape(-1, 2)
@@ -121,23 +144,37 @@ def write_building_map_geojson(bmap: Any, path: Path) -> Path:
         bottom, top = heights[k]
         d = p1 - p0
         length = float(np.hypot(*d))
-        if not (np.all(np.isfinite(walls[k])) and np.isfinite(bottom) and np.isfinite(top)) or length <= 0.0:
+        if (
+            not (np.all(np.isfinite(walls[k])) and np.isfinite(bottom) and np.isfinite(top))
+            or length <= 0.0
+        ):
             continue
         nrm = np.array([-d[1], d[0]]) / length * (0.5 * WALL_THICKNESS_M)
-        slab = np.array([p0 - nrm, p1 - nrm, p1 + nrm, p0 + nrm, p0 - nrm])  # CCW, as add_wall's box
+        slab = np.array(
+            [p0 - nrm, p1 - nrm, p1 + nrm, p0 + nrm, p0 - nrm]
+        )  # CCW, as add_wall's box
         mid = 0.5 * (p0 + p1)
         name = f"lidar_wall_{k - n_fp}"
-        props, top_h, base_h = _heights(frame, mid[0], mid[1], float(top), float(bottom), ground, name)
+        props, top_h, base_h = _heights(
+            frame, mid[0], mid[1], float(top), float(bottom), ground, name
+        )
         conv_h = min(max(ground, base_h), top_h)
-        features.append(_feature([_enu_to_lonlat(frame, slab, conv_h)],
-                                 {"name": name, "source": "lidar", "wall_index": k, **props}))
+        features.append(
+            _feature(
+                [_enu_to_lonlat(frame, slab, conv_h)],
+                {"name": name, "source": "lidar", "wall_index": k, **props},
+            )
+        )
     doc = {
         "type": "FeatureCollection",
         "name": "urbannav-gtsam building map (footprints + LiDAR walls)",
-        "urbannav": {"origin_ecef_m": [round(float(v), 4) for v in frame.origin_ecef_m],
-                     "ground_height_m": round(ground, 4),
-                     "heights": "height/min_height [m] above ground_height_m (WGS84 ellipsoidal)"},
+        "urbannav": {
+            "origin_ecef_m": [round(float(v), 4) for v in frame.origin_ecef_m],
+            "ground_height_m": round(ground, 4),
+            "heights": "height/min_height [m] above ground_height_m (WGS84 ellipsoidal)",
+        },
         "features": features,
     }
-    return atomic_write_text(Path(path), json.dumps(doc, allow_nan=False, sort_keys=True,
-                                                    separators=(",", ":")) + "\n")
+    return atomic_write_text(
+        Path(path), json.dumps(doc, allow_nan=False, sort_keys=True, separators=(",", ":")) + "\n"
+    )

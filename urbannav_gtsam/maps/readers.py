@@ -115,7 +115,9 @@ def read_buildings(
             path, f"unsupported suffix {suffix!r} (use .kml, .kmz, .geojson, .json, .gpkg)"
         )
     if not buildings:
-        raise BuildingFileError(path, "no usable building in file (all features skipped, see warnings)")
+        raise BuildingFileError(
+            path, "no usable building in file (all features skipped, see warnings)"
+        )
     return buildings
 
 
@@ -126,7 +128,9 @@ def _read_limited(path: Path) -> bytes:
     """The file's bytes, refusing files larger than :data:`MAX_FILE_BYTES`."""
     size = path.stat().st_size
     if size > MAX_FILE_BYTES:
-        raise BuildingFileError(path, f"file is {size} bytes, above the {MAX_FILE_BYTES}-byte limit")
+        raise BuildingFileError(
+            path, f"file is {size} bytes, above the {MAX_FILE_BYTES}-byte limit"
+        )
     return path.read_bytes()
 
 
@@ -145,7 +149,9 @@ def _check_height(value: Any, relative: bool, source: str) -> float | None:
         logger.warning("%s: skipped, height %r is missing or not a finite number", source, value)
         return None
     if height < 0.0 or height > MAX_HEIGHT_M or (relative and height == 0.0):
-        logger.warning("%s: skipped, height %r m is outside (0, %g] m", source, height, MAX_HEIGHT_M)
+        logger.warning(
+            "%s: skipped, height %r m is outside (0, %g] m", source, height, MAX_HEIGHT_M
+        )
         return None
     return height
 
@@ -162,7 +168,9 @@ def _clean_polygons(geom: shapely.Geometry, source: str) -> list[Polygon]:
     geom = shapely.force_2d(geom)
     for part in shapely.get_parts(geom):
         if not isinstance(part, Polygon):
-            logger.warning("%s: skipped a %s part (only polygons are buildings)", source, part.geom_type)
+            logger.warning(
+                "%s: skipped a %s part (only polygons are buildings)", source, part.geom_type
+            )
             continue
         xy = shapely.get_coordinates(part)
         if len(xy) == 0 or not np.all(np.isfinite(xy)):
@@ -201,7 +209,12 @@ def _clean_polygons(geom: shapely.Geometry, source: str) -> list[Polygon]:
 
 
 def _buildings(
-    geom: shapely.Geometry, height: Any, relative: bool, name: str, source: str, label: str | None = None,
+    geom: shapely.Geometry,
+    height: Any,
+    relative: bool,
+    name: str,
+    source: str,
+    label: str | None = None,
     base: Any = None,
 ) -> list[Building]:
     """One Building per usable polygon of ``geom``, all with roof ``height`` [m], or [].
@@ -221,12 +234,21 @@ def _buildings(
         except (TypeError, ValueError):
             base_m = math.nan
         if not (math.isfinite(base_m) and 0.0 <= base_m < top):
-            logger.warning("%s: base height %r ignored (not a number in [0, %.1f) m)", label, base, top)
+            logger.warning(
+                "%s: base height %r ignored (not a number in [0, %.1f) m)", label, base, top
+            )
             base_m = None
         elif base_m == 0.0:
             base_m = None  # on the ground: extruded from below ground like any other building
     return [
-        Building(footprint_lonlat=poly, top_m=top, relative=relative, base_m=base_m, name=name, source=source)
+        Building(
+            footprint_lonlat=poly,
+            top_m=top,
+            relative=relative,
+            base_m=base_m,
+            name=name,
+            source=source,
+        )
         for poly in _clean_polygons(geom, label)
     ]
 
@@ -254,7 +276,9 @@ def _to_lonlat(geoms: np.ndarray, crs: CRS | None, path: Path) -> np.ndarray:
     try:
         out = shapely.transform(shapely.force_2d(geoms), _fn)
     except shapely.errors.GEOSException as exc:
-        raise BuildingFileError(path, f"coordinates do not reproject from {crs.to_string()} to WGS84 ({exc})") from exc
+        raise BuildingFileError(
+            path, f"coordinates do not reproject from {crs.to_string()} to WGS84 ({exc})"
+        ) from exc
     return out
 
 
@@ -330,7 +354,9 @@ def _kml_part(geom: Element) -> tuple[Polygon, float, str]:
     mode = _altitude_mode(geom)
     if kind == "Polygon":
         boundary = _child(geom, "outerBoundaryIs")
-        outer_el = next(_descendants(boundary, "coordinates"), None) if boundary is not None else None
+        outer_el = (
+            next(_descendants(boundary, "coordinates"), None) if boundary is not None else None
+        )
         if outer_el is None:
             raise ValueError("Polygon has no outerBoundaryIs coordinates")
         outer = _parse_coords(outer_el.text)
@@ -397,7 +423,9 @@ def _read_kml_bytes(path: Path, data: bytes, height_field: str | None) -> list[B
         ) from exc
     except ParseError as exc:
         line, col = exc.position
-        raise BuildingFileError(path, f"malformed XML: {exc}", where=f"line {line}, column {col}") from exc
+        raise BuildingFileError(
+            path, f"malformed XML: {exc}", where=f"line {line}, column {col}"
+        ) from exc
     except (LookupError, ValueError) as exc:  # e.g. an unknown encoding in the XML declaration
         raise BuildingFileError(path, f"malformed XML: {exc}") from exc
     if _local(root.tag) != "kml":
@@ -435,7 +463,9 @@ def _read_kml_bytes(path: Path, data: bytes, height_field: str | None) -> list[B
         # vertical walls have ~0 horizontal area: drop them quietly when a horizontal part exists
         horizontal = [p for p in parts if abs(p[0].area) >= MIN_AREA_DEG2]
         if horizontal and len(horizontal) < len(parts):
-            logger.debug("%s: dropped %d vertical wall part(s)", label, len(parts) - len(horizontal))
+            logger.debug(
+                "%s: dropped %d vertical wall part(s)", label, len(parts) - len(horizontal)
+            )
             parts = horizontal
         kept = [
             p
@@ -514,13 +544,15 @@ def _read_geojson(path: Path, height_field: str | None) -> list[Building]:
             continue
         gj = feature["geometry"]
         if gj.get("type") not in ("Polygon", "MultiPolygon"):
-            logger.warning("%s: skipped, geometry type %r is not (Multi)Polygon", source, gj.get("type"))
+            logger.warning(
+                "%s: skipped, geometry type %r is not (Multi)Polygon", source, gj.get("type")
+            )
             continue
         try:
             with warnings.catch_warnings():  # NaN coordinates: reported below, not by shapely
                 warnings.simplefilter("ignore", RuntimeWarning)
                 geom = shape(gj)
-        except Exception as exc:  # noqa: BLE001 - shapely raises several types on bad coordinates
+        except Exception as exc:
             logger.warning("%s: skipped, malformed coordinates: %s", source, exc)
             continue
         props = feature.get("properties") or {}
@@ -530,7 +562,9 @@ def _read_geojson(path: Path, height_field: str | None) -> list[Building]:
         field, value = _pick_height(props, height_field)
         if field is None:
             logger.warning(
-                "%s: skipped, no height property (%s)", source, height_field or ", ".join(HEIGHT_FIELDS)
+                "%s: skipped, no height property (%s)",
+                source,
+                height_field or ", ".join(HEIGHT_FIELDS),
             )
             continue
         if crs is not None and not crs.equals(CRS.from_epsg(4326)):

@@ -8,12 +8,20 @@
 from urbannav_gtsam.sim.gnss import GnssSimConfig, SimulationError
 from urbannav_gtsam.sim.path import PathError
 from urbannav_gtsam.sim.scenario import (
-           SimConfig,
-           SimSummary,
-           default_scenario_dir,
-           ensure_default_scenario,
-           simulate,
+    SimConfig,
+    SimSummary,
+    default_scenario_dir,
+    ensure_default_scenario,
+    simulate,
 )
 
-__all__ = ["GnssSimConfig", "PathError", "SimConfig", "SimSummary", "SimulationError", "default_scenario_dir",
-           "ensure_default_scenario", "simulate"]
+__all__ = [
+    "GnssSimConfig",
+    "PathError",
+    "SimConfig",
+    "SimSummary",
+    "SimulationError",
+    "default_scenario_dir",
+    "ensure_default_scenario",
+    "simulate",
+]

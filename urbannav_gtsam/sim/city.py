@@ -70,8 +70,14 @@ class Box:
             for a, w, d in sorted(by_side.get(side, [])):
                 a0, a1 = p[0] + ux * a, p[1] + uy * a
                 b0, b1 = p[0] + ux * (a + w), p[1] + uy * (a + w)
-                pts.extend([(a0, a1), (a0 + inward[0] * d, a1 + inward[1] * d),
-                            (b0 + inward[0] * d, b1 + inward[1] * d), (b0, b1)])
+                pts.extend(
+                    [
+                        (a0, a1),
+                        (a0 + inward[0] * d, a1 + inward[1] * d),
+                        (b0 + inward[0] * d, b1 + inward[1] * d),
+                        (b0, b1),
+                    ]
+                )
 
         edge((x0, y0), (x1, y0), (0.0, 1.0), "s")
         edge((x1, y0), (x1, y1), (-1.0, 0.0), "e")
@@ -84,7 +90,12 @@ class Box:
 def _with_recesses(b: Box, rng: np.random.Generator) -> Box:
     """Recesses 0.6-1.5 m deep, 2-5 m wide, every 6-14 m along each side (not within 2 m of a corner)."""
     rec = []
-    for side, length in (("s", b.x1 - b.x0), ("e", b.y1 - b.y0), ("n", b.x1 - b.x0), ("w", b.y1 - b.y0)):
+    for side, length in (
+        ("s", b.x1 - b.x0),
+        ("e", b.y1 - b.y0),
+        ("n", b.x1 - b.x0),
+        ("w", b.y1 - b.y0),
+    ):
         a = 2.0 + float(rng.uniform(0.0, 6.0))
         while True:
             w = float(rng.uniform(2.0, 5.0))
@@ -95,21 +106,44 @@ def _with_recesses(b: Box, rng: np.random.Generator) -> Box:
     return Box(b.name, b.x0, b.x1, b.y0, b.y1, b.top, b.base, tuple(rec))
 
 
-def _row(prefix: str, xs: list[tuple[float, float]], y0: float, y1: float, lo: float, hi: float,
-         rng: np.random.Generator) -> list[Box]:
-    return [Box(f"{prefix}{i}", a, b, y0, y1, float(np.round(rng.uniform(lo, hi), 1))) for i, (a, b) in enumerate(xs)]
+def _row(
+    prefix: str,
+    xs: list[tuple[float, float]],
+    y0: float,
+    y1: float,
+    lo: float,
+    hi: float,
+    rng: np.random.Generator,
+) -> list[Box]:
+    return [
+        Box(f"{prefix}{i}", a, b, y0, y1, float(np.round(rng.uniform(lo, hi), 1)))
+        for i, (a, b) in enumerate(xs)
+    ]
 
 
 def procedural_city(seed: int = 0) -> list[Box]:
     """The buildings of the procedural city (see the module docstring); heights depend on ``seed``."""
     rng = np.random.default_rng([seed, 1])
-    canyon_blocks = [(-100.0, -30.0), (-18.0, 50.0), (62.0, 130.0), (142.0, 210.0), (222.0, 290.0),
-                     (302.0, 380.0)]
+    canyon_blocks = [
+        (-100.0, -30.0),
+        (-18.0, 50.0),
+        (62.0, 130.0),
+        (142.0, 210.0),
+        (222.0, 290.0),
+        (302.0, 380.0),
+    ]
     boxes: list[Box] = []
     boxes += _row("canyon_south_", canyon_blocks, -75.0, CANYON_Y[0], 45.0, 90.0, rng)
     boxes += _row("canyon_north_", canyon_blocks, CANYON_Y[1], 75.0, 45.0, 90.0, rng)
     # mid-rise blocks between the canyon and the alley (streets at x = -24, 56, 136, 216, 296)
-    mid = [(-100.0, -30.0), (-18.0, 50.0), (62.0, 130.0), (142.0, 210.0), (222.0, 290.0), (302.0, 380.0)]
+    mid = [
+        (-100.0, -30.0),
+        (-18.0, 50.0),
+        (62.0, 130.0),
+        (142.0, 210.0),
+        (222.0, 290.0),
+        (302.0, 380.0),
+    ]
     boxes += _row("mid_a_", mid, 82.0, 140.0, 15.0, 40.0, rng)
     boxes += _row("mid_b_", mid, 152.0, 200.0, 15.0, 40.0, rng)
     # the alley: continuous towers on both sides of the covered part
@@ -120,11 +154,15 @@ def procedural_city(seed: int = 0) -> list[Box]:
     low = [(-100.0, -30.0), (-18.0, 28.0)]
     boxes += _row("alley_low_south_", low, 200.0, ALLEY_Y[0], 12.0, 25.0, rng)
     boxes += _row("alley_low_north_", low, ALLEY_Y[1], 300.0, 12.0, 25.0, rng)
-    boxes.append(Box("deck", DECK_X[0], DECK_X[1], ALLEY_Y[0] - 0.5, ALLEY_Y[1] + 0.5, DECK_Z[1], DECK_Z[0]))
+    boxes.append(
+        Box("deck", DECK_X[0], DECK_X[1], ALLEY_Y[0] - 0.5, ALLEY_Y[1] + 0.5, DECK_Z[1], DECK_Z[0])
+    )
     # low buildings east of the avenue (x = 390..410)
     east = [(-60.0, 0.0), (12.0, 80.0), (92.0, 160.0), (172.0, 240.0), (252.0, 320.0)]
     for i, (y0, y1) in enumerate(east):
-        boxes.append(Box(f"east_{i}", 410.0, 460.0, y0, y1, float(np.round(rng.uniform(10.0, 25.0), 1))))
+        boxes.append(
+            Box(f"east_{i}", 410.0, 460.0, y0, y1, float(np.round(rng.uniform(10.0, 25.0), 1)))
+        )
     facade = np.random.default_rng([seed, 2])
     return [b if b.base > 0.0 else _with_recesses(b, facade) for b in boxes]
 
@@ -144,9 +182,18 @@ def boxes_to_geojson(boxes: list[Box], origin_lla_deg: tuple[float, float, float
         props: dict = {"name": b.name, "height": b.top}
         if b.base > 0.0:
             props["min_height"] = b.base
-        features.append({"type": "Feature", "properties": props,
-                         "geometry": {"type": "Polygon", "coordinates": [ring]}})
-    return {"type": "FeatureCollection", "name": "urbannav-gtsam procedural city (SIMULATED)", "features": features}
+        features.append(
+            {
+                "type": "Feature",
+                "properties": props,
+                "geometry": {"type": "Polygon", "coordinates": [ring]},
+            }
+        )
+    return {
+        "type": "FeatureCollection",
+        "name": "urbannav-gtsam procedural city (SIMULATED)",
+        "features": features,
+    }
 
 
 def write_city(path: Path, boxes: list[Box], origin_lla_deg: tuple[float, float, float]) -> Path:

@@ -38,12 +38,30 @@ BDT_WEEK_OFFSET = 1356
 
 # GPS SPS PS 2008, Table 3.1-1: slot -> (RAAN deg, argument of latitude deg) at the table epoch.
 _GPS_SLOTS: tuple[tuple[str, float, float], ...] = (
-    ("A1", 272.847, 268.126), ("A2", 272.847, 161.786), ("A3", 272.847, 11.676), ("A4", 272.847, 41.806),
-    ("B1", 332.847, 80.956), ("B2", 332.847, 173.336), ("B3", 332.847, 309.976), ("B4", 332.847, 204.376),
-    ("C1", 32.847, 111.876), ("C2", 32.847, 11.796), ("C3", 32.847, 339.666), ("C4", 32.847, 241.556),
-    ("D1", 92.847, 135.226), ("D2", 92.847, 265.446), ("D3", 92.847, 35.156), ("D4", 92.847, 167.356),
-    ("E1", 152.847, 197.046), ("E2", 152.847, 302.596), ("E3", 152.847, 66.066), ("E4", 152.847, 333.686),
-    ("F1", 212.847, 238.886), ("F2", 212.847, 345.226), ("F3", 212.847, 105.206), ("F4", 212.847, 135.346),
+    ("A1", 272.847, 268.126),
+    ("A2", 272.847, 161.786),
+    ("A3", 272.847, 11.676),
+    ("A4", 272.847, 41.806),
+    ("B1", 332.847, 80.956),
+    ("B2", 332.847, 173.336),
+    ("B3", 332.847, 309.976),
+    ("B4", 332.847, 204.376),
+    ("C1", 32.847, 111.876),
+    ("C2", 32.847, 11.796),
+    ("C3", 32.847, 339.666),
+    ("C4", 32.847, 241.556),
+    ("D1", 92.847, 135.226),
+    ("D2", 92.847, 265.446),
+    ("D3", 92.847, 35.156),
+    ("D4", 92.847, 167.356),
+    ("E1", 152.847, 197.046),
+    ("E2", 152.847, 302.596),
+    ("E3", 152.847, 66.066),
+    ("E4", 152.847, 333.686),
+    ("F1", 212.847, 238.886),
+    ("F2", 212.847, 345.226),
+    ("F3", 212.847, 105.206),
+    ("F4", 212.847, 135.346),
 )
 _GPS_A_M, _GPS_INC_DEG = 26_559_700.0, 55.0
 _GREENWICH_HOUR_ANGLE_DEG = (18.0 + 36.0 / 60.0 + 14.4 / 3600.0) * 15.0
@@ -97,8 +115,15 @@ class Ephemeris:
         return f"{self.system}{self.prn:02d}"
 
 
-def _walker(system: str, a_m: float, inc_deg: float, planes: int, per_plane: int, first_prn: int,
-            raan0_deg: float) -> list[tuple[int, float, float, float, float]]:
+def _walker(
+    system: str,
+    a_m: float,
+    inc_deg: float,
+    planes: int,
+    per_plane: int,
+    first_prn: int,
+    raan0_deg: float,
+) -> list[tuple[int, float, float, float, float]]:
     """Walker T/P/1 slots: (prn, a, inc, raan, arg. latitude) [m, rad]."""
     total = planes * per_plane
     out = []
@@ -110,27 +135,50 @@ def _walker(system: str, a_m: float, inc_deg: float, planes: int, per_plane: int
     return out
 
 
-def nominal_constellation(systems: Sequence[str], rng: np.random.Generator) -> list[NominalSatellite]:
+def nominal_constellation(
+    systems: Sequence[str], rng: np.random.Generator
+) -> list[NominalSatellite]:
     """The nominal satellites of ``systems`` (letters among G, C, E), with random small
     eccentricities (0.001-0.01), perigees and clock offsets (|af0| < 0.5 ms, af1 ~ 1e-11)."""
     slots: list[tuple[str, int, float, float, float, float]] = []
     for sys in systems:
         if sys == "G":
-            slots += [("G", i + 1, _GPS_A_M, math.radians(_GPS_INC_DEG), math.radians(raan), math.radians(u))
-                      for i, (_, raan, u) in enumerate(_GPS_SLOTS)]
+            slots += [
+                (
+                    "G",
+                    i + 1,
+                    _GPS_A_M,
+                    math.radians(_GPS_INC_DEG),
+                    math.radians(raan),
+                    math.radians(u),
+                )
+                for i, (_, raan, u) in enumerate(_GPS_SLOTS)
+            ]
         elif sys == "C":
             slots += [("C", *s) for s in _walker("C", 27_906_100.0, 55.0, 3, 8, 19, 20.0)]
         elif sys == "E":
             slots += [("E", *s) for s in _walker("E", 29_600_318.0, 56.0, 3, 8, 1, 40.0)]
         else:
-            raise ValueError(f"the built-in constellation has systems G, C and E, not {sys!r} "
-                             "(give a RINEX navigation file for others)")
+            raise ValueError(
+                f"the built-in constellation has systems G, C and E, not {sys!r} "
+                "(give a RINEX navigation file for others)"
+            )
     sats = []
     for sys, prn, a, inc, raan, u in slots:
-        sats.append(NominalSatellite(
-            system=sys, prn=prn, a_m=a, inclination_rad=inc, raan_rad=raan, arg_latitude_rad=u,
-            eccentricity=float(rng.uniform(0.001, 0.01)), arg_perigee_rad=float(rng.uniform(-math.pi, math.pi)),
-            af0_s=float(rng.uniform(-5e-4, 5e-4)), af1_sps=float(rng.normal(0.0, 1e-11))))
+        sats.append(
+            NominalSatellite(
+                system=sys,
+                prn=prn,
+                a_m=a,
+                inclination_rad=inc,
+                raan_rad=raan,
+                arg_latitude_rad=u,
+                eccentricity=float(rng.uniform(0.001, 0.01)),
+                arg_perigee_rad=float(rng.uniform(-math.pi, math.pi)),
+                af0_s=float(rng.uniform(-5e-4, 5e-4)),
+                af1_sps=float(rng.normal(0.0, 1e-11)),
+            )
+        )
     return sats
 
 
@@ -149,7 +197,12 @@ def ephemerides(sats: Sequence[NominalSatellite], start: GpsTime, end: GpsTime) 
     out: list[Ephemeris] = []
     t0 = start.total_seconds
     for s in sats:
-        off, step, we, mu = TIME_OFFSET_S[s.system], INTERVAL_S[s.system], OMEGA_E[s.system], MU[s.system]
+        off, step, we, mu = (
+            TIME_OFFSET_S[s.system],
+            INTERVAL_S[s.system],
+            OMEGA_E[s.system],
+            MU[s.system],
+        )
         n = math.sqrt(mu / s.a_m**3)
         # toe on the system's own grid, from one interval before the start to one after the end
         sys_start = start.total_seconds - off
@@ -164,14 +217,29 @@ def ephemerides(sats: Sequence[NominalSatellite], start: GpsTime, end: GpsTime) 
             week, tow = divmod(toe_abs_sys, 604800.0)
             dt = toe_gpst - t0  # [s] from the simulation start
             u = s.arg_latitude_rad + n * dt
-            m0 = _wrap(u - s.arg_perigee_rad)  # mean anomaly at toe (small-e approximation of the slot)
+            m0 = _wrap(
+                u - s.arg_perigee_rad
+            )  # mean anomaly at toe (small-e approximation of the slot)
             # node longitude: Omega_k = Omega0 - we * t_sys  must equal  raan - (gha0 + we * (t - t0))
             # (t_sys of week counts from this record's own system week)
             omega0 = _wrap(s.raan_rad - gha0 + we * (start.total_seconds - off - week * 604800.0))
             sys_week = int(week) - (BDT_WEEK_OFFSET if s.system == "C" else 0)
-            out.append(Ephemeris(
-                system=s.system, prn=s.prn, week=sys_week, toe_s=float(tow), sqrt_a=math.sqrt(s.a_m),
-                eccentricity=s.eccentricity, i0=s.inclination_rad, omega0=omega0, omega=s.arg_perigee_rad,
-                m0=m0, af0=s.af0_s + s.af1_sps * dt, af1=s.af1_sps, iode=int(k % 256)))
+            out.append(
+                Ephemeris(
+                    system=s.system,
+                    prn=s.prn,
+                    week=sys_week,
+                    toe_s=float(tow),
+                    sqrt_a=math.sqrt(s.a_m),
+                    eccentricity=s.eccentricity,
+                    i0=s.inclination_rad,
+                    omega0=omega0,
+                    omega=s.arg_perigee_rad,
+                    m0=m0,
+                    af0=s.af0_s + s.af1_sps * dt,
+                    af1=s.af1_sps,
+                    iode=int(k % 256),
+                )
+            )
     out.sort(key=lambda e: (e.system, e.prn, e.week, e.toe_s))
     return out

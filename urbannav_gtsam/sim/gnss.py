@@ -60,27 +60,51 @@ class GnssSimConfig(BaseModel):
     """GNSS simulation settings (units in the names)."""
 
     model_config = ConfigDict(extra="forbid")
-    systems: list[str] = Field(default_factory=lambda: ["G", "C", "E"], description="RINEX letters (G, C, E)")
+    systems: list[str] = Field(
+        default_factory=lambda: ["G", "C", "E"], description="RINEX letters (G, C, E)"
+    )
     rate_hz: float = Field(1.0, gt=0, le=20)
     elevation_mask_deg: float = Field(10.0, ge=0, lt=90)
     cn0_zenith_dbhz: float = Field(48.0, description="LOS C/N0 at zenith [dB-Hz]")
     cn0_horizon_dbhz: float = Field(38.0, description="LOS C/N0 at 0 deg elevation [dB-Hz]")
     cn0_noise_db: float = Field(1.0, ge=0)
     tracking_threshold_dbhz: float = Field(25.0, description="weaker signals are not tracked")
-    reflection_loss_db: tuple[float, float] = Field((6.0, 14.0), description="NLOS loss range, drawn per satellite")
+    reflection_loss_db: tuple[float, float] = Field(
+        (6.0, 14.0), description="NLOS loss range, drawn per satellite"
+    )
     pr_sigma_45_m: float = Field(0.3, gt=0, description="pseudorange noise at 45 dB-Hz [m]")
-    doppler_sigma_45_mps: float = Field(0.03, gt=0, description="range-rate noise at 45 dB-Hz [m/s]")
-    sis_sigma_m: float = Field(0.4, ge=0, description="constant broadcast orbit/clock error per satellite [m]")
-    iono_residual: float = Field(0.2, ge=0, description="1-sigma relative error of the Klobuchar model per satellite")
-    tropo_residual: float = Field(0.05, ge=0, description="1-sigma relative error of the Saastamoinen model")
-    multipath_amplitude: float = Field(0.3, ge=0, lt=1, description="reflected/direct amplitude for LOS multipath")
+    doppler_sigma_45_mps: float = Field(
+        0.03, gt=0, description="range-rate noise at 45 dB-Hz [m/s]"
+    )
+    sis_sigma_m: float = Field(
+        0.4, ge=0, description="constant broadcast orbit/clock error per satellite [m]"
+    )
+    iono_residual: float = Field(
+        0.2, ge=0, description="1-sigma relative error of the Klobuchar model per satellite"
+    )
+    tropo_residual: float = Field(
+        0.05, ge=0, description="1-sigma relative error of the Saastamoinen model"
+    )
+    multipath_amplitude: float = Field(
+        0.3, ge=0, lt=1, description="reflected/direct amplitude for LOS multipath"
+    )
     correlator_spacing_chips: float = Field(0.1, gt=0, le=1)
-    reflection_radius_m: float = Field(200.0, gt=0, description="walls searched for reflections [m]")
-    clock_bias0_s: float = Field(5e-5, ge=0, description="initial receiver clock bias drawn in +-this [s]")
-    clock_drift0_sps: float = Field(3e-9, ge=0, description="1-sigma initial receiver clock drift [s/s]")
+    reflection_radius_m: float = Field(
+        200.0, gt=0, description="walls searched for reflections [m]"
+    )
+    clock_bias0_s: float = Field(
+        5e-5, ge=0, description="initial receiver clock bias drawn in +-this [s]"
+    )
+    clock_drift0_sps: float = Field(
+        3e-9, ge=0, description="1-sigma initial receiver clock drift [s/s]"
+    )
     clock_bias_psd_m2ps: float = Field(0.1, ge=0, description="clock bias random walk [m^2/s]")
-    clock_drift_psd_m2ps3: float = Field(0.01, ge=0, description="clock drift random walk [m^2/s^3]")
-    inter_system_bias_s: dict[str, float] = Field(default_factory=lambda: {"C": 1.0e-8, "E": -5.0e-9})
+    clock_drift_psd_m2ps3: float = Field(
+        0.01, ge=0, description="clock drift random walk [m^2/s^3]"
+    )
+    inter_system_bias_s: dict[str, float] = Field(
+        default_factory=lambda: {"C": 1.0e-8, "E": -5.0e-9}
+    )
 
 
 class SatelliteOrbits:
@@ -110,7 +134,9 @@ class SatelliteOrbits:
                     self.sats.append((f"{sys}{prn:02d}", sat))
         if not self.sats:
             names = ", ".join(p.name for p in self.paths)
-            raise SimulationError(f"{names}: no ephemeris of systems {list(systems)} in the navigation file(s)")
+            raise SimulationError(
+                f"{names}: no ephemeris of systems {list(systems)} in the navigation file(s)"
+            )
         self._rs, self._dts = rtk.Arr1Ddouble(6), rtk.Arr1Ddouble(2)
         self._var, self._svh = rtk.Arr1Ddouble(1), rtk.Arr1Dint(1)
 
@@ -118,7 +144,9 @@ class SatelliteOrbits:
         """(ECEF position [m] and velocity [m/s] (6,), clock [s], drift [s/s]) at GPST ``t``, or None
         when no healthy ephemeris covers it."""
         gt = rtk.gpst2time(t.week, t.tow)
-        ok = rtk.satpos(gt, gt, sat, rtk.EPHOPT_BRDC, self.nav, self._rs, self._dts, self._var, self._svh)
+        ok = rtk.satpos(
+            gt, gt, sat, rtk.EPHOPT_BRDC, self.nav, self._rs, self._dts, self._var, self._svh
+        )
         if not ok or self._svh[0] != 0 or self._var[0] > 300.0**2:
             return None
         return np.array(list(self._rs)), float(self._dts[0]), float(self._dts[1])
@@ -190,17 +218,29 @@ class ReflectionTracer:
         length = np.linalg.norm(seg, axis=1)
         u = seg / length[:, None]
         nrm = np.stack([-u[:, 1], u[:, 0]], axis=1)  # (W,2) horizontal normal
-        s_r = np.einsum("wj,wj->w", rx[None, :2] - p0, nrm)  # signed distance of rx to the wall plane
+        s_r = np.einsum(
+            "wj,wj->w", rx[None, :2] - p0, nrm
+        )  # signed distance of rx to the wall plane
         dn = dirs[:, None, :2] @ nrm.T  # (N,1,W) -> d . n
         dn = dn[:, 0, :]
         with np.errstate(divide="ignore", invalid="ignore"):
             lam = s_r[None, :] / dn  # distance along d from the mirrored receiver to the plane
-        ok = (np.sign(dn) == np.sign(s_r)[None, :]) & (np.abs(dn) > 1e-3) & (np.abs(s_r)[None, :] > 0.05)
+        ok = (
+            (np.sign(dn) == np.sign(s_r)[None, :])
+            & (np.abs(dn) > 1e-3)
+            & (np.abs(s_r)[None, :] > 0.05)
+        )
         mirror = rx[None, :2] - 2.0 * s_r[:, None] * nrm  # (W,2)
         pxy = mirror[None, :, :] + lam[..., None] * dirs[:, None, :2]
         pz = rx[2] + lam * dirs[:, None, 2]
         along = np.einsum("nwj,wj->nw", pxy - p0[None], u)
-        ok &= (along >= 0.0) & (along <= length[None]) & (pz >= zb[None]) & (pz <= zt[None]) & (lam > 0)
+        ok &= (
+            (along >= 0.0)
+            & (along <= length[None])
+            & (pz >= zb[None])
+            & (pz <= zt[None])
+            & (lam > 0)
+        )
         ok &= lam < 4.0 * self.radius_m
         si, wi = np.nonzero(ok)
         if len(si) == 0:
@@ -221,8 +261,13 @@ class ReflectionTracer:
         return blocked, excess, normals
 
 
-def dll_multipath_error_m(excess_m: np.ndarray, amplitude: float, phase_rad: np.ndarray, chip_m: np.ndarray,
-                          spacing_chips: float) -> np.ndarray:
+def dll_multipath_error_m(
+    excess_m: np.ndarray,
+    amplitude: float,
+    phase_rad: np.ndarray,
+    chip_m: np.ndarray,
+    spacing_chips: float,
+) -> np.ndarray:
     """Code error [m] of an early-late DLL (spacing d chips) with one reflection of relative amplitude
     a, delay tau [m] and phase phi: a tau cos(phi) / (1 + a cos(phi)) for tau < d/2 chip, then the
     plateau a (d/2) chip cos(phi) / (1 + a cos(phi)), decaying linearly to 0 at (1 + d/2) chips."""
@@ -231,7 +276,9 @@ def dll_multipath_error_m(excess_m: np.ndarray, amplitude: float, phase_rad: np.
     d = spacing_chips
     c = np.cos(phase_rad)
     env = np.where(tau < 0.5 * d * chip, tau, 0.5 * d * chip)
-    fade = np.clip(((1.0 + 0.5 * d) * chip - tau) / ((1.0 + 0.5 * d) * chip - 0.5 * d * chip), 0.0, 1.0)
+    fade = np.clip(
+        ((1.0 + 0.5 * d) * chip - tau) / ((1.0 + 0.5 * d) * chip - 0.5 * d * chip), 0.0, 1.0
+    )
     env = np.where(tau < 0.5 * d * chip, env, env * fade)
     return amplitude * env * c / (1.0 + amplitude * c)
 
@@ -239,13 +286,24 @@ def dll_multipath_error_m(excess_m: np.ndarray, amplitude: float, phase_rad: np.
 class GnssSimulator:
     """Generates :class:`SimEpoch` records along a flight path (see the module docstring)."""
 
-    def __init__(self, cfg: GnssSimConfig, orbits: SatelliteOrbits, building_map, frame: LocalFrame,
-                 iono_params: np.ndarray | None, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        cfg: GnssSimConfig,
+        orbits: SatelliteOrbits,
+        building_map,
+        frame: LocalFrame,
+        iono_params: np.ndarray | None,
+        rng: np.random.Generator,
+    ) -> None:
         self.cfg = cfg
         self.orbits = orbits
         self.frame = frame
         self.map = building_map
-        self.tracer = ReflectionTracer(building_map, cfg.reflection_radius_m) if building_map is not None else None
+        self.tracer = (
+            ReflectionTracer(building_map, cfg.reflection_radius_m)
+            if building_map is not None
+            else None
+        )
         self.iono_params = iono_params
         self.rng = rng
         ids = [sid for sid, _ in orbits.sats]
@@ -317,14 +375,18 @@ class GnssSimulator:
         chip = np.array([CHIP_M[x] for x in systems])
         cn0 = cfg.cn0_horizon_dbhz + (cfg.cn0_zenith_dbhz - cfg.cn0_horizon_dbhz) * np.sin(el)
         cn0 = cn0 + self.rng.normal(0.0, cfg.cn0_noise_db, n)
-        phase = 2 * math.pi * np.nan_to_num(excess) / lam + np.array([self._mp_phase0[x] for x in sat_ids])
+        phase = 2 * math.pi * np.nan_to_num(excess) / lam + np.array(
+            [self._mp_phase0[x] for x in sat_ids]
+        )
         has_refl = np.isfinite(excess)
         nlos = blocked & has_refl
         los = ~blocked
         mp = np.zeros(n)
         a = cfg.multipath_amplitude
         lm = los & has_refl
-        mp[lm] = dll_multipath_error_m(excess[lm], a, phase[lm], chip[lm], cfg.correlator_spacing_chips)
+        mp[lm] = dll_multipath_error_m(
+            excess[lm], a, phase[lm], chip[lm], cfg.correlator_spacing_chips
+        )
         cn0[lm] += 20.0 * np.log10(np.abs(1.0 + a * np.exp(1j * phase[lm])))
         cn0[nlos] -= np.array([self._loss[x] for x, f in zip(sat_ids, nlos) if f])
         err = np.where(nlos, np.nan_to_num(excess), mp)
@@ -340,23 +402,47 @@ class GnssSimulator:
         sis = np.array([self._sis[x] for x in sat_ids])
         sigma_p = cfg.pr_sigma_45_m * 10.0 ** ((45.0 - cn0) / 20.0)
         sigma_d = cfg.doppler_sigma_45_mps * 10.0 ** ((45.0 - cn0) / 20.0)
-        pr = (rng_geo + sagnac + C * (self._bias + isb - dts) + iono + tropo + sis + err
-              + self.rng.normal(0.0, 1.0, n) * sigma_p)
+        pr = (
+            rng_geo
+            + sagnac
+            + C * (self._bias + isb - dts)
+            + iono
+            + tropo
+            + sis
+            + err
+            + self.rng.normal(0.0, 1.0, n) * sigma_p
+        )
         # Doppler: NLOS follows the receiver mirrored in the reflecting wall
         vr_enu = np.repeat((vr @ self.frame.rotation.T)[None], n, 0)
         dn = np.einsum("ij,ij->i", vr_enu, normals_enu)
         vr_eff_enu = np.where(nlos[:, None], vr_enu - 2.0 * dn[:, None] * normals_enu, vr_enu)
         vr_eff = vr_eff_enu @ self.frame.rotation
         rr = np.einsum("ij,ij->i", u_ecef, vs - vr_eff)
-        rr = rr + OMEGA_E * (vs[:, 0] * r[1] + s[:, 0] * vr_eff[:, 1] - vs[:, 1] * r[0] - s[:, 1] * vr_eff[:, 0]) / C
+        rr = (
+            rr
+            + OMEGA_E
+            * (vs[:, 0] * r[1] + s[:, 0] * vr_eff[:, 1] - vs[:, 1] * r[0] - s[:, 1] * vr_eff[:, 0])
+            / C
+        )
         rr = rr + self.rng.normal(0.0, 1.0, n) * sigma_d
         dop = -(rr + C * (self._drift - ddts)) / lam
         obs, labels = [], []
         for i, sid in enumerate(sat_ids):
             lab = LOS if los[i] else (NLOS if nlos[i] else BLOCKED)
-            labels.append(SatelliteLabel(sid, lab, bool(tracked[i]), float(excess[i]),
-                                         float(err[i]) if lab != BLOCKED else float("nan"), float(cn0[i]),
-                                         math.degrees(el[i]), math.degrees(az[i])))
+            labels.append(
+                SatelliteLabel(
+                    sid,
+                    lab,
+                    bool(tracked[i]),
+                    float(excess[i]),
+                    float(err[i]) if lab != BLOCKED else float("nan"),
+                    float(cn0[i]),
+                    math.degrees(el[i]),
+                    math.degrees(az[i]),
+                )
+            )
             if tracked[i]:
                 obs.append(ObsRecord(sid, float(pr[i]), float(dop[i]), float(cn0[i])))
-        return SimEpoch(tag, obs, labels, self._bias, n_measured=len(obs), n_nlos=int(np.sum(nlos & tracked)))
+        return SimEpoch(
+            tag, obs, labels, self._bias, n_measured=len(obs), n_nlos=int(np.sum(nlos & tracked))
+        )

@@ -44,7 +44,15 @@ FORMAT = "urbannav_gtsam.sim.lidar/1"
 SENSOR_FILE = "sensor.json"
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 # What reading a corrupt .npz can raise (NotImplementedError is a RuntimeError).
-_READ_ERRORS = (OSError, EOFError, ValueError, TypeError, KeyError, RuntimeError, zipfile.BadZipFile)
+_READ_ERRORS = (
+    OSError,
+    EOFError,
+    ValueError,
+    TypeError,
+    KeyError,
+    RuntimeError,
+    zipfile.BadZipFile,
+)
 _READ_ERRORS += (zlib.error, struct.error)
 
 
@@ -96,7 +104,9 @@ class Vlp16Model:
     def directions(self) -> np.ndarray:
         """(n_beams, n_az, 3) unit beam directions in the SENSOR frame (read-only)."""
         e, a = self.elevations_rad[:, None], self.azimuths_rad[None, :]
-        d = np.stack(np.broadcast_arrays(np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)), -1)
+        d = np.stack(
+            np.broadcast_arrays(np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)), -1
+        )
         d.flags.writeable = False
         return d
 
@@ -135,7 +145,9 @@ class ScanFileError(UrbanNavError):
 
 def _check_coords(name: str, a: np.ndarray) -> None:
     if not np.all(np.isfinite(a)) or (a.size and np.abs(a).max() > MAX_COORD_M):
-        raise ValueError(f"{name}: must be finite local ENU metres with |x| <= {MAX_COORD_M:g} (not ECEF)")
+        raise ValueError(
+            f"{name}: must be finite local ENU metres with |x| <= {MAX_COORD_M:g} (not ECEF)"
+        )
 
 
 class LidarSimulator:
@@ -187,7 +199,9 @@ class LidarSimulator:
                 self._scene.add_triangles(self._tensor(mv), self._tensor(mt.astype(np.uint32)))
         self._dirs = np.ascontiguousarray(model.directions.reshape(-1, 3), dtype=np.float32)
 
-    def scan(self, position_enu: np.ndarray, yaw_rad: float, rng: np.random.Generator) -> np.ndarray:
+    def scan(
+        self, position_enu: np.ndarray, yaw_rad: float, rng: np.random.Generator
+    ) -> np.ndarray:
         """(n_beams, n_az) float32 ranges [m] (0.0 = no return) from ``position_enu`` (3,) [m]
         with heading ``yaw_rad`` [rad, CCW from East]. Draws one noise sample per ray from ``rng``
         (none if ``range_noise_m == 0``)."""
@@ -196,7 +210,9 @@ class LidarSimulator:
             raise ValueError(f"position_enu: shape {p.shape}, expected (3,)")
         return self.scans(p[None], np.array([yaw_rad], dtype=np.float64), rng)[0]
 
-    def scans(self, positions_enu: np.ndarray, yaws_rad: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def scans(
+        self, positions_enu: np.ndarray, yaws_rad: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
         """(N, n_beams, n_az) float32 ranges [m] for (N,3) positions [m] and (N,) yaws [rad].
 
         Equal to N :meth:`scan` calls in order with the same ``rng``; rays are cast in batches of
@@ -226,7 +242,9 @@ class LidarSimulator:
             t_hit = self._scene.cast_rays(self._tensor(rays))["t_hit"].numpy()
             for j, r in enumerate(t_hit):
                 if m.range_noise_m > 0.0:
-                    r = r + np.float32(m.range_noise_m) * rng.standard_normal(n_rays, dtype=np.float32)
+                    r = r + np.float32(m.range_noise_m) * rng.standard_normal(
+                        n_rays, dtype=np.float32
+                    )
                 ok = np.isfinite(r) & (r >= m.min_range_m) & (r <= m.max_range_m)
                 flat[s + j, ok] = r[ok]
         return out
@@ -276,7 +294,11 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name, arr in arrays.items():
             info = zipfile.ZipInfo(name + ".npy", date_time=_ZIP_DATE)
-            info.compress_type, info.create_system, info.external_attr = zipfile.ZIP_DEFLATED, 3, 0o644 << 16
+            info.compress_type, info.create_system, info.external_attr = (
+                zipfile.ZIP_DEFLATED,
+                3,
+                0o644 << 16,
+            )
             body = io.BytesIO()
             np.lib.format.write_array(body, np.ascontiguousarray(arr), allow_pickle=False)
             zf.writestr(info, body.getvalue())
@@ -314,7 +336,10 @@ class ScanWriter:
         if r.shape != (n, model.n_beams, model.n_az):
             raise ValueError(f"ranges: shape {r.shape}, expected {(n, model.n_beams, model.n_az)}")
         if self._last is not None and n:
-            w_all, t_all = np.concatenate([[self._last[0]], w]), np.concatenate([[self._last[1]], t])
+            w_all, t_all = (
+                np.concatenate([[self._last[0]], w]),
+                np.concatenate([[self._last[1]], t]),
+            )
         else:
             w_all, t_all = w, t
         if (bad := _bad_time_index(w_all, t_all)) is not None:
@@ -387,7 +412,9 @@ def _npy_header(zf: zipfile.ZipFile, member: str) -> tuple[tuple[int, ...], np.d
         if version not in ((1, 0), (2, 0)):
             raise ValueError(f"{member}: unsupported .npy version {version}")
         read = (
-            np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
         )
         shape, fortran, dtype = read(fh)
         if fortran or math.prod(shape) * dtype.itemsize != info.file_size - fh.tell():
@@ -423,7 +450,9 @@ class SimScanReader:
         except (TypeError, ValueError) as exc:
             raise ScanFileError(f"{path}: bad model ({exc})") from exc
         files = meta["files"]
-        if not isinstance(files, list) or not all(isinstance(f, str) and Path(f).name == f for f in files):
+        if not isinstance(files, list) or not all(
+            isinstance(f, str) and Path(f).name == f for f in files
+        ):
             raise ScanFileError(f"{path}: 'files' must be a list of plain file names")
         self._files = [self.folder / f for f in files]
         counts, weeks, tows = [], [], []
@@ -433,7 +462,9 @@ class SimScanReader:
             weeks.append(a["week"])
             tows.append(a["tow"])
         if sum(counts) != meta["n_scans"]:
-            raise ScanFileError(f"{path}: n_scans {meta['n_scans']!r} but the chunks hold {sum(counts)}")
+            raise ScanFileError(
+                f"{path}: n_scans {meta['n_scans']!r} but the chunks hold {sum(counts)}"
+            )
         self._starts = np.concatenate([[0], np.cumsum(counts)]).astype(int)
         self._week = np.concatenate(weeks) if weeks else np.zeros(0, np.int32)
         self._tow = np.concatenate(tows) if tows else np.zeros(0)
@@ -469,7 +500,9 @@ class SimScanReader:
                     n = shape[0] if n is None and len(shape) == 1 else n
                     want = (np.dtype(tails[name][0]), (n, *tails[name][1]))
                     if (dtype, shape) != want or not n:
-                        raise ValueError(f"array {name!r} is {dtype}{shape}, expected {want[0]}{want[1]}")
+                        raise ValueError(
+                            f"array {name!r} is {dtype}{shape}, expected {want[0]}{want[1]}"
+                        )
                     arrays[name] = npz[name]
         except _READ_ERRORS as exc:
             raise ScanFileError(f"{path}: bad scan chunk ({exc})") from exc

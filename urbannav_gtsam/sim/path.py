@@ -72,8 +72,13 @@ class FlightPath:
     def truncated(self, duration_s: float) -> FlightPath:
         """The first ``duration_s`` seconds of the path."""
         keep = self.t_s <= self.t_s[0] + duration_s + 1e-9
-        return FlightPath(self.t_s[keep], self.pos_enu_m[keep], self.vel_enu_mps[keep], self.yaw_rad[keep],
-                          None if self.region is None else self.region[keep])
+        return FlightPath(
+            self.t_s[keep],
+            self.pos_enu_m[keep],
+            self.vel_enu_mps[keep],
+            self.yaw_rad[keep],
+            None if self.region is None else self.region[keep],
+        )
 
     def at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], velocity [m/s] and yaw [rad] interpolated at times ``t_s`` [s]."""
@@ -131,7 +136,9 @@ def designed_path(rate_hz: float = 10.0, smooth_sigma_s: float = 1.5) -> FlightP
     return _finish(t_out, pos, region)
 
 
-def path_from_file(path: Path, frame: LocalFrame, rate_hz: float = 10.0) -> tuple[FlightPath, GpsTime | None]:
+def path_from_file(
+    path: Path, frame: LocalFrame, rate_hz: float = 10.0
+) -> tuple[FlightPath, GpsTime | None]:
     """A flight path from a trajectory file, resampled at ``rate_hz``.
 
     Formats (by column count, see :func:`urbannav_gtsam.datasets.truth.read_truth`): CSV
@@ -147,7 +154,10 @@ def path_from_file(path: Path, frame: LocalFrame, rate_hz: float = 10.0) -> tupl
         truth = read_truth(path, origin_ecef_m=frame.origin_ecef_m, leap_s=0.0)
     except TruthError as exc:
         raise PathError(str(exc)) from exc
-    stamps = [float(tok[0]) * 604800.0 + float(tok[1]) if len(tok) in (5, 6) else float(tok[0]) for _, tok in rows]
+    stamps = [
+        float(tok[0]) * 604800.0 + float(tok[1]) if len(tok) in (5, 6) else float(tok[0])
+        for _, tok in rows
+    ]
     back = [i for i in range(1, len(stamps)) if stamps[i] <= stamps[i - 1]]
     if back:
         raise PathError(f"{path}:{rows[back[0]][0]}: time is not after the previous row's")

@@ -50,16 +50,22 @@ class ObsRecord:
     cn0_dbhz: float
 
 
-def write_nav(path: Path, ephs: Sequence[Ephemeris], iono_params: np.ndarray | None, first: GpsTime) -> Path:
+def write_nav(
+    path: Path, ephs: Sequence[Ephemeris], iono_params: np.ndarray | None, first: GpsTime
+) -> Path:
     """Write a mixed RINEX 3.04 navigation file (GPS LNAV, BeiDou D1, Galileo I/NAV records)."""
     date = gpst_datetime(first).strftime("%Y%m%d %H%M%S")
-    lines = [_label("     3.04           N: GNSS NAV DATA    M: MIXED", "RINEX VERSION / TYPE"),
-             _label(f"{'urbannav-gtsam':<20}{'simulator':<20}{date} GPS", "PGM / RUN BY / DATE"),
-             _label("SIMULATED ephemerides (urbannav_gtsam.sim.constellation)", "COMMENT")]
+    lines = [
+        _label("     3.04           N: GNSS NAV DATA    M: MIXED", "RINEX VERSION / TYPE"),
+        _label(f"{'urbannav-gtsam':<20}{'simulator':<20}{date} GPS", "PGM / RUN BY / DATE"),
+        _label("SIMULATED ephemerides (urbannav_gtsam.sim.constellation)", "COMMENT"),
+    ]
     if iono_params is not None:
         a, b = np.asarray(iono_params, float)[:4], np.asarray(iono_params, float)[4:8]
         for name, vals in (("GPSA", a), ("GPSB", b)):
-            lines.append(_label(f"{name} " + "".join(f"{v:12.4E}" for v in vals), "IONOSPHERIC CORR"))
+            lines.append(
+                _label(f"{name} " + "".join(f"{v:12.4E}" for v in vals), "IONOSPHERIC CORR")
+            )
     lines.append(_label(f"{LEAP_SECONDS:6d}", "LEAP SECONDS"))
     lines.append(_label("", "END OF HEADER"))
     for e in ephs:
@@ -69,8 +75,10 @@ def write_nav(path: Path, ephs: Sequence[Ephemeris], iono_params: np.ndarray | N
 
 def _nav_record(e: Ephemeris) -> list[str]:
     gps_week = e.week + (BDT_WEEK_OFFSET if e.system == "C" else 0)
-    toc = GPS_EPOCH + _dt.timedelta(weeks=gps_week, seconds=e.toe_s)  # calendar in the system's time
-    head = (f"{e.sat_id} {toc:%Y %m %d %H %M %S}" + _d19(e.af0) + _d19(e.af1) + _d19(e.af2) + "\n")
+    toc = GPS_EPOCH + _dt.timedelta(
+        weeks=gps_week, seconds=e.toe_s
+    )  # calendar in the system's time
+    head = f"{e.sat_id} {toc:%Y %m %d %H %M %S}" + _d19(e.af0) + _d19(e.af1) + _d19(e.af2) + "\n"
     ttm = e.toe_s - 3600.0 if e.toe_s >= 3600.0 else e.toe_s
     if e.system == "G":
         o6 = (0.0, 1.0, float(e.week), 0.0)  # IDOT, codes on L2, GPS week, L2 P flag
@@ -89,13 +97,21 @@ def _nav_record(e: Ephemeris) -> list[str]:
         (0.0, e.eccentricity, 0.0, e.sqrt_a),  # Cuc, e, Cus, sqrt(A)
         (e.toe_s, 0.0, e.omega0, 0.0),  # Toe, Cic, OMEGA0, Cis
         (e.i0, 0.0, e.omega, 0.0),  # i0, Crc, omega, OMEGA DOT
-        o6, o7, o8,
+        o6,
+        o7,
+        o8,
     ]
     return [head] + ["    " + "".join(_d19(v) for v in row) + "\n" for row in orbit]
 
 
-def write_obs(path: Path, epochs: Sequence[tuple[GpsTime, Sequence[ObsRecord]]], systems: Sequence[str],
-              approx_ecef_m: np.ndarray, interval_s: float, marker: str = "SIM") -> Path:
+def write_obs(
+    path: Path,
+    epochs: Sequence[tuple[GpsTime, Sequence[ObsRecord]]],
+    systems: Sequence[str],
+    approx_ecef_m: np.ndarray,
+    interval_s: float,
+    marker: str = "SIM",
+) -> Path:
     """Write a mixed RINEX 3.04 observation file; epoch time tags are GPST receiver times."""
     if not epochs:
         raise ValueError(f"{path}: no epochs to write")
@@ -104,7 +120,9 @@ def write_obs(path: Path, epochs: Sequence[tuple[GpsTime, Sequence[ObsRecord]]],
     x, y, z = (float(v) for v in approx_ecef_m)
     lines = [
         _label("     3.04           OBSERVATION DATA    M: MIXED", "RINEX VERSION / TYPE"),
-        _label(f"{'urbannav-gtsam':<20}{'simulator':<20}{t0:%Y%m%d %H%M%S} GPS", "PGM / RUN BY / DATE"),
+        _label(
+            f"{'urbannav-gtsam':<20}{'simulator':<20}{t0:%Y%m%d %H%M%S} GPS", "PGM / RUN BY / DATE"
+        ),
         _label("SIMULATED observations (urbannav_gtsam.sim)", "COMMENT"),
         _label(marker, "MARKER NAME"),
         _label(f"{'urbannav-gtsam':<20}{'simulator':<40}", "OBSERVER / AGENCY"),
@@ -118,17 +136,28 @@ def write_obs(path: Path, epochs: Sequence[tuple[GpsTime, Sequence[ObsRecord]]],
         lines.append(_label(f"{sys}  {len(codes):3d} " + " ".join(codes), "SYS / # / OBS TYPES"))
     lines.append(_label(f"{interval_s:10.3f}", "INTERVAL"))
     sec = t0.second + t0.microsecond * 1e-6
-    lines.append(_label(f"  {t0.year:4d}    {t0.month:2d}    {t0.day:2d}    {t0.hour:2d}    {t0.minute:2d}"
-                        f"{sec:13.7f}     GPS", "TIME OF FIRST OBS"))
+    lines.append(
+        _label(
+            f"  {t0.year:4d}    {t0.month:2d}    {t0.day:2d}    {t0.hour:2d}    {t0.minute:2d}"
+            f"{sec:13.7f}     GPS",
+            "TIME OF FIRST OBS",
+        )
+    )
     lines.append(_label("", "END OF HEADER"))
     order = {s: i for i, s in enumerate(systems)}
     for t, recs in epochs:
-        recs = sorted((r for r in recs if r.sat_id[0] in order), key=lambda r: (order[r.sat_id[0]], r.sat_id))
+        recs = sorted(
+            (r for r in recs if r.sat_id[0] in order), key=lambda r: (order[r.sat_id[0]], r.sat_id)
+        )
         dt = gpst_datetime(t)
         sec = dt.second + dt.microsecond * 1e-6
-        lines.append(f"> {dt.year:4d} {dt.month:02d} {dt.day:02d} {dt.hour:02d} {dt.minute:02d}{sec:11.7f}"
-                     f"  0{len(recs):3d}\n")
+        lines.append(
+            f"> {dt.year:4d} {dt.month:02d} {dt.day:02d} {dt.hour:02d} {dt.minute:02d}{sec:11.7f}"
+            f"  0{len(recs):3d}\n"
+        )
         for r in recs:
             ssi = max(1, min(9, int(r.cn0_dbhz // 6)))
-            lines.append(f"{r.sat_id}{r.pseudorange_m:14.3f} {ssi}{r.doppler_hz:14.3f} {ssi}{r.cn0_dbhz:14.3f}\n")
+            lines.append(
+                f"{r.sat_id}{r.pseudorange_m:14.3f} {ssi}{r.doppler_hz:14.3f} {ssi}{r.cn0_dbhz:14.3f}\n"
+            )
     return atomic_write_text(Path(path), "".join(lines))

@@ -60,7 +60,9 @@ log = logging.getLogger("urbannav_gtsam.sim")
 SCENARIO_FILE = "scenario.json"
 GENERATOR = "urbannav-gtsam simulator"
 #: Bumped when the simulator's output for a given seed changes (invalidates cached scenarios).
-SIM_VERSION = 3  # 2: facade recesses; 3: the return leg passes the canyon entrance again (loop closure)
+SIM_VERSION = (
+    3  # 2: facade recesses; 3: the return leg passes the canyon entrance again (loop closure)
+)
 UNIX_TO_GPS_EPOCH_S = 315964800.0
 LEAP_S = 18.0
 
@@ -78,7 +80,9 @@ class CompassSimSettings(BaseModel):
     rate_hz: float = Field(10.0, gt=0)
     noise_deg: float = Field(1.0, ge=0, description="white noise 1-sigma [deg]")
     bias0_deg: float = Field(1.0, ge=0, description="1-sigma initial bias [deg]")
-    bias_walk_deg_per_sqrt_s: float = Field(0.05, ge=0, description="bias random walk [deg/sqrt(s)]")
+    bias_walk_deg_per_sqrt_s: float = Field(
+        0.05, ge=0, description="bias random walk [deg/sqrt(s)]"
+    )
 
 
 class SimConfig(BaseModel):
@@ -86,10 +90,18 @@ class SimConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     seed: int = 0
-    duration_s: float | None = Field(None, gt=0, description="truncate the path to this many seconds")
-    start_week: int = Field(2400, ge=0, description="GPS week of the start (built-in constellation)")
-    start_tow_s: float = Field(266400.0, ge=0, lt=604800, description="GPS time of week of the start [s]")
-    ground_height_m: float = Field(DEFAULT_ORIGIN_LLA[2], description="ellipsoidal ground height of the origin [m]")
+    duration_s: float | None = Field(
+        None, gt=0, description="truncate the path to this many seconds"
+    )
+    start_week: int = Field(
+        2400, ge=0, description="GPS week of the start (built-in constellation)"
+    )
+    start_tow_s: float = Field(
+        266400.0, ge=0, lt=604800, description="GPS time of week of the start [s]"
+    )
+    ground_height_m: float = Field(
+        DEFAULT_ORIGIN_LLA[2], description="ellipsoidal ground height of the origin [m]"
+    )
     gnss: GnssSimConfig = Field(default_factory=GnssSimConfig)
     lidar: LidarSimSettings = Field(default_factory=LidarSimSettings)
     compass: CompassSimSettings = Field(default_factory=CompassSimSettings)
@@ -107,15 +119,24 @@ class SimSummary:
     mean_points_per_scan: float
     runtime_s: float
     files: list[str] = field(default_factory=list)
-    timings_s: dict[str, float] = field(default_factory=dict)  # per stage (never written to the files)
+    timings_s: dict[str, float] = field(
+        default_factory=dict
+    )  # per stage (never written to the files)
 
 
 def _rngs(seed: int) -> dict[str, np.random.Generator]:
     names = ("constellation", "gnss", "lidar", "compass")
-    return dict(zip(names, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(names)))))
+    return dict(
+        zip(
+            names,
+            (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(names))),
+        )
+    )
 
 
-def _city(city: Literal["procedural"] | Path, seed: int, ground_h: float, out: Path) -> tuple[Path, np.ndarray]:
+def _city(
+    city: Literal["procedural"] | Path, seed: int, ground_h: float, out: Path
+) -> tuple[Path, np.ndarray]:
     """Write or copy the building file into ``out/buildings``; returns (file, origin ECEF)."""
     bdir = out / "buildings"
     bdir.mkdir(parents=True, exist_ok=True)
@@ -127,7 +148,9 @@ def _city(city: Literal["procedural"] | Path, seed: int, ground_h: float, out: P
 
     src = Path(city)
     buildings = read_buildings(src)  # BuildingFileError names the file
-    cents = np.array([[b.footprint_lonlat.centroid.x, b.footprint_lonlat.centroid.y] for b in buildings])
+    cents = np.array(
+        [[b.footprint_lonlat.centroid.x, b.footprint_lonlat.centroid.y] for b in buildings]
+    )
     lon, lat = np.median(cents, axis=0)
     dst = bdir / src.name
     shutil.copyfile(src, dst)
@@ -138,19 +161,27 @@ def _check_path(fp: FlightPath, bmap, where: str) -> None:
     """The path must stay within the map's extent (+300 m) and outside buildings."""
     lo, hi = bmap.bounds_enu
     margin = 300.0
-    out = ((fp.pos_enu_m[:, 0] < lo[0] - margin) | (fp.pos_enu_m[:, 0] > hi[0] + margin)
-           | (fp.pos_enu_m[:, 1] < lo[1] - margin) | (fp.pos_enu_m[:, 1] > hi[1] + margin))
+    out = (
+        (fp.pos_enu_m[:, 0] < lo[0] - margin)
+        | (fp.pos_enu_m[:, 0] > hi[0] + margin)
+        | (fp.pos_enu_m[:, 1] < lo[1] - margin)
+        | (fp.pos_enu_m[:, 1] > hi[1] + margin)
+    )
     if np.any(out):
         k = int(np.flatnonzero(out)[0])
         e, n, _ = fp.pos_enu_m[k]
-        raise PathError(f"{where}: the path leaves the building map at t = {fp.t_s[k]:.1f} s (E {e:.0f} m, "
-                        f"N {n:.0f} m from the map origin; the map spans E {lo[0]:.0f}..{hi[0]:.0f}, "
-                        f"N {lo[1]:.0f}..{hi[1]:.0f} m)")
+        raise PathError(
+            f"{where}: the path leaves the building map at t = {fp.t_s[k]:.1f} s (E {e:.0f} m, "
+            f"N {n:.0f} m from the map origin; the map spans E {lo[0]:.0f}..{hi[0]:.0f}, "
+            f"N {lo[1]:.0f}..{hi[1]:.0f} m)"
+        )
     inside = bmap.inside(fp.pos_enu_m)
     if np.any(inside):
         k = int(np.flatnonzero(inside)[0])
-        raise PathError(f"{where}: the path enters a building at t = {fp.t_s[k]:.1f} s "
-                        f"(ENU {np.round(fp.pos_enu_m[k], 1).tolist()} m)")
+        raise PathError(
+            f"{where}: the path enters a building at t = {fp.t_s[k]:.1f} s "
+            f"(ENU {np.round(fp.pos_enu_m[k], 1).tolist()} m)"
+        )
     if np.any(fp.pos_enu_m[:, 2] < 1.0):
         k = int(np.flatnonzero(fp.pos_enu_m[:, 2] < 1.0)[0])
         raise PathError(f"{where}: the path is below 1 m above ground at t = {fp.t_s[k]:.1f} s")
@@ -164,24 +195,40 @@ def _start_time(orbits: SatelliteOrbits) -> GpsTime:
     return GpsTime(week, float(round(since - week * 604800)))
 
 
-def _write_truth(out: Path, fp: FlightPath, tags: list[GpsTime], t_s: np.ndarray, regions: np.ndarray,
-                 frame: LocalFrame, start: GpsTime, lidar_rate: float) -> None:
+def _write_truth(
+    out: Path,
+    fp: FlightPath,
+    tags: list[GpsTime],
+    t_s: np.ndarray,
+    regions: np.ndarray,
+    frame: LocalFrame,
+    start: GpsTime,
+    lidar_rate: float,
+) -> None:
     gdir = out / "groundtruth"
     gdir.mkdir(parents=True, exist_ok=True)
     pos, _, _ = fp.at(t_s)
     lla = ecef_to_lla(frame.to_ecef(pos))
-    lines = ["# SIMULATED truth (urbannav-gtsam simulator): week,tow [GPST s],lat_deg,lon_deg,h_m (ellipsoidal),region\n"]
+    lines = [
+        "# SIMULATED truth (urbannav-gtsam simulator): week,tow [GPST s],lat_deg,lon_deg,h_m (ellipsoidal),region\n"
+    ]
     for tag, (la, lo, h), reg in zip(tags, lla, regions):
-        lines.append(f"{tag.week},{tag.tow:.7f},{math.degrees(la):.9f},{math.degrees(lo):.9f},{h:.4f},{reg}\n")
+        lines.append(
+            f"{tag.week},{tag.tow:.7f},{math.degrees(la):.9f},{math.degrees(lo):.9f},{h:.4f},{reg}\n"
+        )
     atomic_write_text(gdir / "truth_llh.csv", "".join(lines))
     t_l = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / lidar_rate)
     p_l, _, yaw = fp.at(t_l)
     unix0 = (start.week * 604800.0 + start.tow) + UNIX_TO_GPS_EPOCH_S - LEAP_S
-    header = ("# SIMULATED truth: UNIX time [s], x y z [m] in ENU at the scenario origin, quaternion of the yaw "
-              "(body x = flight direction, z up)\n")
+    header = (
+        "# SIMULATED truth: UNIX time [s], x y z [m] in ENU at the scenario origin, quaternion of the yaw "
+        "(body x = flight direction, z up)\n"
+    )
     lines = [header]
     for tt, p, y in zip(t_l, p_l, yaw):
-        lines.append(f"{unix0 + tt:.4f} {p[0]:.4f} {p[1]:.4f} {p[2]:.4f} 0 0 {math.sin(y / 2):.8f} {math.cos(y / 2):.8f}\n")
+        lines.append(
+            f"{unix0 + tt:.4f} {p[0]:.4f} {p[1]:.4f} {p[2]:.4f} 0 0 {math.sin(y / 2):.8f} {math.cos(y / 2):.8f}\n"
+        )
     atomic_write_text(gdir / "truth_tum.txt", "".join(lines))
 
 
@@ -191,20 +238,27 @@ def _write_satellites(out: Path, epochs: list[SimEpoch]) -> None:
         for lab in ep.labels:
             ex = "" if not math.isfinite(lab.excess_m) else f"{lab.excess_m:.3f}"
             er = "" if not math.isfinite(lab.error_m) else f"{lab.error_m:.3f}"
-            lines.append(f"{ep.tag.week},{ep.tag.tow:.7f},{lab.sat_id},{lab.label},{int(lab.measured)},{ex},{er},"
-                         f"{lab.cn0_dbhz:.2f},{lab.elevation_deg:.3f},{lab.azimuth_deg:.3f}\n")
+            lines.append(
+                f"{ep.tag.week},{ep.tag.tow:.7f},{lab.sat_id},{lab.label},{int(lab.measured)},{ex},{er},"
+                f"{lab.cn0_dbhz:.2f},{lab.elevation_deg:.3f},{lab.azimuth_deg:.3f}\n"
+            )
     atomic_write_text(out / "groundtruth" / "satellites.csv", "".join(lines))
 
 
-def _write_compass(out: Path, fp: FlightPath, start: GpsTime, cfg: CompassSimSettings,
-                   rng: np.random.Generator) -> None:
+def _write_compass(
+    out: Path, fp: FlightPath, start: GpsTime, cfg: CompassSimSettings, rng: np.random.Generator
+) -> None:
     t = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / cfg.rate_hz)
     _, _, yaw = fp.at(t)
     heading = 90.0 - np.degrees(yaw)  # from north, clockwise
     dt = 1.0 / cfg.rate_hz
-    bias = rng.normal(0.0, cfg.bias0_deg) + np.cumsum(rng.normal(0.0, cfg.bias_walk_deg_per_sqrt_s * math.sqrt(dt), len(t)))
+    bias = rng.normal(0.0, cfg.bias0_deg) + np.cumsum(
+        rng.normal(0.0, cfg.bias_walk_deg_per_sqrt_s * math.sqrt(dt), len(t))
+    )
     meas = np.mod(heading + bias + rng.normal(0.0, cfg.noise_deg, len(t)), 360.0)
-    lines = ["# SIMULATED compass: week,tow [GPST s],heading_deg (from north, clockwise),sigma_deg\n"]
+    lines = [
+        "# SIMULATED compass: week,tow [GPST s],heading_deg (from north, clockwise),sigma_deg\n"
+    ]
     for tt, h in zip(t, meas):
         g = start.add(float(tt))
         lines.append(f"{g.week},{g.tow:.4f},{h:.3f},{cfg.noise_deg:.3f}\n")
@@ -251,9 +305,18 @@ def region_stats(epochs: list[SimEpoch], regions: np.ndarray) -> dict:
     return stats
 
 
-def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["procedural"] | Path = "procedural",
-             path: Path | None = None, nav: Path | Sequence[Path] | None = None, progress: bool = False,
-             name: str | None = None, force: bool = False, run_status: bool = False) -> SimSummary:
+def simulate(
+    out_dir: Path,
+    cfg: SimConfig | None = None,
+    *,
+    city: Literal["procedural"] | Path = "procedural",
+    path: Path | None = None,
+    nav: Path | Sequence[Path] | None = None,
+    progress: bool = False,
+    name: str | None = None,
+    force: bool = False,
+    run_status: bool = False,
+) -> SimSummary:
     """Simulate a scenario into ``out_dir`` (layout in the module docstring).
 
     ``city``: "procedural" or a building file (KML/GeoJSON/GeoPackage); ``path``: a trajectory file
@@ -272,7 +335,9 @@ def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["proc
 
     out = Path(out_dir)
     if city != "procedural" and path is None:
-        raise PathError(f"{city}: a building file needs --path (the designed path fits only the procedural city)")
+        raise PathError(
+            f"{city}: a building file needs --path (the designed path fits only the procedural city)"
+        )
     claim_output_folder(out, "simulate", force=force)
     if not run_status:
         return _simulate(out, cfg, city, path, nav, progress, name)
@@ -280,16 +345,24 @@ def simulate(out_dir: Path, cfg: SimConfig | None = None, *, city: Literal["proc
     try:
         summary = _simulate(out, cfg, city, path, nav, progress, name)
     except KeyboardInterrupt:
-        write_run_status(out / "run.json", "interrupted", error="interrupted: the dataset is incomplete")
+        write_run_status(
+            out / "run.json", "interrupted", error="interrupted: the dataset is incomplete"
+        )
         raise
     except BaseException as exc:
-        write_run_status(out / "run.json", "failed", error=str(exc)[:2000], error_type=type(exc).__name__)
+        write_run_status(
+            out / "run.json", "failed", error=str(exc)[:2000], error_type=type(exc).__name__
+        )
         raise
-    write_run_status(out / "run.json", "complete", seed=(cfg or SimConfig()).seed, epochs=summary.epochs)
+    write_run_status(
+        out / "run.json", "complete", seed=(cfg or SimConfig()).seed, epochs=summary.epochs
+    )
     return summary
 
 
-def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool, name: str | None) -> SimSummary:
+def _simulate(
+    out: Path, cfg: SimConfig | None, city, path, nav, progress: bool, name: str | None
+) -> SimSummary:
     """The simulation into a claimed folder (see :func:`simulate`)."""
     from urbannav_gtsam.maps import BuildingMap
     from urbannav_gtsam.output_folder import record_files
@@ -301,8 +374,9 @@ def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool,
     bfile, origin = _city(city, cfg.seed, cfg.ground_height_m, out)
     record_files(out, "simulate", [bfile])
     frame = LocalFrame(origin)
-    bmap = BuildingMap.from_file(bfile, origin, ground_height_m=cfg.ground_height_m, crop_radius_m=None,
-                                 use_cache=False)
+    bmap = BuildingMap.from_file(
+        bfile, origin, ground_height_m=cfg.ground_height_m, crop_radius_m=None, use_cache=False
+    )
     if path is None:
         fp, path_start = designed_path(cfg.lidar.rate_hz), None
     else:
@@ -318,9 +392,13 @@ def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool,
         start = path_start or GpsTime(cfg.start_week, cfg.start_tow_s)
         end = start.add(fp.duration_s)
         if start.week != end.week:
-            raise SimulationError(f"the scenario {start} .. {end} crosses a GPS week boundary; start earlier")
+            raise SimulationError(
+                f"the scenario {start} .. {end} crosses a GPS week boundary; start earlier"
+            )
         sats = nominal_constellation(cfg.gnss.systems, rngs["constellation"])
-        nav_path = write_nav(gdir / "sim.nav", ephemerides(sats, start, end), KLOBUCHAR_DEFAULT, start)
+        nav_path = write_nav(
+            gdir / "sim.nav", ephemerides(sats, start, end), KLOBUCHAR_DEFAULT, start
+        )
         orbits = SatelliteOrbits([nav_path], cfg.gnss.systems)
     else:
         navs = [Path(nav)] if isinstance(nav, (str, Path)) else [Path(p) for p in nav]
@@ -336,10 +414,14 @@ def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool,
     for when in (start, start.add(fp.duration_s)):
         usable = orbits.usable_at(when)
         if len(usable) < 4:
-            raise SimulationError(f"{where}: only {len(usable)} satellites of {cfg.gnss.systems} have a "
-                                  f"healthy ephemeris at GPS week {when.week}, {when.tow:.0f} s (need 4)")
+            raise SimulationError(
+                f"{where}: only {len(usable)} satellites of {cfg.gnss.systems} have a "
+                f"healthy ephemeris at GPS week {when.week}, {when.tow:.0f} s (need 4)"
+            )
     iono = orbits.iono_params()
-    sim = GnssSimulator(cfg.gnss, orbits, bmap, frame, iono if iono is not None else KLOBUCHAR_DEFAULT, rngs["gnss"])
+    sim = GnssSimulator(
+        cfg.gnss, orbits, bmap, frame, iono if iono is not None else KLOBUCHAR_DEFAULT, rngs["gnss"]
+    )
 
     timings = {"setup": time.perf_counter() - t_wall}
     t_stage = time.perf_counter()
@@ -352,7 +434,13 @@ def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool,
             log.info("GNSS epoch %d / %d", k, len(t_s))
     regions = fp.region_at(t_s) if fp.region is not None else _geometric_regions(epochs)
     obs_epochs = [(ep.tag, ep.observations) for ep in epochs if ep.observations]
-    write_obs(gdir / "sim.obs", obs_epochs, cfg.gnss.systems, frame.to_ecef(pos[0]), 1.0 / cfg.gnss.rate_hz)
+    write_obs(
+        gdir / "sim.obs",
+        obs_epochs,
+        cfg.gnss.systems,
+        frame.to_ecef(pos[0]),
+        1.0 / cfg.gnss.rate_hz,
+    )
     tags = [ep.tag for ep in epochs]
     _write_truth(out, fp, tags, t_s, regions, frame, start, cfg.lidar.rate_hz)
     _write_satellites(out, epochs)
@@ -365,8 +453,11 @@ def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool,
         n_scans, mean_pts = len(points), float(np.mean(points)) if len(points) else 0.0
         scan_regions = fp.region_at(t_scan) if fp.region is not None else None
         if scan_regions is not None:
-            lidar_regions = {reg: round(float(np.mean(points[scan_regions == reg])), 1)
-                             for reg in (FRIENDLY, CHALLENGED, DENIED) if np.any(scan_regions == reg)}
+            lidar_regions = {
+                reg: round(float(np.mean(points[scan_regions == reg])), 1)
+                for reg in (FRIENDLY, CHALLENGED, DENIED)
+                if np.any(scan_regions == reg)
+            }
     timings["lidar"] = time.perf_counter() - t_stage
     stats = region_stats(epochs, regions)
     meta = {
@@ -385,27 +476,47 @@ def _simulate(out: Path, cfg: SimConfig | None, city, path, nav, progress: bool,
         "duration_s": fp.duration_s,
         "gnss_epochs": len(epochs),
         "regions": stats,
-        "lidar": {"scans": n_scans, "mean_points_per_scan": round(mean_pts, 1),
-                  "mean_points_per_scan_by_region": lidar_regions},
-        "modelled": ["broadcast orbits and clocks (RTKLIB)", "Klobuchar and Saastamoinen delays with residuals",
-                     "single-bounce specular NLOS", "LOS code multipath (narrow-correlator DLL)",
-                     "receiver clock random walk", "C/N0 by elevation, fading and reflection loss",
-                     "VLP-16 ray casting (level sensor)", "compass noise and bias"],
-        "not_modelled": ["diffraction", "ground and multi-bounce reflections", "carrier phase",
-                         "UAV attitude other than yaw", "antenna pattern", "satellite signal outages"],
+        "lidar": {
+            "scans": n_scans,
+            "mean_points_per_scan": round(mean_pts, 1),
+            "mean_points_per_scan_by_region": lidar_regions,
+        },
+        "modelled": [
+            "broadcast orbits and clocks (RTKLIB)",
+            "Klobuchar and Saastamoinen delays with residuals",
+            "single-bounce specular NLOS",
+            "LOS code multipath (narrow-correlator DLL)",
+            "receiver clock random walk",
+            "C/N0 by elevation, fading and reflection loss",
+            "VLP-16 ray casting (level sensor)",
+            "compass noise and bias",
+        ],
+        "not_modelled": [
+            "diffraction",
+            "ground and multi-bounce reflections",
+            "carrier phase",
+            "UAV attitude other than yaw",
+            "antenna pattern",
+            "satellite signal outages",
+        ],
     }
     atomic_write_text(out / SCENARIO_FILE, json.dumps(meta, indent=2, sort_keys=True) + "\n")
     runtime = time.perf_counter() - t_wall
     files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
-    return SimSummary(out, len(epochs), fp.duration_s, stats, n_scans, mean_pts, runtime, files, timings)
+    return SimSummary(
+        out, len(epochs), fp.duration_s, stats, n_scans, mean_pts, runtime, files, timings
+    )
 
 
-def _simulate_lidar(out: Path, fp: FlightPath, start: GpsTime, bmap, cfg: LidarSimSettings,
-                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _simulate_lidar(
+    out: Path, fp: FlightPath, start: GpsTime, bmap, cfg: LidarSimSettings, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast and store the scans; returns the scan times [s from the start] and points per scan."""
     from urbannav_gtsam.sim.lidar import LidarSimulator, ScanWriter, Vlp16Model
 
-    model = Vlp16Model(range_noise_m=cfg.range_noise_m, max_range_m=cfg.max_range_m, rate_hz=cfg.rate_hz)
+    model = Vlp16Model(
+        range_noise_m=cfg.range_noise_m, max_range_m=cfg.max_range_m, rate_hz=cfg.rate_hz
+    )
     lsim = LidarSimulator(bmap.vertices, bmap.triangles, 0.0, model)
     t = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / cfg.rate_hz)
     pos, _, yaw = fp.at(t)
@@ -430,7 +541,9 @@ def default_scenario_dir() -> Path:
 
     root = os.environ.get("URBANNAV_CACHE")
     base = Path(root).expanduser() if root else Path.home() / ".cache" / "urbannav_gtsam"
-    key = hashlib.sha256(json.dumps(SimConfig().model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:10]
+    key = hashlib.sha256(
+        json.dumps(SimConfig().model_dump(mode="json"), sort_keys=True).encode()
+    ).hexdigest()[:10]
     return base / "scenarios" / f"default-v{SIM_VERSION}-{key}"
 
 

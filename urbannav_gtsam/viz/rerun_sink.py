@@ -84,7 +84,9 @@ LIGHT_CYAN = (150, 235, 255)  # LiDAR scan
 WALL_ORANGE = (255, 120, 20)  # fitted wall points
 MAGENTA = (255, 0, 255)  # the accepted map match
 # particle weight colormap, dark to bright (plasma-like anchors)
-WEIGHT_COLOURS = np.array([(13, 8, 135), (126, 3, 168), (204, 71, 120), (248, 149, 64), (240, 249, 33)], float)
+WEIGHT_COLOURS = np.array(
+    [(13, 8, 135), (126, 3, 168), (204, 71, 120), (248, 149, 64), (240, 249, 33)], float
+)
 SCAN_MAX_POINTS = 2500  # scan points shown per epoch (a stride keeps the cost low)
 WALL_MAX_POINTS = 4000
 PARTICLE_MAX = 2000  # heaviest particles shown per epoch
@@ -178,8 +180,13 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout_s: float = 10.0) -> None:
     import time
 
     try:
-        subprocess.Popen(viewer_command(port), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL, start_new_session=True)
+        subprocess.Popen(
+            viewer_command(port),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
     except OSError as exc:
         raise RerunViewerError(f"spawning the Rerun viewer failed: {exc}") from exc
     deadline = time.monotonic() + timeout_s
@@ -187,7 +194,9 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout_s: float = 10.0) -> None:
         if _listening("127.0.0.1", port, timeout_s=0.2):
             return
         time.sleep(0.1)
-    raise RerunViewerError(f"the spawned Rerun viewer is not listening on 127.0.0.1:{port} after {timeout_s:.0f} s")
+    raise RerunViewerError(
+        f"the spawned Rerun viewer is not listening on 127.0.0.1:{port} after {timeout_s:.0f} s"
+    )
 
 
 class RerunSink:
@@ -209,8 +218,14 @@ class RerunSink:
     # wait a whole switch interval (5 ms) to get it back.
     FLUSH_INTERVAL_S = 1.0
 
-    def __init__(self, save_path: Path | None = None, spawn: bool = False, connect: str | None = None,
-                 sat_ray_length_m: float = 60.0, pointcloud_map: bool = True) -> None:
+    def __init__(
+        self,
+        save_path: Path | None = None,
+        spawn: bool = False,
+        connect: str | None = None,
+        sat_ray_length_m: float = 60.0,
+        pointcloud_map: bool = True,
+    ) -> None:
         self.save_path = None if save_path is None else Path(save_path)
         self.spawn = bool(spawn)
         self.connect = connect
@@ -227,7 +242,9 @@ class RerunSink:
         self._n_track = 0
         self._last_send_s = 0.0
         self._scans = None  # the dataset's raw LiDAR scans (for the point-cloud map), if any
-        self._lidar_seen = False  # a LidarView arrived: from then on every epoch logs the LiDAR entities
+        self._lidar_seen = (
+            False  # a LidarView arrived: from then on every epoch logs the LiDAR entities
+        )
         self._wall_plot_named = False
         self._reset_scene_buffer()
         self._reset_lidar_buffer()
@@ -263,10 +280,16 @@ class RerunSink:
             return rr.GrpcSink(url)
         if self.connect is not None:
             raise RerunViewerError(f"no Rerun viewer is listening at {url}")
-        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise RerunViewerError("cannot spawn the Rerun viewer: no display (neither DISPLAY nor WAYLAND_DISPLAY is set)")
+        if sys.platform.startswith("linux") and not (
+            os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        ):
+            raise RerunViewerError(
+                "cannot spawn the Rerun viewer: no display (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+            )
         if shutil.which("rerun") is None:
-            raise RerunViewerError("cannot spawn the Rerun viewer: the `rerun` executable is not on PATH")
+            raise RerunViewerError(
+                "cannot spawn the Rerun viewer: the `rerun` executable is not on PATH"
+            )
         spawn_viewer()
         return rr.GrpcSink(DEFAULT_URL)
 
@@ -279,17 +302,28 @@ class RerunSink:
                 sinks.append(self._open_live())
                 self.live = True
             except RerunViewerError as exc:
-                alt = (f"recording to {self.save_path} only" if self.save_path is not None
-                       else "nothing will be shown")
-                log.warning("%s; %s. Start a viewer yourself with `rerun` (a running viewer on port %d is "
-                            "connected to automatically), or record to a file with --rerun-save FILE.rrd and "
-                            "open it with `rerun FILE.rrd`", exc, alt, DEFAULT_PORT)
+                alt = (
+                    f"recording to {self.save_path} only"
+                    if self.save_path is not None
+                    else "nothing will be shown"
+                )
+                log.warning(
+                    "%s; %s. Start a viewer yourself with `rerun` (a running viewer on port %d is "
+                    "connected to automatically), or record to a file with --rerun-save FILE.rrd and "
+                    "open it with `rerun FILE.rrd`",
+                    exc,
+                    alt,
+                    DEFAULT_PORT,
+                )
         if self.save_path is not None:
             self.save_path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(self.save_path)))
         if not sinks:
             return  # nothing to log to: stay disabled (a bare stream would buffer everything)
-        rec.set_sinks(*sinks, default_blueprint=self._blueprint(lidar=getattr(replay, "lidar", None) is not None))
+        rec.set_sinks(
+            *sinks,
+            default_blueprint=self._blueprint(lidar=getattr(replay, "lidar", None) is not None),
+        )
         rec.send_recording_name(f"{ds.name} / {replay.cfg.name}")
         self._rec = rec
         self._last_send_s = time.perf_counter()
@@ -304,21 +338,40 @@ class RerunSink:
         # else: at the first estimate
         self._truth = ds.truth if (ds.truth is not None and len(ds.truth)) else None
         self._max_gap_s = float(getattr(replay.cfg.dataset, "max_gap_s", 5.0))
-        self._scans = getattr(getattr(replay, "lidar", None), "scans", None) or getattr(ds, "lidar_scans", None)
+        self._scans = getattr(getattr(replay, "lidar", None), "scans", None) or getattr(
+            ds, "lidar_scans", None
+        )
 
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if bmap is not None and len(getattr(bmap, "triangles", ())):
-            rec.log("world/buildings", rr.Mesh3D(vertex_positions=bmap.vertices, triangle_indices=bmap.triangles,
-                                                 vertex_normals=_vertex_normals(bmap.vertices, bmap.triangles),
-                                                 albedo_factor=GREY), static=True)
+            rec.log(
+                "world/buildings",
+                rr.Mesh3D(
+                    vertex_positions=bmap.vertices,
+                    triangle_indices=bmap.triangles,
+                    vertex_normals=_vertex_normals(bmap.vertices, bmap.triangles),
+                    albedo_factor=GREY,
+                ),
+                static=True,
+            )
         if self._truth is not None and self._frame is not None:
             enu = self._frame.to_enu(self._truth.pos_ecef_m)
             t = np.array([tt.total_seconds for tt in self._truth.times])
-            rec.log("world/truth", rr.LineStrips3D(_split_at_gaps(t, enu, max(self._max_gap_s, 1.5)), colors=GREEN,
-                                                   radii=0.25, labels="truth"), static=True)
+            rec.log(
+                "world/truth",
+                rr.LineStrips3D(
+                    _split_at_gaps(t, enu, max(self._max_gap_s, 1.5)),
+                    colors=GREEN,
+                    radii=0.25,
+                    labels="truth",
+                ),
+                static=True,
+            )
         for path, name in zip(PLOTS, PLOT_NAMES):
             rec.log(path, rr.SeriesLines(names=name), static=True)
-        rec.log("world/receiver/satellites", rr.LineStrips3D.from_fields(show_labels=False), static=True)  # ids on hover
+        rec.log(
+            "world/receiver/satellites", rr.LineStrips3D.from_fields(show_labels=False), static=True
+        )  # ids on hover
 
     @staticmethod
     def _blueprint(lidar: bool = False) -> rrb.Blueprint:
@@ -398,7 +451,9 @@ class RerunSink:
         self._s_k.append(k)
         self._s_p.append(p)
         spp = getattr(record, "spp_ecef_m", None)
-        self._s_spp.append(frame.to_enu(np.asarray(spp, float)) if spp is not None else np.full(3, np.nan))
+        self._s_spp.append(
+            frame.to_enu(np.asarray(spp, float)) if spp is not None else np.full(3, np.nan)
+        )
         self._s_sig.append(np.asarray(est.sigma_enu_m, float))
         self._s_nrays.append(len(rays))
         self._s_rays.append(rays)
@@ -431,7 +486,9 @@ class RerunSink:
         if not self._lidar_seen:
             self._lidar_seen = True
             for path, (colour, radius) in LIDAR_STYLE.items():
-                self._rec.log(path, rr.Points3D.from_fields(colors=colour, radii=radius), static=True)
+                self._rec.log(
+                    path, rr.Points3D.from_fields(colors=colour, radii=radius), static=True
+                )
         empty = np.zeros((0, 3), np.float32)
         scan = walls = parts = best = empty
         pw = np.zeros(0, np.float32)
@@ -484,7 +541,9 @@ class RerunSink:
             keep = np.argpartition(w, len(w) - PARTICLE_MAX)[-PARTICLE_MAX:]
             a, w = a[keep], w[keep]
         top = float(w.max()) if len(w) else 0.0
-        return a + np.asarray(base, np.float32), (w / top if top > 0.0 else np.ones(len(w), np.float32))
+        return a + np.asarray(base, np.float32), (
+            w / top if top > 0.0 else np.ones(len(w), np.float32)
+        )
 
     def _send_lidar(self) -> None:
         """The buffered LiDAR point sets, one ``send_columns`` per entity (partitioned per epoch)."""
@@ -492,14 +551,28 @@ class RerunSink:
             return
         rec = self._rec
         idx = self._index(np.asarray(self._l_t), np.asarray(self._l_k, np.int64))
-        for path, parts in (("world/lidar/scan", self._l_scan), ("world/lidar/walls", self._l_walls),
-                            ("world/lidar/match", self._l_best)):
-            rec.send_columns(path, indexes=idx, columns=rr.Points3D.columns(
-                positions=np.concatenate(parts)).partition([len(x) for x in parts]))
+        for path, parts in (
+            ("world/lidar/scan", self._l_scan),
+            ("world/lidar/walls", self._l_walls),
+            ("world/lidar/match", self._l_best),
+        ):
+            rec.send_columns(
+                path,
+                indexes=idx,
+                columns=rr.Points3D.columns(positions=np.concatenate(parts)).partition(
+                    [len(x) for x in parts]
+                ),
+            )
         w = np.concatenate(self._l_pw)
-        rec.send_columns("world/lidar/particles", indexes=idx, columns=rr.Points3D.columns(
-            positions=np.concatenate(self._l_part), colors=_weight_colours(w),
-            radii=(0.15 + 0.45 * w).astype(np.float32)).partition([len(x) for x in self._l_part]))
+        rec.send_columns(
+            "world/lidar/particles",
+            indexes=idx,
+            columns=rr.Points3D.columns(
+                positions=np.concatenate(self._l_part),
+                colors=_weight_colours(w),
+                radii=(0.15 + 0.45 * w).astype(np.float32),
+            ).partition([len(x) for x in self._l_part]),
+        )
         self._reset_lidar_buffer()
 
     @staticmethod
@@ -515,31 +588,56 @@ class RerunSink:
         t, k = np.asarray(self._s_t), np.asarray(self._s_k, np.int64)
         n = len(k)
         p = np.asarray(self._s_p)
-        rec.send_columns("world/receiver", indexes=self._index(t, k),
-                         columns=rr.Points3D.columns(positions=p, colors=np.tile(WHITE, (n, 1)), radii=np.full(n, 0.8)))
+        rec.send_columns(
+            "world/receiver",
+            indexes=self._index(t, k),
+            columns=rr.Points3D.columns(
+                positions=p, colors=np.tile(WHITE, (n, 1)), radii=np.full(n, 0.8)
+            ),
+        )
         spp = np.asarray(self._s_spp).reshape(-1, 3)
         has = np.all(np.isfinite(spp), axis=1)
         if np.any(has):
             m = int(has.sum())
-            rec.send_columns("world/gnss_only", indexes=self._index(t[has], k[has]),
-                             columns=rr.Points3D.columns(positions=spp[has], colors=np.tile(PINK, (m, 1)),
-                                                         radii=np.full(m, 0.6)))
+            rec.send_columns(
+                "world/gnss_only",
+                indexes=self._index(t[has], k[has]),
+                columns=rr.Points3D.columns(
+                    positions=spp[has], colors=np.tile(PINK, (m, 1)), radii=np.full(m, 0.6)
+                ),
+            )
         sig = np.asarray(self._s_sig)
         ok = np.all(np.isfinite(sig), axis=1)
         if np.any(ok):
             m = int(ok.sum())
-            rec.send_columns("world/receiver/sigma", indexes=self._index(t[ok], k[ok]),
-                             columns=rr.Ellipsoids3D.columns(centers=p[ok], half_sizes=sig[ok], colors=np.tile(WHITE, (m, 1)),
-                                                             line_radii=np.full(m, 0.05)))
+            rec.send_columns(
+                "world/receiver/sigma",
+                indexes=self._index(t[ok], k[ok]),
+                columns=rr.Ellipsoids3D.columns(
+                    centers=p[ok],
+                    half_sizes=sig[ok],
+                    colors=np.tile(WHITE, (m, 1)),
+                    line_radii=np.full(m, 0.05),
+                ),
+            )
         nrays = np.asarray(self._s_nrays, np.int64)
         rays = np.concatenate(self._s_rays)
-        rec.send_columns("world/receiver/satellites", indexes=self._index(t, k),
-                         columns=rr.LineStrips3D.columns(strips=rays, colors=np.concatenate(self._s_cols),
-                                                         labels=np.concatenate(self._s_ids),
-                                                         radii=np.full(len(rays), 0.1, np.float32)).partition(nrays))
+        rec.send_columns(
+            "world/receiver/satellites",
+            indexes=self._index(t, k),
+            columns=rr.LineStrips3D.columns(
+                strips=rays,
+                colors=np.concatenate(self._s_cols),
+                labels=np.concatenate(self._s_ids),
+                radii=np.full(len(rays), 0.1, np.float32),
+            ).partition(nrays),
+        )
         rec.set_time("gps_time", duration=float(t[-1]))
         rec.set_time("epoch", sequence=int(k[-1]))
-        rec.log("world/online", rr.LineStrips3D([self._track[: self._n_track]], colors=YELLOW, radii=0.15))
+        rec.log(
+            "world/online",
+            rr.LineStrips3D([self._track[: self._n_track]], colors=YELLOW, radii=0.15),
+        )
         self._reset_scene_buffer()
         self._send_lidar()
 
@@ -570,8 +668,11 @@ class RerunSink:
             series["plots/error_2d_m"] = (np.isfinite(err), err)
         for path, (ok, values) in series.items():
             if np.any(ok):
-                self._rec.send_columns(path, indexes=self._index(t[ok], k[ok]),
-                                       columns=rr.Scalars.columns(scalars=values[ok]))
+                self._rec.send_columns(
+                    path,
+                    indexes=self._index(t[ok], k[ok]),
+                    columns=rr.Scalars.columns(scalars=values[ok]),
+                )
         self._reset_plot_buffer()
 
     # ------------------------------------------------------------------ finish
@@ -583,13 +684,21 @@ class RerunSink:
         if est and self._frame is not None:
             enu = self._frame.to_enu(np.array([e.pos_ecef_m for e in est]))
             t = np.array([e.time.total_seconds for e in est])
-            rec.log("world/smoothed", rr.LineStrips3D(_split_at_gaps(t, enu, self._max_gap_s), colors=TRACK_BLUE,
-                                                      radii=0.2, labels="final trajectory"), static=True)
+            rec.log(
+                "world/smoothed",
+                rr.LineStrips3D(
+                    _split_at_gaps(t, enu, self._max_gap_s),
+                    colors=TRACK_BLUE,
+                    radii=0.2,
+                    labels="final trajectory",
+                ),
+                static=True,
+            )
         if self.pointcloud_map:
             self._log_pointcloud_map(result)
         try:
             rec.flush(timeout_sec=30.0)
-        except Exception as exc:  # noqa: BLE001 - a viewer that went away must not fail the replay
+        except Exception as exc:
             log.warning("flushing the Rerun recording failed: %s", exc)
         rec.disconnect()  # closes the file (writes its footer) and the viewer connection
         self._rec = None
@@ -601,9 +710,16 @@ class RerunSink:
         is a warning, never an error of the replay."""
         li = getattr(result, "lidar", None)
         estimates = list(getattr(result, "estimates", None) or [])
-        missing = [what for what, ok in (("LiDAR inputs", li is not None), ("raw scans", self._scans is not None),
-                                         ("estimates", bool(estimates)), ("frame", self._frame is not None))
-                   if not ok]
+        missing = [
+            what
+            for what, ok in (
+                ("LiDAR inputs", li is not None),
+                ("raw scans", self._scans is not None),
+                ("estimates", bool(estimates)),
+                ("frame", self._frame is not None),
+            )
+            if not ok
+        ]
         if missing:
             log.debug("no point-cloud map in the Rerun recording: no %s", ", ".join(missing))
             return
@@ -616,17 +732,32 @@ class RerunSink:
 
             kfs = getattr(result, "keyframes", None)
             if kfs is not None and len(kfs):  # the replay's keyframes: no second read of the scans
-                pts = build_map_from_keyframes(kfs, estimates, self._frame.origin_ecef_m, voxel_m=MAP_VOXEL_M)
+                pts = build_map_from_keyframes(
+                    kfs, estimates, self._frame.origin_ecef_m, voxel_m=MAP_VOXEL_M
+                )
             else:
-                heading = getattr(li.compass, "compass", li.compass)  # the raw compass: queried out of order
-                pts = build_map(open_scan_source(Path(self._scans)), estimates, heading, self._frame.origin_ecef_m,
-                                mount_yaw_rad=float(getattr(li, "mount_yaw_rad", 0.0)), voxel_m=MAP_VOXEL_M)
+                heading = getattr(
+                    li.compass, "compass", li.compass
+                )  # the raw compass: queried out of order
+                pts = build_map(
+                    open_scan_source(Path(self._scans)),
+                    estimates,
+                    heading,
+                    self._frame.origin_ecef_m,
+                    mount_yaw_rad=float(getattr(li, "mount_yaw_rad", 0.0)),
+                    voxel_m=MAP_VOXEL_M,
+                )
             pts = np.asarray(pts, np.float32).reshape(-1, 3)
             pts = pts[np.isfinite(pts).all(axis=1)]
             if len(pts) == 0:
-                log.debug("no point-cloud map in the Rerun recording: no scan inside the trajectory")
+                log.debug(
+                    "no point-cloud map in the Rerun recording: no scan inside the trajectory"
+                )
                 return
-            self._rec.log("world/pointcloud_map", rr.Points3D(pts, colors=_height_colours(pts[:, 2]), radii=0.12),
-                          static=True)
-        except Exception as exc:  # noqa: BLE001 - the map is an extra: it must not fail the replay
+            self._rec.log(
+                "world/pointcloud_map",
+                rr.Points3D(pts, colors=_height_colours(pts[:, 2]), radii=0.12),
+                static=True,
+            )
+        except Exception as exc:
             log.warning("point-cloud map not logged to Rerun: %s", exc)
