@@ -16,7 +16,7 @@ gnss:
 nlos:
   enabled: true
   buildings: null            # the dataset's own building model (buildings/*.kml)
-  height_offset_m: -3.0      # TST KML heights are HK mean sea level; -3 m maximises the LOS/NLOS C/N0 gap (scripts/check_nlos_cn0.py)
+  height_offset_m: null       # the dataset's datum relation (TST: HK MSL -> WGS84, the cited EGM2008 geoid undulation)
   coverage_radius_m: 60.0
   policy: exclude
   nlos_sigma_scale: 5.0

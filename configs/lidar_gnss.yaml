@@ -1,9 +1,10 @@
 # GNSS factor graph (as gnss_fgo) plus LiDAR odometry between the GNSS epochs: each 1 s
 # odometry step, rotated to ENU with the heading and to ECEF, is a BetweenFactorPoint3.
 # On the UrbanNav TST drive the odometry is the real SiMpLE estimate from the drive's own
-# scans; the drive recorded no compass, so the heading is SIMULATED from the truth orientation
-# plus 1 deg noise and a slow random-walk bias (stated in the log and the reports). On a
-# simulated scenario the odometry is KISS-ICP on its VLP-16 scans and the heading its compass;
+# scans, its time offset estimated before the replay from the data (odometry speed against the
+# GNSS Doppler speed); the drive recorded no compass, so the heading is the odometry's own yaw
+# aligned online to GNSS (clean fixes and the Doppler direction of travel): no truth in the loop.
+# On a simulated scenario the odometry is KISS-ICP on its VLP-16 scans and the heading its compass;
 # through GNSS gaps the graph carries on with odometry-only epochs.
 method: fgo
 gnss:
@@ -16,10 +17,10 @@ gnss:
 lidar:
   enabled: true
   odometry: auto             # precomputed poses if the dataset has them, else KISS-ICP on its scans
-  compass: auto              # the dataset's compass, else simulated from the truth (TST)
+  compass: auto              # the dataset's compass, else the odometry yaw aligned online to GNSS (TST); never the truth
   compass_noise_deg: 1.0
   compass_bias_walk_deg_per_sqrt_s: 0.05
-  mount_yaw_deg: null        # the dataset's (TST +1 deg, measured against the truth; simulator 0)
+  mount_yaw_deg: null        # the dataset's (simulator 0), else the calibration pass (TST: from the odometry)
   sigma_m: 0.05              # per-step floor [m]
   sigma_fraction: 0.02       # + 2% of the step's path (about 1 deg of heading)
   vertical_sigma_m: 0.2       # precomputed odometry; KISS-ICP steps use lidar.icp.vertical_sigma_m (3 m)

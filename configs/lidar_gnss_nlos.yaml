@@ -13,17 +13,17 @@ gnss:
 lidar:
   enabled: true
   odometry: auto             # precomputed poses if the dataset has them, else KISS-ICP on its scans
-  compass: auto              # the dataset's compass, else simulated from the truth (TST)
+  compass: auto              # the dataset's compass, else the odometry yaw aligned online to GNSS (TST); never the truth
   compass_noise_deg: 1.0
   compass_bias_walk_deg_per_sqrt_s: 0.05
-  mount_yaw_deg: null        # the dataset's (TST +1 deg, measured against the truth; simulator 0)
+  mount_yaw_deg: null        # the dataset's (simulator 0), else the calibration pass (TST: from the odometry)
   sigma_m: 0.05              # per-step floor [m]
   sigma_fraction: 0.02       # + 2% of the step's path (about 1 deg of heading)
   vertical_sigma_m: 0.2       # precomputed odometry; KISS-ICP steps use lidar.icp.vertical_sigma_m (3 m)
 nlos:
   enabled: true
   buildings: null            # the dataset's own building model
-  height_offset_m: -3.0      # TST KML heights are HK mean sea level (relative heights ignore it)
+  height_offset_m: null       # the dataset's datum relation (TST: HK MSL -> WGS84, the cited EGM2008 geoid undulation)
   coverage_radius_m: 60.0
   policy: exclude
   nlos_sigma_scale: 5.0

@@ -310,6 +310,11 @@ def _replay(
         f"{dataset.name} with {cfg.name}: {len(result.estimates)} epochs in {result.runtime_s:.1f} s, "
         f"{len(result.skipped)} skipped -> {out}/"
     )
+    from .provenance import truth_banner
+
+    banner = truth_banner(result.provenance)
+    if banner:
+        typer.echo(banner)
     if metrics is not None:
         typer.echo(_metrics_table(metrics))
     return signals.exit_code() if result.interrupted else 0

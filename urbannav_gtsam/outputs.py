@@ -456,6 +456,7 @@ def write_run_json(
     argv: list[str] | None = None,
     extra: dict | None = None,
     status: str = "complete",
+    provenance: dict | None = None,
 ) -> dict:
     """Write the provenance of a run to ``path`` and return it.
 
@@ -466,7 +467,9 @@ def write_run_json(
     TUM/KITTI files use (ECEF [m]; default the dataset's); ``start_time``: when the run started
     (default now, UTC); ``argv``: the command line (default ``sys.argv``); ``extra``: run results
     (runtime, epochs, estimator stats) stored under ``"run"``; ``status``: the top-level
-    ``"status"`` (see :data:`RUN_STATUSES`). Also records the Python and package versions. NaN -> null.
+    ``"status"`` (see :data:`RUN_STATUSES`); ``provenance``: what the estimator consumed
+    (``provenance.replay_provenance``: top-level ``inputs``, ``truth_in_loop``, ``truth_use``).
+    Also records the Python and package versions. NaN -> null.
     """
     if status not in RUN_STATUSES:
         raise ValueError(f"run status {status!r} not one of {RUN_STATUSES}")
@@ -516,6 +519,10 @@ def write_run_json(
         "end_time_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "run": extra or {},
     }
+    if provenance:
+        doc["truth_in_loop"] = bool(provenance.get("truth_in_loop", False))
+        doc["inputs"] = provenance.get("inputs", {})
+        doc["truth_use"] = provenance.get("truth_use", [])
     doc = _jsonable(doc)
     atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return doc

@@ -99,6 +99,9 @@ class ReplayResult:
     warnings: list[str] = field(
         default_factory=list
     )  # results silently degraded (metrics.json "warnings")
+    provenance: dict = field(
+        default_factory=dict
+    )  # what the estimator consumed, truth_in_loop (provenance.replay_provenance)
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
@@ -113,10 +116,13 @@ def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
         )
     if dataset.origin_ecef_m is None:
         raise DatasetError(f"{dataset.name}: no local origin for the building map")
+    from .provenance import building_height_datum
+
+    datum = building_height_datum(cfg, dataset)
     bmap = BuildingMap.from_file(
         Path(path),
         dataset.origin_ecef_m,
-        height_offset_m=cfg.nlos.height_offset_m,
+        height_offset_m=datum.value,
         ground_height_m=getattr(dataset, "building_ground_height_m", None),
         crop_radius_m=cfg.nlos.crop_radius_m,
     )
@@ -128,7 +134,9 @@ def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
             path,
             cfg.nlos.crop_radius_m,
         )
-    return NlosStage(cfg.nlos, bmap)
+    stage = NlosStage(cfg.nlos, bmap)
+    stage.height_datum = datum  # for the run's provenance (inputs.calibration)
+    return stage
 
 
 def open_scan_source(path: Path, topic: str | None = None):
@@ -151,35 +159,40 @@ class LidarInputs:
     level: bool
     vertical_sigma_m: float
     kind: str
-    scans: Path | None = (
-        None  # the raw scans used by map matching / loop closure (perhaps ray-cast)
-    )
+    scans: Path | None = None  # the dataset's raw scans used by map matching / loop closure
+    calibration: dict = field(default_factory=dict)  # name -> self_calibration.CalibrationValue
 
 
 def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
     """The LiDAR odometry and heading for the dataset (see ``LidarConfig``).
 
     Odometry: the dataset's precomputed poses (UrbanNav ``lidar_odometry/``) or KISS-ICP on its
-    raw scans (a simulated scenario's ``lidar/``). Heading: the dataset's compass file, or, where
-    none was recorded (the TST drive), a compass SIMULATED from the truth orientation plus noise.
+    raw scans (a simulated scenario's ``lidar/``). Its time offset and the mount yaw come from the
+    config, a calibration file, the dataset, or the calibration pass over the recording
+    (``lidar.self_calibration``; never the truth). Heading: the dataset's compass file, else the
+    odometry's yaw aligned online to GNSS (``gnss_aligned``); one simulated from the truth only
+    with ``lidar.oracle_heading`` (an ablation: the run is marked truth-in-the-loop).
     """
-    from .lidar.compass import CompassFile, SimulatedCompass
+    from .lidar.compass import CompassFile
     from .lidar.odometry import PrecomputedOdometry
+    from .lidar.self_calibration import resolve_lidar_calibration
 
     lc = cfg.lidar
+    require_raw_scans(cfg, dataset)  # before any work: a preset that cannot run here says so
     folder = getattr(dataset, "path", None)
     precomputed = getattr(dataset, "lidar_odometry", None)
     scans = getattr(dataset, "lidar_scans", None)
     kind = lc.odometry
     if kind == "auto":
         kind = "precomputed" if precomputed is not None else "kiss_icp"
+    if kind == "precomputed" and (precomputed is None or folder is None):
+        raise DatasetError(
+            f"{dataset.name}: LiDAR odometry 'precomputed' but the dataset has no lidar_odometry/"
+        )
+    calib = resolve_lidar_calibration(cfg, dataset, kind)
     if kind == "precomputed":
-        if precomputed is None or folder is None:
-            raise DatasetError(
-                f"{dataset.name}: LiDAR odometry 'precomputed' but the dataset has no lidar_odometry/"
-            )
         odom = PrecomputedOdometry.from_urbannav(
-            Path(folder), time_offset_s=lc.odometry_time_offset_s
+            Path(folder), time_offset_s=calib["odometry_time_offset_s"].value
         )
     else:
         if scans is None:
@@ -206,81 +219,60 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         )
     compass_file = getattr(dataset, "compass", None)
     ckind = lc.compass
-    if ckind == "auto":
-        ckind = "dataset" if compass_file is not None else "simulated_from_truth"
-    mount = (
-        lc.mount_yaw_deg
-        if lc.mount_yaw_deg is not None
-        else getattr(dataset, "lidar_mount_yaw_deg", 0.0)
-    )
+    if ckind == "auto":  # never the truth
+        ckind = "dataset" if compass_file is not None else "gnss_aligned"
     level = lc.odometry_frame == "level" or (lc.odometry_frame == "auto" and kind == "kiss_icp")
     vertical = lc.icp.vertical_sigma_m if kind == "kiss_icp" else lc.vertical_sigma_m
-    if (
-        ckind == "gnss_aligned"
-    ):  # no compass: the odometry's yaw, aligned online to clean GNSS fixes
+    if lc.oracle_heading:
+        from .lidar.compass import oracle_heading
+
+        compass, calib["mount_yaw_deg"] = oracle_heading(
+            dataset, calib["odometry_time_offset_s"].value, lc
+        )
+        log.warning("heading: ORACLE (truth in the loop): %s", compass.description)
+    elif ckind == "gnss_aligned":  # no compass: the odometry's yaw, aligned online to GNSS
         from .lidar.heading_alignment import GnssAlignedHeading
 
-        heading = GnssAlignedHeading(odom, mount_yaw_rad=float(np.radians(mount)), level=level)
+        mount = float(np.radians(calib["mount_yaw_deg"].value))
+        heading = GnssAlignedHeading(odom, mount_yaw_rad=mount, level=level)
         log.info("heading: %s", heading.description)
-        return LidarInputs(odom, heading, float(np.radians(mount)), level, vertical, kind)
-    if ckind == "dataset":
+        return LidarInputs(odom, heading, mount, level, vertical, kind, calibration=calib)
+    else:
         if compass_file is None:
             raise DatasetError(
                 f"{dataset.name}: compass 'dataset' but the dataset has no compass file"
             )
         compass = CompassFile(Path(compass_file))
-    else:
-        if (
-            folder is None
-            or not (Path(folder) / "groundtruth" / "span_cpt_local_tum.txt").is_file()
-        ):
-            raise DatasetError(
-                f"{dataset.name}: no compass recorded and no truth orientation to simulate one from"
-            )
-        compass = SimulatedCompass.from_urbannav_truth(
-            Path(folder),
-            time_offset_s=lc.odometry_time_offset_s,
-            noise_deg=lc.compass_noise_deg,
-            bias_walk_deg_per_sqrt_s=lc.compass_bias_walk_deg_per_sqrt_s,
-            seed=lc.compass_seed,
-        )
-    if getattr(compass, "simulated", False):
-        log.warning("heading: %s", compass.description)
     if lc.compass_check_deg is not None:
         from .lidar.compass import HeadingMonitor
 
         compass = HeadingMonitor(compass, odom, lc.compass_check_deg)
-    return LidarInputs(odom, compass, float(np.radians(mount)), level, vertical, kind)
+    mount = float(np.radians(calib["mount_yaw_deg"].value))
+    return LidarInputs(odom, compass, mount, level, vertical, kind, calibration=calib)
 
 
-def scan_folder(cfg: RunConfig, dataset: Dataset, nlos: NlosStage | None) -> Path:
-    """The raw scans for map matching and loop closure: the dataset's own, or (``lidar.scans``
-    'raycast_truth', or 'auto' when the dataset has none, e.g. the TST drive) scans SIMULATED by
-    ray casting against the building map along the truth path (cached; said in the log and the
-    metrics)."""
-    mode = cfg.lidar.scans
-    scans = getattr(dataset, "lidar_scans", None)
-    if scans is not None and mode in ("auto", "dataset"):
-        return Path(scans)
-    if mode == "dataset":
-        raise DatasetError(
-            f"{dataset.name}: map matching and loop closure need raw LiDAR scans and the dataset has "
-            "none (lidar.scans: auto or raycast_truth simulates them along the truth)"
-        )
-    if dataset.truth is None or not len(dataset.truth):
-        raise DatasetError(
-            f"{dataset.name}: no raw LiDAR scans, and no truth path to ray-cast them along"
-        )
-    from .lidar.raycast_scans import raycast_truth_scans
-
-    bmap = nlos.map if nlos is not None else make_nlos_stage(cfg.model_copy(deep=True), dataset).map
-    folder = raycast_truth_scans(dataset, bmap, rate_hz=cfg.lidar.raycast_rate_hz)
-    log.warning(
-        "LiDAR scans: SIMULATED by ray casting against the building map along the truth path (%s); the "
-        "dataset has no raw scans",
-        folder,
+def require_raw_scans(cfg: RunConfig, dataset: Dataset) -> None:
+    """Map matching and loop closure run on the dataset's own raw scans, never on scans made from
+    the truth: a :class:`DatasetError` (exit 2) when they are on and the dataset has none."""
+    lc = cfg.lidar
+    if not (lc.map_matching.enabled or lc.loop_closure.enabled):
+        return
+    if getattr(dataset, "lidar_scans", None) is not None:
+        return
+    truth = getattr(getattr(dataset, "truth", None), "source", None) or "<the drive's truth>"
+    city = getattr(dataset, "buildings", None) or "<its building map>"
+    raise DatasetError(
+        f"{dataset.name}: {cfg.name} needs raw LiDAR scans for map matching and loop closure and the "
+        "dataset has none, and scans made from the truth never enter a replay of real data. Run "
+        "lidar_gnss / lidar_gnss_nlos here, or simulate a drive with scans: urbannav simulate "
+        f"--platform car --path {truth} --city {city} --out DIR"
     )
-    return folder
+
+
+def scan_folder(cfg: RunConfig, dataset: Dataset) -> Path:
+    """The dataset's raw scans for map matching and loop closure (see ``require_raw_scans``)."""
+    require_raw_scans(cfg, dataset)
+    return Path(dataset.lidar_scans)
 
 
 def make_keyframes(
@@ -294,7 +286,7 @@ def make_keyframes(
     from .lidar.keyframes import KeyframeIndex, build_keyframes
     from .sim.lidar import ScanFileError
 
-    scans = scan_folder(cfg, dataset, nlos)
+    scans = scan_folder(cfg, dataset)
     lidar.scans = scans
     heading = getattr(
         lidar.compass, "compass", lidar.compass
@@ -356,14 +348,9 @@ def calibration_warnings(cfg: RunConfig, dataset: Dataset) -> list[str]:
         if cfg.lidar.enabled:  # the LiDAR setup of a dataset whose calibration is broken is suspect
             raise
         return [f"{exc} (ignored: this replay uses no LiDAR)"]
-    mount = (
-        cfg.lidar.mount_yaw_deg
-        if cfg.lidar.mount_yaw_deg is not None
-        else dataset.lidar_mount_yaw_deg
-    )
     msg = (
         f"{path}: valid ({names}) but not used: the LiDAR is turned to ENU by the heading and "
-        f"lidar.mount_yaw_deg ({mount:g} deg), and no camera or IMU is fused"
+        "the mount yaw (run.json inputs.calibration), and no camera or IMU is fused"
     )
     if not cfg.lidar.enabled:
         log.info("%s", msg)
@@ -400,6 +387,9 @@ class Replay:
         self.map_frontend = (
             make_map_frontend(cfg, dataset, self.keyframes, self.nlos) if self.keyframes else None
         )
+        from .provenance import replay_provenance
+
+        self.provenance = replay_provenance(dataset, cfg, self.lidar, self.nlos, self.map_frontend)
         self.loops = None
         if self.keyframes is not None and cfg.lidar.loop_closure.enabled:
             from .lidar.loop_closure import LoopCloser
@@ -471,6 +461,7 @@ class Replay:
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
         result.lidar = self.lidar
+        result.provenance = self.provenance
         result.keyframes = self.keyframes
         if self.map_frontend is not None:
             result.building_map = self.map_frontend.map

@@ -341,6 +341,8 @@ def write_outputs(
             metrics["nlos_classification"] = nlos_classification(
                 predicted_visibility(result), sat_truth
             )
+        metrics["truth_in_loop"] = bool(result.provenance.get("truth_in_loop", False))
+        metrics["inputs"] = result.provenance.get("inputs", {})
         write_metrics(out_dir / "metrics.json", metrics)
     write_run_json(
         out_dir / "run.json",
@@ -349,6 +351,7 @@ def write_outputs(
         origin_ecef_m=origin,
         start_time=datetime.now(UTC) - timedelta(seconds=result.runtime_s),
         status="interrupted" if result.interrupted else "complete",
+        provenance=result.provenance,
         extra={
             "config": cfg.name,
             "runtime_s": result.runtime_s,

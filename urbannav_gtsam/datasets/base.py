@@ -17,7 +17,10 @@ A dataset is a time-ordered stream of records plus the static context a run need
 * ``lidar_odometry``: path of a precomputed LiDAR odometry folder, or ``None``.
 * ``lidar_scans``: folder of raw scans (the simulator's ``lidar/``), or ``None``.
 * ``compass``: heading file (``week,tow,heading_deg,sigma_deg``), or ``None``.
-* ``lidar_mount_yaw_deg``: yaw of the LiDAR x axis relative to the compass heading [deg].
+* ``lidar_mount_yaw_deg``: yaw of the LiDAR x axis relative to the compass heading [deg], or
+  ``None`` when the dataset does not state it (the calibration pass estimates it).
+* ``building_height_offset_m``: the building file's height datum to the WGS84 ellipsoid [m]
+  (absolute heights), with ``building_height_source`` saying where it comes from; 0 by default.
 * ``platform``: 'car', 'uav' or None (unknown): the speed limits of the integrity gate.
 """
 
@@ -51,7 +54,9 @@ class Dataset:
     lidar_odometry: Path | None = None
     lidar_scans: Path | None = None
     compass: Path | None = None
-    lidar_mount_yaw_deg: float = 0.0
+    lidar_mount_yaw_deg: float | None = 0.0
+    building_height_offset_m: float = 0.0
+    building_height_source: str = "none: the building file's heights are taken as ellipsoidal"
     platform: str | None = None
     iono_params: np.ndarray | None = None
     atmosphere_free: bool = False

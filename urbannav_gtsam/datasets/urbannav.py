@@ -25,6 +25,18 @@ from urbannav_gtsam.datasets.truth import read_truth
 
 DEFAULT_TRUTH_NAME = "span_cpt_llh.csv"
 
+#: Ellipsoidal minus mean-sea-level height in Tsim Sha Tsui [m]: the EGM2008 geoid undulation N
+#: (NGA, Pavlis et al. 2012, J. Geophys. Res. 117, B04406) is about -2.9 .. -3.0 m there; the
+#: midpoint is taken, and MSL is taken as the geoid (their difference, the sea-surface topography,
+#: is at the decimetre level). The 0.146 m of EPSG:7977 relates Hong Kong Principal Datum to
+#: Chart Datum, not to MSL, and is not applied. NOT fitted against the truth (the C/N0 check of
+#: scripts/check_nlos_cn0.py is flat between about -6 and -2 m and only confirms the range).
+HK_MSL_TO_WGS84_ELLIPSOID_M = -2.95
+HK_MSL_TO_WGS84_SOURCE = (
+    "EGM2008 geoid undulation at Tsim Sha Tsui, -2.9 .. -3.0 m (NGA; Pavlis et al. 2012), midpoint; "
+    "building heights taken as HK mean-sea-level heights"
+)
+
 
 def is_urbannav_folder(path: Path) -> bool:
     """True if ``path`` is a folder with ``gnss/`` and ``groundtruth/`` subfolders."""
@@ -44,7 +56,8 @@ class UrbanNavDataset(Dataset):
     """An UrbanNav drive folder (see the module docstring); times GPST, positions ECEF [m].
 
     Extra attributes: ``obs_paths``, ``nav_paths``, ``calibration`` (folder or None),
-    ``lidar_odometry`` (folder or None, not read yet).
+    ``lidar_odometry`` (folder or None), ``building_height_offset_m`` (the HK MSL -> WGS84
+    ellipsoid relation [m], cited) and ``building_height_source``.
     """
 
     def __init__(
@@ -83,8 +96,11 @@ class UrbanNavDataset(Dataset):
             path / "lidar_odometry" if (path / "lidar_odometry").is_dir() else None
         )
         self.calibration = path / "calibration" if (path / "calibration").is_dir() else None
-        # LiDAR x axis vs the SPAN-CPT heading on TST: +1 deg (1 s odometry steps against the truth,
-        # see lidar.odometry.odometry_delta_enu)
-        self.lidar_mount_yaw_deg = 1.0
+        # the LiDAR mount yaw is not stated by the dataset: the calibration pass estimates it from
+        # the odometry (lidar/self_calibration.py); +1 deg against the SPAN-CPT axis is a truth fit
+        self.lidar_mount_yaw_deg = None
+        # building heights: Hong Kong mean-sea-level heights -> WGS84 ellipsoid (see the constant)
+        self.building_height_offset_m = HK_MSL_TO_WGS84_ELLIPSOID_M
+        self.building_height_source = HK_MSL_TO_WGS84_SOURCE
         self.platform = "car"  # UrbanNav HK drives
         load_gnss(self, obs, nav, systems, gnss, clip_to_truth, truth_margin_s)

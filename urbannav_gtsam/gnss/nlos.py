@@ -41,8 +41,11 @@ class NlosConfig(BaseModel):
     buildings: str | None = Field(
         None, description="building file; None: the dataset's own (e.g. buildings/*.kml)"
     )
-    height_offset_m: float = Field(
-        0.0, description="added to the file's absolute heights to get WGS84 ellipsoidal heights [m]"
+    height_offset_m: float | None = Field(
+        None,
+        description="added to the file's absolute heights to get WGS84 ellipsoidal heights [m]; None: the "
+        "dataset's datum relation (UrbanNav HK: the EGM2008 geoid undulation at TST, cited in "
+        "datasets/urbannav.py), else 0",
     )
     crop_radius_m: float = Field(
         1500.0, gt=0, description="load buildings within this distance of the origin [m]"

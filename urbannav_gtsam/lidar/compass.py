@@ -157,6 +157,7 @@ class CompassFile(SampledHeading):
         path = Path(path)
         if not path.is_file():
             raise OdometryFileError(f"{path}: compass file does not exist")
+        self.path = path
         text = path.read_text(encoding="utf-8", errors="replace")
         self.simulated = "SIMULATED" in text[:400]
         rows = read_numeric_rows(path, 4, "compass (week,tow,heading_deg,sigma_deg)")
@@ -223,3 +224,45 @@ class HeadingMonitor:
                 self._reject_since = None
         self._ref = (t, h)
         return h
+
+
+#: The constants the TST oracle heading was fitted with against the truth (an ablation only):
+#: the local truth frame's turn from ENU and the LiDAR x axis against the SPAN-CPT axis [deg].
+ORACLE_TST_YAW_TO_ENU_DEG = 42.0
+ORACLE_TST_MOUNT_YAW_DEG = 1.0
+
+
+def oracle_heading(dataset, time_offset_s: float, lc):
+    """ABLATION: a heading SIMULATED from the UrbanNav truth orientation
+    (``groundtruth/span_cpt_local_tum.txt``) plus ``lc.compass_noise_deg`` white noise and a
+    ``lc.compass_bias_walk_deg_per_sqrt_s`` bias walk, with the frame turn and mount yaw fitted
+    against the truth. Returns (compass, the mount yaw as a ``CalibrationValue``, derived from the
+    truth). The truth is in the loop of any replay that uses it."""
+    from urbannav_gtsam.datasets.base import DatasetError
+    from urbannav_gtsam.lidar.self_calibration import CalibrationValue
+
+    folder = getattr(dataset, "path", None)
+    path = None if folder is None else Path(folder) / "groundtruth" / "span_cpt_local_tum.txt"
+    if path is None or not path.is_file():
+        raise DatasetError(
+            f"{dataset.name}: lidar.oracle_heading needs a truth orientation "
+            "(groundtruth/span_cpt_local_tum.txt) and the dataset has none"
+        )
+    compass = SimulatedCompass.from_tum_file(
+        path,
+        yaw_to_enu_rad=math.radians(ORACLE_TST_YAW_TO_ENU_DEG),
+        time_offset_s=time_offset_s,
+        noise_deg=lc.compass_noise_deg,
+        bias_walk_deg_per_sqrt_s=lc.compass_bias_walk_deg_per_sqrt_s,
+        seed=lc.compass_seed,
+    )
+    compass.truth_file = path
+    mount = CalibrationValue(
+        ORACLE_TST_MOUNT_YAW_DEG if lc.mount_yaw_deg is None else float(lc.mount_yaw_deg),
+        "deg",
+        "oracle" if lc.mount_yaw_deg is None else "config",
+        "LiDAR x axis against the SPAN-CPT truth axis (1 s odometry steps against the truth)"
+        if lc.mount_yaw_deg is None
+        else "lidar.mount_yaw_deg",
+    )
+    return compass, mount

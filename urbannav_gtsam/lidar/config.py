@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from urbannav_gtsam.lidar.icp_odometry import IcpConfig
 from urbannav_gtsam.lidar.loop_closure import LoopClosureConfig
@@ -21,15 +21,33 @@ class LidarConfig(BaseModel):
         description="precomputed poses (a dataset's lidar_odometry/), KISS-ICP on the dataset's raw scans, or "
         "auto: precomputed when the dataset has them, else KISS-ICP on its scans",
     )
-    odometry_time_offset_s: float = Field(
-        -2.75,
-        description="added to the precomputed odometry's GPS-converted stamps [s] (UrbanNav TST)",
+    odometry_time_offset_s: float | None = Field(
+        None,
+        description="added to the precomputed odometry's GPS-converted stamps [s]; None: from lidar.calibration_file, "
+        "else estimated by the calibration pass before the replay (odometry speed against the GNSS Doppler speed, "
+        "lidar/self_calibration.py; TST: -2.81 s)",
     )
-    compass: Literal["auto", "dataset", "simulated_from_truth", "gnss_aligned"] = Field(
+    compass: Literal["auto", "dataset", "gnss_aligned"] = Field(
         "auto",
-        description="the dataset's compass file, or one simulated from the truth orientation plus noise and a "
-        "slow bias (the TST drive recorded no compass; stated in every report), or none: the odometry's own yaw aligned "
-        "online to clean GNSS fixes (gnss_aligned; odometry only); auto: the dataset's when it has one",
+        description="the dataset's compass file, or none: the odometry's own yaw aligned online to GNSS (gnss_aligned; "
+        "clean fixes and the Doppler velocity's direction of travel); auto: the dataset's compass when it has one, "
+        "else gnss_aligned. Never the truth: a heading simulated from the truth is only lidar.oracle_heading",
+    )
+    oracle_heading: bool = Field(
+        False,
+        description="ABLATION ONLY: the heading simulated from the truth orientation plus noise (UrbanNav TST: "
+        "groundtruth/span_cpt_local_tum.txt, with its truth-fitted +42 deg frame turn and +1 deg mount yaw); the run is "
+        "marked truth_in_loop: true in run.json, metrics.json, the CLI table and urbannav evaluate",
+    )
+    calibration_file: str | None = Field(
+        None,
+        description="a calibration file written by `urbannav calibrate` (odometry time offset, mount yaw); "
+        "None: the calibration pass runs before the replay when a value is needed and not set here",
+    )
+    heading_doppler: bool = Field(
+        True,
+        description="gnss_aligned: also learn the offset from the Doppler velocity's direction of travel against "
+        "the odometry's (one measurement per epoch while moving), not only from pairs of clean fixes",
     )
     icp: IcpConfig = Field(default_factory=IcpConfig)
     odometry_frame: Literal["auto", "world", "level"] = Field(
@@ -59,7 +77,9 @@ class LidarConfig(BaseModel):
     compass_seed: int = 0
     mount_yaw_deg: float | None = Field(
         None,
-        description="LiDAR x axis minus the compass heading [deg]; None: the dataset's (TST +1, simulator 0)",
+        description="LiDAR x axis minus the compass heading [deg]; None: the dataset's when it states one (the "
+        "simulator: 0), else from lidar.calibration_file or the calibration pass (direction of travel in the sensor "
+        "frame; TST: 182.4, the sensor faces backwards). Cancels with a gnss_aligned heading",
     )
     sigma_m: float = Field(0.05, gt=0, description="odometry translation sigma per step, floor [m]")
     sigma_fraction: float = Field(
@@ -122,12 +142,13 @@ class LidarConfig(BaseModel):
     odometry_gate_max_rms_m: float = Field(
         3.0, gt=0, description="the gate's fixes have residual RMS below this [m]"
     )
-    scans: Literal["auto", "dataset", "raycast_truth"] = Field(
-        "dataset",
-        description="raw scans for map matching and loop closure: the dataset's (dataset); scans SIMULATED "
-        "by ray casting against the building map along the truth path (raycast_truth; the TST drive has no raw scans); "
-        "auto: the dataset's, else ray-cast",
-    )
-    raycast_rate_hz: float = Field(
-        2.0, gt=0, description="rate of ray-cast scans [Hz] (keyframes need one per second)"
-    )
+
+    @field_validator("compass", mode="before")
+    @classmethod
+    def _no_truth_compass(cls, value):
+        if value == "simulated_from_truth":
+            raise ValueError(
+                "'simulated_from_truth' feeds the truth to the estimator and is no longer a compass: set "
+                "lidar.oracle_heading: true for an ablation (the run is then marked truth_in_loop)"
+            )
+        return value
