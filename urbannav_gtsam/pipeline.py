@@ -234,7 +234,9 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         from .lidar.heading_alignment import GnssAlignedHeading
 
         mount = float(np.radians(calib["mount_yaw_deg"].value))
-        heading = GnssAlignedHeading(odom, mount_yaw_rad=mount, level=level)
+        heading = GnssAlignedHeading(
+            odom, mount_yaw_rad=mount, level=level, use_doppler=lc.heading_doppler
+        )
         log.info("heading: %s", heading.description)
         return LidarInputs(odom, heading, mount, level, vertical, kind, calibration=calib)
     else:
@@ -408,12 +410,14 @@ class Replay:
             self._doppler_check = DopplerConsistency(
                 cfg.lidar.doppler_check_memory_s, cfg.lidar.doppler_check_sigmas
             )
+        self._offline_pass = False  # a second pass (smoothed heading): no sinks
         self._map_positions: dict | None = (
             None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
         )
         self._diverged_run = 0  # consecutive epochs a clean fix disagreed with the estimate
         self._degenerate_steps = 0  # odometry steps with an axis ICP could not observe
         self._gated_odometry = 0  # odometry steps dropped by the gate against clean fixes
+        self._unaligned_steps = 0  # short odometry steps used before the heading was known
         self._segment_agreed: dict[
             int, int
         ] = {}  # restarted odometry segment -> steps in a row that agreed
@@ -441,10 +445,14 @@ class Replay:
         The causal ``online`` trajectory and its metrics are always those of the first pass."""
         t0 = time.perf_counter()
         self._map_positions = None
+        self._offline_pass = False
+        if self.lidar is not None and hasattr(self, "_aligned_heading"):
+            self.lidar.compass = self._aligned_heading  # a second run() learns again
         for sink in self.sinks:
             if hasattr(sink, "on_start"):
                 sink.on_start(self)
         result = self._run_once(progress)
+        result = self._smoothed_heading_pass(result, progress)
         passes = (
             self.cfg.nlos.smoothed_passes
             if (self.nlos is not None and self.cfg.method == "fgo")
@@ -461,6 +469,11 @@ class Replay:
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
         result.lidar = self.lidar
+        from .provenance import replay_provenance
+
+        self.provenance = replay_provenance(
+            self.dataset, self.cfg, self.lidar, self.nlos, self.map_frontend
+        )
         result.provenance = self.provenance
         result.keyframes = self.keyframes
         if self.map_frontend is not None:
@@ -483,6 +496,32 @@ class Replay:
                 sink.on_finish(result)
         return result
 
+    def _smoothed_heading_pass(self, result: ReplayResult, progress: bool) -> ReplayResult:
+        """With a heading aligned online to GNSS and a smoothed output (``lidar.heading_smoothed_pass``),
+        replay once more with the offset smoothed over the whole first pass: the first seconds,
+        before the online alignment had seen enough motion, get their odometry too. The causal
+        ``online`` trajectory stays the first pass's."""
+        lc = self.cfg.lidar
+        smoothed = getattr(self.lidar.compass, "smoothed", None) if self.lidar else None
+        if (
+            smoothed is None
+            or not lc.heading_smoothed_pass
+            or self.cfg.method != "fgo"
+            or self.cfg.fgo.output != "smoothed"
+            or result.interrupted
+        ):
+            return result
+        self._aligned_heading = self.lidar.compass
+        self.lidar.compass = smoothed()
+        log.info("heading pass 2: %s", self.lidar.compass.description)
+        self._offline_pass = True
+        try:
+            again = self._run_once(progress)
+        finally:
+            self._offline_pass = False
+        again.online, again.stats["heading_passes"] = result.online, 2
+        return again
+
     def _run_once(self, progress: bool) -> ReplayResult:
         t0 = time.perf_counter()
         result = ReplayResult([], [])
@@ -492,6 +531,7 @@ class Replay:
         self._failed = set()
         self._degenerate_steps = 0
         self._gated_odometry = 0
+        self._unaligned_steps = 0
         self._segment_agreed = {}
         self._doppler = None  # (time, DopplerVelocity or None) of the last GNSS epoch
         if self._doppler_check is not None:
@@ -572,6 +612,7 @@ class Replay:
             "lidar: odometry steps dropped (disagree with clean fixes or, after a restart, the motion model)"
         ] = self._gated_odometry
         out["compass: readings rejected"] = getattr(li.compass, "rejected", 0)
+        out["lidar: short odometry steps used before the heading was known"] = self._unaligned_steps
         out["lidar: odometry steps widened to match the Doppler velocity"] = (
             self._doppler_check.widened_steps if self._doppler_check is not None else 0
         )
@@ -655,6 +696,7 @@ class Replay:
         odometry gate (``_gate_odometry``)."""
         dc = self.cfg.divergence
         self._prev_fix, fix, rms = self._last_fix, None, np.inf
+        f = None
         if len(epoch) >= dc.min_satellites:
             f = first_fix(epoch, self.frontend)
             self._spp = (epoch.time, f.pos_ecef_m) if f is not None else None
@@ -670,6 +712,13 @@ class Replay:
         ):  # the online heading alignment learns from clean fixes
             sig = sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
             add_fix(epoch.time, self._enu(fix.pos_ecef_m), float(np.mean(sig[:2])))
+        add_velocity = getattr(self.lidar.compass, "add_velocity", None) if self.lidar else None
+        if add_velocity is not None and f is not None:  # ... and from the Doppler's course
+            from .lidar.self_calibration import doppler_velocity_at
+
+            found = doppler_velocity_at(epoch, self.frontend, f.pos_ecef_m)
+            if found is not None:
+                add_velocity(epoch.time, *found)
         return fix
 
     def _diverged(self, est, epoch: GnssEpoch) -> bool:
@@ -991,12 +1040,23 @@ class Replay:
         delta_enu, _ = odometry_delta_enu(
             li.odometry, li.compass, t0, t1, mount_yaw_rad=li.mount_yaw_rad, level=li.level
         )
-        if not np.all(np.isfinite(delta_enu)):
-            return None
+        unaligned = None
+        if not np.all(np.isfinite(delta_enu)):  # no heading yet: only a short step says anything
+            from .lidar.odometry import unaligned_step
+
+            unaligned = unaligned_step(li.odometry, t0, t1, lc.unaligned_step_max_m, li.level)
+            if unaligned is None:
+                return None
+            delta_enu = unaligned[0]
         path_m = li.odometry.delta(t0, t1)[2]
         sh = float(np.hypot(lc.sigma_m, lc.sigma_fraction * path_m))
         cov_enu = np.diag([sh**2, sh**2, max(li.vertical_sigma_m, sh) ** 2])
-        if hasattr(li.odometry, "degenerate_axes"):  # ICP that could not see motion along some axis
+        if unaligned is not None:
+            cov_enu = cov_enu + unaligned[1]
+            self._unaligned_steps += 1
+        elif hasattr(
+            li.odometry, "degenerate_axes"
+        ):  # ICP that could not see motion along some axis
             axes = li.odometry.degenerate_axes(t0, t1, lc.icp.degeneracy_ratio)
             if len(axes):
                 yaw_offset = odometry_delta_enu(li.odometry, li.compass, t0, t1, li.mount_yaw_rad)[
@@ -1075,7 +1135,9 @@ class Replay:
             result.estimates.append(e)
 
     def _emit(self, epoch: GnssEpoch, prs: PseudorangeSet, estimate: Estimate) -> None:
-        if not self.sinks or self._map_positions is not None:  # sinks see the online pass only
+        if (
+            not self.sinks or self._map_positions is not None or self._offline_pass
+        ):  # sinks see the online pass only
             return
         vis = self._current_result.visibility.get((prs.time.week, round(prs.time.tow, 6)))
         spp = (

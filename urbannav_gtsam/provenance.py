@@ -84,10 +84,10 @@ def calibration_entry(value) -> dict:
 
 def _heading_entry(compass, dataset) -> dict:
     from .lidar.compass import CompassFile, SimulatedCompass
-    from .lidar.heading_alignment import GnssAlignedHeading
+    from .lidar.heading_alignment import GnssAlignedHeading, SmoothedGnssHeading
 
     raw = getattr(compass, "compass", compass)  # a HeadingMonitor wraps the compass
-    if isinstance(raw, GnssAlignedHeading):
+    if isinstance(raw, (GnssAlignedHeading, SmoothedGnssHeading)):
         return _entry("estimated_online", None, raw.description)
     if isinstance(raw, SimulatedCompass):
         return _entry("derived_from_truth", getattr(raw, "truth_file", None), raw.description)

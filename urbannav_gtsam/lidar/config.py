@@ -44,6 +44,18 @@ class LidarConfig(BaseModel):
         description="a calibration file written by `urbannav calibrate` (odometry time offset, mount yaw); "
         "None: the calibration pass runs before the replay when a value is needed and not set here",
     )
+    unaligned_step_max_m: float | None = Field(
+        1.0,
+        gt=0,
+        description="before the heading is known (gnss_aligned, a compass gap) an odometry step of at most this "
+        "horizontal length [m] is still used, its unknown direction as variance (lidar.odometry.unaligned_step): "
+        "standing still needs no heading; None: no odometry without a heading",
+    )
+    heading_smoothed_pass: bool = Field(
+        True,
+        description="gnss_aligned with a smoothed factor-graph output: replay once more with the heading offset "
+        "smoothed over the whole first pass (the online trajectory stays the first pass's)",
+    )
     heading_doppler: bool = Field(
         True,
         description="gnss_aligned: also learn the offset from the Doppler velocity's direction of travel against "

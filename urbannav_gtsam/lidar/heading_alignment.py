@@ -98,6 +98,11 @@ class _Segment:
     rejected_windows: int = 0
     rejected_in_row: int = 0
     outlier_fixes: int = 0  # fixes left out of closed windows' fits
+    doppler: list[tuple[GpsTime, float, float]] = field(
+        default_factory=list
+    )  # open Doppler window: (time, offset [rad], sigma [rad])
+    doppler_windows: int = 0  # closed Doppler windows fed to the filter
+    accepted: list[_Fit] = field(default_factory=list)  # closed windows the filter took
 
 
 class GnssAlignedHeading:
@@ -140,6 +145,11 @@ class GnssAlignedHeading:
         max_offset_sigma_deg: float = 3.0,
         level: bool = False,
         offset_walk_deg_per_sqrt_s: float = 0.1,
+        use_doppler: bool = False,
+        doppler_window_s: float = 10.0,
+        min_doppler_speed_mps: float = 3.0,
+        doppler_floor_deg: float = 0.5,
+        doppler_window_floor_deg: float = 0.3,
     ) -> None:
         if (
             min_baseline_m <= 0
@@ -161,10 +171,23 @@ class GnssAlignedHeading:
         self.max_offset_sigma_rad = math.radians(max_offset_sigma_deg)
         self.level = bool(level)
         self.walk_var_per_s = math.radians(offset_walk_deg_per_sqrt_s) ** 2
+        self.use_doppler = bool(use_doppler)
+        self.doppler_window_s = float(doppler_window_s)
+        self.min_doppler_speed_mps = float(min_doppler_speed_mps)
+        self.doppler_floor_rad = math.radians(doppler_floor_deg)
+        self.doppler_window_floor_rad = math.radians(doppler_window_floor_deg)
+        self.velocities_used = 0
+        self.velocities_ignored = 0
         self.description = (
             f"heading from the LiDAR odometry yaw aligned online to GNSS fixes (no compass): windows of at most "
             f"{max_window_s:g} s spanning >= {min_baseline_m:g} m with >= {min_fixes} fixes, used once the offset "
             f"sigma < {max_offset_sigma_deg:g} deg, offset walk {offset_walk_deg_per_sqrt_s:g} deg/sqrt(s)"
+            + (
+                f"; and the GNSS Doppler direction of travel against the odometry's (windows of "
+                f"{doppler_window_s:g} s, >= {min_doppler_speed_mps:g} m/s)"
+                if use_doppler
+                else ""
+            )
         )
         self.reset()
 
@@ -174,6 +197,8 @@ class GnssAlignedHeading:
         self._state: dict[int, _Segment] = {}
         self.fixes_used = 0
         self.fixes_ignored = 0
+        self.velocities_used = 0
+        self.velocities_ignored = 0
 
     def _segment_index(self, t: GpsTime) -> int | None:
         return next((i for i, s in enumerate(self.segments) if s.covers(t, t)), None)
@@ -211,7 +236,12 @@ class GnssAlignedHeading:
 
     def report(self) -> dict[str, float]:
         """Per-segment numbers for logs/metrics: offset and sigma [deg], windows used/rejected."""
-        out: dict[str, float] = {"fixes used": self.fixes_used, "fixes ignored": self.fixes_ignored}
+        out: dict[str, float] = {
+            "fixes used": self.fixes_used,
+            "fixes ignored": self.fixes_ignored,
+            "velocities used": self.velocities_used,
+            "velocities ignored": self.velocities_ignored,
+        }
         for i, st in sorted(self._state.items()):
             if st.estimate is not None:
                 out[f"segment {i + 1} offset_deg"] = round(math.degrees(wrap_pi(st.estimate[0])), 3)
@@ -219,6 +249,8 @@ class GnssAlignedHeading:
             out[f"segment {i + 1} windows"] = st.windows
             out[f"segment {i + 1} windows rejected"] = st.rejected_windows
             out[f"segment {i + 1} outlier fixes"] = st.outlier_fixes
+            if self.use_doppler:
+                out[f"segment {i + 1} Doppler windows"] = st.doppler_windows
         return out
 
     # ---- learning -----------------------------------------------------------------------------
@@ -258,8 +290,94 @@ class GnssAlignedHeading:
                 st.window = [f for f in st.window if t - f.t <= self.max_window_s]
         st.window.append(_Fix(t, p, max(float(sigma_m), 1e-3), q))
         self.fixes_used += 1
-        st.estimate = self._current(st, self._fit(seg, st.window), t)
+        st.estimate = self._current(st, [self._fit(seg, st.window), self._doppler_fit(st)], t)
         return True
+
+    def add_velocity(self, t: GpsTime, vel_enu_mps: np.ndarray, sigma_mps: float) -> bool:
+        """Learn from one GNSS Doppler velocity (ENU [m/s], horizontal 1-sigma per axis [m/s]):
+        its direction of travel against the odometry's over t -/+ 0.5 s is one measurement of the
+        offset, sigma ~ sigma_v / speed (floored). Windows of ``doppler_window_s`` are combined
+        robustly (median start, 3.5-sigma inliers) and fed to the same filter as the fix windows.
+        Returns True if taken (False: Doppler off, too slow, no odometry, or the odometry's speed
+        disagrees with the Doppler's by more than 1 m/s + 30 %)."""
+        v = np.asarray(vel_enu_mps, float).reshape(-1)[:2]
+        speed = float(np.hypot(v[0], v[1])) if np.all(np.isfinite(v)) else math.nan
+        i = self._segment_index(t)
+        if (
+            not self.use_doppler
+            or i is None
+            or not (speed >= self.min_doppler_speed_mps)
+            or not (math.isfinite(sigma_mps) and sigma_mps > 0)
+        ):
+            self.velocities_ignored += 1
+            return False
+        seg = self.segments[i]
+        t0, t1 = t.add(-0.5), t.add(0.5)
+        if not seg.covers(t0, t1):
+            self.velocities_ignored += 1
+            return False
+        dq = np.asarray(seg.pose_at(t1)[0], float) - np.asarray(seg.pose_at(t0)[0], float)
+        if self.level:  # as odometry_delta_enu(level=True)
+            r0 = seg.rotation_at(t0)
+            dq = rot_z(math.atan2(r0[1, 0], r0[0, 0])) @ r0.T @ dq
+        odo_speed = float(np.hypot(dq[0], dq[1]))
+        if not math.isfinite(odo_speed) or abs(odo_speed - speed) > 1.0 + 0.3 * speed:
+            self.velocities_ignored += 1
+            return False
+        st = self._state.setdefault(i, _Segment())
+        if st.doppler and t - st.doppler[-1][0] <= 0.0:
+            self.velocities_ignored += 1
+            return False
+        theta = wrap_pi(math.atan2(v[1], v[0]) - math.atan2(dq[1], dq[0]))
+        sig = max(float(sigma_mps) / speed, self.doppler_floor_rad)
+        if st.doppler and t - st.doppler[0][0] > self.doppler_window_s:
+            fit = self._doppler_fit(st)
+            if fit is not None:
+                self._update(st, fit)
+                st.doppler_windows += 1
+            st.doppler = []
+        st.doppler.append((t, theta, sig))
+        self.velocities_used += 1
+        st.estimate = self._current(st, [self._fit(seg, st.window), self._doppler_fit(st)], t)
+        return True
+
+    def _doppler_fit(self, st: _Segment) -> _Fit | None:
+        """Robust weighted mean of the open Doppler window's offsets, or None (< min_fixes)."""
+        n = len(st.doppler)
+        if n < self.min_fixes:
+            return None
+        a = np.array([d[1] for d in st.doppler])
+        sig = np.array([d[2] for d in st.doppler])
+        ref = float(np.angle(np.sum(np.exp(1j * a))))
+        r = np.angle(np.exp(1j * (a - ref)))
+        med = float(np.median(r))
+        scale = max(1.0, float(np.median(np.abs(r - med) / sig)) / 0.6745)
+        inl = np.abs(r - med) < _INLIER_NSIGMA * scale * sig
+        if inl.sum() < self.min_fixes:
+            return None
+        w = 1.0 / sig[inl] ** 2
+        mean = float(np.sum(w * r[inl]) / np.sum(w))
+        chi2 = float(np.sum(w * (r[inl] - mean) ** 2))
+        k = int(inl.sum())
+        scale = max(1.0, math.sqrt(chi2 / max(k - 1, 1)))
+        sigma = max(scale / math.sqrt(float(np.sum(w))), self.doppler_window_floor_rad)
+        return _Fit(wrap_pi(ref + mean), sigma, k, n - k, st.doppler[-1][0])
+
+    def smoothed(self) -> SmoothedGnssHeading:
+        """The heading from everything learnt so far (a first pass over the recording): per
+        segment, the accepted windows (and the open ones) through a Rauch-Tung-Striebel smoother
+        of the same random walk, so that every time, the first seconds too, gets the offset the
+        whole drive supports. Offline: for the smoothed trajectory, never the online one."""
+        offsets: dict[int, tuple] = {}
+        for i, st in self._state.items():
+            fits = list(st.accepted)
+            seg = self.segments[i]
+            for extra in (self._fit(seg, st.window), self._doppler_fit(st)):
+                if extra is not None:
+                    fits.append(extra)
+            if fits:
+                offsets[i] = _rts_smooth(fits, self.walk_var_per_s)
+        return SmoothedGnssHeading(self, offsets)
 
     def _predicted(self, st: _Segment, t: GpsTime) -> tuple[float, float] | None:
         if st.x is None:
@@ -299,23 +417,33 @@ class GnssAlignedHeading:
                     math.degrees(fit.theta),
                 )
                 st.x, st.var = fit.theta, fit.sigma**2
+                st.accepted = []  # the earlier windows disagree with what follows: dropped
             else:
                 gain = prior[1] / (prior[1] + fit.sigma**2)
                 st.x, st.var = wrap_pi(prior[0] + gain * innov), (1.0 - gain) * prior[1]
+        st.accepted.append(fit)
         st.rejected_in_row = 0
         st.t_filter = fit.t
         st.windows += 1
 
-    def _current(self, st: _Segment, fit: _Fit | None, t: GpsTime) -> tuple[float, float] | None:
-        """(offset, sigma) [rad] now: the filter's prediction fused with the open window's fit."""
-        prior = self._predicted(st, t)
-        if prior is None:
-            return (fit.theta, fit.sigma) if fit is not None else None
-        if fit is None or not self._gate(prior, fit)[0]:
-            return prior[0], math.sqrt(prior[1])
-        innov = wrap_pi(fit.theta - prior[0])
-        gain = prior[1] / (prior[1] + fit.sigma**2)
-        return wrap_pi(prior[0] + gain * innov), math.sqrt((1.0 - gain) * prior[1])
+    def _current(
+        self, st: _Segment, fits: list[_Fit | None], t: GpsTime
+    ) -> tuple[float, float] | None:
+        """(offset, sigma) [rad] now: the filter's prediction fused with the open windows' fits
+        (the fixes' and the Doppler's; each gated against what came before it)."""
+        est = self._predicted(st, t)
+        for fit in fits:
+            if fit is None:
+                continue
+            if est is None:
+                est = (fit.theta, fit.sigma**2)
+                continue
+            if not self._gate(est, fit)[0]:
+                continue
+            innov = wrap_pi(fit.theta - est[0])
+            gain = est[1] / (est[1] + fit.sigma**2)
+            est = (wrap_pi(est[0] + gain * innov), (1.0 - gain) * est[1])
+        return None if est is None else (est[0], math.sqrt(est[1]))
 
     def _fit(self, seg, window: list[_Fix]) -> _Fit | None:
         """Robust weighted 2D rigid fit fixes ~ Rz(theta) odometry + c over one window, or None
@@ -381,3 +509,77 @@ def _procrustes(
     dof = 2 * int(inl.sum()) - 3
     scale = max(1.0, math.sqrt(float(np.sum(r[inl] ** 2)) / dof))
     return theta, float(np.sum(w * np.sum(a * a, axis=1))), r, scale
+
+
+def _rts_smooth(fits: list[_Fit], walk_var_per_s: float) -> tuple:
+    """(first fit time, times [s from it], offsets [rad, unwrapped], sigmas [rad]) of a random-walk
+    Kalman filter over the window fits in time order, smoothed backwards (RTS)."""
+    fits = sorted(fits, key=lambda f: (f.t.week, f.t.tow))
+    t0 = fits[0].t
+    ts = np.array([f.t - t0 for f in fits])
+    z = np.unwrap(np.array([f.theta for f in fits]))
+    r = np.array([f.sigma**2 for f in fits])
+    n = len(fits)
+    xf, pf, xp, pp = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    for k in range(n):
+        if k == 0:
+            xp[k], pp[k] = z[0], 1e6
+        else:
+            xp[k], pp[k] = xf[k - 1], pf[k - 1] + walk_var_per_s * max(ts[k] - ts[k - 1], 0.0)
+        g = pp[k] / (pp[k] + r[k])
+        xf[k], pf[k] = xp[k] + g * (z[k] - xp[k]), (1.0 - g) * pp[k]
+    xs, ps = xf.copy(), pf.copy()
+    for k in range(n - 2, -1, -1):
+        c = pf[k] / pp[k + 1] if pp[k + 1] > 0 else 0.0
+        xs[k] = xf[k] + c * (xs[k + 1] - xp[k + 1])
+        ps[k] = pf[k] + c * c * (ps[k + 1] - pp[k + 1])
+    return t0, ts, xs, np.sqrt(np.maximum(ps, 0.0))
+
+
+class SmoothedGnssHeading:
+    """The heading of a :class:`GnssAlignedHeading` after a whole pass: odometry yaw + the
+    smoothed offset of t's segment (linear between window times, constant beyond the first and
+    last) - mount yaw. Learns nothing (no ``add_fix``): a second pass replays with it."""
+
+    simulated: bool = False
+
+    def __init__(self, aligned: GnssAlignedHeading, offsets: dict) -> None:
+        self.segments = aligned.segments
+        self.mount_yaw_rad = aligned.mount_yaw_rad
+        self._aligned = aligned
+        self._offsets = offsets  # segment -> (first time, t_s from it, offsets [rad], sigmas [rad])
+        self.description = (
+            "heading from the LiDAR odometry yaw aligned to GNSS over the whole recording (a first pass "
+            "learns the offset online, an RTS smoother spreads it over the drive; no compass, no truth): "
+            + aligned.description
+        )
+
+    def reset(self) -> None:
+        """Nothing to forget: fixed after the first pass."""
+
+    def _offset(self, t: GpsTime) -> tuple[int, float, float] | None:
+        i = self._aligned._segment_index(t)
+        if i is None or i not in self._offsets:
+            return None
+        t0, ts, xs, ps = self._offsets[i]
+        s = t - t0
+        return i, float(np.interp(s, ts, xs)), float(np.interp(s, ts, ps))
+
+    def covers(self, t: GpsTime) -> bool:
+        found = self._offset(t)
+        return found is not None and found[2] < self._aligned.max_offset_sigma_rad
+
+    def heading_enu(self, t: GpsTime) -> float:
+        found = self._offset(t)
+        if found is None or not found[2] < self._aligned.max_offset_sigma_rad:
+            return math.nan
+        i, theta, _ = found
+        yaw = self.segments[i].pose_at(t)[1]
+        return wrap_pi(yaw + theta - self.mount_yaw_rad) if math.isfinite(yaw) else math.nan
+
+    def offset_deg(self, t: GpsTime) -> float:
+        found = self._offset(t)
+        return math.degrees(wrap_pi(found[1])) if found is not None else math.nan
+
+    def report(self) -> dict[str, float]:
+        return self._aligned.report()

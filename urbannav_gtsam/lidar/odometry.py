@@ -350,3 +350,24 @@ def odometry_delta_enu(
         rs = odom.rotation_at(t0)
         dp = rot_z(math.atan2(rs[1, 0], rs[0, 0])) @ rs.T @ dp
     return rot_z(yaw_offset) @ dp, yaw_offset
+
+
+def unaligned_step(
+    odom, t0: GpsTime, t1: GpsTime, max_step_m: float | None, level: bool = False
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """An odometry step t0 -> t1 usable WITHOUT a heading: when its horizontal length d is at most
+    ``max_step_m`` [m] (standing still, creeping), the ENU step is (0, 0, dz) with the unknown
+    direction as horizontal variance d^2 / 2 per axis (a point on a circle of radius d at a
+    uniform angle). Returns (delta_enu (3,) [m], extra covariance (3, 3) [m^2]) or None (longer
+    step, no odometry, or ``max_step_m`` None). A car at a red light is held still by it before
+    the heading alignment has seen any motion."""
+    if max_step_m is None or not odom.covers(t0, t1):
+        return None
+    dp = np.asarray(odom.delta(t0, t1)[0], float)
+    if level:
+        rs = odom.rotation_at(t0)
+        dp = rot_z(math.atan2(rs[1, 0], rs[0, 0])) @ rs.T @ dp
+    d = float(np.hypot(dp[0], dp[1]))
+    if not np.all(np.isfinite(dp)) or d > max_step_m:
+        return None
+    return np.array([0.0, 0.0, dp[2]]), np.diag([0.5 * d * d, 0.5 * d * d, 0.0])

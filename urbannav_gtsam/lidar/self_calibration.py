@@ -75,15 +75,42 @@ class DopplerTrack:
         return len(self.t_s)
 
 
+def doppler_velocity_at(
+    epoch, frontend, pos_ecef_m: np.ndarray, min_satellites: int = 6, cauchy_k: float = 2.0
+) -> tuple[np.ndarray, float] | None:
+    """The epoch's Doppler velocity at a position (ECEF [m], e.g. its single-point fix): (ENU
+    velocity (3,) [m/s], horizontal 1-sigma per axis [m/s], the covariance scaled by the
+    residuals), or None (fewer than ``min_satellites`` range rates)."""
+    from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
+    from urbannav_gtsam.gnss.wls import wls_velocity
+    from urbannav_gtsam.lidar.doppler_check import doppler_velocity_enu
+
+    prs = frontend.measurements(epoch, pos_ecef_m)
+    if prs is None:
+        return None
+    vel = wls_velocity(prs, pos_ecef_m, cauchy_k=cauchy_k)
+    if vel is None or vel.n_sats < min_satellites:
+        return None
+    lat, lon, _ = ecef_to_lla(np.asarray(pos_ecef_m, float))
+    d = doppler_velocity_enu(
+        vel.vel_ecef_mps,
+        vel.covariance,
+        vel.residuals_mps,
+        vel.sigmas_mps,
+        enu_rotation(float(lat), float(lon)),
+    )
+    if d is None or not np.all(np.isfinite(d.vel_enu_mps)):
+        return None
+    return d.vel_enu_mps, math.sqrt(max(0.5 * (d.cov_enu[0, 0] + d.cov_enu[1, 1]), 0.0))
+
+
 def doppler_track(
     dataset, gnss_cfg, min_satellites: int = 6, cauchy_k: float = 2.0
 ) -> DopplerTrack:
     """The Doppler velocity of every epoch of ``dataset`` with a single-point fix and at least
-    ``min_satellites`` range rates (ENU at the fix; the covariance scaled by the residuals)."""
-    from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
+    ``min_satellites`` range rates (see :func:`doppler_velocity_at`)."""
     from urbannav_gtsam.gnss.frontend import GnssFrontEnd
-    from urbannav_gtsam.gnss.wls import first_fix, wls_velocity
-    from urbannav_gtsam.lidar.doppler_check import doppler_velocity_enu
+    from urbannav_gtsam.gnss.wls import first_fix
     from urbannav_gtsam.records import SECONDS_PER_WEEK
 
     frontend = GnssFrontEnd(gnss_cfg, getattr(dataset, "iono_params", None))
@@ -92,25 +119,12 @@ def doppler_track(
         fix = first_fix(epoch, frontend)
         if fix is None:
             continue
-        prs = frontend.measurements(epoch, fix.pos_ecef_m)
-        if prs is None:
-            continue
-        vel = wls_velocity(prs, fix.pos_ecef_m, cauchy_k=cauchy_k)
-        if vel is None or vel.n_sats < min_satellites:
-            continue
-        lat, lon, _ = ecef_to_lla(np.asarray(fix.pos_ecef_m, float))
-        d = doppler_velocity_enu(
-            vel.vel_ecef_mps,
-            vel.covariance,
-            vel.residuals_mps,
-            vel.sigmas_mps,
-            enu_rotation(float(lat), float(lon)),
-        )
-        if d is None or not np.all(np.isfinite(d.vel_enu_mps)):
+        found = doppler_velocity_at(epoch, frontend, fix.pos_ecef_m, min_satellites, cauchy_k)
+        if found is None:
             continue
         ts.append(epoch.time.week * SECONDS_PER_WEEK + epoch.time.tow)
-        vs.append(d.vel_enu_mps)
-        ss.append(math.sqrt(max(0.5 * (d.cov_enu[0, 0] + d.cov_enu[1, 1]), 0.0)))
+        vs.append(found[0])
+        ss.append(found[1])
     return DopplerTrack(np.asarray(ts, float), np.asarray(vs, float).reshape(-1, 3), np.asarray(ss))
 
 
