@@ -132,10 +132,19 @@ def test_corrupt_lidar_odometry_exits_2(tst_copy, tmp_path, content):
 
 
 def test_corrupt_orientation_file_exits_2(tst_copy, tmp_path):
+    """The truth orientation is read only by the oracle heading (an ablation; the shipped
+    lidar_gnss never reads it): a corrupt one is a reader error naming the line."""
+    import yaml
+
+    from urbannav_gtsam.config import resolve_config_path
+
     ori = tst_copy / "groundtruth" / "span_cpt_local_tum.txt"
     lines = ori.read_text().splitlines()
     lines[5] = "1556455000.0 1 2 nan 0 0 0 1"
     ori.write_text("\n".join(lines) + "\n")
+    oracle = yaml.safe_load(resolve_config_path("lidar_gnss").read_text())
+    oracle["lidar"]["oracle_heading"] = True
+    (tmp_path / "oracle.yaml").write_text(yaml.safe_dump(oracle))
     text = _clean_exit_2(
         runner.invoke(
             app,
@@ -143,7 +152,7 @@ def test_corrupt_orientation_file_exits_2(tst_copy, tmp_path):
                 "replay",
                 str(tst_copy),
                 "-c",
-                "lidar_gnss",
+                str(tmp_path / "oracle.yaml"),
                 "--out",
                 str(tmp_path / "o"),
                 "--no-progress",

@@ -276,7 +276,10 @@ def test_tst_real_odometry_aligned_to_noisy_truth_fixes(shared_data: Path) -> No
         folder, time_offset_s=-2.75, noise_deg=0.0, bias_walk_deg_per_sqrt_s=0.0
     )
     enu = LocalFrame(ds.truth.pos_ecef_m[0]).to_enu(ds.truth.pos_ecef_m)
-    h = GnssAlignedHeading(odom, mount_yaw_rad=math.radians(ds.lidar_mount_yaw_deg))
+    from urbannav_gtsam.lidar.compass import ORACLE_TST_MOUNT_YAW_DEG
+
+    # scored against the truth heading: the mount yaw is the one fitted against that truth
+    h = GnssAlignedHeading(odom, mount_yaw_rad=math.radians(ORACLE_TST_MOUNT_YAW_DEG))
     rng = np.random.default_rng(0)
     diffs, first = [], None
     for tf, p in zip(ds.truth.times, enu):
@@ -296,36 +299,30 @@ def test_tst_real_odometry_aligned_to_noisy_truth_fixes(shared_data: Path) -> No
 
 
 def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None:
-    """The real TST drive with LiDAR odometry and NO compass (lidar.compass gnss_aligned): the
-    replay learns the heading from its own clean fixes, stays available, and beats GNSS alone
-    (gnss_fgo, 3.4 m). The full fusion takes the same heading: its keyframes are turned to ENU at
-    use, by the heading learned by then (on TST `full` without a compass scores 3.0 m)."""
+    """The real TST drive with the shipped lidar_gnss (compass auto: the drive has none, so the
+    odometry yaw aligned online to GNSS fixes and Doppler; time offset from the calibration
+    pass): no truth in the loop, every epoch, and well below GNSS alone (gnss_fgo 3.43 m).
+    Measured 1.97 m 2D RMSE (the truth-fed oracle heading: 1.95 m). The full fusion refuses:
+    TST has no raw scans."""
     folder = shared_data / TST
     if not (folder / "lidar_odometry" / "simple_10hz_kitti.txt").is_file():
         pytest.skip(
             f"{folder} (UrbanNav TST with lidar_odometry/) not found: real-data check skipped"
         )
     from urbannav_gtsam.config import load_config
-    from urbannav_gtsam.datasets import open_dataset
+    from urbannav_gtsam.datasets import DatasetError, open_dataset
     from urbannav_gtsam.pipeline import Replay
     from urbannav_gtsam.results import write_outputs
 
     ds = open_dataset(folder)
     cfg = load_config("lidar_gnss")
-    cfg = cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"compass": "gnss_aligned"})})
-    result = Replay(ds, cfg).run()
-    assert (
-        result.lidar.compass.offset_sigma_deg(result.estimates[len(result.estimates) // 2].time)
-        < 3.0
-    )
+    replay = Replay(ds, cfg)
+    assert replay.lidar.compass.covers(ds.gnss_epochs[0].time) is False  # nothing learned yet
+    result = replay.run()
+    assert result.stats["heading_passes"] == 2
     metrics = write_outputs(result, ds, cfg, tmp_path)
-    assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 3.4
-    full = load_config("full")
-    full = full.model_copy(
-        update={"lidar": full.lidar.model_copy(update={"compass": "gnss_aligned"})}
-    )
-    replay = Replay(ds, full)
-    assert replay.keyframes.heading is replay.lidar.compass and len(replay.keyframes) > 400
-    assert not replay.keyframes.heading.covers(
-        replay.keyframes.keyframes[0].time
-    )  # nothing learned yet
+    assert metrics["truth_in_loop"] is False
+    assert metrics["inputs"]["heading"]["kind"] == "estimated_online"
+    assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 2.5
+    with pytest.raises(DatasetError, match="urbannav simulate --platform car --path"):
+        Replay(ds, load_config("full"))

@@ -319,8 +319,8 @@ def test_walls_in_a_real_hong_kong_street_frame(shared_data) -> None:
 
 
 def test_full_fusion_without_scans_is_a_clear_error(shared_data) -> None:
-    """The TST drive has no raw scans: with ``lidar.scans: dataset`` the full preset refuses with
-    an error naming the dataset and the way out (``auto`` ray-casts them, SIMULATED)."""
+    """The TST drive has no raw scans, and scans made from the truth never enter a replay: the
+    full preset refuses with an error naming the dataset and the way out (simulate a drive)."""
     folder = shared_data / "urbannav_hk_tst_20190428"
     if not (folder / "lidar_odometry").is_dir():
         pytest.skip(
@@ -330,9 +330,8 @@ def test_full_fusion_without_scans_is_a_clear_error(shared_data) -> None:
     from urbannav_gtsam.datasets import DatasetError, open_dataset
     from urbannav_gtsam.pipeline import Replay
 
-    cfg = load_config("full")
-    cfg = cfg.model_copy(update={"lidar": cfg.lidar.model_copy(update={"scans": "dataset"})})
     with pytest.raises(
-        DatasetError, match=r"urbannav_hk_tst_20190428: .*raw LiDAR scans.*raycast_truth"
+        DatasetError,
+        match=r"urbannav_hk_tst_20190428: full needs raw LiDAR scans.*urbannav simulate --platform car",
     ):
-        Replay(open_dataset(folder), cfg)
+        Replay(open_dataset(folder), load_config("full"))

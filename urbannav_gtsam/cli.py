@@ -218,6 +218,12 @@ def replay(
     rerun_save: Path | None = typer.Option(
         None, "--rerun-save", help="record the replay to this Rerun .rrd file", metavar="FILE.rrd"
     ),
+    calibration: Path | None = typer.Option(
+        None,
+        "--calibration",
+        help="calibration file from `urbannav calibrate` (LiDAR time offset, mount yaw; sets "
+        "lidar.calibration_file); default: the calibration pass runs before the replay",
+    ),
 ) -> None:
     """Replay a dataset through the estimator; write trajectory.csv, trajectory_tum.txt, metrics.json.
 
@@ -231,7 +237,9 @@ def replay(
     write_run_status(out / "run.json", "running")
     with _Signals() as signals:
         try:
-            code = _replay(path, config, out, truth, progress, rerun, rerun_save, signals)
+            code = _replay(
+                path, config, out, truth, progress, rerun, rerun_save, signals, calibration
+            )
         except KeyboardInterrupt:
             msg = "interrupted before the outputs were written (trajectory_online.csv has the epochs processed)"
             write_run_status(out / "run.json", "interrupted", error=msg)
@@ -247,7 +255,15 @@ def replay(
 
 
 def _replay(
-    path, config, out: Path, truth, progress: bool, rerun: bool, rerun_save, signals: _Signals
+    path,
+    config,
+    out: Path,
+    truth,
+    progress: bool,
+    rerun: bool,
+    rerun_save,
+    signals: _Signals,
+    calibration: Path | None = None,
 ) -> int:
     """The replay command once the output folder is claimed; returns the exit code."""
     from .config import best_preset, load_config
@@ -274,6 +290,8 @@ def _replay(
     )
     if config is None and best_preset(dataset) != cfg.name:
         cfg = load_config(best_preset(dataset))
+    if calibration is not None:
+        cfg = _with_calibration_file(cfg, calibration)
     sinks = []
     if rerun or rerun_save is not None:
         from .viz.rerun_sink import RerunSink  # imports rerun: only when asked for
@@ -318,6 +336,57 @@ def _replay(
     if metrics is not None:
         typer.echo(_metrics_table(metrics))
     return signals.exit_code() if result.interrupted else 0
+
+
+def _with_calibration_file(cfg, path: Path):
+    """``cfg`` reading the LiDAR calibration from ``path`` (an error naming it if missing)."""
+    if not Path(path).is_file():
+        raise UrbanNavError(
+            f"{path}: calibration file does not exist (urbannav calibrate writes one)"
+        )
+    lidar = cfg.lidar.model_copy(update={"calibration_file": str(path)})
+    return cfg.model_copy(update={"lidar": lidar})
+
+
+@app.command()
+@clean_errors
+def calibrate(
+    path: Path = typer.Argument(..., help="dataset folder with LiDAR odometry (UrbanNav layout)"),
+    out: Path = typer.Option(..., "--out", "-o", help="calibration file to write (YAML)"),
+    config: str = typer.Option(
+        "lidar_gnss", "--config", "-c", help="preset or YAML whose GNSS settings the pass uses"
+    ),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Estimate the LiDAR calibration from the recording (no truth): the odometry time offset
+    (odometry speed against the GNSS Doppler speed) and the mount yaw (direction of travel in the
+    sensor frame); write them for `urbannav replay --calibration FILE`."""
+    from .config import load_config
+    from .datasets import open_dataset
+    from .lidar.self_calibration import resolve_lidar_calibration, write_calibration_file
+
+    _setup_logging(verbose, None)
+    cfg = load_config(config)
+    lidar = cfg.lidar.model_copy(
+        update={"odometry_time_offset_s": None, "mount_yaw_deg": None, "calibration_file": None}
+    )
+    cfg = cfg.model_copy(update={"lidar": lidar})
+    dataset = open_dataset(
+        path,
+        systems=tuple(cfg.gnss.systems),
+        clip_to_truth=cfg.dataset.clip_to_truth,
+        truth_margin_s=cfg.dataset.truth_margin_s,
+    )
+    if getattr(dataset, "lidar_odometry", None) is None:
+        raise UrbanNavError(
+            f"{path}: no precomputed LiDAR odometry (lidar_odometry/) to calibrate: KISS-ICP odometry "
+            "runs on the scans' own times"
+        )
+    values = resolve_lidar_calibration(cfg, dataset, "precomputed")
+    write_calibration_file(out, values, dataset.name)
+    for name, v in values.items():
+        typer.echo(f"{name}: {v.value} {v.unit} ({v.method}: {v.source})")
+    typer.echo(f"wrote {out}")
 
 
 @app.command()

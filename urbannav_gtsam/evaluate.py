@@ -70,6 +70,7 @@ class RunData:
     estimates: list[Estimate]
     satellites: dict[str, np.ndarray] | None = None
     errors_enu: np.ndarray | None = None  # (N truth, 3) [m], NaN where unavailable
+    truth_in_loop: bool = False  # the run's estimator consumed something derived from the truth
 
 
 @dataclass
@@ -128,6 +129,10 @@ def read_satellites_csv(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+#: Appended to the name (table rows, plot legends) of a run with the truth in its loop.
+TRUTH_IN_LOOP_MARK = " [TRUTH IN LOOP]"
+
+
 def load_run(run_dir: Path) -> RunData:
     """Read one run folder; :class:`EvaluationError` naming it when it is no run output."""
     run_dir = Path(run_dir)
@@ -160,7 +165,9 @@ def load_run(run_dir: Path) -> RunData:
     sats = None
     if (run_dir / "satellites.csv").is_file():
         sats = read_satellites_csv(run_dir / "satellites.csv")
-    return RunData(run_dir, config, config, metrics, run_info, estimates, sats)
+    in_loop = bool((metrics or {}).get("truth_in_loop") or (run_info or {}).get("truth_in_loop"))
+    name = config + (TRUTH_IN_LOOP_MARK if in_loop else "")
+    return RunData(run_dir, name, config, metrics, run_info, estimates, sats, truth_in_loop=in_loop)
 
 
 def _open_dataset(
@@ -730,8 +737,8 @@ def _unique_names(runs: list[RunData]) -> None:
     for r in runs:
         seen[r.name] = seen.get(r.name, 0) + 1
     for r in runs:
-        if seen[r.config] > 1:
-            r.name = f"{r.config} ({r.path.name})"
+        if seen[r.name] > 1:
+            r.name = f"{r.config} ({r.path.name})" + (TRUTH_IN_LOOP_MARK if r.truth_in_loop else "")
 
 
 def evaluate(
@@ -761,6 +768,12 @@ def evaluate(
                 f"{r.name} ({r.path}): run.json status is {status!r}, not 'complete': its outputs may be "
                 "partial"
             )
+    oracles = [r.name for r in runs if r.truth_in_loop]
+    if oracles:
+        notes.append(
+            f"{', '.join(oracles)}: the truth was in the estimator's loop (run.json truth_in_loop, "
+            "inputs): oracle runs, not navigation results"
+        )
     ds = _open_dataset(dataset, runs, notes)
     truth = ds.truth if ds is not None and ds.truth is not None and len(ds.truth) else None
     regions = _truth_regions(truth, runs) if truth is not None else None
