@@ -4,8 +4,10 @@
 At the truth positions of the UrbanNav TST drive, every satellite above the elevation mask is
 classified LOS / NLOS by a ray through the building model. Real NLOS signals are weaker, so the
 predicted-NLOS satellites must show a clearly lower mean C/N0. The gap is printed for several
-MSL-to-ellipsoid offsets of the model's heights: the offset where the gap is largest is the
-datum estimate. Truth serves here only as the receiver position, not as an accuracy target.
+MSL-to-ellipsoid offsets of the model's heights. This is a CHECK of the datum the replay uses
+(the cited EGM2008 undulation, ``datasets.urbannav.HK_MSL_TO_WGS84_ELLIPSOID_M``, -2.95 m), not a
+way to choose it: it looks from the truth positions, so an offset picked here would put the truth
+into the loop. Truth serves here only as the receiver position, not as an accuracy target.
 
 Usage: python scripts/check_nlos_cn0.py [DATASET] [--offsets -6,-3,-1.5,0,3]
 """

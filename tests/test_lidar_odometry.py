@@ -30,7 +30,7 @@ def tst(shared_data: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def odom(tst: Path) -> PrecomputedOdometry:
-    return PrecomputedOdometry.from_urbannav(tst)
+    return PrecomputedOdometry.from_urbannav(tst, time_offset_s=-2.75)  # scored against the truth
 
 
 def test_real_10hz_file(odom: PrecomputedOdometry) -> None:

@@ -330,3 +330,16 @@ def test_calibration_pass_on_tst_and_the_cli(tst_pair, tmp_path: Path) -> None:
     cal = prov["inputs"]["calibration"]
     assert cal["odometry_time_offset_s"]["method"] == "calibration_file"
     assert cal["odometry_time_offset_s"]["kind"] == "configured" and len(a) > 80
+
+
+def test_default_preset_needs_no_compass_for_lidar_odometry() -> None:
+    """The TST layout (map, LiDAR poses, no compass) defaults to lidar_gnss_nlos: its heading is
+    aligned to GNSS online, no truth (it used to fall back to gnss_fgo_nlos)."""
+    from types import SimpleNamespace
+
+    from urbannav_gtsam.config import best_preset
+
+    tst = SimpleNamespace(buildings="b.kml", lidar_odometry="lo/", lidar_scans=None, compass=None)
+    assert best_preset(tst) == "lidar_gnss_nlos"
+    sim = SimpleNamespace(buildings="b.kml", lidar_odometry=None, lidar_scans="l/", compass="c")
+    assert best_preset(sim) == "full"

@@ -189,8 +189,8 @@ def replay(
         "--config",
         "-c",
         help="preset name or YAML file (default: the best the "
-        "dataset allows: lidar_gnss_nlos with a map, LiDAR and a compass; gnss_fgo_nlos "
-        "with a map; else gnss_fgo)",
+        "dataset allows: full with a map, raw scans and a compass; lidar_gnss_nlos with a map "
+        "and LiDAR; gnss_fgo_nlos with a map; else gnss_fgo)",
     ),
     out: Path = typer.Option(
         Path("results"),

@@ -147,9 +147,9 @@ def load_config(name_or_path: str | Path | None = None) -> RunConfig:
 def best_preset(dataset) -> str:
     """The preset a replay uses when none is named: the full fusion when the dataset has a map, raw
     scans and its own compass (the simulator); LiDAR odometry with the building map when it has a
-    map, LiDAR poses and its own compass; the map alone
-    when it has a map (the TST drive, whose compass would only be simulated from the truth);
-    else the GNSS factor graph."""
+    map and LiDAR (poses or scans; without a compass the heading is the odometry's yaw aligned
+    online to GNSS, no truth: the TST drive); the map alone when it has a map; else the GNSS
+    factor graph."""
     has_map = getattr(dataset, "buildings", None) is not None
     has_lidar = (
         getattr(dataset, "lidar_scans", None) is not None
@@ -161,6 +161,6 @@ def best_preset(dataset) -> str:
         and getattr(dataset, "compass", None) is not None
     ):
         return "full"  # raw scans: odometry, map matching and loop closure
-    if has_map and has_lidar and getattr(dataset, "compass", None) is not None:
+    if has_map and has_lidar:
         return "lidar_gnss_nlos"
     return "gnss_fgo_nlos" if has_map else "gnss_fgo"

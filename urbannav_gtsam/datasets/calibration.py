@@ -3,8 +3,8 @@
 The file holds 4x4 homogeneous transforms ``body_T_cam``, ``body_T_LiDAR`` and ``body_T_SPAN``
 (body = the IMU frame; translations [m]) as ``!!opencv-matrix`` entries (``rows``, ``cols``,
 ``data`` row-major). The replay does not use them: the LiDAR odometry is turned to ENU by the
-heading with ``lidar.mount_yaw_deg`` (+1 deg on TST, fitted against the truth), and no camera or
-IMU is fused. :func:`read_extrinsics` checks the file so that a broken one is reported (file
+heading with the mount yaw (``lidar.mount_yaw_deg``, else the dataset's, else the calibration
+pass, ``lidar.self_calibration``), and no camera or IMU is fused. :func:`read_extrinsics` checks the file so that a broken one is reported (file
 and line) rather than silently passed over, and the replay says that it is ignored.
 """
 

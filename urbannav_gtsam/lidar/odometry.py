@@ -10,7 +10,9 @@ Times are GPS time; internally they are stored as seconds [s] relative to a refe
 
     gps_seconds = unix - 315964800 + 18 + time_offset_s
 
-UrbanNav TST 2019-04-28: ``time_offset_s = -2.75`` (i.e. TOW = unix - 1556409600 + 18 - 2.75).
+UrbanNav TST 2019-04-28: ``time_offset_s`` about -2.8 s, estimated from the data by the
+calibration pass (:mod:`urbannav_gtsam.lidar.self_calibration`: -2.81 s; the -2.75 s found by
+comparing the odometry with the truth track is a check only).
 
 Outside the odometry time span :meth:`PrecomputedOdometry.pose_at` and
 :meth:`PrecomputedOdometry.delta` return NaN (no exception); check with
@@ -229,13 +231,14 @@ class PrecomputedOdometry:
         return cls(ref, unix - unix[0], pos, rot, source=str(path))
 
     @classmethod
-    def from_urbannav(cls, folder: Path, time_offset_s: float = -2.75) -> PrecomputedOdometry:
+    def from_urbannav(cls, folder: Path, time_offset_s: float = 0.0) -> PrecomputedOdometry:
         """UrbanNav TST odometry: 10 Hz KITTI poses timed by the 1 Hz TUM stamps.
 
         ``folder`` is the drive folder holding ``lidar_odometry/``. 10 Hz row ``10j`` has the stamp of
         TUM row ``j``; rows in between get linearly interpolated times; the rows after the last TUM
         stamp (10 on the TST drive) are KEPT, extrapolated at 0.1 s per row. GPS time =
-        unix - 315964800 + 18 + ``time_offset_s`` (default -2.75 s, the best-fit offset).
+        unix - 315964800 + 18 + ``time_offset_s`` (the replay takes it from the calibration pass,
+        ``lidar.self_calibration``: -2.81 s on TST; -2.75 s was fitted against the truth).
         """
         folder = Path(folder)
         kitti = folder / "lidar_odometry" / "simple_10hz_kitti.txt"
