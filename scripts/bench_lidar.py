@@ -47,11 +47,11 @@ def main() -> None:
     from urbannav_gtsam.lidar.keyframes import Keyframe, KeyframeIndex, voxel_downsample
     from urbannav_gtsam.lidar.loop_closure import LoopCloser, LoopClosureConfig
     from urbannav_gtsam.lidar.map_matching import ParticleMapMatcher
+    from urbannav_gtsam.lidar.scan_format import SimScanReader, ranges_to_points
     from urbannav_gtsam.lidar.walls import fit_planes, sample_floor_points, sample_wall_points
     from urbannav_gtsam.maps import BuildingMap
     from urbannav_gtsam.records import GpsTime
     from urbannav_gtsam.sim import ensure_default_scenario
-    from urbannav_gtsam.sim.lidar import SimScanReader, ranges_to_points
 
     folder = args.dir or ensure_default_scenario()[0]
     ds = open_dataset(folder)

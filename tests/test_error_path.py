@@ -36,10 +36,10 @@ def test_every_input_error_shares_the_root():
     from urbannav_gtsam.evaluate import EvaluationError
     from urbannav_gtsam.gnss.rinex import RinexError
     from urbannav_gtsam.lidar.odometry import OdometryFileError
+    from urbannav_gtsam.lidar.scan_format import ScanFileError
     from urbannav_gtsam.maps import BuildingFileError
     from urbannav_gtsam.output_folder import OutputFolderError
     from urbannav_gtsam.sim.gnss import SimulationError
-    from urbannav_gtsam.sim.lidar import ScanFileError
     from urbannav_gtsam.sim.path import PathError
 
     for cls in (

@@ -22,8 +22,8 @@ from urbannav_gtsam.lidar.odometry import (
     odometry_delta_enu,
     rot_z,
 )
+from urbannav_gtsam.lidar.scan_format import SimScanReader
 from urbannav_gtsam.records import GpsTime
-from urbannav_gtsam.sim.lidar import SimScanReader
 from urbannav_gtsam.sim.path import designed_path
 
 

@@ -27,11 +27,11 @@ from urbannav_gtsam import pipeline
 from urbannav_gtsam.config import load_config
 from urbannav_gtsam.datasets import open_dataset
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, lla_to_ecef
+from urbannav_gtsam.lidar.scan_format import SimScanReader
 from urbannav_gtsam.records import Truth
 from urbannav_gtsam.results import write_outputs
 from urbannav_gtsam.sim import SimConfig, simulate
 from urbannav_gtsam.sim.city import DEFAULT_ORIGIN_LLA, Box, write_city
-from urbannav_gtsam.sim.lidar import SimScanReader
 
 
 @dataclass

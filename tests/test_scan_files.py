@@ -22,7 +22,7 @@ from urbannav_gtsam.lidar.scan_files import (
     read_bag_scans,
     read_scan_file,
 )
-from urbannav_gtsam.sim.lidar import (
+from urbannav_gtsam.lidar.scan_format import (
     LidarScan,
     ScanFileError,
     SimScanReader,

@@ -250,7 +250,7 @@ def write_metrics(path: Path, metrics: dict[str, Any]) -> Path:
     """Write ``metrics`` as NaN-free JSON (NaN/inf -> null), creating parent folders."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    from .outputs import atomic_write_text
+    from .atomic import atomic_write_text
 
     atomic_write_text(path, json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
     return path

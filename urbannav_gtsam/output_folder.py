@@ -79,7 +79,7 @@ def read_marker(folder: Path) -> dict | None:
 
 
 def _write_marker(folder: Path, doc: dict) -> None:
-    from .outputs import atomic_write_text
+    from .atomic import atomic_write_text
 
     atomic_write_text(Path(folder) / MARKER_NAME, json.dumps(doc, indent=1, sort_keys=True) + "\n")
 

@@ -26,6 +26,7 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 from urbannav_gtsam.records import SECONDS_PER_WEEK, Estimate, GpsTime, SatelliteLabels
 
@@ -37,33 +38,6 @@ CSV_HEADER = (
 def _prepare(path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return path
-
-
-def atomic_write_text(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically: a temporary file beside it, fsync, then rename.
-
-    A replay killed while writing leaves either the old file or the new one, never half of one.
-    """
-    path = _prepare(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with tmp.open("w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file beside it, fsync, rename)."""
-    path = _prepare(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
     return path
 
 

@@ -188,7 +188,7 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
                 "raw scans (lidar/sensor.json)"
             )
         from .lidar.icp_odometry import SegmentedOdometry, kiss_icp_odometry
-        from .sim.lidar import ScanFileError
+        from .lidar.scan_format import ScanFileError
 
         try:
             segments, report = kiss_icp_odometry(open_scan_source(Path(scans)), lc.icp)
@@ -271,7 +271,7 @@ def scan_folder(cfg: RunConfig, dataset: Dataset, nlos: NlosStage | None) -> Pat
         raise DatasetError(
             f"{dataset.name}: no raw LiDAR scans, and no truth path to ray-cast them along"
         )
-    from .lidar.raycast_scans import raycast_truth_scans
+    from .sim.raycast_truth import raycast_truth_scans  # leaves the replay (issue 13)
 
     bmap = nlos.map if nlos is not None else make_nlos_stage(cfg.model_copy(deep=True), dataset).map
     folder = raycast_truth_scans(dataset, bmap, rate_hz=cfg.lidar.raycast_rate_hz)
@@ -292,7 +292,7 @@ def make_keyframes(
     if not (lc.map_matching.enabled or lc.loop_closure.enabled):
         return None
     from .lidar.keyframes import KeyframeIndex, build_keyframes
-    from .sim.lidar import ScanFileError
+    from .lidar.scan_format import ScanFileError
 
     scans = scan_folder(cfg, dataset, nlos)
     lidar.scans = scans

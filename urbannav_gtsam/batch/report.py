@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..outputs import atomic_write_text
+from ..atomic import atomic_write_text
 from .jobs import Job
 
 log = logging.getLogger("urbannav_gtsam.batch")

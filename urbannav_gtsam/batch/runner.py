@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from ..atomic import atomic_write_text
 from ..estimator.remote import ensure_ray
-from ..outputs import atomic_write_text
 from .jobs import (
     JOB_FILE,
     Job,

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from urbannav_gtsam.lidar.odometry import rot_z
 from urbannav_gtsam.records import GpsTime
 
 log = logging.getLogger("urbannav_gtsam.lidar")
@@ -41,11 +42,6 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
         return np.zeros((0, 3))
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
     return np.asarray(pc.voxel_down_sample(float(voxel_m)).points)
-
-
-def rot_z(yaw_rad: float) -> np.ndarray:
-    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def build_keyframes(

@@ -111,7 +111,7 @@ def build_map_from_keyframes(
 
 def write_ply(path: Path, points: np.ndarray) -> Path:
     """Binary little-endian PLY of (N,3) points (x, y, z float32 [m]), written atomically."""
-    from urbannav_gtsam.outputs import atomic_write_bytes
+    from urbannav_gtsam.atomic import atomic_write_bytes
 
     pts = np.ascontiguousarray(np.asarray(points, "<f4").reshape(-1, 3))
     head = (
@@ -150,8 +150,8 @@ def write_las(path: Path, points: np.ndarray, origin_ecef_m: np.ndarray | None =
 
     import laspy
 
+    from urbannav_gtsam.atomic import atomic_write_bytes
     from urbannav_gtsam.geodesy import ecef_to_lla
-    from urbannav_gtsam.outputs import atomic_write_bytes
 
     pts = np.asarray(points, float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]

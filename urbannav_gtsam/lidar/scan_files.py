@@ -5,7 +5,7 @@ transform applied); rows with a non-finite x/y/z are dropped and counted (one lo
 Times are GPS week + seconds of week [s] (GPST). The parsers are plain numpy (no Open3D / PCL
 C++ readers): every header field is checked, declared counts are capped at ``MAX_POINTS`` and
 compared with the data size before anything is allocated, and every problem is a
-:class:`~urbannav_gtsam.sim.lidar.ScanFileError` whose message starts with the file path (and
+:class:`~urbannav_gtsam.lidar.scan_format.ScanFileError` whose message starts with the file path (and
 ``:line`` for text formats). ``open_scan_source`` picks the reader for a path.
 """
 
@@ -24,14 +24,13 @@ from typing import BinaryIO, Protocol, runtime_checkable
 import numpy as np
 
 from urbannav_gtsam.lidar.odometry import unix_to_gps
-from urbannav_gtsam.records import GpsTime
-from urbannav_gtsam.sim.lidar import (
-    SECONDS_PER_WEEK,
+from urbannav_gtsam.lidar.scan_format import (
     SENSOR_FILE,
     LidarScan,
     ScanFileError,
     SimScanReader,
 )
+from urbannav_gtsam.records import SECONDS_PER_WEEK, GpsTime
 
 log = logging.getLogger("urbannav_gtsam.lidar")
 

@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, lla_to_ecef
-from urbannav_gtsam.outputs import atomic_write_text
 
 __all__ = ["WALL_THICKNESS_M", "write_building_map_geojson"]
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
-from urbannav_gtsam.outputs import atomic_write_text
 
 #: Default city origin: (lat deg, lon deg, ellipsoidal ground height m), in Hong Kong's latitude band.
 DEFAULT_ORIGIN_LLA = (22.2988, 114.1722, 5.0)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from urbannav_gtsam.outputs import atomic_write_text
+from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.records import GpsTime
 from urbannav_gtsam.sim.constellation import BDT_WEEK_OFFSET, Ephemeris
 

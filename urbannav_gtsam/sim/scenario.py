@@ -31,9 +31,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, lla_to_ecef
 from urbannav_gtsam.gnss.corrections import KLOBUCHAR_DEFAULT
-from urbannav_gtsam.outputs import atomic_write_text
 from urbannav_gtsam.records import GpsTime
 from urbannav_gtsam.sim.city import DEFAULT_ORIGIN_LLA, procedural_city, write_city
 from urbannav_gtsam.sim.constellation import ephemerides, nominal_constellation

@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.records import GpsTime
 from urbannav_gtsam.sim.lidar import (
     SENSOR_FILE,
@@ -65,7 +66,6 @@ from urbannav_gtsam.sim.lidar import (
     ScanWriter,
     SimScanReader,
     Vlp16Model,
-    _atomic_write,
 )
 
 log = logging.getLogger("urbannav_gtsam.lidar")
@@ -86,7 +86,7 @@ VERSION = 1
 DEFAULT_MOUNT_HEIGHT_M = 1.9
 POSES_FILE = "poses.csv"
 SIMULATED_NOTE = (
-    "SIMULATED scans: ray-cast (Open3D, urbannav_gtsam.lidar.raycast_scans) against the 3D building "
+    "SIMULATED scans: ray-cast (Open3D, urbannav_gtsam.sim.raycast_truth) against the 3D building "
     "model along the given (truth) path; NOT recorded LiDAR data. Buildings are extruded footprints "
     "(flat roofs, vertical walls); no vehicles, trees, people or street furniture; the ground is a "
     "level plane per scan; the sensor is level (no roll/pitch); no motion distortion within a scan."
@@ -111,10 +111,6 @@ def _as_times(times: Any) -> tuple[np.ndarray, np.ndarray]:
         np.array([t.week for t in seq], np.int64).reshape(-1),
         np.array([t.tow for t in seq], np.float64).reshape(-1),
     )
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    _atomic_write(path, text.encode("utf-8"))
 
 
 def raycast_scans(
@@ -221,7 +217,7 @@ def raycast_scans(
         f"{int(w)},{t:.6f},{pe:.4f},{pn:.4f},{pu:.4f},{yy:.9f},{g:.4f}"
         for w, t, (pe, pn, pu), yy, g in zip(weeks, tows, p, y, ground, strict=True)
     ]
-    _atomic_text(out / POSES_FILE, "\n".join(lines) + "\n")
+    atomic_write_text(out / POSES_FILE, "\n".join(lines) + "\n")
 
     # sensor.json: the writer's description plus the simulated/provenance note
     sensor = out / SENSOR_FILE
@@ -233,7 +229,7 @@ def raycast_scans(
     origin = getattr(bmap, "origin_ecef_m", None)
     meta["provenance"] = {
         "note": SIMULATED_NOTE,
-        "generator": f"urbannav_gtsam.lidar.raycast_scans v{VERSION}",
+        "generator": f"urbannav_gtsam.sim.raycast_truth v{VERSION}",
         "frame": "local ENU [m] of the building map"
         + (
             f", origin ECEF {[round(float(v), 4) for v in np.asarray(origin).reshape(3)]} m"
@@ -251,7 +247,7 @@ def raycast_scans(
         },
         **(provenance or {}),
     }
-    _atomic_text(sensor, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(sensor, json.dumps(meta, indent=2, sort_keys=True) + "\n")
     log.debug("ray-cast %d scans into %s: %.2f s casting", n, out, t_cast)
     return out
 

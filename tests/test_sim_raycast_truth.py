@@ -1,4 +1,4 @@
-"""SIMULATED ray-cast scans (lidar.raycast_scans): a synthetic box city, and the real TST drive.
+"""SIMULATED ray-cast scans (sim.raycast_truth): a synthetic box city, and the real TST drive.
 
 Synthetic city: origin lat 22.30 deg, lon 114.18 deg, h 10 m; one box building E in [10, 30],
 N in [-10, 10] (ENU metres), 20 m tall above the origin's height. Sensors 1.9 m above ground
@@ -17,16 +17,16 @@ import pytest
 from shapely.geometry import Polygon
 
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, lla_to_ecef
-from urbannav_gtsam.lidar import raycast_scans as rc
-from urbannav_gtsam.lidar.raycast_scans import (
+from urbannav_gtsam.lidar.scan_files import open_scan_source
+from urbannav_gtsam.lidar.scan_format import SimScanReader, Vlp16Model
+from urbannav_gtsam.maps import Building, BuildingMap
+from urbannav_gtsam.records import GpsTime, Truth
+from urbannav_gtsam.sim import raycast_truth as rc
+from urbannav_gtsam.sim.raycast_truth import (
     raycast_scans,
     raycast_truth_scans,
     read_poses,
 )
-from urbannav_gtsam.lidar.scan_files import open_scan_source
-from urbannav_gtsam.maps import Building, BuildingMap
-from urbannav_gtsam.records import GpsTime, Truth
-from urbannav_gtsam.sim.lidar import SimScanReader, Vlp16Model
 
 ORIGIN = lla_to_ecef(np.radians(22.30), np.radians(114.18), 10.0)
 FRAME = LocalFrame(ORIGIN)
