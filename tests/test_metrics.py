@@ -196,12 +196,12 @@ def test_trajectory_tum(tmp_path: Path, truth: Truth) -> None:
     path = write_trajectory_tum(tmp_path / "x" / "traj.tum", est, origin)
     rows = np.loadtxt(path)
     assert rows.shape == (40, 8)
-    assert rows[0, 0] == pytest.approx(
-        truth.times[0].week * 604800.0 + truth.times[0].tow, abs=1e-3
-    )
+    # UNIX time: GPS seconds since the GPS epoch + its UNIX time - the GPS-UTC leap seconds
+    unix0 = truth.times[0].week * 604800.0 + truth.times[0].tow + 315964800.0 - 18.0
+    assert rows[0, 0] == pytest.approx(unix0, abs=1e-6)
     np.testing.assert_allclose(rows[:, 1:4], LocalFrame(origin).to_enu(truth.pos_ecef_m), atol=1e-4)
     np.testing.assert_allclose(rows[:, 4:], np.tile([0, 0, 0, 1], (40, 1)))
-    assert path.read_text().splitlines()[1].split()[0].endswith(f"{truth.times[1].tow % 1:.3f}"[1:])
+    assert path.read_text().splitlines()[1].split()[0].endswith(f"{truth.times[1].tow % 1:.6f}"[1:])
 
 
 def test_beyond_3sigma_counts_any_axis_over_its_sigma(truth: Truth) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from urbannav_gtsam.datasets.truth import gps_to_unix_s
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, lla_to_ecef
 from urbannav_gtsam.outputs import (
     KML_NS,
@@ -19,7 +20,7 @@ from urbannav_gtsam.outputs import (
     write_trajectory_kml,
     write_trajectory_tum,
 )
-from urbannav_gtsam.records import SECONDS_PER_WEEK, Estimate, GpsTime, Truth
+from urbannav_gtsam.records import Estimate, GpsTime, Truth
 
 ORIGIN = lla_to_ecef(np.radians(22.30), np.radians(114.18), 10.0)
 
@@ -68,9 +69,7 @@ def test_tum_and_kitti_read_back_within_a_millimetre(tmp_path, track):
     kitti = write_trajectory_kitti(tmp_path / "t_kitti.txt", est, ORIGIN)
     stamps, xyz = _read_tum(tum)
     np.testing.assert_allclose(xyz, enu, atol=1e-3)
-    np.testing.assert_allclose(
-        stamps, [e.time.week * SECONDS_PER_WEEK + e.time.tow for e in est], atol=1e-3
-    )
+    np.testing.assert_allclose(stamps, [gps_to_unix_s(e.time) for e in est], atol=1e-6, rtol=0)
     np.testing.assert_allclose(_read_kitti(kitti), enu, atol=1e-3)
 
 

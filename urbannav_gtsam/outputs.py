@@ -8,8 +8,10 @@ CSV header (one row per estimate, in the given order)::
 ``tow_s`` GPS seconds of week [s] (6 decimals), ECEF [m] (mm), lat/lon [deg] (9 decimals),
 ellipsoidal height [m], 1-sigma ENU [m] (``nan`` when unknown).
 
-TUM rows ``t x y z qx qy qz qw``: ``t`` = GPS seconds since the GPS epoch (week*604800 + tow,
-3 decimals), ``x y z`` = ENU [m] at the given ECEF origin, identity quaternion (no attitude yet).
+TUM rows ``t x y z qx qy qz qw``: ``t`` = UNIX time [s] (UTC-based: GPS time minus the GPS-UTC
+leap seconds, 6 decimals), the time base of ROS stamps and of the simulator's
+``groundtruth/truth_tum.txt``, so ``evo_ape tum`` pairs the two as they are; ``x y z`` = ENU [m]
+at the given ECEF origin, identity quaternion (no attitude yet).
 KITTI, KML, GeoJSON and run.json: see the section comment above :func:`write_trajectory_kitti`.
 """
 
@@ -27,8 +29,9 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from urbannav_gtsam.atomic import atomic_write_text
+from urbannav_gtsam.datasets.truth import gps_to_unix_s
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
-from urbannav_gtsam.records import SECONDS_PER_WEEK, Estimate, GpsTime, SatelliteLabels
+from urbannav_gtsam.records import Estimate, GpsTime, SatelliteLabels
 
 CSV_HEADER = (
     "gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m"
@@ -110,14 +113,14 @@ def read_trajectory_csv(path: Path) -> list[Estimate]:
 
 
 def write_trajectory_tum(path: Path, estimates: list[Estimate], origin_ecef_m: np.ndarray) -> Path:
-    """Write estimates as TUM rows in local ENU [m] at ``origin_ecef_m`` (ECEF [m]); GPS-seconds time."""
+    """Write estimates as TUM rows in local ENU [m] at ``origin_ecef_m`` (ECEF [m]); UNIX time [s]."""
     path = _prepare(path)
     frame = LocalFrame(origin_ecef_m)
     lines = []
     for est in estimates:
         enu = frame.to_enu(np.asarray(est.pos_ecef_m, float).reshape(3))
-        t = est.time.week * SECONDS_PER_WEEK + est.time.tow
-        lines.append(f"{t:.3f} {enu[0]:.4f} {enu[1]:.4f} {enu[2]:.4f} 0 0 0 1")
+        t = gps_to_unix_s(est.time)
+        lines.append(f"{t:.6f} {enu[0]:.4f} {enu[1]:.4f} {enu[2]:.4f} 0 0 0 1")
     atomic_write_text(path, "\n".join(lines) + ("\n" if lines else ""))
     return path
 

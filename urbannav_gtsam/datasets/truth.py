@@ -35,6 +35,13 @@ from urbannav_gtsam.records import SECONDS_PER_WEEK, GpsTime, Truth
 UNIX_TO_GPS_EPOCH_S = 315964800.0  # UNIX time of the GPS epoch 1980-01-06 00:00:00 UTC [s]
 GPS_UTC_LEAP_S = 18.0  # GPS - UTC since 2017-01-01 [s]
 
+
+def gps_to_unix_s(t) -> float:
+    """UNIX time [s] (UTC-based) of a :class:`~urbannav_gtsam.records.GpsTime` (``GPS_UTC_LEAP_S``
+    leap seconds: right from 2017 on)."""
+    return t.week * 604800.0 + t.tow + UNIX_TO_GPS_EPOCH_S - GPS_UTC_LEAP_S
+
+
 _COMMENT_PREFIXES = ("#", "%", "//")
 
 
