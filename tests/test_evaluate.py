@@ -50,7 +50,10 @@ def _row(table: str, name: str, region: str = "all") -> list[str]:
     raise AssertionError(f"no row {name}/{region} in\n{table}")
 
 
-def _check_pngs(ev_dir: Path, names=("top_view.png", "error_vs_time.png", "error_cdf.png")) -> None:
+def _check_pngs(
+    ev_dir: Path,
+    names=("top_view.png", "error_vs_time.png", "error_enu_vs_time.png", "error_cdf.png"),
+) -> None:
     for name in names:
         data = (ev_dir / name).read_bytes()
         assert data[:8] == PNG_MAGIC, name
@@ -83,6 +86,7 @@ def test_evaluate_function_table_plots_report(runs, tmp_path):
     assert set(ev.plots) == {
         "top_view.png",
         "error_vs_time.png",
+        "error_enu_vs_time.png",
         "error_cdf.png",
     }  # no building map labels
     html = ev.html_path.read_text()
@@ -160,3 +164,18 @@ def test_run_without_truth_is_only_in_the_top_view(runs, tmp_path):
     assert any("no_truth" in n and "top view" in n for n in ev.notes)
     assert "no truth" in _row(ev.table_md, "gnss_wls")
     _check_pngs(ev.out_dir)
+
+
+def test_within_sigma_share_tells_honest_from_inflated_sigmas():
+    from urbannav_gtsam.evaluate import within_sigma_share
+
+    rng = np.random.default_rng(1)
+    err = rng.normal(size=(4000, 3)) * [1.0, 2.0, 5.0]
+    honest = within_sigma_share(err, np.tile([1.0, 2.0, 5.0], (4000, 1)))
+    inflated = within_sigma_share(err, np.tile([3.0, 6.0, 15.0], (4000, 1)))
+    np.testing.assert_allclose(honest, 0.683, atol=0.03)
+    assert np.all(inflated > 0.95)
+    err[:10, 2] = np.nan  # unavailable epochs are left out, not counted as misses
+    assert within_sigma_share(err, np.ones_like(err))[2] == pytest.approx(
+        np.mean(np.abs(err[10:, 2]) <= 1.0)
+    )

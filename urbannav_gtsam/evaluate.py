@@ -8,6 +8,9 @@
 * ``evaluation.md`` -- the comparison table (one row per run, then one per truth region) and notes;
 * ``top_view.png`` -- all trajectories and the truth in local ENU [m] over the building footprints;
 * ``error_vs_time.png`` -- horizontal error at the truth epochs vs time, shaded by region label;
+* ``error_enu_vs_time.png`` -- East, North and Up error vs time, each run with its reported
+  3-sigma band, so a vertical excursion and overconfident sigmas show (the title gives each run's
+  share of epochs beyond 3 sigma and within 1 sigma per axis);
 * ``error_cdf.png`` -- CDF of the horizontal error per run;
 * ``satellites.png`` -- satellites used / NLOS / excluded per epoch, one panel per run with
   visibility labels (building-map runs);
@@ -39,7 +42,13 @@ import numpy as np
 from urbannav_gtsam.datasets.base import Dataset
 from urbannav_gtsam.errors import UrbanNavError
 from urbannav_gtsam.geodesy import LocalFrame
-from urbannav_gtsam.metrics import ACCURACY_KEYS, accuracy_stats, epoch_errors_enu
+from urbannav_gtsam.metrics import (
+    ACCURACY_KEYS,
+    accuracy_stats,
+    beyond_sigma_share,
+    epoch_errors_enu,
+    sigmas_at_truth,
+)
 from urbannav_gtsam.outputs import SATELLITES_HEADER, read_trajectory_csv
 from urbannav_gtsam.records import Estimate, GpsTime, Truth
 
@@ -50,7 +59,13 @@ CLIP_PERCENTILE = 99.0
 #: ... when the largest error exceeds the clip value by this factor.
 CLIP_FACTOR = 1.5
 DPI = 150
-PLOT_FILES = ("top_view.png", "error_vs_time.png", "error_cdf.png", "satellites.png")
+PLOT_FILES = (
+    "top_view.png",
+    "error_vs_time.png",
+    "error_enu_vs_time.png",
+    "error_cdf.png",
+    "satellites.png",
+)
 _REGION_COLOURS = ("#fde0c5", "#c9e4f5", "#d5efcf", "#eadcf2", "#f9f3c2", "#f6d0d9")
 
 
@@ -70,6 +85,7 @@ class RunData:
     estimates: list[Estimate]
     satellites: dict[str, np.ndarray] | None = None
     errors_enu: np.ndarray | None = None  # (N truth, 3) [m], NaN where unavailable
+    sigmas_enu: np.ndarray | None = None  # (N truth, 3) reported 1-sigma [m], NaN where none
 
 
 @dataclass
@@ -550,6 +566,67 @@ def plot_error_vs_time(
     return _save(fig, path)
 
 
+def within_sigma_share(err_enu: np.ndarray, sigma_enu: np.ndarray, k: float = 1.0) -> np.ndarray:
+    """Per axis (E, N, U), the share of epochs whose |error| is within ``k`` reported sigmas
+    (epochs with an error and a finite sigma; NaN when none). Honest Gaussian sigmas give 68 % at
+    k = 1; much more means inflated sigmas, much less overconfident ones."""
+    err = np.asarray(err_enu, float).reshape(-1, 3)
+    sig = np.asarray(sigma_enu, float).reshape(-1, 3)
+    out = np.full(3, np.nan)
+    for a in range(3):
+        ok = np.isfinite(err[:, a]) & np.isfinite(sig[:, a])
+        if ok.any():
+            out[a] = float(np.mean(np.abs(err[ok, a]) <= k * sig[ok, a]))
+    return out
+
+
+def plot_error_enu_vs_time(path: Path, runs: list[RunData], truth: Truth, colours: list) -> Path:
+    """East, North and Up error [m] at the truth epochs vs time, one panel per axis, each run's
+    line inside its reported +-3-sigma band (none where the run reports no sigma). The y axis of
+    a panel is clipped like the horizontal plot's when one run's outliers would squash the rest."""
+    plt = _plt()
+    t = _seconds(truth.times, truth.times[0])
+    fig, axes = plt.subplots(3, 1, figsize=(11.0, 8.4), sharex=True)
+    notes = []
+    for r in runs:
+        sig = r.sigmas_enu if r.sigmas_enu is not None else np.full_like(r.errors_enu, np.nan)
+        beyond = beyond_sigma_share(r.errors_enu, sig)
+        within = within_sigma_share(r.errors_enu, sig)
+        if beyond is None:
+            notes.append(f"{r.name}: no sigma")
+        else:
+            notes.append(
+                f"{r.name}: {100 * beyond:.1f} % beyond 3σ, within 1σ E/N/U "
+                + "/".join(f"{100 * w:.0f}" for w in within)
+                + " %"
+            )
+    for a, (ax, name) in enumerate(zip(axes, ("East", "North", "Up"))):
+        values = [np.abs(r.errors_enu[:, a]) for r in runs]
+        clip, vmax = _clip_value(values)
+        top = clip if clip is not None else max(vmax * 1.1, 1.0)
+        for r, c in zip(runs, colours):
+            e = r.errors_enu[:, a]
+            if r.sigmas_enu is not None and np.isfinite(r.sigmas_enu[:, a]).any():
+                band = 3.0 * r.sigmas_enu[:, a]
+                ax.fill_between(t, -band, band, color=c, alpha=0.15, linewidth=0, zorder=1)
+            ax.plot(t, e, color=c, linewidth=1.0, label=r.name, zorder=3)
+        ax.axhline(0.0, color="0.3", linewidth=0.6, zorder=2)
+        ax.set_ylim(-top, top)
+        ax.set_ylabel(f"{name} error [m]" + (" (clipped)" if clip is not None else ""))
+        ax.grid(True, alpha=0.4)
+    axes[0].set_xlim(t[0], t[-1])
+    axes[-1].set_xlabel(
+        f"time since the first truth epoch [s] (GPS week {truth.times[0].week}, tow {truth.times[0].tow:.0f} s)"
+    )
+    axes[0].set_title(
+        "Error per axis at the truth epochs; shaded: the reported ±3σ band\n" + "; ".join(notes),
+        fontsize=9,
+    )
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9, borderaxespad=0.0)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def plot_error_cdf(path: Path, runs: list[RunData], colours: list) -> Path:
     """Empirical CDF of the horizontal error [m] per run (available truth epochs)."""
     plt = _plt()
@@ -690,6 +767,7 @@ def _html_report(ev: Evaluation) -> str:
     captions = {
         "top_view.png": "Top view",
         "error_vs_time.png": "Horizontal error vs time",
+        "error_enu_vs_time.png": "East, North and Up error with the reported 3-sigma band",
         "error_cdf.png": "CDF of the horizontal error",
         "satellites.png": "Satellites per epoch",
     }
@@ -775,6 +853,7 @@ def evaluate(
         if truth is None:
             continue
         r.errors_enu = epoch_errors_enu(r.estimates, truth)
+        r.sigmas_enu = sigmas_at_truth(r.estimates, truth)
         again = accuracy_stats(r.errors_enu)
         m = r.metrics
         bad = [
@@ -831,6 +910,9 @@ def evaluate(
         rs, cs = [r for r, _ in scored], [c for _, c in scored]
         plots["error_vs_time.png"] = plot_error_vs_time(
             out_dir / "error_vs_time.png", rs, truth, regions, cs
+        )
+        plots["error_enu_vs_time.png"] = plot_error_enu_vs_time(
+            out_dir / "error_enu_vs_time.png", rs, truth, cs
         )
         plots["error_cdf.png"] = plot_error_cdf(out_dir / "error_cdf.png", rs, cs)
     if truth is not None:
