@@ -1,4 +1,4 @@
-"""Fuzz the file readers with mutated seed files (a short run of scripts/fuzz_readers.py).
+"""Fuzz the file readers with mutated seed files (a short run of ``python -m urbannav_gtsam.fuzz``).
 
 Each reader must return a sane result or raise its documented error naming the file. Readers
 run in a reused worker process (per-case timeout 10 s), so a segfault or hang in C code fails
@@ -11,31 +11,32 @@ odometry files, out-of-range times of week, 'inf' in RINEX fields) are fixed; th
 
 from __future__ import annotations
 
-import importlib.util
+import os
 import random
+import re
+import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from urbannav_gtsam.fuzz.campaign import Case, count_data_lines, make_case, run_one
+from urbannav_gtsam.fuzz.cli import main
+from urbannav_gtsam.fuzz.mutations import MUTATORS, mutate
+from urbannav_gtsam.fuzz.seeds import (
+    DATA_DIR_ENV,
+    DRIVE,
+    TST_ORIGIN_ECEF_M,
+    Seed,
+    default_data_dir,
+    seeds_for,
+)
+from urbannav_gtsam.fuzz.synthetic import synthetic_llh_csv
+from urbannav_gtsam.fuzz.worker import Worker
+
 hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
-
-_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "fuzz_readers.py"
-
-
-def _load_script():
-    if "fuzz_readers" in sys.modules:
-        return sys.modules["fuzz_readers"]
-    spec = importlib.util.spec_from_file_location("fuzz_readers", _SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["fuzz_readers"] = module  # dataclasses and the spawned worker look it up by name
-    spec.loader.exec_module(module)
-    return module
-
-
-fz = _load_script()
 
 FUZZ = dict(
     deadline=None,
@@ -47,7 +48,7 @@ FUZZ = dict(
 
 @pytest.fixture(scope="module")
 def worker():
-    with fz.Worker(timeout_s=10.0) as w:
+    with Worker(timeout_s=10.0) as w:
         yield w
 
 
@@ -57,7 +58,7 @@ def case_dir(tmp_path_factory) -> Path:
 
 
 def _check(worker, case_dir: Path, case) -> None:
-    status, summary, tb, _ = fz.run_one(worker, case, case_dir)
+    status, summary, tb, _ = run_one(worker, case, case_dir)
     if status not in ("ok", "documented"):
         pytest.fail(
             f"{case.seed.call} on {case.seed.label} (mutated {case.mutated_role} with {case.mutations}): "
@@ -71,7 +72,7 @@ def _fuzz(reader: str, seeds, n: int):
     @settings(max_examples=n, **FUZZ)
     @given(rng=st.randoms(use_true_random=False))
     def run(worker, case_dir, rng):
-        _check(worker, case_dir, fz.make_case(reader, seeds, rng))
+        _check(worker, case_dir, make_case(reader, seeds, rng))
 
     return run
 
@@ -80,12 +81,12 @@ def _fuzz(reader: str, seeds, n: int):
 
 
 def test_mutate_is_deterministic_and_changes_input() -> None:
-    data = fz.synthetic_llh_csv()
-    a = [fz.mutate(data, random.Random(f"0:x:{i}")) for i in range(50)]
-    b = [fz.mutate(data, random.Random(f"0:x:{i}")) for i in range(50)]
+    data = synthetic_llh_csv()
+    a = [mutate(data, random.Random(f"0:x:{i}")) for i in range(50)]
+    b = [mutate(data, random.Random(f"0:x:{i}")) for i in range(50)]
     assert a == b
     assert sum(m != data for m, _ in a) >= 40
-    for name, fn in fz.MUTATORS.items():  # every mutator copes with empty and one-byte input
+    for name, fn in MUTATORS.items():  # every mutator copes with empty and one-byte input
         for seed_bytes in (b"", b"1", b"1,2\n3,4\n"):
             assert isinstance(fn(seed_bytes, random.Random(name)), bytes)
 
@@ -94,43 +95,43 @@ def test_mutate_is_deterministic_and_changes_input() -> None:
 
 
 def test_fuzz_truth_synthetic(worker, case_dir) -> None:
-    _fuzz("truth", fz.seeds_for("truth", None), 100)(worker, case_dir)
+    _fuzz("truth", seeds_for("truth", None), 100)(worker, case_dir)
 
 
 def test_fuzz_odometry_synthetic(worker, case_dir) -> None:
-    _fuzz("odometry", fz.seeds_for("odometry", None), 100)(worker, case_dir)
+    _fuzz("odometry", seeds_for("odometry", None), 100)(worker, case_dir)
 
 
 def test_fuzz_geojson_synthetic(worker, case_dir) -> None:
-    seeds = [s for s in fz.seeds_for("buildings", None) if "GeoJSON" in s.label]
+    seeds = [s for s in seeds_for("buildings", None) if "GeoJSON" in s.label]
     _fuzz("buildings", seeds, 100)(worker, case_dir)
 
 
 def test_fuzz_kml_synthetic(worker, case_dir) -> None:
-    seeds = [s for s in fz.seeds_for("buildings", None) if "KML" in s.label]
+    seeds = [s for s in seeds_for("buildings", None) if "KML" in s.label]
     _fuzz("buildings", seeds, 100)(worker, case_dir)
 
 
 def test_fuzz_config_presets(worker, case_dir) -> None:
-    _fuzz("config", fz.seeds_for("config", None), 100)(worker, case_dir)
+    _fuzz("config", seeds_for("config", None), 100)(worker, case_dir)
 
 
 @pytest.mark.parametrize("reader", ["scan_pcd", "scan_ply", "scan_bin"])
 def test_fuzz_scan_files_synthetic(worker, case_dir, reader: str) -> None:
     """LiDAR scan readers: only ScanFileError naming the file, or finite (N,3) float32 points."""
-    _fuzz(reader, fz.seeds_for(reader, None), 200)(worker, case_dir)
+    _fuzz(reader, seeds_for(reader, None), 200)(worker, case_dir)
 
 
 def test_fuzz_ros1_bags(worker, case_dir) -> None:
     """ROS1 bags (rosbags): only ScanFileError naming the bag, or finite (N,3) float32 clouds."""
-    _fuzz("scan_bag", fz.seeds_for("scan_bag", None), 100)(worker, case_dir)
+    _fuzz("scan_bag", seeds_for("scan_bag", None), 100)(worker, case_dir)
 
 
 @pytest.mark.parametrize("reader", ["orientation", "calibration", "metrics"])
 def test_fuzz_issue16_readers(worker, case_dir, reader: str) -> None:
     """Orientation files (zero quaternions), calibration/extrinsic.yaml and metrics.json for
     `urbannav evaluate`: the documented error naming the file, or a sane result."""
-    _fuzz(reader, fz.seeds_for(reader, None), 100)(worker, case_dir)
+    _fuzz(reader, seeds_for(reader, None), 100)(worker, case_dir)
 
 
 def test_fuzz_zero_quaternions_and_non_object_metrics(worker, case_dir) -> None:
@@ -142,9 +143,9 @@ def test_fuzz_zero_quaternions_and_non_object_metrics(worker, case_dir) -> None:
         ("metrics.json", b"[1, 2]", "metrics", "metrics"),
         ("metrics.json", b'"text"', "metrics", "metrics"),
     ]:
-        seed = fz.Seed(f"hand-made {call}", {role: (name, data)}, call)
-        case = fz.Case(call, 0, seed, dict(seed.files), role, ["none"], {})
-        status, summary, tb, _ = fz.run_one(worker, case, case_dir / f"{call}_{len(data)}")
+        seed = Seed(f"hand-made {call}", {role: (name, data)}, call)
+        case = Case(call, 0, seed, dict(seed.files), role, ["none"], {})
+        status, summary, tb, _ = run_one(worker, case, case_dir / f"{call}_{len(data)}")
         assert status == "documented", (call, data, status, summary, tb)
 
 
@@ -173,17 +174,15 @@ def test_fuzz_random_bytes(worker, case_dir, target: str) -> None:
     @settings(max_examples=40, **FUZZ)
     @given(data=st.binary(max_size=2048))
     def run(data: bytes) -> None:
-        seed = fz.Seed("st.binary", {role: (name, data)}, call)
+        seed = Seed("st.binary", {role: (name, data)}, call)
         extra = (
-            {"times": [(2051, 0.1 * k) for k in range(fz._count_data_lines(data))]}
+            {"times": [(2051, 0.1 * k) for k in range(count_data_lines(data))]}
             if call == "odom_kitti"
             else {}
         )
         if call == "truth":
-            extra["origin_ecef_m"] = fz.TST_ORIGIN_ECEF_M
-        _check(
-            worker, case_dir, fz.Case(reader, 0, seed, dict(seed.files), role, ["binary"], extra)
-        )
+            extra["origin_ecef_m"] = TST_ORIGIN_ECEF_M
+        _check(worker, case_dir, Case(reader, 0, seed, dict(seed.files), role, ["binary"], extra))
 
     run()
 
@@ -192,11 +191,9 @@ def test_fuzz_random_bytes(worker, case_dir, target: str) -> None:
 
 
 def _real_seeds(reader: str, shared_data: Path, pick=None):
-    seeds = [
-        s for s in fz.seeds_for(reader, shared_data, synthetic=False) if pick is None or pick(s)
-    ]
+    seeds = [s for s in seeds_for(reader, shared_data, synthetic=False) if pick is None or pick(s)]
     if not seeds:
-        pytest.skip(f"no {reader} seed files under {shared_data / fz.DRIVE}")
+        pytest.skip(f"no {reader} seed files under {shared_data / DRIVE}")
     return seeds
 
 
@@ -221,8 +218,47 @@ def test_fuzz_scan_pcd_real(worker, case_dir, shared_data: Path) -> None:
 
 
 def test_fuzz_script_cli(tmp_path: Path, capsys) -> None:
-    """The script's CLI runs and prints its table (truth: synthetic seeds exist everywhere)."""
-    rc = fz.main(["--cases", "30", "--reader", "truth", "--seed", "1", "--out", str(tmp_path)])
+    """The fuzzer's CLI runs and prints its table (truth: synthetic seeds exist everywhere)."""
+    rc = main(["--cases", "30", "--reader", "truth", "--seed", "1", "--out", str(tmp_path)])
     out = capsys.readouterr().out
     assert "returned ok" in out and "documented errors" in out and "truth" in out
     assert rc in (0, 1)
+
+
+def test_fuzz_module_and_script_entry_points(tmp_path: Path) -> None:
+    """``python -m urbannav_gtsam.fuzz`` runs a campaign in a fresh process (the spawned worker
+    finds its functions by module name), and scripts/fuzz_readers.py is the same CLI."""
+    root = Path(__file__).resolve().parents[1]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]),
+    }
+    args = ["--cases", "20", "--reader", "metrics", "--out", str(tmp_path / "crashes")]
+    args += ["--data-dir", str(tmp_path / "no_data")]
+    run = subprocess.run(
+        [sys.executable, "-m", "urbannav_gtsam.fuzz", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "no_data not found: only synthetic seeds" in run.stdout
+    assert re.search(r"^metrics +\| +20 \|", run.stdout, re.M), run.stdout
+    assert "no crashes or hangs" in run.stdout
+    shim = subprocess.run(
+        [sys.executable, str(root / "scripts" / "fuzz_readers.py"), "--help"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert shim.returncode == 0 and "--data-dir" in shim.stdout, shim.stderr
+
+
+def test_data_dir_from_the_environment(monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.setenv(DATA_DIR_ENV, str(tmp_path))
+    assert default_data_dir() == tmp_path
+    monkeypatch.delenv(DATA_DIR_ENV)
+    found = default_data_dir()  # ../shared/data beside this checkout, only if it exists
+    assert found is None or found.is_dir()
