@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -10,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from urbannav_gtsam.fuzz.writers import feature, feature_collection_bytes
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 
 
@@ -77,19 +77,8 @@ def box_building_file(tmp_path) -> Callable[..., Path]:
         lla = ecef_to_lla(frame.to_ecef(enu))
         ring = np.column_stack([np.degrees(lla[:, 1]), np.degrees(lla[:, 0])]).tolist()
         path = tmp_path / "city.geojson"
-        path.write_text(
-            json.dumps(
-                {
-                    "type": "FeatureCollection",
-                    "features": [
-                        {
-                            "type": "Feature",
-                            "properties": {"height": height_m},
-                            "geometry": {"type": "Polygon", "coordinates": [ring]},
-                        }
-                    ],
-                }
-            )
+        path.write_bytes(
+            feature_collection_bytes([feature("Polygon", [ring], {"height": height_m})])
         )
         return path
 

@@ -1,7 +1,8 @@
 """Scan file readers (PCD / PLY / KITTI .bin), ROS bags, scan folders and ``open_scan_source``.
 
-Every test file is written here with numpy (and ``rosbags`` writers for bags), so the expected
-points are known exactly; the real scans in ``../shared/data/lidar_scans`` are read at the end.
+Every test file is written with the shared writers of ``urbannav_gtsam.fuzz.writers`` (numpy,
+and ``rosbags`` for bags), so the expected points are known exactly; the real scans in
+``../shared/data/lidar_scans`` are read at the end.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from urbannav_gtsam.fuzz.writers import kitti_bin_bytes, pcd_bytes, ply_bytes, write_ros1_bag
 from urbannav_gtsam.lidar.odometry import unix_to_gps
 from urbannav_gtsam.lidar.scan_files import (
     BagScans,
@@ -50,27 +52,8 @@ def kept() -> np.ndarray:
 
 
 def write_pcd(path: Path, pts: np.ndarray, mode: str = "binary", points: int | None = None) -> Path:
-    """PCD with fields x y z intensity and a 2-byte padding field ``_`` (binary) / a ring count."""
-    n = len(pts)
-    inten = np.arange(n, dtype=np.float32)
-    head = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity ring\n"
-        "SIZE 4 4 4 4 2\nTYPE F F F F U\nCOUNT 1 1 1 1 1\n"
-        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n if points is None else points}\n"
-        f"DATA {mode}\n"
-    )
-    if mode == "ascii":
-        body = "".join(
-            f"{x!r} {y!r} {z!r} {i:g} {k % 32}\n"
-            for k, ((x, y, z), i) in enumerate(zip(pts.tolist(), inten.tolist(), strict=True))
-        ).encode()
-    else:
-        rec = np.zeros(
-            n, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4"), ("r", "<u2")])
-        )
-        rec["x"], rec["y"], rec["z"], rec["i"], rec["r"] = *pts.T, inten, np.arange(n) % 32
-        body = rec.tobytes()
-    path.write_bytes(head.encode() + body)
+    """PCD with fields x y z intensity (the point index) and a 2-byte ``ring``."""
+    path.write_bytes(pcd_bytes(pts, mode, declared_points=points))
     return path
 
 
@@ -82,38 +65,14 @@ def write_ply(
     count: int | None = None,
 ) -> Path:
     """PLY: vertex (double x, uchar red, float y, float z, int id) then an optional face list."""
-    n = len(pts)
-    head = (
-        f"ply\nformat {fmt} 1.0\ncomment written by test_scan_files\nelement vertex {n if count is None else count}\n"
-        "property double x\nproperty uchar red\nproperty float y\nproperty float z\nproperty int id\n"
+    path.write_bytes(
+        ply_bytes(pts, fmt, ids=True, faces=((0, 1, 2),) if faces else (), declared_vertices=count)
     )
-    if faces:
-        head += "element face 1\nproperty list uchar int vertex_indices\n"
-    head += "end_header\n"
-    if fmt == "ascii":
-        body = "".join(f"{x!r} 7 {y!r} {z!r} {k}\n" for k, (x, y, z) in enumerate(pts.tolist()))
-        body = (body + ("3 0 1 2\n" if faces else "")).encode()
-    else:
-        e = "<" if fmt == "binary_little_endian" else ">"
-        rec = np.zeros(
-            n,
-            np.dtype(
-                [("x", e + "f8"), ("red", "u1"), ("y", e + "f4"), ("z", e + "f4"), ("id", e + "i4")]
-            ),
-        )
-        rec["x"], rec["y"], rec["z"], rec["red"], rec["id"] = *pts.T, 7, np.arange(n)
-        body = rec.tobytes() + (
-            np.array([3], "u1").tobytes() + np.array([0, 1, 2], e + "i4").tobytes()
-            if faces
-            else b""
-        )
-    path.write_bytes(head.encode() + body)
     return path
 
 
 def write_bin(path: Path, pts: np.ndarray) -> Path:
-    rec = np.column_stack([pts, np.full(len(pts), 0.5, np.float32)]).astype("<f4")
-    path.write_bytes(rec.tobytes())
+    path.write_bytes(kitti_bin_bytes(pts))
     return path
 
 
@@ -393,28 +352,12 @@ def make_cloud(
 
 
 def write_bag(path: Path, clouds: dict[str, list], strings: bool = True) -> Path:
-    from rosbags.rosbag1 import Writer
-
-    ts = _typestore()
-    with Writer(path) as w:
-        if strings:
-            c = w.add_connection("/status", "std_msgs/msg/String", typestore=ts)
-            w.write(
-                c,
-                int(T0_UNIX * 1e9),
-                ts.serialize_ros1(
-                    ts.types["std_msgs/msg/String"](data="ok"), "std_msgs/msg/String"
-                ),
-            )
-        for topic, msgs in clouds.items():
-            c = w.add_connection(topic, "sensor_msgs/msg/PointCloud2", typestore=ts)
-            for k, m in enumerate(msgs):
-                w.write(
-                    c,
-                    int(T0_UNIX * 1e9) + k * 100_000_000,
-                    ts.serialize_ros1(m, "sensor_msgs/msg/PointCloud2"),
-                )
-    return path
+    """A ROS1 bag of ``clouds`` (topic -> messages 0.1 s apart from T0_UNIX), a /status string first."""
+    t0_ns = int(T0_UNIX * 1e9)
+    topics = {
+        t: [(t0_ns + k * 100_000_000, m) for k, m in enumerate(ms)] for t, ms in clouds.items()
+    }
+    return write_ros1_bag(path, topics, _typestore(), status_ns=t0_ns if strings else None)
 
 
 def test_ros1_bag_round_trip(tmp_path: Path) -> None:
