@@ -117,8 +117,10 @@ def main(argv: list[str] | None = None) -> int:
                 progress=args.progress,
             )
             if st is None:
-                where = "no shared data folder" if data_dir is None else data_dir / DRIVE
-                print(f"{reader}: skipped, seed files not found under {where}")
+                where = (
+                    "the shared data folder (--data-dir)" if data_dir is None else data_dir / DRIVE
+                )
+                print(f"{reader}: skipped, its seed files are under {where}")
                 continue
             rows.append(st)
     print()
