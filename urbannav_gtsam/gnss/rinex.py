@@ -89,9 +89,9 @@ class _Header:
 
 
 #: Largest RINEX file read [bytes]. pyrtklib holds a whole file in memory and the replay keeps its
-#: epochs: about 7x the file size at peak (scripts/bench_reader_memory.py: 42 MB -> 302 MB), so a
-#: bigger file is refused from its size before it is opened. 24 h of the TST receiver at 1 Hz is
-#: about 90 MB.
+#: epochs: several times the file size at peak (measured by scripts/bench_reader_memory.py), so a
+#: bigger file is refused from its size before it is opened. 24 h of a 1 Hz multi-GNSS receiver
+#: is below it.
 MAX_RINEX_FILE_BYTES = 128 * 1024**2
 #: Longest line accepted [characters] (RINEX 3 observation lines of 40 types are 643).
 MAX_LINE_CHARS = 4096

@@ -23,7 +23,7 @@ Ground. The simulator has one flat ground plane. A real car LiDAR sees the road 
 height below it wherever the road is (the car pitches with the road and the sensor is level here),
 while on TST the truth ENU height varies by ~9 m (-1.9 .. 7.5 m). So by default each scan gets its
 own level ground plane ``mount_height_m`` (1.9 m, a roof LiDAR) below the sensor: one simulator
-per scan (building its scene costs ~0.15 ms of the ~3 ms a scan takes). One plane at the median
+per scan (building its scene is a small part of a scan's cost). One plane at the median
 truth height would put the road up to 5 m above or below the car; no ground plane at all is worse
 than it looks: the building walls are extruded 50 m below ground, so downward beams would hit
 underground walls instead of the road.
@@ -35,9 +35,8 @@ axis points to the vehicle's REAR (the truth's direction of travel is ~178.6 deg
 real HDL-32E's SiMpLE odometry moves along its -x, ~177 deg), so these scans' x axis points
 backwards as the real sensor's did; rotate with ``heading + mount_yaw`` and they land on the map.
 
-Speed (2-core machine, VLP-16 28,800 rays, TST map of 744 triangles): about 3-5 ms of ray casting
-and 3.5 ms of compression/writing per scan, the writing overlapped with the casting of the next
-block; see ``raycast_truth_scans`` for the whole drive.
+The writing of one block of scans overlaps with the casting of the next (``scripts/bench_lidar.py``
+measures the cost).
 """
 
 from __future__ import annotations
@@ -364,11 +363,9 @@ def raycast_truth_scans(
     otherwise the scans are written to a temporary folder beside it and renamed into place, so an
     interrupted run leaves no partial cache. Returns the folder.
 
-    Measured on the whole TST drive (484 s of truth, shared 2-core machine, load 2-3): 10 Hz =
-    4,841 scans in 23-37 s (135 MB on disk, median 16,900 points per scan, of them ~4,400 on
-    buildings; ~23% of the scans see no building within 100 m: the model covers part of the
-    path); 2 Hz = 969 scans in 10 s (27 MB). 10 Hz stays under a minute, so the default keeps the
-    LiDAR's own rate (scan-to-scan odometry needs it; map matching at 1 Hz takes every 10th scan).
+    The default keeps the LiDAR's own rate (scan-to-scan odometry needs it; map matching at 1 Hz
+    takes every 10th scan); on the TST drive about a quarter of the scans see no building within
+    100 m, as the model covers only part of the path.
     """
     if not 0.0 < rate_hz < math.inf:
         raise ValueError(f"rate_hz {rate_hz!r}: must be > 0")

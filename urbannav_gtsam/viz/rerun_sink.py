@@ -37,9 +37,9 @@ To keep the cost low (a few % of the replay), each epoch is only buffered as num
 1 s of wall time (and at the end) the buffered receiver, sigma, rays, LiDAR point sets and plots
 go out in columns (``send_columns``; the point sets partitioned per epoch, the fixed colours and
 radii of the scan, walls and match logged once, static), with the online trajectory so far as
-one strip. A live viewer therefore lags the replay by at most about 1 s. The LiDAR entities
-cost about 0.7 ms per epoch with 28,000-point scans (``scripts/bench_rerun.py --case
-lidar-stream``); the point-cloud map is built once, at the end.
+one strip. A live viewer therefore lags the replay by at most about 1 s. What the LiDAR
+entities cost per epoch is measured by ``scripts/bench_rerun.py --case lidar-stream``; the
+point-cloud map is built once, at the end.
 
 Timelines: ``gps_time`` is a *duration* timeline holding GPS seconds since the GPS epoch
 (week * 604800 + tow; a duration rather than a timestamp, which Rerun would show as a wrong
@@ -209,7 +209,7 @@ class RerunSink:
     reached is reported as a warning, never as an error of the replay.
     ``sat_ray_length_m``: length of the satellite rays drawn from the receiver [m].
     ``pointcloud_map``: log ``world/pointcloud_map`` at the end (when the replay can make one; it
-    reads every scan again: about 3.4 s, 5 % of the default simulated scenario's replay).
+    reads every scan again).
     ``cost_s`` accumulates the wall time spent in this sink [s].
     """
 
