@@ -201,7 +201,7 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
                 "raw scans (lidar/sensor.json)"
             )
         from .lidar.icp_odometry import SegmentedOdometry, kiss_icp_odometry
-        from .sim.lidar import ScanFileError
+        from .lidar.scan_format import ScanFileError
 
         try:
             segments, report = kiss_icp_odometry(open_scan_source(Path(scans)), lc.icp)
@@ -286,7 +286,7 @@ def make_keyframes(
     if not (lc.map_matching.enabled or lc.loop_closure.enabled):
         return None
     from .lidar.keyframes import KeyframeIndex, build_keyframes
-    from .sim.lidar import ScanFileError
+    from .lidar.scan_format import ScanFileError
 
     scans = scan_folder(cfg, dataset)
     lidar.scans = scans

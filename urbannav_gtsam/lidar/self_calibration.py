@@ -286,7 +286,7 @@ def _mount_against_doppler(odom, track: DopplerTrack, min_speed_mps: float) -> f
 # ---- calibration files ------------------------------------------------------------------------
 def write_calibration_file(path: Path, values: dict[str, CalibrationValue], dataset: str) -> Path:
     """Store calibration values (``odometry_time_offset_s``, ``mount_yaw_deg``, ...) as YAML."""
-    from urbannav_gtsam.outputs import atomic_write_text
+    from urbannav_gtsam.atomic import atomic_write_text
 
     doc = {
         "schema": CALIBRATION_SCHEMA,

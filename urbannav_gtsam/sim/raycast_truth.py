@@ -23,7 +23,7 @@ Ground. The simulator has one flat ground plane. A real car LiDAR sees the road 
 height below it wherever the road is (the car pitches with the road and the sensor is level here),
 while on TST the truth ENU height varies by ~9 m (-1.9 .. 7.5 m). So by default each scan gets its
 own level ground plane ``mount_height_m`` (1.9 m, a roof LiDAR) below the sensor: one simulator
-per scan (building its scene costs ~0.15 ms of the ~3 ms a scan takes). One plane at the median
+per scan (building its scene is a small part of a scan's cost). One plane at the median
 truth height would put the road up to 5 m above or below the car; no ground plane at all is worse
 than it looks: the building walls are extruded 50 m below ground, so downward beams would hit
 underground walls instead of the road.
@@ -35,9 +35,8 @@ axis points to the vehicle's REAR (the truth's direction of travel is ~178.6 deg
 real HDL-32E's SiMpLE odometry moves along its -x, ~177 deg), so these scans' x axis points
 backwards as the real sensor's did; rotate with ``heading + mount_yaw`` and they land on the map.
 
-Speed (2-core machine, VLP-16 28,800 rays, TST map of 744 triangles): about 3-5 ms of ray casting
-and 3.5 ms of compression/writing per scan, the writing overlapped with the casting of the next
-block; see ``raycast_truth_scans`` for the whole drive.
+The writing of one block of scans overlaps with the casting of the next (``scripts/bench_lidar.py``
+measures the cost).
 """
 
 from __future__ import annotations
@@ -57,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.records import GpsTime
 from urbannav_gtsam.sim.lidar import (
     SENSOR_FILE,
@@ -65,7 +65,6 @@ from urbannav_gtsam.sim.lidar import (
     ScanWriter,
     SimScanReader,
     Vlp16Model,
-    _atomic_write,
 )
 
 log = logging.getLogger("urbannav_gtsam.lidar")
@@ -86,7 +85,7 @@ VERSION = 1
 DEFAULT_MOUNT_HEIGHT_M = 1.9
 POSES_FILE = "poses.csv"
 SIMULATED_NOTE = (
-    "SIMULATED scans: ray-cast (Open3D, urbannav_gtsam.lidar.raycast_scans) against the 3D building "
+    "SIMULATED scans: ray-cast (Open3D, urbannav_gtsam.sim.raycast_truth) against the 3D building "
     "model along the given (truth) path; NOT recorded LiDAR data. Buildings are extruded footprints "
     "(flat roofs, vertical walls); no vehicles, trees, people or street furniture; the ground is a "
     "level plane per scan; the sensor is level (no roll/pitch); no motion distortion within a scan."
@@ -111,10 +110,6 @@ def _as_times(times: Any) -> tuple[np.ndarray, np.ndarray]:
         np.array([t.week for t in seq], np.int64).reshape(-1),
         np.array([t.tow for t in seq], np.float64).reshape(-1),
     )
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    _atomic_write(path, text.encode("utf-8"))
 
 
 def raycast_scans(
@@ -221,7 +216,7 @@ def raycast_scans(
         f"{int(w)},{t:.6f},{pe:.4f},{pn:.4f},{pu:.4f},{yy:.9f},{g:.4f}"
         for w, t, (pe, pn, pu), yy, g in zip(weeks, tows, p, y, ground, strict=True)
     ]
-    _atomic_text(out / POSES_FILE, "\n".join(lines) + "\n")
+    atomic_write_text(out / POSES_FILE, "\n".join(lines) + "\n")
 
     # sensor.json: the writer's description plus the simulated/provenance note
     sensor = out / SENSOR_FILE
@@ -233,7 +228,7 @@ def raycast_scans(
     origin = getattr(bmap, "origin_ecef_m", None)
     meta["provenance"] = {
         "note": SIMULATED_NOTE,
-        "generator": f"urbannav_gtsam.lidar.raycast_scans v{VERSION}",
+        "generator": f"urbannav_gtsam.sim.raycast_truth v{VERSION}",
         "frame": "local ENU [m] of the building map"
         + (
             f", origin ECEF {[round(float(v), 4) for v in np.asarray(origin).reshape(3)]} m"
@@ -251,7 +246,7 @@ def raycast_scans(
         },
         **(provenance or {}),
     }
-    _atomic_text(sensor, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(sensor, json.dumps(meta, indent=2, sort_keys=True) + "\n")
     log.debug("ray-cast %d scans into %s: %.2f s casting", n, out, t_cast)
     return out
 
@@ -368,11 +363,9 @@ def raycast_truth_scans(
     otherwise the scans are written to a temporary folder beside it and renamed into place, so an
     interrupted run leaves no partial cache. Returns the folder.
 
-    Measured on the whole TST drive (484 s of truth, shared 2-core machine, load 2-3): 10 Hz =
-    4,841 scans in 23-37 s (135 MB on disk, median 16,900 points per scan, of them ~4,400 on
-    buildings; ~23% of the scans see no building within 100 m: the model covers part of the
-    path); 2 Hz = 969 scans in 10 s (27 MB). 10 Hz stays under a minute, so the default keeps the
-    LiDAR's own rate (scan-to-scan odometry needs it; map matching at 1 Hz takes every 10th scan).
+    The default keeps the LiDAR's own rate (scan-to-scan odometry needs it; map matching at 1 Hz
+    takes every 10th scan); on the TST drive about a quarter of the scans see no building within
+    100 m, as the model covers only part of the path.
     """
     if not 0.0 < rate_hz < math.inf:
         raise ValueError(f"rate_hz {rate_hz!r}: must be > 0")
