@@ -21,6 +21,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 KINDS = (
     "recorded",
     "simulated",
@@ -153,7 +155,8 @@ def replay_provenance(dataset, cfg, lidar=None, nlos=None, map_frontend=None) ->
             use.append(
                 "replay window: GNSS epochs within the truth's time span + margin (times only)"
             )
-        if getattr(dataset, "origin_ecef_m", None) is not None:
+        origin = getattr(dataset, "origin_ecef_m", None)
+        if origin is not None and np.allclose(origin, truth.pos_ecef_m[0], atol=1e-3):
             use.append("local frame anchor: the first truth point (a frame origin, no measurement)")
     return {"inputs": inputs, "truth_in_loop": bool(in_loop), "truth_use": use}
 
