@@ -10,7 +10,9 @@ Times are GPS time; internally they are stored as seconds [s] relative to a refe
 
     gps_seconds = unix - 315964800 + 18 + time_offset_s
 
-UrbanNav TST 2019-04-28: ``time_offset_s = -2.75`` (i.e. TOW = unix - 1556409600 + 18 - 2.75).
+UrbanNav TST 2019-04-28: ``time_offset_s`` about -2.8 s, estimated from the data by the
+calibration pass (:mod:`urbannav_gtsam.lidar.self_calibration`: -2.81 s; the -2.75 s found by
+comparing the odometry with the truth track is a check only).
 
 Outside the odometry time span :meth:`PrecomputedOdometry.pose_at` and
 :meth:`PrecomputedOdometry.delta` return NaN (no exception); check with
@@ -229,13 +231,14 @@ class PrecomputedOdometry:
         return cls(ref, unix - unix[0], pos, rot, source=str(path))
 
     @classmethod
-    def from_urbannav(cls, folder: Path, time_offset_s: float = -2.75) -> PrecomputedOdometry:
+    def from_urbannav(cls, folder: Path, time_offset_s: float = 0.0) -> PrecomputedOdometry:
         """UrbanNav TST odometry: 10 Hz KITTI poses timed by the 1 Hz TUM stamps.
 
         ``folder`` is the drive folder holding ``lidar_odometry/``. 10 Hz row ``10j`` has the stamp of
         TUM row ``j``; rows in between get linearly interpolated times; the rows after the last TUM
         stamp (10 on the TST drive) are KEPT, extrapolated at 0.1 s per row. GPS time =
-        unix - 315964800 + 18 + ``time_offset_s`` (default -2.75 s, the best-fit offset).
+        unix - 315964800 + 18 + ``time_offset_s`` (the replay takes it from the calibration pass,
+        ``lidar.self_calibration``: -2.81 s on TST; -2.75 s was fitted against the truth).
         """
         folder = Path(folder)
         kitti = folder / "lidar_odometry" / "simple_10hz_kitti.txt"
@@ -350,3 +353,24 @@ def odometry_delta_enu(
         rs = odom.rotation_at(t0)
         dp = rot_z(math.atan2(rs[1, 0], rs[0, 0])) @ rs.T @ dp
     return rot_z(yaw_offset) @ dp, yaw_offset
+
+
+def unaligned_step(
+    odom, t0: GpsTime, t1: GpsTime, max_step_m: float | None, level: bool = False
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """An odometry step t0 -> t1 usable WITHOUT a heading: when its horizontal length d is at most
+    ``max_step_m`` [m] (standing still, creeping), the ENU step is (0, 0, dz) with the unknown
+    direction as horizontal variance d^2 / 2 per axis (a point on a circle of radius d at a
+    uniform angle). Returns (delta_enu (3,) [m], extra covariance (3, 3) [m^2]) or None (longer
+    step, no odometry, or ``max_step_m`` None). A car at a red light is held still by it before
+    the heading alignment has seen any motion."""
+    if max_step_m is None or not odom.covers(t0, t1):
+        return None
+    dp = np.asarray(odom.delta(t0, t1)[0], float)
+    if level:
+        rs = odom.rotation_at(t0)
+        dp = rot_z(math.atan2(rs[1, 0], rs[0, 0])) @ rs.T @ dp
+    d = float(np.hypot(dp[0], dp[1]))
+    if not np.all(np.isfinite(dp)) or d > max_step_m:
+        return None
+    return np.array([0.0, 0.0, dp[2]]), np.diag([0.5 * d * d, 0.5 * d * d, 0.0])
