@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
@@ -83,11 +84,38 @@ def test_truth_csv_header_comments_and_regions(tmp_path: Path) -> None:
         ("hello there", "columns"),
     ],
 )
-def test_truth_malformed_lines(tmp_path: Path, bad_line: str, what: str) -> None:
+def test_truth_malformed_lines(tmp_path: Path, bad_line: str, what: str, caplog) -> None:
+    """A bad row among good ones is skipped with one warning naming the file and its line; a
+    file of mostly bad rows is refused, naming the first bad line."""
     p = tmp_path / "bad_truth.csv"
     p.write_text(LLH_ROWS + bad_line + "\n")
+    with caplog.at_level(logging.WARNING, logger="urbannav_gtsam.datasets"):
+        truth = read_truth(p)
+    assert len(truth) == 2
+    warned = [r.getMessage() for r in caplog.records if "skipped" in r.getMessage()]
+    assert len(warned) == 1 and "bad_truth.csv" in warned[0] and "line 3" in warned[0]
+    assert what in warned[0]
+    p.write_text(LLH_ROWS + (bad_line + "\n") * 3)
     with pytest.raises(TruthError, match=rf"bad_truth\.csv:3: .*{what}"):
         read_truth(p)
+
+
+def test_truth_skips_empty_fields_like_urbannav_csvs(tmp_path: Path, caplog) -> None:
+    """UrbanNav's own CSVs have rows of empty fields: they are skipped (counted once in one
+    warning), the rest is read; a TUM file likewise; empty first fields are not a header."""
+    p = tmp_path / "gt.csv"
+    p.write_text(",,,,\n" + LLH_ROWS + "2051,46703,,,\n2051,46704,22.3011552,114.1790003,6.57\n")
+    with caplog.at_level(logging.WARNING, logger="urbannav_gtsam.datasets"):
+        truth = read_truth(p)
+    assert [t.tow for t in truth.times] == [46701.0, 46702.0, 46704.0]
+    warned = [r.getMessage() for r in caplog.records if "skipped" in r.getMessage()]
+    assert len(warned) == 1 and "skipped 2 of 5 rows" in warned[0] and "line 1" in warned[0]
+    origin = np.array([-2419215.8865, 5385498.5603, 2405403.6314])
+    q = tmp_path / "t.tum"
+    q.write_text(
+        "1556457000.0 0 0 0 0 0 0 1\n1556457001.0 nan 0 0 0 0 0 1\n1556457002.0 1 0 0 0 0 0 1\n"
+    )
+    assert len(read_truth(q, origin_ecef_m=origin)) == 2
 
 
 def test_truth_empty_or_missing(tmp_path: Path) -> None:

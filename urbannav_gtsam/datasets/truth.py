@@ -17,12 +17,18 @@ Formats (detected from the content; ``fmt`` forces one):
   i.e. ``TOW = unix - 315964800 - week*604800 + 18 + time_offset_s``; ``time_offset_s`` is any
   extra alignment offset (UrbanNav TST TUM truth: about -2.75 s). Orientation is ignored.
 
-Malformed content raises :class:`TruthError` naming the file and line number.
+Rows with a wrong number of columns or with empty, non-numeric or non-finite numeric fields
+(UrbanNav's own CSVs have a few) are skipped with ONE warning that counts them and names the
+file and the first bad line; a file where they are the majority (or where nothing is left) is
+refused with :class:`TruthError`. Other malformed content (a time of week or a latitude out of
+range, a non-integer week) raises :class:`TruthError` naming the file and line number.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -43,6 +49,7 @@ def gps_to_unix_s(t) -> float:
 
 
 _COMMENT_PREFIXES = ("#", "%", "//")
+log = logging.getLogger("urbannav_gtsam.datasets")
 
 
 MAX_GPS_WEEK = 10000  # GPS week 10000 is in the year 2171
@@ -68,7 +75,7 @@ def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
         if not line or line.startswith(_COMMENT_PREFIXES):
             continue
         tokens = _split(line)
-        if not rows and not _is_number(tokens[0]):
+        if not rows and tokens[0] and not _is_number(tokens[0]):
             rows.append((-lineno, tokens))  # candidate header, marked by a negative line number
             continue
         rows.append((lineno, tokens))
@@ -100,6 +107,78 @@ def _floats(path: Path, lineno: int, tokens: Sequence[str]) -> list[float]:
     return values
 
 
+def _row_problem(tokens: Sequence[str], ncol: int, n_numeric: int) -> str | None:
+    """Why a row is unusable (wrong column count, empty/non-numeric/non-finite field), or None."""
+    if len(tokens) != ncol:
+        return f"{len(tokens)} columns, expected {ncol}"
+    for tok in tokens[:n_numeric]:
+        if not tok:
+            return "empty field"
+        try:
+            v = float(tok)
+        except ValueError:
+            return f"non-numeric value {tok!r}"
+        if not math.isfinite(v):
+            return f"non-finite value {tok!r}"
+    return None
+
+
+def read_truth_rows(path: Path, fmt: str | None = None) -> tuple[str, list[tuple[int, list[str]]]]:
+    """(format, usable rows in file order as (line number, tokens)) of a truth file.
+
+    ``fmt``: "llh", "tum" or None (detect from the most common column count: 5-6 -> LLH,
+    8 -> TUM). Unusable rows are skipped with one warning (module docstring); TruthError when
+    they are the majority, or the file has no usable row.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise TruthError(f"{path}: truth file does not exist")
+    rows = _data_lines(path)
+    ncol = Counter(len(tok) for _, tok in rows).most_common(1)[0][0]
+    if fmt is None:
+        if ncol in (5, 6):
+            fmt = "llh"
+        elif ncol == 8:
+            fmt = "tum"
+        else:
+            first = next(ln for ln, tok in rows if len(tok) == ncol)
+            raise TruthError(
+                f"{path}:{first}: {ncol} columns; expected 5-6 (week,tow,lat_deg,lon_deg,h_m"
+                "[,region]) or 8 (TUM: t x y z qx qy qz qw)"
+            )
+    if fmt not in ("llh", "tum"):
+        raise TruthError(f"{path}: unknown truth format {fmt!r} (expected 'llh' or 'tum')")
+    if fmt == "tum":
+        ncol = 8
+    elif ncol not in (5, 6):
+        ncol = 5
+    n_numeric = 5 if fmt == "llh" else 8
+    good, bad = [], []
+    for lineno, tokens in rows:
+        problem = _row_problem(tokens, ncol, n_numeric)
+        if problem is None:
+            good.append((lineno, tokens))
+        else:
+            bad.append((lineno, problem))
+    if bad:
+        first_line, first_problem = bad[0]
+        if 2 * len(bad) > len(rows) or not good:
+            raise TruthError(
+                f"{path}:{first_line}: {first_problem}; {len(bad)} of {len(rows)} rows are "
+                "unusable (empty, non-numeric or wrong column count): not a truth file"
+            )
+        log.warning(
+            "%s: skipped %d of %d rows with empty or non-numeric fields or a wrong column count "
+            "(first at line %d: %s)",
+            path,
+            len(bad),
+            len(rows),
+            first_line,
+            first_problem,
+        )
+    return fmt, good
+
+
 def read_truth(
     path: Path,
     *,
@@ -116,20 +195,29 @@ def read_truth(
     [s] apply to TUM only. Rows are returned sorted by time.
     """
     path = Path(path)
-    if not path.is_file():
-        raise TruthError(f"{path}: truth file does not exist")
-    rows = _data_lines(path)
-    ncol = len(rows[0][1])
-    if fmt is None:
-        if ncol in (5, 6):
-            fmt = "llh"
-        elif ncol == 8:
-            fmt = "tum"
-        else:
-            raise TruthError(
-                f"{path}:{rows[0][0]}: {ncol} columns; expected 5-6 (week,tow,lat_deg,lon_deg,h_m"
-                "[,region]) or 8 (TUM: t x y z qx qy qz qw)"
-            )
+    fmt, rows = read_truth_rows(path, fmt)
+    return truth_from_rows(
+        path,
+        fmt,
+        rows,
+        origin_ecef_m=origin_ecef_m,
+        yaw_to_enu_rad=yaw_to_enu_rad,
+        time_offset_s=time_offset_s,
+        leap_s=leap_s,
+    )
+
+
+def truth_from_rows(
+    path: Path,
+    fmt: str,
+    rows: list[tuple[int, list[str]]],
+    *,
+    origin_ecef_m: np.ndarray | None = None,
+    yaw_to_enu_rad: float = 0.0,
+    time_offset_s: float = 0.0,
+    leap_s: float = GPS_UTC_LEAP_S,
+) -> Truth:
+    """The :class:`Truth` of rows from :func:`read_truth_rows` (options: :func:`read_truth`)."""
     if fmt == "llh":
         return _read_llh(path, rows)
     if fmt == "tum":

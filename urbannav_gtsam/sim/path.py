@@ -146,16 +146,17 @@ def path_from_file(
     ``t x y z qx qy qz qw`` in the city's local ENU frame [m] (only time differences are used).
     Returns the path and the GPST of its first sample (None for TUM).
     """
-    from urbannav_gtsam.datasets.truth import TruthError, _data_lines, read_truth
+    from urbannav_gtsam.datasets.truth import TruthError, read_truth_rows, truth_from_rows
 
     path = Path(path)
     try:
-        rows = _data_lines(path)  # file order (read_truth sorts by time)
-        truth = read_truth(path, origin_ecef_m=frame.origin_ecef_m, leap_s=0.0)
+        # file order (the truth is sorted by time); rows with empty fields skipped with a warning
+        fmt, rows = read_truth_rows(path)
+        truth = truth_from_rows(path, fmt, rows, origin_ecef_m=frame.origin_ecef_m, leap_s=0.0)
     except TruthError as exc:
         raise PathError(str(exc)) from exc
     stamps = [
-        float(tok[0]) * 604800.0 + float(tok[1]) if len(tok) in (5, 6) else float(tok[0])
+        float(tok[0]) * 604800.0 + float(tok[1]) if fmt == "llh" else float(tok[0])
         for _, tok in rows
     ]
     back = [i for i in range(1, len(stamps)) if stamps[i] <= stamps[i - 1]]
@@ -172,14 +173,4 @@ def path_from_file(
     enu = frame.to_enu(truth.pos_ecef_m)
     t_out = np.arange(0.0, t[-1] + 1e-9, 1.0 / rate_hz)
     pos = np.stack([np.interp(t_out, t, enu[:, i]) for i in range(3)], axis=1)
-    is_tum = _n_columns(path) == 8
-    return _finish(t_out, pos, None), (None if is_tum else t0)
-
-
-def _n_columns(path: Path) -> int:
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            line = line.strip()
-            if line and not line.startswith("#") and line[0] in "0123456789-+.":
-                return len(line.replace(",", " ").split())
-    return 0
+    return _finish(t_out, pos, None), (None if fmt == "tum" else t0)
