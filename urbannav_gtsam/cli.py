@@ -437,15 +437,33 @@ def simulate(
     lidar: bool = typer.Option(
         True, "--lidar/--no-lidar", help="simulate the VLP-16 scans (10 Hz)"
     ),
+    map_error: str = typer.Option(
+        "realistic",
+        "--map-error",
+        help="realistic: the sensors see a world that differs from the map (moved and missing "
+        "buildings, roof errors, buses, cars, trees, poles); none: the world is the map",
+    ),
+    platform: str = typer.Option(
+        "uav",
+        "--platform",
+        help="uav: the path is the sensor's; car: the path is the road and the sensor head "
+        "rides 1.9 m above it (e.g. a drive's ground-truth CSV)",
+    ),
 ) -> None:
-    """Simulate a UAV flight through a city: RINEX obs/nav, truth, LiDAR scans, compass (a dataset folder)."""
+    """Simulate a UAV flight or a car drive through a city: RINEX obs/nav, truth, LiDAR scans,
+    compass (a dataset folder)."""
     from pydantic import ValidationError
 
     from .sim import SimConfig
     from .sim import simulate as run_simulation
 
     _setup_logging(False, None)
-    update: dict = {"seed": seed, "duration_s": duration}
+    update: dict = {
+        "seed": seed,
+        "duration_s": duration,
+        "map_error": map_error.strip().lower(),
+        "platform": platform.strip().lower(),
+    }
     if ground_height is not None:
         update["ground_height_m"] = ground_height
     try:

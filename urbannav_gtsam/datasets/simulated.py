@@ -5,8 +5,10 @@ The GNSS data go through the same RINEX reader as real data. Beyond the RINEX-fo
 dataset carries: per-epoch ``region`` labels in its truth, ``satellite_truth`` (the simulator's
 LOS/NLOS label of every measured satellite, to score the building-map classifier),
 ``building_ground_height_m`` (the ellipsoidal ground the relative building heights stand on),
-and the ``lidar_scans`` folder and ``compass`` file. ``origin_ecef_m`` is the scenario origin
-(the city's ENU anchor), not the first truth point.
+the ``lidar_scans`` folder and ``compass`` file, and ``platform`` ("uav" or "car"). The
+``buildings`` file is the MAP the estimator may use; the world the sensors saw (``world/``) is
+not exposed. ``origin_ecef_m`` is the scenario origin (the city's ENU anchor), not the first
+truth point.
 """
 
 from __future__ import annotations
@@ -96,7 +98,12 @@ class SimulatedDataset(Dataset):
             ) from exc
         self.scenario_meta = meta
         self.name = str(meta.get("name") or path.name)
-        self.platform = "uav"  # the simulator flies a UAV
+        # "uav" or "car" (scenario.json's platform; scenarios before it were all UAV flights)
+        self.platform = str(meta.get("platform") or "uav")
+        if self.platform not in ("uav", "car"):
+            raise DatasetError(
+                f"{path / SCENARIO_FILE}: platform {self.platform!r} is not 'uav' or 'car'"
+            )
         self.path = path
         truth_path = Path(truth) if truth is not None else path / "groundtruth" / "truth_llh.csv"
         if not truth_path.is_file():

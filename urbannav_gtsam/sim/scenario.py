@@ -5,7 +5,12 @@ Layout of the output folder (every file deterministic in the seed: same seed, sa
     scenario.json                 settings, origin, start time, per-region statistics, layout
     gnss/sim.obs                  RINEX 3.04 observations (C/D/S per system), GPST time tags
     gnss/sim.nav (or the given)   RINEX 3.04 broadcast ephemerides (built-in nominal constellation)
-    buildings/city.geojson        the building map (procedural city; or a copy of the given file)
+    buildings/city.geojson        the building map (procedural city; or a copy of the given file):
+                                  what the estimator reads
+    world/world.geojson           the world the sensors saw (the map with its errors, buildings it
+                                  lacks and street clutter; ``map_error`` "realistic"); never read
+                                  by the replay, only by scoring (absent with ``map_error`` "none")
+    world/world.json              what the world changed against the map (urbannav_gtsam.sim.world)
     groundtruth/truth_llh.csv     week,tow,lat_deg,lon_deg,h_m,region at the GNSS epochs
     groundtruth/truth_tum.txt     TUM at the LiDAR rate: UNIX time, ENU x y z [m] at the origin, yaw quaternion
     groundtruth/satellites.csv    per epoch and satellite: los / nlos / blocked, measured, excess, error, C/N0
@@ -54,15 +59,16 @@ from urbannav_gtsam.sim.path import (
     path_from_file,
 )
 from urbannav_gtsam.sim.rinex_writer import write_nav, write_obs
+from urbannav_gtsam.sim.world import MapErrorSettings, World, build_world, road_surface
 
 log = logging.getLogger("urbannav_gtsam.sim")
 
 SCENARIO_FILE = "scenario.json"
 GENERATOR = "urbannav-gtsam simulator"
 #: Bumped when the simulator's output for a given seed changes (invalidates cached scenarios).
-SIM_VERSION = (
-    3  # 2: facade recesses; 3: the return leg passes the canyon entrance again (loop closure)
-)
+# 2: facade recesses; 3: the return leg passes the canyon entrance again (loop closure);
+# 4: the sensors see a world that differs from the map (map_error "realistic" by default)
+SIM_VERSION = 4
 UNIX_TO_GPS_EPOCH_S = 315964800.0
 LEAP_S = 18.0
 
@@ -105,6 +111,18 @@ class SimConfig(BaseModel):
     gnss: GnssSimConfig = Field(default_factory=GnssSimConfig)
     lidar: LidarSimSettings = Field(default_factory=LidarSimSettings)
     compass: CompassSimSettings = Field(default_factory=CompassSimSettings)
+    map_error: MapErrorSettings = Field(
+        default_factory=MapErrorSettings,
+        description="how the world the sensors see differs from the map ('none': a perfect map)",
+    )
+    platform: Literal["uav", "car"] = Field(
+        "uav",
+        description="uav: the path is the sensor's; car: the path is the road, the sensor head "
+        "(GNSS antenna and LiDAR) car_sensor_height_m above it",
+    )
+    car_sensor_height_m: float = Field(
+        1.9, gt=0, le=5, description="car: the sensor head above the road [m]"
+    )
 
 
 @dataclass
@@ -125,7 +143,7 @@ class SimSummary:
 
 
 def _rngs(seed: int) -> dict[str, np.random.Generator]:
-    names = ("constellation", "gnss", "lidar", "compass")
+    names = ("constellation", "gnss", "lidar", "compass", "world")  # spawn keys: add at the end
     return dict(
         zip(
             names,
@@ -157,8 +175,9 @@ def _city(
     return dst, lla_to_ecef(math.radians(lat), math.radians(lon), ground_h)
 
 
-def _check_path(fp: FlightPath, bmap, where: str) -> None:
-    """The path must stay within the map's extent (+300 m) and outside buildings."""
+def _check_path(fp: FlightPath, bmap, where: str, car: bool = False, what: str = "") -> None:
+    """The path must stay within the map's extent (+300 m) and outside buildings (of ``what``:
+    the map or the world); a UAV's at least 1 m above the ground (a car's is on its road)."""
     lo, hi = bmap.bounds_enu
     margin = 300.0
     out = (
@@ -179,12 +198,15 @@ def _check_path(fp: FlightPath, bmap, where: str) -> None:
     if np.any(inside):
         k = int(np.flatnonzero(inside)[0])
         raise PathError(
-            f"{where}: the path enters a building at t = {fp.t_s[k]:.1f} s "
+            f"{where}: the path enters a building{what} at t = {fp.t_s[k]:.1f} s "
             f"(ENU {np.round(fp.pos_enu_m[k], 1).tolist()} m)"
         )
-    if np.any(fp.pos_enu_m[:, 2] < 1.0):
+    if not car and np.any(fp.pos_enu_m[:, 2] < 1.0):
         k = int(np.flatnonzero(fp.pos_enu_m[:, 2] < 1.0)[0])
-        raise PathError(f"{where}: the path is below 1 m above ground at t = {fp.t_s[k]:.1f} s")
+        raise PathError(
+            f"{where}: the path is below 1 m above ground at t = {fp.t_s[k]:.1f} s "
+            "(a car's path? simulate it with --platform car)"
+        )
 
 
 def _start_time(orbits: SatelliteOrbits) -> GpsTime:
@@ -383,7 +405,16 @@ def _simulate(
         fp, path_start = path_from_file(Path(path), frame, cfg.lidar.rate_hz)
     if cfg.duration_s is not None:
         fp = fp.truncated(cfg.duration_s)
-    _check_path(fp, bmap, str(path) if path is not None else "designed path")
+    car = cfg.platform == "car"
+    where = str(path) if path is not None else "designed path"
+    road_z = None
+    if car:  # the path is the road: the sensor head rides above it
+        road_z = fp.pos_enu_m[:, 2].copy()
+        fp.pos_enu_m = fp.pos_enu_m + np.array([0.0, 0.0, cfg.car_sensor_height_m])
+    _check_path(fp, bmap, where, car)
+    world, gnss_map, lidar_map = _world(out, bfile, bmap, fp, road_z, cfg, rngs["world"])
+    if world is not None:
+        _check_path(fp, lidar_map, where, car, what=" of the world")
 
     # orbits: the given nav file, or the built-in constellation written as one
     gdir = out / "gnss"
@@ -420,7 +451,12 @@ def _simulate(
             )
     iono = orbits.iono_params()
     sim = GnssSimulator(
-        cfg.gnss, orbits, bmap, frame, iono if iono is not None else KLOBUCHAR_DEFAULT, rngs["gnss"]
+        cfg.gnss,
+        orbits,
+        gnss_map,
+        frame,
+        iono if iono is not None else KLOBUCHAR_DEFAULT,
+        rngs["gnss"],
     )
 
     timings = {"setup": time.perf_counter() - t_wall}
@@ -449,7 +485,9 @@ def _simulate(
     t_stage = time.perf_counter()
     n_scans, mean_pts, lidar_regions = 0, 0.0, {}
     if cfg.lidar.enabled:
-        t_scan, points = _simulate_lidar(out, fp, start, bmap, cfg.lidar, rngs["lidar"])
+        t_scan, points = _simulate_lidar(
+            out, fp, start, lidar_map, road_z, cfg.lidar, rngs["lidar"]
+        )
         n_scans, mean_pts = len(points), float(np.mean(points)) if len(points) else 0.0
         scan_regions = fp.region_at(t_scan) if fp.region is not None else None
         if scan_regions is not None:
@@ -467,6 +505,17 @@ def _simulate(
         "simulated": True,
         "seed": cfg.seed,
         "config": cfg.model_dump(mode="json"),
+        "platform": cfg.platform,
+        "map_error": cfg.map_error.model_dump(mode="json"),
+        "world": (
+            {"differs_from_map": False}
+            if world is None
+            else {
+                "differs_from_map": True,
+                "file": "world/world.geojson",
+                **world.summary.to_dict(),
+            }
+        ),
         "city": "procedural" if city == "procedural" else Path(city).name,
         "path": "designed" if path is None else Path(path).name,
         "nav": "built-in nominal constellation" if nav is None else [p.name for p in orbits.paths],
@@ -490,6 +539,9 @@ def _simulate(
             "C/N0 by elevation, fading and reflection loss",
             "VLP-16 ray casting (level sensor)",
             "compass noise and bias",
+            "a world that differs from the map: footprint shifts and rotations, roof errors, "
+            "new and demolished buildings (map_error)",
+            "street clutter: buses and cars (GNSS and LiDAR), trees and poles (LiDAR)",
         ],
         "not_modelled": [
             "diffraction",
@@ -498,6 +550,8 @@ def _simulate(
             "UAV attitude other than yaw",
             "antenna pattern",
             "satellite signal outages",
+            "moving traffic (cars and buses are static boxes)",
+            "foliage attenuation of GNSS",
         ],
     }
     atomic_write_text(out / SCENARIO_FILE, json.dumps(meta, indent=2, sort_keys=True) + "\n")
@@ -508,16 +562,67 @@ def _simulate(
     )
 
 
+def _world(
+    out: Path, bfile: Path, bmap, fp: FlightPath, road_z, cfg: SimConfig, rng: np.random.Generator
+) -> tuple[World | None, object, object]:
+    """The world the sensors see (``urbannav_gtsam.sim.world``): (world or None, the GNSS map,
+    the LiDAR map). With ``map_error`` "none" both maps are the building map itself."""
+    if cfg.map_error.mode == "none":
+        return None, bmap, bmap
+    from urbannav_gtsam.maps import BuildingMap
+    from urbannav_gtsam.maps.export import write_building_map_geojson
+    from urbannav_gtsam.maps.readers import read_buildings
+    from urbannav_gtsam.output_folder import record_files
+
+    world = build_world(read_buildings(bfile), bmap, fp.pos_enu_m, road_z, cfg.map_error, rng)
+
+    def as_map(buildings):
+        return BuildingMap(
+            buildings,
+            bmap.origin_ecef_m,
+            height_offset_m=bmap.height_offset_m,
+            ground_height_m=bmap.ground_height_m,
+            crop_radius_m=None,
+        )
+
+    gnss_map, lidar_map = as_map(world.gnss_buildings), as_map(world.lidar_buildings)
+    wdir = out / "world"
+    wdir.mkdir(parents=True, exist_ok=True)
+    files = [wdir / "world.geojson", wdir / "world.json"]
+    record_files(out, "simulate", files)
+    write_building_map_geojson(lidar_map, files[0])
+    doc = {
+        "note": "SIMULATED world the sensors saw; the estimator reads buildings/ only",
+        "map_error": cfg.map_error.model_dump(mode="json"),
+        **world.summary.to_dict(),
+    }
+    atomic_write_text(files[1], json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    return world, gnss_map, lidar_map
+
+
 def _simulate_lidar(
-    out: Path, fp: FlightPath, start: GpsTime, bmap, cfg: LidarSimSettings, rng: np.random.Generator
+    out: Path,
+    fp: FlightPath,
+    start: GpsTime,
+    bmap,
+    road_z: np.ndarray | None,
+    cfg: LidarSimSettings,
+    rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Ray-cast and store the scans; returns the scan times [s from the start] and points per scan."""
+    """Ray-cast and store the scans; returns the scan times [s from the start] and points per scan.
+    ``road_z`` (a car's road heights along the path, ENU z [m]): the ground follows the road."""
     from urbannav_gtsam.sim.lidar import LidarSimulator, ScanWriter, Vlp16Model
 
     model = Vlp16Model(
         range_noise_m=cfg.range_noise_m, max_range_m=cfg.max_range_m, rate_hz=cfg.rate_hz
     )
-    lsim = LidarSimulator(bmap.vertices, bmap.triangles, 0.0, model)
+    if road_z is None:
+        lsim = LidarSimulator(bmap.vertices, bmap.triangles, 0.0, model)
+    else:
+        gv, gt = road_surface(fp.pos_enu_m, road_z)
+        verts = np.concatenate([bmap.vertices, gv])
+        tris = np.concatenate([bmap.triangles, gt + len(bmap.vertices)])
+        lsim = LidarSimulator(verts, tris, float(np.min(road_z)) - 30.0, model)
     t = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / cfg.rate_hz)
     pos, _, yaw = fp.at(t)
     ldir = out / "lidar"  # an earlier simulation's scans were removed by claim_output_folder
