@@ -1,10 +1,12 @@
 #!/usr/bin/env python3
-"""Time the generation of the default simulated scenario on this machine (goal: <= 60 s on 2 cores).
+"""Time the generation of the default simulated scenario on this machine (goal: <= 60 s on 2 cores),
+with the perfect map (map_error none) and the realistic world (the default) in the same run.
 
 Prints the wall time per stage, the ratio of the whole generation to the flight's duration
 (real-time factor) and, as the baseline measured in the same run, the time Open3D needs just to
 cast the same number of LiDAR rays against the same mesh: the simulator's LiDAR stage divided by
-that is its overhead (noise, quantisation, compression, files).
+that is its overhead (noise, quantisation, compression, files). Last line: the realistic world's
+total time over the perfect map's (the cost of the world and its clutter).
 
     python scripts/bench_simulator.py [--out DIR] [--repeat N]
 """
@@ -35,10 +37,12 @@ def main() -> None:
     from urbannav_gtsam.sim import SimConfig, simulate
     from urbannav_gtsam.sim.lidar import Vlp16Model
 
-    for k in range(args.repeat):
+    totals: dict[str, list[float]] = {"none": [], "realistic": []}
+    for k, mode in [(k, m) for k in range(args.repeat) for m in ("none", "realistic")]:
         with tempfile.TemporaryDirectory() as tmp:
             out = args.out or Path(tmp) / "default"
-            s = simulate(out, SimConfig())
+            s = simulate(out, SimConfig(map_error=mode))
+            totals[mode].append(s.runtime_s)
             bmap = BuildingMap.from_file(
                 out / "buildings" / "city.geojson",
                 np.array(s_origin(out)),
@@ -62,7 +66,7 @@ def main() -> None:
                 scene.cast_rays(o3d.core.Tensor(batch))
             cast_s = time.perf_counter() - t0
         print(
-            f"run {k + 1}: {s.duration_s:.0f} s flight, {s.epochs} GNSS epochs, {s.scans} scans "
+            f"run {k + 1}, map_error {mode}: {s.duration_s:.0f} s flight, {s.epochs} GNSS epochs, {s.scans} scans "
             f"({s.mean_points_per_scan:.0f} points per scan on average)"
         )
         for stage, sec in s.timings_s.items():
@@ -74,6 +78,11 @@ def main() -> None:
             f"  baseline: Open3D casting the same {s.scans * len(d) / 1e6:.0f} M rays alone: {cast_s:.2f} s; "
             f"LiDAR stage / baseline = {s.timings_s['lidar'] / cast_s:.2f}"
         )
+    base, real = min(totals["none"]), min(totals["realistic"])
+    print(
+        f"world != map (realistic) / perfect map (none), best of {args.repeat}: "
+        f"{real:.2f} s / {base:.2f} s = {real / base:.2f}"
+    )
 
 
 def s_origin(out: Path) -> list[float]:

@@ -437,6 +437,12 @@ def simulate(
     lidar: bool = typer.Option(
         True, "--lidar/--no-lidar", help="simulate the VLP-16 scans (10 Hz)"
     ),
+    height_offset: float = typer.Option(
+        0.0,
+        "--height-offset",
+        help="datum offset added to the building file's absolute heights to reach the WGS84 "
+        "ellipsoid, in metres (TST KML: -3, as configs/full.yaml's nlos.height_offset_m)",
+    ),
     map_error: str = typer.Option(
         "realistic",
         "--map-error",
@@ -463,6 +469,7 @@ def simulate(
         "duration_s": duration,
         "map_error": map_error.strip().lower(),
         "platform": platform.strip().lower(),
+        "building_height_offset_m": height_offset,
     }
     if ground_height is not None:
         update["ground_height_m"] = ground_height

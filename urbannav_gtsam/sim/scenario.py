@@ -108,6 +108,12 @@ class SimConfig(BaseModel):
     ground_height_m: float = Field(
         DEFAULT_ORIGIN_LLA[2], description="ellipsoidal ground height of the origin [m]"
     )
+    building_height_offset_m: float = Field(
+        0.0,
+        description="datum offset added to a building file's ABSOLUTE heights to reach the "
+        "WGS84 ellipsoid [m] (e.g. Hong Kong mean-sea-level KML: the estimator's "
+        "nlos.height_offset_m, -3 in configs/full.yaml); relative heights ignore it",
+    )
     gnss: GnssSimConfig = Field(default_factory=GnssSimConfig)
     lidar: LidarSimSettings = Field(default_factory=LidarSimSettings)
     compass: CompassSimSettings = Field(default_factory=CompassSimSettings)
@@ -397,7 +403,12 @@ def _simulate(
     record_files(out, "simulate", [bfile])
     frame = LocalFrame(origin)
     bmap = BuildingMap.from_file(
-        bfile, origin, ground_height_m=cfg.ground_height_m, crop_radius_m=None, use_cache=False
+        bfile,
+        origin,
+        height_offset_m=cfg.building_height_offset_m,
+        ground_height_m=cfg.ground_height_m,
+        crop_radius_m=None,
+        use_cache=False,
     )
     if path is None:
         fp, path_start = designed_path(cfg.lidar.rate_hz), None
@@ -412,7 +423,9 @@ def _simulate(
         road_z = fp.pos_enu_m[:, 2].copy()
         fp.pos_enu_m = fp.pos_enu_m + np.array([0.0, 0.0, cfg.car_sensor_height_m])
     _check_path(fp, bmap, where, car)
+    t_world = time.perf_counter()
     world, gnss_map, lidar_map = _world(out, bfile, bmap, fp, road_z, cfg, rngs["world"])
+    world_s = time.perf_counter() - t_world
     if world is not None:
         _check_path(fp, lidar_map, where, car, what=" of the world")
 
@@ -459,7 +472,7 @@ def _simulate(
         rngs["gnss"],
     )
 
-    timings = {"setup": time.perf_counter() - t_wall}
+    timings = {"setup": time.perf_counter() - t_wall - world_s, "world": world_s}
     t_stage = time.perf_counter()
     t_s = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / cfg.gnss.rate_hz)
     pos, vel, _ = fp.at(t_s)
