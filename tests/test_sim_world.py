@@ -151,3 +151,24 @@ def test_car_platform_drives_a_road_path(tmp_path, caplog):
     lane = shapely.LineString(enu[:, :2])
     near = [n for n, (p, _) in world.items() if n.startswith("clutter_") and p.distance(lane) < 1.4]
     assert not near
+
+
+def test_tst_drive_resimulated_as_a_car(shared_data, tmp_path):
+    """The real TST drive's truth CSV and its KML map make a labelled simulated car dataset
+    (the first 30 s; the whole drive replays with ``urbannav replay DIR --config full``)."""
+    tst = shared_data / "urbannav_hk_tst_20190428"
+    path, kml = tst / "groundtruth" / "span_cpt_llh.csv", tst / "buildings" / "tst_buildings.kml"
+    if not (path.is_file() and kml.is_file()):
+        pytest.skip(f"{tst} lacks the truth CSV or the KML")
+    out = tmp_path / "tst"
+    cfg = SimConfig(
+        duration_s=30.0,
+        platform="car",
+        building_height_offset_m=-3.0,
+        lidar=LidarSimSettings(rate_hz=1.0),
+    )
+    summary = simulate(out, cfg, city=kml, path=path)
+    assert summary.epochs == 31 and summary.scans == 31 and summary.mean_points_per_scan > 5000
+    ds = open_dataset(out)
+    assert ds.platform == "car" and ds.buildings == out / "buildings" / kml.name
+    assert ds.satellite_truth and (out / "world" / "world.geojson").is_file()
