@@ -8,7 +8,8 @@ reads); the world is never handed to the estimator. With ``MapErrorSettings(mode
   range, a uniform direction) and rotated about its centroid (``rotation_sigma_deg``, Gaussian),
   and its roof height is off (``roof_sigma_m``, Gaussian; a raised structure's underside stays);
 * ``demolished_share`` of the map buildings are absent from the world (raised structures, such
-  as the procedural city's deck, are kept: removing one would change what the scenario is);
+  as the procedural city's deck, and the buildings that carry them are kept: a deck does not
+  float, and removing one would change what the scenario is);
 * ``new_building_share`` of the world buildings are missing from the map: blocks of 12-30 m
   sides, aligned with their nearest map building, heights between the map's 10th and 90th
   percentiles, placed in open ground at least ``new_building_clearance_m`` from the path;
@@ -281,7 +282,10 @@ def build_world(
     droof = rng.normal(0.0, cfg.roof_sigma_m, n)
     raised = bases > 0.0
     n_demolish = round(cfg.demolished_share * n)
-    candidates = np.flatnonzero(~raised)
+    # a raised structure (a deck) and the buildings that carry it (touching its footprint) stay
+    decks = [enu[i] for i in np.flatnonzero(raised) if not enu[i].is_empty]
+    carries = np.array([any(p.distance(d) < 1.0 for d in decks) for p in enu], bool)
+    candidates = np.flatnonzero(~raised & ~carries)
     demolish = set(
         rng.choice(candidates, size=min(n_demolish, len(candidates)), replace=False).tolist()
         if n_demolish and len(candidates)
