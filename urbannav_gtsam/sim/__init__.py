@@ -1,4 +1,8 @@
-"""Urban UAV simulator: procedural city, flight path, ray-traced GNSS, LiDAR and compass.
+"""Urban UAV and car simulator: procedural city, path, ray-traced GNSS, LiDAR and compass.
+
+The sensors see a world that differs from the building map the estimator reads
+(:mod:`urbannav_gtsam.sim.world`, ``SimConfig.map_error``); ``SimConfig.platform`` "car" takes a
+drive's path as the road under the sensor head.
 
 ``simulate(out_dir, SimConfig(...), city=..., path=..., nav=...)`` writes a dataset folder
 (layout in :mod:`urbannav_gtsam.sim.scenario`) that ``urbannav replay`` reads like real data;
@@ -14,9 +18,11 @@ from urbannav_gtsam.sim.scenario import (
     ensure_default_scenario,
     simulate,
 )
+from urbannav_gtsam.sim.world import MapErrorSettings
 
 __all__ = [
     "GnssSimConfig",
+    "MapErrorSettings",
     "PathError",
     "SimConfig",
     "SimSummary",

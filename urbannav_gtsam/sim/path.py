@@ -1,4 +1,5 @@
-"""UAV flight paths for the simulator: the designed path through the procedural city, or a file.
+"""Paths for the simulator: the designed UAV flight through the procedural city, or a file (a
+UAV's flight, or with ``SimConfig.platform`` "car" a drive's road, the sensor head above it).
 
 A :class:`FlightPath` is sampled at a fixed rate in the city's local ENU frame [m] (x east,
 y north, z up from the ground at the origin), with velocity [m/s], heading (yaw from ENU east,
