@@ -22,6 +22,7 @@ Everything here is SIMULATED; scenario.json says so and lists what is and is not
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -581,6 +582,8 @@ def _world(
     """The world the sensors see (``urbannav_gtsam.sim.world``): (world or None, the GNSS map,
     the LiDAR map). With ``map_error`` "none" both maps are the building map itself."""
     if cfg.map_error.mode == "none":
+        with contextlib.suppress(OSError):  # an earlier realistic run's, emptied by the claim
+            (out / "world").rmdir()
         return None, bmap, bmap
     from urbannav_gtsam.maps import BuildingMap
     from urbannav_gtsam.maps.export import write_building_map_geojson
