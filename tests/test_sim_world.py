@@ -172,3 +172,16 @@ def test_tst_drive_resimulated_as_a_car(shared_data, tmp_path):
     ds = open_dataset(out)
     assert ds.platform == "car" and ds.buildings == out / "buildings" / kml.name
     assert ds.satellite_truth and (out / "world" / "world.geojson").is_file()
+
+
+def test_batch_sweeps_pass_the_world_and_platform_settings():
+    """``urbannav batch`` entries reach the new SimConfig fields through ``sim:``."""
+    from urbannav_gtsam.batch.spec import SimulateEntry
+
+    entry = SimulateEntry(seeds=[1], sim={"map_error": "none", "platform": "car"})
+    cfg = entry.sim_config(1)
+    assert cfg.map_error.mode == "none" and cfg.platform == "car"
+    tuned = SimulateEntry(sim={"map_error": {"buses_per_km": 0.0, "roof_sigma_m": 1.0}})
+    assert tuned.sim_config(0).map_error.buses_per_km == 0.0
+    with pytest.raises(ValueError, match="map_error"):
+        SimulateEntry(sim={"map_error": {"mode": "perfect"}})
