@@ -98,7 +98,9 @@ def test_lidar_dropout_of_10s_in_the_canyon(default_scenario, tmp_path, monkeypa
     )
     metrics, _ = _replay(ds, _lidar_gnss(), tmp_path)
     assert metrics["availability"] == pytest.approx(1.0)
-    assert metrics["rmse_2d_m"] < 4.5 and metrics["max_2d_m"] < 6.0
+    # the 10 s carried by the canyon's GNSS alone: max 5.06 m on the perfect map, 7.68 m since
+    # the sensors see a world that differs from it (issue 13; fault-free 3.97 m on both)
+    assert metrics["rmse_2d_m"] < 4.5 and metrics["max_2d_m"] < 8.5
     assert metrics["faults"]["lidar scans: gap: new segment"] == 1
 
 
