@@ -172,6 +172,7 @@ def test_tst_drive_resimulated_as_a_car(shared_data, tmp_path):
     ds = open_dataset(out)
     assert ds.platform == "car" and ds.buildings == out / "buildings" / kml.name
     assert ds.satellite_truth and (out / "world" / "world.geojson").is_file()
+    assert ds.building_height_offset_m == -3.0  # the estimator reads the map on the same datum
 
 
 def test_batch_sweeps_pass_the_world_and_platform_settings():

@@ -441,7 +441,7 @@ def simulate(
         0.0,
         "--height-offset",
         help="datum offset added to the building file's absolute heights to reach the WGS84 "
-        "ellipsoid, in metres (TST KML: -3, as configs/full.yaml's nlos.height_offset_m)",
+        "ellipsoid, in metres (TST KML: -2.95, the EGM2008 undulation the UrbanNav dataset cites)",
     ),
     map_error: str = typer.Option(
         "realistic",

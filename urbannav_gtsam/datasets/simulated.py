@@ -113,6 +113,17 @@ class SimulatedDataset(Dataset):
         load_gnss(self, obs, nav, systems, path / "gnss", clip_to_truth, truth_margin_s)
         self.origin_ecef_m = origin
         self.building_ground_height_m = ground
+        # the datum relation the simulator read the building file's absolute heights with
+        # (``urbannav simulate --height-offset``): the map's, so the estimator reads it alike
+        try:
+            offset = float((meta.get("config") or {}).get("building_height_offset_m") or 0.0)
+        except (TypeError, ValueError) as exc:
+            raise DatasetError(
+                f"{path / SCENARIO_FILE}: bad config.building_height_offset_m ({exc})"
+            ) from exc
+        self.building_height_offset_m = offset
+        if offset:
+            self.building_height_source = "the datum relation the simulator used (scenario.json config.building_height_offset_m)"
         bdir = path / "buildings"
         found = sorted(
             p

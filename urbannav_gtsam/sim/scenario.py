@@ -113,7 +113,8 @@ class SimConfig(BaseModel):
         0.0,
         description="datum offset added to a building file's ABSOLUTE heights to reach the "
         "WGS84 ellipsoid [m] (e.g. Hong Kong mean-sea-level KML: the estimator's "
-        "nlos.height_offset_m, -3 in configs/full.yaml); relative heights ignore it",
+        "datum relation, -2.95 for UrbanNav TST); the simulated dataset hands it to the estimator; "
+        "relative heights ignore it",
     )
     gnss: GnssSimConfig = Field(default_factory=GnssSimConfig)
     lidar: LidarSimSettings = Field(default_factory=LidarSimSettings)
