@@ -236,7 +236,9 @@ def test_replay_with_lidar_views_records_a_valid_rrd(tmp_path) -> None:
 def _records(n: int = 6) -> tuple[Replay, list]:
     """A replay and the records it handed to its sinks (to drive a sink by hand)."""
 
-    class Keep:
+    from urbannav_gtsam.sinks import Sink
+
+    class Keep(Sink):
         def __init__(self) -> None:
             self.records = []
 

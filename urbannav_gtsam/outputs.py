@@ -32,6 +32,7 @@ from urbannav_gtsam.atomic import atomic_write_text
 from urbannav_gtsam.datasets.truth import gps_to_unix_s
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 from urbannav_gtsam.records import Estimate, GpsTime, SatelliteLabels
+from urbannav_gtsam.sinks import Sink
 
 CSV_HEADER = (
     "gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m"
@@ -44,7 +45,7 @@ def _prepare(path: Path) -> Path:
     return path
 
 
-class LiveTrajectoryWriter:
+class LiveTrajectoryWriter(Sink):
     """A sink that appends each online estimate to a CSV as soon as it exists (header
     :data:`CSV_HEADER`), one complete line per write, flushed: a replay killed at any point
     leaves a valid partial trajectory (at most the line being written is cut, and readers skip

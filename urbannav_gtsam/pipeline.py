@@ -1,8 +1,14 @@
-"""Walk a dataset through the GNSS front-end into an estimator and hand each step to sinks.
+"""Replay a dataset through the streaming ``Navigator``; the front-ends' factories.
 
-Data flows one way: dataset records -> front-end (corrections, weights, masks, at the current
-estimate) -> estimator -> ``Estimate`` records -> sinks and output files. The only loop back is
-the current estimate, which the front-end linearises around; it never writes it.
+Data flows one way: dataset messages -> front-ends (GNSS corrections, weights, masks at the
+current estimate; LiDAR odometry, keyframes, walls) -> estimator -> ``Estimate`` records ->
+sinks and output files. The only loop back is the current estimate, which the front-ends
+linearise around; they never write it.
+
+``Replay`` is a feeder: for each message of ``dataset.messages()``, push it into a
+``navigator.Navigator`` and hand the records to the sinks; then return the result (the CLI
+writes the outputs). A second pass (``nlos.smoothed_passes``) is a second ``Navigator`` fed the
+same messages with the first pass's smoothed track in its context.
 """
 
 from __future__ import annotations
@@ -12,60 +18,38 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from .config import RunConfig
+from .context import NavContext
 from .datasets.base import Dataset, DatasetError
-from .estimator.ekf import GnssEkf
+from .estimator.estimators import clock_without_tag as _clock_without_tag
 from .estimator.fgo import FactorGraphEstimator
-from .geodesy import ecef_to_lla, enu_rotation, sigma_enu
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
-from .gnss.wls import first_fix, solve_wls, wls_velocity
-from .integrity import RESIDUALS, SOLVER, Failure, IntegrityGate
-from .records import (
-    SECONDS_PER_WEEK,
-    SPEED_OF_LIGHT,
-    Estimate,
-    GnssEpoch,
-    GpsTime,
-    PseudorangeSet,
-)
+from .records import Estimate, GnssEpoch
+from .sinks import EpochRecord, Sink
 
 log = logging.getLogger("urbannav_gtsam.pipeline")
 
-
-@dataclass
-class EpochRecord:
-    """What one processed epoch hands to the sinks (viewer, live writers).
-
-    ``measurements``: what the estimator used (after the building map, if any);
-    ``visibility``: (measurements before the map stage, their ``VisibilityLabels``) or None;
-    ``estimate``: the online estimate; ``step_time_s``: wall time of front-end + estimator [s];
-    ``lidar``: what the LiDAR front-ends saw (``lidar.view.LidarView``), or None;
-    ``spp_ecef_m``: the epoch's GPS-only single-point fix, the viewer's baseline, or None.
-    """
-
-    epoch: GnssEpoch
-    measurements: PseudorangeSet
-    estimate: Estimate
-    visibility: tuple | None
-    step_time_s: float
-    lidar: Any = None
-    spp_ecef_m: np.ndarray | None = (
-        None  # the epoch's GPS-only single-point fix (ECEF [m]), if computed
-    )
-
-
-class Sink(Protocol):
-    """Receives every processed epoch of the first (online) pass; ``on_finish`` gets the result.
-
-    ``on_start(replay)`` and ``on_finish(result)`` are optional.
-    """
-
-    def on_epoch(self, record: EpochRecord) -> None: ...
+__all__ = [
+    "EpochRecord",
+    "LidarInputs",
+    "Replay",
+    "ReplayResult",
+    "Sink",
+    "_clock_without_tag",
+    "calibration_warnings",
+    "fault_report",
+    "make_keyframes",
+    "make_lidar_odometry",
+    "make_map_frontend",
+    "make_nlos_stage",
+    "open_scan_source",
+    "scan_folder",
+]
 
 
 @dataclass
@@ -101,10 +85,13 @@ class ReplayResult:
     )  # results silently degraded (metrics.json "warnings")
 
 
-def make_nlos_stage(cfg: RunConfig, dataset: Dataset) -> NlosStage:
-    """The building map around the dataset's origin and the NLOS stage over it."""
+def make_nlos_stage(cfg: RunConfig, dataset: Dataset | NavContext) -> NlosStage:
+    """The building map around the dataset's origin and the NLOS stage over it (``dataset``: a
+    dataset or its ``NavContext``; a context's loaded ``building_map`` is used as it is)."""
     from .maps import BuildingMap
 
+    if getattr(dataset, "building_map", None) is not None:
+        return NlosStage(cfg.nlos, dataset.building_map)
     path = cfg.nlos.buildings or dataset.buildings
     if path is None:
         raise DatasetError(
@@ -154,17 +141,20 @@ class LidarInputs:
     scans: Path | None = (
         None  # the raw scans used by map matching / loop closure (perhaps ray-cast)
     )
+    streamed_heading: Any = None  # the compass fed by Heading messages (lidar.streaming), or None
 
 
-def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
-    """The LiDAR odometry and heading for the dataset (see ``LidarConfig``).
+def make_lidar_odometry(cfg: RunConfig, dataset: Dataset | NavContext) -> LidarInputs:
+    """The LiDAR odometry and heading for the dataset (see ``LidarConfig``; ``dataset``: a
+    dataset or its ``NavContext``: only what it says is there is used, no sensor data).
 
-    Odometry: the dataset's precomputed poses (UrbanNav ``lidar_odometry/``) or KISS-ICP on its
-    raw scans (a simulated scenario's ``lidar/``). Heading: the dataset's compass file, or, where
-    none was recorded (the TST drive), a compass SIMULATED from the truth orientation plus noise.
+    Odometry: the dataset's precomputed poses (UrbanNav ``lidar_odometry/``, fed as ``LidarPose``
+    messages) or KISS-ICP on its raw scans (a simulated scenario's ``lidar/``), registering each
+    scan as it is pushed. Heading: the dataset's compass (``Heading`` messages), or, where none
+    was recorded (the TST drive), a compass SIMULATED from the truth orientation plus noise.
     """
-    from .lidar.compass import CompassFile, SimulatedCompass
-    from .lidar.odometry import PrecomputedOdometry
+    from .lidar.compass import SimulatedCompass
+    from .lidar.streaming import KissIcpOdometry, StreamedHeading, StreamedPoses
 
     lc = cfg.lidar
     folder = getattr(dataset, "path", None)
@@ -178,32 +168,14 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
             raise DatasetError(
                 f"{dataset.name}: LiDAR odometry 'precomputed' but the dataset has no lidar_odometry/"
             )
-        odom = PrecomputedOdometry.from_urbannav(
-            Path(folder), time_offset_s=lc.odometry_time_offset_s
-        )
+        odom = StreamedPoses(source=f"{Path(precomputed)} (streamed)")
     else:
         if scans is None:
             raise DatasetError(
                 f"{dataset.name}: LiDAR is enabled but the dataset has neither lidar_odometry/ nor "
                 "raw scans (lidar/sensor.json)"
             )
-        from .lidar.icp_odometry import SegmentedOdometry, kiss_icp_odometry
-        from .lidar.scan_format import ScanFileError
-
-        try:
-            segments, report = kiss_icp_odometry(open_scan_source(Path(scans)), lc.icp)
-        except ScanFileError as exc:
-            raise DatasetError(str(exc)) from exc
-        if not segments:
-            raise DatasetError(f"{scans}: no usable LiDAR scans ({report.skipped})")
-        odom = SegmentedOdometry(segments, report)
-        log.info(
-            "KISS-ICP odometry: %d scans in %d segment(s), %.1f ms per scan, skipped %s",
-            report.used,
-            report.segments,
-            report.ms_per_scan,
-            report.skipped or "none",
-        )
+        odom = KissIcpOdometry(lc.icp)  # fed scan by scan (Navigator.push)
     compass_file = getattr(dataset, "compass", None)
     ckind = lc.compass
     if ckind == "auto":
@@ -223,12 +195,18 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         heading = GnssAlignedHeading(odom, mount_yaw_rad=float(np.radians(mount)), level=level)
         log.info("heading: %s", heading.description)
         return LidarInputs(odom, heading, float(np.radians(mount)), level, vertical, kind)
+    streamed = None
     if ckind == "dataset":
         if compass_file is None:
             raise DatasetError(
                 f"{dataset.name}: compass 'dataset' but the dataset has no compass file"
             )
-        compass = CompassFile(Path(compass_file))
+        compass = StreamedHeading(
+            description=f"{'SIMULATED compass' if getattr(dataset, 'compass_simulated', False) else 'compass'} "
+            f"from {compass_file} (streamed)",
+            simulated=bool(getattr(dataset, "compass_simulated", False)),
+        )
+        streamed = compass
     else:
         if (
             folder is None
@@ -250,7 +228,9 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset) -> LidarInputs:
         from .lidar.compass import HeadingMonitor
 
         compass = HeadingMonitor(compass, odom, lc.compass_check_deg)
-    return LidarInputs(odom, compass, float(np.radians(mount)), level, vertical, kind)
+    return LidarInputs(
+        odom, compass, float(np.radians(mount)), level, vertical, kind, streamed_heading=streamed
+    )
 
 
 def scan_folder(cfg: RunConfig, dataset: Dataset, nlos: NlosStage | None) -> Path:
@@ -283,37 +263,31 @@ def scan_folder(cfg: RunConfig, dataset: Dataset, nlos: NlosStage | None) -> Pat
     return folder
 
 
-def make_keyframes(
-    cfg: RunConfig, dataset: Dataset, lidar: LidarInputs, nlos: NlosStage | None = None
-):
-    """One levelled scan per second (``lidar.keyframes``, turned to ENU by the heading at use) when
-    map matching or loop closure needs them, else None. Sets ``lidar.scans`` to the folder read."""
+def make_keyframes(cfg: RunConfig, dataset: Dataset | NavContext, lidar: LidarInputs):
+    """When map matching or loop closure needs them, an empty keyframe index (filled as scans
+    arrive: one levelled scan per second, ``lidar.keyframes``, turned to ENU by the heading at use)
+    and the ``KeyframeMaker`` that fills it; else (None, None)."""
     lc = cfg.lidar
     if not (lc.map_matching.enabled or lc.loop_closure.enabled):
-        return None
-    from .lidar.keyframes import KeyframeIndex, build_keyframes
-    from .lidar.scan_format import ScanFileError
+        return None, None
+    from .lidar.keyframes import KeyframeIndex, KeyframeMaker
 
-    scans = scan_folder(cfg, dataset, nlos)
-    lidar.scans = scans
     heading = getattr(
         lidar.compass, "compass", lidar.compass
     )  # the raw compass, or the online alignment
     off = lc.map_matching.max_time_offset_s
-    try:
-        kfs = build_keyframes(
-            open_scan_source(Path(scans)),
-            mount_yaw_rad=lidar.mount_yaw_rad,
-            every_s=cfg.dataset.bridge_step_s,
-            max_offset_s=off,
-            voxel_m=lc.keyframe_voxel_m,
-        )
-    except ScanFileError as exc:
-        raise DatasetError(str(exc)) from exc
-    return KeyframeIndex(kfs, off, heading)
+    maker = KeyframeMaker(
+        mount_yaw_rad=lidar.mount_yaw_rad,
+        every_s=cfg.dataset.bridge_step_s,
+        max_offset_s=off,
+        voxel_m=lc.keyframe_voxel_m,
+    )
+    return KeyframeIndex([], off, heading), maker
 
 
-def make_map_frontend(cfg: RunConfig, dataset: Dataset, keyframes, nlos: NlosStage | None):
+def make_map_frontend(
+    cfg: RunConfig, dataset: Dataset | NavContext, keyframes, nlos: NlosStage | None
+):
     """The map-matching front-end over the keyframes and the building map (the NLOS stage's map
     when there is one: walls it adds then serve both), or None when disabled."""
     mc = cfg.lidar.map_matching
@@ -325,20 +299,7 @@ def make_map_frontend(cfg: RunConfig, dataset: Dataset, keyframes, nlos: NlosSta
     return MapMatchingFrontEnd(keyframes, bmap, mc)
 
 
-def _horizontal_miss(
-    step_ecef_m: np.ndarray, reference_ecef_m: np.ndarray, at_ecef_m: np.ndarray
-) -> tuple[float, float]:
-    """Horizontal length [m] of ``step - reference`` and of ``reference`` (ECEF vectors), the
-    vertical taken as the geocentric direction of ``at`` (ample for a gate of metres)."""
-    up = np.asarray(at_ecef_m, float) / np.linalg.norm(at_ecef_m)
-    miss = np.asarray(step_ecef_m, float) - np.asarray(reference_ecef_m, float)
-    ref = np.asarray(reference_ecef_m, float)
-    return float(np.linalg.norm(miss - (miss @ up) * up)), float(
-        np.linalg.norm(ref - (ref @ up) * up)
-    )
-
-
-def calibration_warnings(cfg: RunConfig, dataset: Dataset) -> list[str]:
+def calibration_warnings(cfg: RunConfig, dataset: Dataset | NavContext) -> list[str]:
     """The dataset's ``calibration/extrinsic.yaml`` is validated and, since the replay does not use
     it, said to be ignored (a warning when LiDAR is on). A broken one is an error naming the file
     with LiDAR on, a warning without."""
@@ -371,115 +332,90 @@ def calibration_warnings(cfg: RunConfig, dataset: Dataset) -> list[str]:
     return [msg]
 
 
-def _clock_without_tag(fix_clock_m: dict[str, float], tag_offset_s: float) -> dict[str, float]:
-    """WLS clocks contain the receiver's time-tag offset; the estimators hold the smooth part."""
-    return {s: b - SPEED_OF_LIGHT * tag_offset_s for s, b in fix_clock_m.items()}
+def _scan_reader(path: Path):
+    """The scans under ``path`` (through this module's ``open_scan_source``, looked up at each
+    call); a broken scan file is a ``DatasetError`` naming it."""
+    from .lidar.scan_format import ScanFileError
+
+    try:
+        yield from open_scan_source(Path(path))
+    except ScanFileError as exc:
+        raise DatasetError(str(exc)) from exc
+
+
+def message_kinds(cfg: RunConfig, navigator) -> set[str]:
+    """The message kinds a run with ``cfg`` uses (no scans read for a GNSS-only run)."""
+    kinds = {"gnss"}
+    li = navigator.lidar
+    if li is not None:
+        kinds.add("pose" if li.kind == "precomputed" else "scan")
+        if li.streamed_heading is not None:
+            kinds.add("heading")
+        if navigator.keyframes is not None:
+            kinds.add("scan")
+    return kinds
 
 
 class Replay:
-    """One replay of a dataset with one config (library entry point; the CLI wraps it)."""
+    """One replay of a dataset with one config (library entry point; the CLI wraps it): each
+    message of ``dataset.messages()`` pushed into a :class:`~urbannav_gtsam.navigator.Navigator`
+    and its records handed to the sinks. ``nlos.smoothed_passes`` > 0 (factor graph): a second
+    navigator over the same messages, the building map looking from the first one's smoothed
+    trajectory (an iterated smoother: the map classifies far better from 3 m than from the
+    online 8 m estimate); the causal ``online`` trajectory and its metrics stay the first's."""
 
     def __init__(self, dataset: Dataset, cfg: RunConfig, sinks: list[Sink] | None = None) -> None:
+        from .navigator import Navigator
+
         self.dataset = dataset
         self.cfg = cfg
         self.sinks = list(sinks or [])
-        gnss_cfg = cfg.gnss
-        if getattr(dataset, "atmosphere_free", False):
-            gnss_cfg = gnss_cfg.model_copy(update={"tropo": "none", "iono": "none"})
-            log.info(
-                "dataset %s has no atmosphere in its pseudoranges: iono and tropo models off",
-                dataset.name,
-            )
-        self.frontend = GnssFrontEnd(gnss_cfg, dataset.iono_params)
-        t0 = time.perf_counter()
-        self.nlos = make_nlos_stage(cfg, dataset) if cfg.nlos.enabled else None
-        self.lidar = make_lidar_odometry(cfg, dataset) if cfg.lidar.enabled else None
-        self.keyframes = (
-            make_keyframes(cfg, dataset, self.lidar, self.nlos) if self.lidar is not None else None
-        )
-        self.map_frontend = (
-            make_map_frontend(cfg, dataset, self.keyframes, self.nlos) if self.keyframes else None
-        )
-        self.loops = None
-        if self.keyframes is not None and cfg.lidar.loop_closure.enabled:
-            from .lidar.loop_closure import LoopCloser
+        self.context = dataset.context
+        self.navigator = Navigator(cfg, self.context)  # fails here on what the config lacks
+        self.nlos = self.navigator.nlos
+        self.lidar = self.navigator.lidar
+        self.keyframes = self.navigator.keyframes
+        self.scans: Path | None = None  # the raw scans map matching / loop closure read
+        if self.keyframes is not None:
+            self.scans = scan_folder(cfg, dataset, self.nlos)  # may ray-cast them (TST)
+            self.lidar.scans = self.scans
+        elif self.lidar is not None and self.lidar.kind == "kiss_icp":
+            self.scans = Path(dataset.lidar_scans)
+        self.setup_s = self.navigator.setup_s
 
-            self.loops = LoopCloser(self.keyframes, cfg.lidar.loop_closure)
-        self.setup_s = (
-            time.perf_counter() - t0
-        )  # building map and LiDAR odometry (KISS-ICP runs here)
-        self._doppler_check = (
-            None  # odometry covariance matched to the Doppler velocity (lidar.doppler_check)
+    def messages(self, navigator=None):
+        """The dataset's messages this run uses, in time order."""
+        nav = navigator or self.navigator
+        return self.dataset.messages(
+            message_kinds(self.cfg, nav), scans=self.scans, scan_source=_scan_reader
         )
-        check = cfg.lidar.doppler_check
-        if self.lidar is not None and (check or (check is None and self.lidar.kind == "kiss_icp")):
-            from .lidar.doppler_check import DopplerConsistency
-
-            self._doppler_check = DopplerConsistency(
-                cfg.lidar.doppler_check_memory_s, cfg.lidar.doppler_check_sigmas
-            )
-        self._map_positions: dict | None = (
-            None  # (week, tow) -> (ECEF [m], sigma ENU [m]) the map looks from
-        )
-        self._diverged_run = 0  # consecutive epochs a clean fix disagreed with the estimate
-        self._degenerate_steps = 0  # odometry steps with an axis ICP could not observe
-        self._gated_odometry = 0  # odometry steps dropped by the gate against clean fixes
-        self._segment_agreed: dict[
-            int, int
-        ] = {}  # restarted odometry segment -> steps in a row that agreed
-        self._last_fix = self._prev_fix = (
-            None  # (time, ECEF [m]) of the clean fixes of this / the last epoch
-        )
-        self._spp = None  # (time, ECEF [m]) of this epoch's single-point fix, clean or not (the viewer's baseline)
-        self._lidar_view = (
-            None  # what the LiDAR front-ends saw at the current epoch (for the sinks)
-        )
-        self._frame = None  # local ENU frame of the loop closures, set on first use
-        self.gate = IntegrityGate(
-            cfg.integrity, getattr(dataset, "platform", None)
-        )  # before publication
-        self._setup_warnings = calibration_warnings(cfg, dataset)
-        self._failed: set[tuple[int, float]] = (
-            set()
-        )  # (week, tow) of the epochs that failed the gate
-        self._failed_reason: str | None = None  # why the last checked estimate failed, or None
 
     def run(self, progress: bool = False) -> ReplayResult:
-        """Replay the dataset; with ``nlos.smoothed_passes`` > 0 (factor graph), replay again with
-        the building map looking from the previous pass's smoothed trajectory (an iterated
-        smoother: the map classifies far better from 3 m than from the online 8 m estimate).
-        The causal ``online`` trajectory and its metrics are always those of the first pass."""
+        """Replay the dataset (see the class docstring) and return the result."""
         t0 = time.perf_counter()
-        self._map_positions = None
         for sink in self.sinks:
-            if hasattr(sink, "on_start"):
-                sink.on_start(self)
-        result = self._run_once(progress)
+            sink.on_start(self)
+        result = self._run_once(self.navigator, progress, self.sinks)
         passes = (
             self.cfg.nlos.smoothed_passes
             if (self.nlos is not None and self.cfg.method == "fgo")
             else 0
         )
         passes = 0 if result.interrupted else passes
+        from .navigator import Navigator
+
         for i in range(passes):
-            self._map_positions = {
+            track = {
                 (e.time.week, round(e.time.tow, 6)): (e.pos_ecef_m, e.sigma_enu_m)
                 for e in result.estimates
             }
             log.info("map pass %d: re-classifying satellites from the smoothed trajectory", i + 2)
-            again = self._run_once(progress)
+            context = self.context.with_(map_positions=track, building_map=self.nlos.map)
+            again = self._run_once(Navigator(self.cfg, context), progress, [])
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
-        result.lidar = self.lidar
-        result.keyframes = self.keyframes
-        if self.map_frontend is not None:
-            result.building_map = self.map_frontend.map
-        result.runtime_s = (
-            time.perf_counter() - t0 + self.setup_s
-        )  # the front-ends' setup is processing too
+        result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the set-up is processing too
         result.stats["setup_s"] = self.setup_s
-        result.faults = fault_report(result, self.frontend)
-        result.warnings.extend(self._setup_warnings + self._degradation_warnings(result))
         for w in result.warnings:
             log.warning("%s", w)
         if result.faults:
@@ -488,615 +424,41 @@ class Replay:
                 ", ".join(f"{k} x{v}" for k, v in result.faults.items()),
             )
         for sink in self.sinks:
-            if hasattr(sink, "on_finish"):
-                sink.on_finish(result)
+            sink.on_finish(result)
         return result
 
-    def _run_once(self, progress: bool) -> ReplayResult:
+    def _run_once(self, nav, progress: bool, sinks: list[Sink]) -> ReplayResult:
         t0 = time.perf_counter()
-        result = ReplayResult([], [])
-        self._current_result = result
-        self.frontend.reset_counts()  # counted per pass
-        self.gate.reset()
-        self._failed = set()
-        self._degenerate_steps = 0
-        self._gated_odometry = 0
-        self._segment_agreed = {}
-        self._doppler = None  # (time, DopplerVelocity or None) of the last GNSS epoch
-        if self._doppler_check is not None:
-            self._doppler_check.reset()
-        if self.map_frontend is not None:
-            self.map_frontend.reset()
-        if self.loops is not None:
-            self.loops.reset()
-            self.loops.stats.candidates.clear()
-        if self.lidar is not None and hasattr(self.lidar.compass, "reset"):
-            self.lidar.compass.reset()
-        epochs = list(self.dataset)
         bar = None
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(
-                total=len(epochs), unit="epoch", desc=f"{self.cfg.name} on {self.dataset.name}"
+                total=len(self.dataset),
+                unit="epoch",
+                desc=f"{self.cfg.name} on {self.dataset.name}",
             )
-        method = self.cfg.method
         try:
-            est, _ = self._loop(epochs, method, result, bar)
+            for msg in self.messages(nav):
+                nav.push(msg)
+                if bar is not None and isinstance(msg, GnssEpoch):
+                    bar.update(1)
+                self._hand(nav, sinks)
+            result = nav.finish()
         except KeyboardInterrupt:
-            est = self._interrupted_estimator
-            result.interrupted = True
-            log.warning(
-                "interrupted after %d epochs: finishing with what was processed", len(result.online)
-            )
-        if est is not None:
-            try:
-                self._finish(est, result)
-            except (RuntimeError, KeyboardInterrupt) as exc:
-                if not result.interrupted:
-                    raise
-                log.warning(
-                    "final solve after the interrupt failed (%s): writing the online estimates", exc
-                )
-                result.estimates = list(result.online)
+            result = nav.finish(interrupted=True)
+        self._hand(nav, sinks)
         if bar is not None:
             bar.close()
-        if self.lidar is not None:
-            result.stats["lidar_faults"] = self._lidar_faults()
-        if self.loops is not None:
-            result.stats["loop_closure"] = self.loops.stats.as_dict()
-            result.loop_candidates = list(self.loops.stats.candidates)
-        if self.map_frontend is not None:
-            result.stats["map_matching"] = self.map_frontend.stats.as_dict()
-            result.map_matches = list(self.map_frontend.stats.matches)
         result.runtime_s = time.perf_counter() - t0
         return result
 
-    def _degradation_warnings(self, result: ReplayResult) -> list[str]:
-        """What made this replay silently weaker than its config says (for the log and metrics.json)."""
-        out = []
-        if self.nlos is not None and result.visibility:
-            known = sum(
-                int(np.sum(lab.visibility != "UNKNOWN")) for _, lab in result.visibility.values()
-            )
-            if known == 0:
-                path = self.cfg.nlos.buildings or self.dataset.buildings
-                out.append(
-                    f"{path}: no mapped building within {self.cfg.nlos.coverage_radius_m:g} m of the trajectory "
-                    f"at any epoch: the building map changed nothing ({self.cfg.name} ran as without a map); is "
-                    "it the map of another place?"
-                )
-        return out
-
-    def _lidar_faults(self) -> dict[str, int]:
-        """LiDAR and compass faults of this pass (counts; see ``fault_report``)."""
-        li = self.lidar
-        out: dict[str, int] = {}
-        report = getattr(li.odometry, "report", None)
-        if report is not None:
-            for reason, n in report.skipped.items():
-                out[f"lidar scans: {reason}"] = n
-            out["lidar: degenerate steps (ICP blind along an axis)"] = self._degenerate_steps
-        out[
-            "lidar: odometry steps dropped (disagree with clean fixes or, after a restart, the motion model)"
-        ] = self._gated_odometry
-        out["compass: readings rejected"] = getattr(li.compass, "rejected", 0)
-        out["lidar: odometry steps widened to match the Doppler velocity"] = (
-            self._doppler_check.widened_steps if self._doppler_check is not None else 0
-        )
-        return {k: v for k, v in out.items() if v}
-
-    def _loop(self, epochs, method, result, bar):
-        est = None
-        last_time = None
-        self._interrupted_estimator = None
-        for epoch in epochs:
-            if bar is not None:
-                bar.update(1)
-            if last_time is not None and epoch.time - last_time <= 0:
-                result.skipped.append((str(epoch.time), "time does not increase"))
-                log.warning(
-                    "epoch %s skipped: time does not increase (previous %s)", epoch.time, last_time
-                )
-                continue
-            try:
-                estimate, est, last_time = self._epoch(method, est, epoch, last_time, result)
-            except (
-                RuntimeError
-            ) as exc:  # gtsam's IndeterminantLinearSystem and kin: restart, do not crash
-                self._fail(
-                    epoch.time,
-                    SOLVER,
-                    f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}",
-                    result,
-                )
-                self._finish(self._interrupted_estimator, result)  # the estimator that was stepping
-                estimate, est = None, None
-            self._interrupted_estimator = est
-            if estimate is None:
-                continue
-            last_time = epoch.time
-        return est, last_time
-
-    def _epoch(self, method, est, epoch: GnssEpoch, last_time, result: ReplayResult):
-        """One GNSS epoch: bridge a gap before it, restart after a long gap or a divergence, step.
-        Returns (estimate or None, estimator, last time)."""
-        if (
-            est is not None
-            and last_time is not None
-            and self._bridge_gap(est, last_time, epoch.time, result)
-        ):
-            last_time = result.online[-1].time
-        if (
-            last_time is not None
-            and epoch.time - last_time > self.cfg.dataset.max_gap_s
-            and est is not None
-        ):
-            log.warning(
-                "time jump of %.1f s before %s: estimator restarted",
-                epoch.time - last_time,
-                epoch.time,
-            )
-            result.stats["restarts_after_time_gap"] = (
-                result.stats.get("restarts_after_time_gap", 0) + 1
-            )
-            self._finish(est, result)
-            est = None
-        self._step_t0 = time.perf_counter()
-        if est is not None and method != "wls" and self._diverged(est, epoch):
-            log.warning(
-                "estimate at %s diverged from %d clean single-point fixes in a row: estimator restarted",
-                epoch.time,
-                self.cfg.divergence.epochs,
-            )
-            result.stats["restarts_after_divergence"] = (
-                result.stats.get("restarts_after_divergence", 0) + 1
-            )
-            self._finish(est, result)
-            est = None
-        self._interrupted_estimator = est
-        estimate, est = self._step(method, est, epoch, result)
-        return estimate, est, last_time
-
-    def _clean_fix(self, epoch: GnssEpoch):
-        """This epoch's single-point fix if it is clean (``divergence``: at least ``min_satellites``,
-        residual RMS below ``max_fix_rms_m``), else None. Remembered with the previous one for the
-        odometry gate (``_gate_odometry``)."""
-        dc = self.cfg.divergence
-        self._prev_fix, fix, rms = self._last_fix, None, np.inf
-        if len(epoch) >= dc.min_satellites:
-            f = first_fix(epoch, self.frontend)
-            self._spp = (epoch.time, f.pos_ecef_m) if f is not None else None
-            rms = float(np.sqrt(np.mean(np.square(f.residuals_m)))) if f is not None else np.inf
-            if f is not None and f.n_sats >= dc.min_satellites and rms < dc.max_fix_rms_m:
-                fix = f
-        self._last_fix = (
-            (epoch.time, fix.pos_ecef_m, int(fix.n_sats), rms) if fix is not None else None
-        )
-        add_fix = getattr(self.lidar.compass, "add_fix", None) if self.lidar is not None else None
-        if (
-            fix is not None and add_fix is not None
-        ):  # the online heading alignment learns from clean fixes
-            sig = sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
-            add_fix(epoch.time, self._enu(fix.pos_ecef_m), float(np.mean(sig[:2])))
-        return fix
-
-    def _diverged(self, est, epoch: GnssEpoch) -> bool:
-        """True once a clean single-point fix has disagreed with the predicted estimate by more
-        than ``divergence.distance_m`` for ``divergence.epochs`` epochs in a row (see DivergenceCheck)."""
-        dc = self.cfg.divergence
-        fix = self._clean_fix(epoch) if (dc.enabled or self.lidar is not None) else None
-        if not dc.enabled or fix is None:
-            self._diverged_run = 0
-            return False
-        far = (
-            float(np.linalg.norm(fix.pos_ecef_m - self._predicted_position(est, epoch)))
-            > dc.distance_m
-        )
-        self._diverged_run = self._diverged_run + 1 if far else 0
-        if self._diverged_run >= dc.epochs:
-            self._diverged_run = 0
-            return True
-        return False
-
-    def _bridge_gap(self, est, last: GpsTime, nxt: GpsTime, result: ReplayResult) -> bool:
-        """Odometry-only epochs every ``dataset.bridge_step_s`` through a GNSS gap (factor graph
-        with LiDAR): the graph carries on with odometry and the motion model instead of
-        restarting; through a LiDAR gap as well, on the motion model alone, for up to
-        ``lidar.max_coast_s``. True if any epoch was added."""
-        step = self.cfg.dataset.bridge_step_s
-        if (
-            self.lidar is None
-            or not self.cfg.lidar.bridge_gaps
-            or self.cfg.method != "fgo"
-            or nxt - last <= 1.5 * step
-        ):
-            return False
-        added, coast = 0, 0.0
-        t = last.add(step)
-        while nxt - t > 0.5 * step:
-            odo = self._gate_odometry(
-                est, t, self._odometry(est.estimate().time, t, est.estimate().pos_ecef_m)
-            )
-            coast = 0.0 if odo is not None else coast + step
-            if (
-                coast > self.cfg.lidar.max_coast_s
-            ):  # no odometry either: stop and let the gap rule decide
-                break
-            self._lidar_view = None
-            estimate = est.add_epoch(
-                PseudorangeSet.empty(t),
-                odometry=odo,
-                position=self._map_match(est, t, odo),
-                loops=self._loop_closure(est, t, odo),
-            )
-            result.online.append(estimate)
-            added += 1
-            t = t.add(step)
-        if added:
-            result.stats["odometry_only_epochs"] = (
-                result.stats.get("odometry_only_epochs", 0) + added
-            )
-            log.info("GNSS gap %s .. %s bridged with %d odometry-only epochs", last, nxt, added)
-        return added > 0
-
-    # ------------------------------------------------------------------
-    def _step(self, method: str, est, epoch: GnssEpoch, result: ReplayResult):
-        self._lidar_view = None
-        if est is None or method == "wls":
-            fix = first_fix(epoch, self.frontend)
-            if fix is None:
-                result.skipped.append((str(epoch.time), "no single-point fix"))
-                return None, est
-            prs = self.frontend.measurements(epoch, fix.pos_ecef_m)
-            if prs is None:
-                result.skipped.append((str(epoch.time), "too few satellites"))
-                return None, est
-            if self.nlos is not None:
-                fix_sigma = sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
-                prs = self._map_stage(prs, fix.pos_ecef_m, fix_sigma, result)
-                refit = solve_wls(prs, x0=fix.pos_ecef_m) if method == "wls" else None
-                fix = refit if refit is not None else fix
-            if method == "wls":
-                estimate = Estimate(
-                    epoch.time,
-                    fix.pos_ecef_m,
-                    np.zeros(3),
-                    sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
-                    dict(fix.clock_bias_m),
-                    int(fix.n_sats),
-                )
-                if not self._passes(estimate, (fix.residuals_m, None), result):
-                    return None, est
-                result.estimates.append(estimate)
-                result.online.append(estimate)
-                self._emit(epoch, prs, estimate)
-                return estimate, est
-            clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
-            if method == "ekf":
-                est = GnssEkf(self.cfg.ekf)
-                estimate = est.step(prs, fix.pos_ecef_m, clocks)
-            else:
-                est = FactorGraphEstimator(self.cfg.fgo)
-                estimate = est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
-                if self.loops is not None:  # a new graph: loop closures start again with it
-                    self.loops.reset()
-                    self.loops.close(0, epoch.time, self._enu(fix.pos_ecef_m), None)
-            self.gate.reset()  # a new estimator: its first fix may jump from the last one
-        else:
-            rx = self._predicted_position(est, epoch)
-            prs = self.frontend.measurements(
-                epoch, rx, min_satellites=self.cfg.gnss.min_satellites_tracking
-            )
-            if prs is None:
-                result.skipped.append((str(epoch.time), "too few satellites"))
-                return None, est
-            if len(prs) < 4:
-                result.stats["epochs_below_4_satellites"] = (
-                    result.stats.get("epochs_below_4_satellites", 0) + 1
-                )
-            if self.nlos is not None:
-                prs = self._map_stage(
-                    prs, rx, result.online[-1].sigma_enu_m if result.online else None, result
-                )
-            if method == "ekf":
-                estimate = est.step(prs)
-            else:
-                t0 = est.estimate().time
-                doppler = self._doppler_velocity(prs, rx, t0)
-                odo = self._gate_odometry(
-                    est, epoch.time, self._odometry(t0, epoch.time, rx, doppler)
-                )
-                estimate = est.add_epoch(
-                    prs,
-                    odometry=odo,
-                    position=self._map_match(est, epoch.time, odo),
-                    loops=self._loop_closure(est, epoch.time, odo),
-                )
-        residuals = est.residuals_m() if isinstance(est, FactorGraphEstimator) else None
-        if not self._passes(estimate, residuals, result):
-            if self._failed_reason != RESIDUALS:
-                self._finish(
-                    est, result
-                )  # keep its earlier epochs; the failed one is left out of them
-                return None, None  # the next epoch restarts from a fresh single-point fix
-            return None, est  # residuals alone: not published; the estimator carries on
-        if method == "ekf":
-            result.estimates.append(estimate)
-        result.online.append(estimate)
-        self._emit(epoch, prs, estimate)
-        return estimate, est
-
-    def _passes(self, estimate: Estimate, residuals, result: ReplayResult) -> bool:
-        """True if the estimate may be published (``integrity.IntegrityGate``; ``residuals``:
-        (residuals [m], systems or None) or None); else the epoch is recorded as failed with its
-        reason (also in ``_failed_reason``)."""
-        failed = self.gate.check(estimate, *(residuals or (None, None)))
-        self._failed_reason = None if failed is None else failed[0]
-        if failed is None:
-            return True
-        self._fail(estimate.time, *failed, result)
-        return False
-
-    def _fail(self, t: GpsTime, reason: str, detail: str, result: ReplayResult) -> None:
-        """Record an epoch that is not published: counted under ``reason`` in the faults."""
-        key = (t.week, round(t.tow, 6))
-        if key in self._failed:
-            return
-        self._failed.add(key)
-        result.failures.append(Failure(t, reason, detail))
-        result.skipped.append((str(t), reason))
-        log.warning("epoch %s not published: %s (%s)", t, reason, detail)
-
-    def _map_match(self, est, t: GpsTime, odometry) -> tuple[np.ndarray, np.ndarray] | None:
-        """The map-matching position measurement at ``t`` (ECEF [m], 3x3 [m^2]), or None.
-
-        Searched around the last estimate moved on by the odometry (else by its velocity), with
-        its sigma grown by ``map_matching.matching.search_sigma_min_m``; the online iSAM2 estimate
-        carries no sigma (NaN), and then the search spreads to ``search_sigma_max_m``."""
-        if self.map_frontend is None:
-            return None
-        last = est.estimate()
-        step = odometry[0] if odometry is not None else last.vel_ecef_mps * (t - last.time)
-        sig = np.hypot(
-            np.asarray(last.sigma_enu_m, float),
-            self.cfg.lidar.map_matching.matching.search_sigma_min_m,
-        )
-        meas, self._lidar_view = self.map_frontend.match(
-            t, last.pos_ecef_m + step, last.vel_ecef_mps, sig
-        )
-        return meas
-
-    def _enu(self, pos_ecef_m: np.ndarray) -> np.ndarray:
-        """Local ENU [m] of the keyframes' map frame (the building map's, else the dataset origin's)."""
-        if self._frame is None:
-            from .geodesy import LocalFrame
-
-            origin = (
-                self.dataset.origin_ecef_m if self.dataset.origin_ecef_m is not None else pos_ecef_m
-            )
-            self._frame = (
-                self.nlos.map.frame
-                if self.nlos is not None
-                else LocalFrame(np.asarray(origin, float))
-            )
-        return self._frame.to_enu(np.asarray(pos_ecef_m, float))
-
-    def _loop_closure(self, est, t: GpsTime, odometry) -> list | None:
-        """Loop closures (earlier epoch, ECEF delta [m], ECEF covariance [m^2]) for the epoch at ``t``."""
-        if self.loops is None:
-            return None
-        last = est.estimate()
-        pred = last.pos_ecef_m + (
-            odometry[0] if odometry is not None else last.vel_ecef_mps * (t - last.time)
-        )
-
-        def old_positions(ks: list[int]) -> np.ndarray:
-            return self._enu(est.positions(ks))
-
-        found = self.loops.close(est.num_epochs, t, self._enu(pred), old_positions)
-        if found is None:
-            return None
-        j, delta_enu, cov_enu = found
-        r = self._frame.rotation  # ECEF -> ENU
-        return [(j, r.T @ delta_enu, r.T @ cov_enu @ r)]
-
-    def _gate_odometry(self, est, t: GpsTime, odometry):
-        """The odometry step to ``t``, or None when two clean single-point fixes (the previous
-        epoch's and this one's, independent of the graph) moved differently: horizontally by more
-        than ``lidar.odometry_gate_m`` + ``odometry_gate_fraction`` of the fixes' motion (an ICP
-        stuck at no motion on far, sparse facades; a restart from rest)."""
-        if odometry is None or self.cfg.lidar.odometry_gate_m is None:
-            return odometry
-        lc = self.cfg.lidar
-        prev, cur = self._prev_fix, self._last_fix
-        t0 = est.estimate().time
-        seg = getattr(self.lidar.odometry, "segment_index", lambda _t: 0)(t0)
-        if seg >= 1 and self._segment_agreed.get(seg, 0) < lc.restart_agree_steps:
-            # KISS-ICP restarted after a gap (on far, sparse facades it can report no motion for
-            # long): its steps must agree with the estimate's own velocity until a few in a row do
-            last = est.estimate()
-            miss_h, moved_h = _horizontal_miss(
-                odometry[0], last.vel_ecef_mps * (t - last.time), last.pos_ecef_m
-            )
-            if miss_h > lc.odometry_gate_m + lc.odometry_gate_fraction * moved_h:
-                self._segment_agreed[seg] = 0
-                self._gated_odometry += 1
-                log.info(
-                    "odometry step to %s dropped: KISS-ICP restarted and its step is %.1f m from the motion "
-                    "model (%.1f m)",
-                    t,
-                    miss_h,
-                    moved_h,
-                )
-                return None
-            self._segment_agreed[seg] = self._segment_agreed.get(seg, 0) + 1
-        if prev is None or cur is None or abs(cur[0] - t) > 1e-3 or abs(prev[0] - t0) > 1e-3:
-            return odometry  # no clean pair of fixes over this step: nothing to check against
-        if (
-            min(prev[2], cur[2]) < lc.odometry_gate_min_satellites
-            or max(prev[3], cur[3]) > lc.odometry_gate_max_rms_m
-        ):
-            return odometry  # canyon fixes (NLOS) would drop good odometry: only open-sky fixes judge it
-        miss_h, moved_h = _horizontal_miss(odometry[0], cur[1] - prev[1], cur[1])
-        if miss_h <= lc.odometry_gate_m + lc.odometry_gate_fraction * moved_h:
-            return odometry
-        self._gated_odometry += 1
-        log.info(
-            "odometry step to %s dropped: %.1f m from the motion of two clean fixes (%.1f m)",
-            t,
-            miss_h,
-            moved_h,
-        )
-        return None
-
-    def _doppler_velocity(self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, step_start: GpsTime):
-        """This epoch's Doppler velocity in ENU (``lidar.doppler_check``), averaged with the previous
-        GNSS epoch's when that one is at ``step_start``: the odometry's step is a mean over the step."""
-        if self._doppler_check is None:
-            return None
-        from .lidar.doppler_check import DopplerVelocity, doppler_velocity_enu
-
-        dk = (
-            self.cfg.fgo.doppler_kernel
-        )  # the graph's own kernel: an NLOS range rate weighs as little here
-        fix = wls_velocity(prs, rx_ecef_m, cauchy_k=dk.k if dk.kind != "none" else None)
-        cur = None
-        if fix is not None:
-            lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
-            cur = doppler_velocity_enu(
-                fix.vel_ecef_mps,
-                fix.covariance,
-                fix.residuals_mps,
-                fix.sigmas_mps,
-                enu_rotation(float(lat), float(lon)),
-            )
-        prev, self._doppler = self._doppler, (prs.time, cur)
-        if cur is None or prev is None or prev[1] is None or abs(step_start - prev[0]) > 1e-3:
-            return cur
-        return DopplerVelocity(
-            0.5 * (cur.vel_enu_mps + prev[1].vel_enu_mps), 0.25 * (cur.cov_enu + prev[1].cov_enu)
-        )
-
-    def _odometry(
-        self, t0, t1, rx_ecef_m: np.ndarray, doppler=None
-    ) -> tuple[np.ndarray, np.ndarray] | None:
-        """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.
-
-        The odometry's translation is rotated to ENU with the heading at t0 (the paper's eq. 10)
-        and to ECEF at the receiver's latitude/longitude (eq. 11). With the Doppler check on
-        (``lidar.doppler_check``), the step's covariance is matched to the Doppler velocity: a step
-        that disagrees with it by more than both claim gets the excess as variance along the
-        disagreement (see ``lidar/doppler_check.py``).
-        """
-        if self.lidar is None:
-            return None
-        from .lidar.odometry import odometry_delta_enu, rot_z
-
-        li = self.lidar
-        if not li.odometry.covers(t0, t1):
-            return None
-        lc = self.cfg.lidar
-        delta_enu, _ = odometry_delta_enu(
-            li.odometry, li.compass, t0, t1, mount_yaw_rad=li.mount_yaw_rad, level=li.level
-        )
-        if not np.all(np.isfinite(delta_enu)):
-            return None
-        path_m = li.odometry.delta(t0, t1)[2]
-        sh = float(np.hypot(lc.sigma_m, lc.sigma_fraction * path_m))
-        cov_enu = np.diag([sh**2, sh**2, max(li.vertical_sigma_m, sh) ** 2])
-        if hasattr(li.odometry, "degenerate_axes"):  # ICP that could not see motion along some axis
-            axes = li.odometry.degenerate_axes(t0, t1, lc.icp.degeneracy_ratio)
-            if len(axes):
-                yaw_offset = odometry_delta_enu(li.odometry, li.compass, t0, t1, li.mount_yaw_rad)[
-                    1
-                ]
-                for a in axes:
-                    u = rot_z(yaw_offset) @ a
-                    cov_enu = cov_enu + lc.icp.degenerate_sigma_m**2 * np.outer(u, u)
-                self._degenerate_steps += 1
-        if self._doppler_check is not None:
-            cov_enu = self._doppler_check.widen(
-                t1.week * SECONDS_PER_WEEK + t1.tow, delta_enu, cov_enu, t1 - t0, doppler
-            )
-        lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
-        r = enu_rotation(float(lat), float(lon))  # ECEF -> ENU
-        return r.T @ delta_enu, r.T @ cov_enu @ r
-
-    def _map_stage(
-        self,
-        prs: PseudorangeSet,
-        rx_ecef_m: np.ndarray,
-        sigma_enu: np.ndarray | None,
-        result: ReplayResult,
-    ) -> PseudorangeSet:
-        """Building-map NLOS handling at the position the front-end linearised around."""
-        looked_from = (self._map_positions or {}).get((prs.time.week, round(prs.time.tow, 6)))
-        if looked_from is not None:
-            rx_ecef_m, sigma_enu = looked_from
-        out, labels = self.nlos.apply(prs, rx_ecef_m, sigma_enu)
-        result.visibility[(prs.time.week, round(prs.time.tow, 6))] = (prs, labels)
-        return out
-
     @staticmethod
-    def _predicted_position(est, epoch: GnssEpoch) -> np.ndarray:
-        """Where the front-end linearises: the last estimate moved on by its velocity."""
-        if isinstance(est, GnssEkf):
-            dt = epoch.time - est._t_prev
-            return est.x[:3] + est.x[3:6] * dt
-        last = est.estimate()
-        return last.pos_ecef_m + last.vel_ecef_mps * (epoch.time - last.time)
-
-    def _finish(self, est, result: ReplayResult) -> None:
-        """Final solve of a factor graph; its trajectory, checked again by the integrity gate
-        (the smoothed solution is a new claim), joins the result. A final solve that fails keeps
-        the epochs published online."""
-        if not isinstance(est, FactorGraphEstimator) or any(e is est for e in result.estimators):
-            return  # not a graph, or finished already
-        result.estimators.append(est)
-        try:
-            est.finish()
-            traj = (
-                est.smoothed_trajectory()
-                if self.cfg.fgo.output == "smoothed"
-                else est.online_trajectory()
-            )
-            labels = {
-                (lab.time.week, round(lab.time.tow, 6)): (lab.residual_m, lab.system)
-                for lab in est.satellite_labels()
-            }
-        except RuntimeError as exc:
-            log.warning(
-                "final solve failed (%s): keeping the epochs published online",
-                str(exc).splitlines()[0],
-            )
-            result.stats["final_solve_failures"] = result.stats.get("final_solve_failures", 0) + 1
-            traj, labels = est.online_trajectory(), {}
-        gate = IntegrityGate(self.cfg.integrity, getattr(self.dataset, "platform", None))
-        for e in traj:
-            key = (e.time.week, round(e.time.tow, 6))
-            if key in self._failed:
-                continue
-            failed = gate.check(e, *labels.get(key, (None, None)))
-            if failed is not None:
-                self._fail(e.time, *failed, result)
-                continue
-            result.estimates.append(e)
-
-    def _emit(self, epoch: GnssEpoch, prs: PseudorangeSet, estimate: Estimate) -> None:
-        if not self.sinks or self._map_positions is not None:  # sinks see the online pass only
-            return
-        vis = self._current_result.visibility.get((prs.time.week, round(prs.time.tow, 6)))
-        spp = (
-            self._spp[1]
-            if self._spp is not None and abs(self._spp[0] - epoch.time) < 1e-6
-            else None
-        )
-        rec = EpochRecord(
-            epoch, prs, estimate, vis, time.perf_counter() - self._step_t0, self._lidar_view, spp
-        )
-        for sink in self.sinks:
-            sink.on_epoch(rec)
+    def _hand(nav, sinks: list[Sink]) -> None:
+        records = nav.records()
+        for rec in records:
+            for sink in sinks:
+                sink.on_epoch(rec)
 
 
 def _outlier_epochs(result: ReplayResult, weight: float = 0.5, share: float = 0.5) -> int:

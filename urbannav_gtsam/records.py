@@ -206,3 +206,24 @@ class SatelliteLabels:
     weight: np.ndarray
     visibility: np.ndarray | None = None  # building map: LOS / NLOS / EDGE / UNKNOWN
     action: np.ndarray | None = None  # building map: kept / deweighted / excluded
+
+
+@dataclass
+class LidarPose:
+    """One precomputed LiDAR odometry pose (e.g. UrbanNav's ``lidar_odometry/``): GPS ``time``,
+    sensor position ``position_m`` (3,) [m] and sensor-to-world ``rotation`` (3,3) in the
+    odometry's own world frame (its first scan's sensor frame)."""
+
+    time: GpsTime
+    position_m: np.ndarray
+    rotation: np.ndarray
+
+
+@dataclass
+class Heading:
+    """One heading reading: GPS ``time``, ENU yaw ``yaw_enu_rad`` [rad, from East CCW; may be
+    unwrapped] and its 1-sigma ``sigma_rad`` [rad]."""
+
+    time: GpsTime
+    yaw_enu_rad: float
+    sigma_rad: float

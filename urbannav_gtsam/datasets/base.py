@@ -23,7 +23,8 @@ A dataset is a time-ordered stream of records plus the static context a run need
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import heapq
+from collections.abc import Callable, Collection, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,83 @@ class Dataset:
     def __len__(self) -> int:
         return len(self.gnss_epochs)
 
+    #: message kinds of :meth:`messages`
+    MESSAGE_KINDS = ("gnss", "pose", "heading", "scan")
+
+    @property
+    def context(self):
+        """What a navigator knows before the first message (``context.NavContext``): origin,
+        building map path, calibration, which sensor streams the recording has; no sensor data."""
+        from urbannav_gtsam.context import NavContext
+
+        compass = getattr(self, "compass", None)
+        simulated = False
+        if compass is not None:
+            try:
+                with open(compass, encoding="utf-8", errors="replace") as fh:
+                    simulated = "SIMULATED" in fh.read(400)
+            except OSError:
+                simulated = False
+        return NavContext(
+            name=self.name,
+            origin_ecef_m=None if self.origin_ecef_m is None else np.asarray(self.origin_ecef_m),
+            path=self.path,
+            buildings=self.buildings,
+            building_ground_height_m=self.building_ground_height_m,
+            platform=self.platform,
+            iono_params=self.iono_params,
+            atmosphere_free=bool(self.atmosphere_free),
+            calibration=getattr(self, "calibration", None),
+            lidar_mount_yaw_deg=float(self.lidar_mount_yaw_deg),
+            lidar_odometry=self.lidar_odometry,
+            lidar_scans=self.lidar_scans,
+            compass=compass,
+            compass_simulated=simulated,
+        )
+
+    def messages(
+        self,
+        kinds: Collection[str] | None = None,
+        *,
+        scans: Path | None = None,
+        scan_source: Callable[[Path], Iterable] | None = None,
+    ) -> Iterator:
+        """The recording's messages in time order (GPST; a sensor message before a GNSS epoch of
+        the same time), read as they are iterated; iterable again by calling again.
+
+        ``kinds``: which of 'gnss' (``GnssEpoch``), 'pose' (``LidarPose`` of ``lidar_odometry/``,
+        stamped as recorded: the navigator applies ``lidar.odometry_time_offset_s``), 'heading'
+        (``Heading`` of the compass file) and 'scan' (raw scans) to include (default: all the
+        recording has). ``scans``: the scan folder (default ``lidar_scans``); ``scan_source``:
+        the reader factory (default ``lidar.scan_files.open_scan_source``)."""
+        kinds = set(self.MESSAGE_KINDS if kinds is None else kinds)
+        unknown = kinds - set(self.MESSAGE_KINDS)
+        if unknown:
+            raise ValueError(f"unknown message kinds {sorted(unknown)}; known {self.MESSAGE_KINDS}")
+        streams: list[Iterator] = []
+        if "gnss" in kinds:
+            streams.append(((e.time.total_seconds, 1, i, e) for i, e in enumerate(self)))
+        if "pose" in kinds and self.lidar_odometry is not None and self.path is not None:
+            streams.append(self._keyed(_pose_messages(Path(self.path))))
+        if "heading" in kinds and getattr(self, "compass", None) is not None:
+            streams.append(self._keyed(_heading_messages(Path(self.compass))))
+        folder = scans if scans is not None else self.lidar_scans
+        if "scan" in kinds and folder is not None:
+            if scan_source is None:
+                from urbannav_gtsam.lidar.scan_files import open_scan_source as scan_source
+            streams.append(
+                (
+                    (float(s.week) * 604800.0 + float(s.tow), 0, i, s)
+                    for i, s in enumerate(scan_source(Path(folder)))
+                )
+            )
+        for *_, msg in heapq.merge(*streams, key=lambda k: k[:3]):
+            yield msg
+
+    @staticmethod
+    def _keyed(msgs: Iterable) -> Iterator:
+        return ((m.time.total_seconds, 0, i, m) for i, m in enumerate(msgs))
+
     @property
     def span_s(self) -> float:
         """Data span [s]: last minus first GNSS epoch time (0 with fewer than two epochs)."""
@@ -84,6 +162,33 @@ class Dataset:
             f"{type(self).__name__}(name={self.name!r}, path={self.path}, epochs={len(self)}, "
             f"span_s={self.span_s:.1f}, truth={len(self.truth) if self.truth else 0})"
         )
+
+
+def _pose_messages(folder: Path) -> Iterator:
+    """UrbanNav ``lidar_odometry/`` as ``LidarPose`` messages, stamped as recorded (no offset)."""
+    from urbannav_gtsam.lidar.odometry import OdometryFileError, PrecomputedOdometry
+    from urbannav_gtsam.records import LidarPose
+
+    try:
+        odom = PrecomputedOdometry.from_urbannav(folder, time_offset_s=0.0)
+    except OdometryFileError as exc:
+        raise DatasetError(str(exc)) from exc
+    for s, p, r in zip(odom.t_s, odom.positions_m, odom.rotations, strict=True):
+        yield LidarPose(odom.ref.add(float(s)), p, r)
+
+
+def _heading_messages(path: Path) -> Iterator:
+    """A compass file (``week,tow,heading_deg,sigma_deg``) as ``Heading`` messages."""
+    from urbannav_gtsam.lidar import compass as compass_mod
+    from urbannav_gtsam.lidar.odometry import OdometryFileError
+    from urbannav_gtsam.records import Heading
+
+    try:
+        c = compass_mod.CompassFile(path)
+    except OdometryFileError as exc:
+        raise DatasetError(str(exc)) from exc
+    for s, yaw in zip(c.t_s, c.samples_rad, strict=True):
+        yield Heading(c.ref.add(float(s)), float(yaw), c.sigma_rad)
 
 
 def clip_epochs_to_truth(

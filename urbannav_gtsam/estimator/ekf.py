@@ -50,6 +50,11 @@ class GnssEkf:
         self.systems.append(system)
         self.x, self.P = x, Pn
 
+    def predicted_position(self, t) -> np.ndarray:
+        """ECEF [m] of the state moved on to ``t`` by its velocity (before the epoch's update)."""
+        dt = t - self._t_prev
+        return self.x[:3] + self.x[3:6] * dt
+
     def step(
         self,
         prs: PseudorangeSet,

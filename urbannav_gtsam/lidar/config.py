@@ -44,6 +44,13 @@ class LidarConfig(BaseModel):
         description="reject compass readings this far from the heading propagated by the odometry's yaw "
         "increments (a spike, a disturbance) [deg]; None: trust the compass",
     )
+    stream_wait_s: float = Field(
+        5.0,
+        gt=0,
+        description="a streamed epoch waits for the LiDAR messages (scans, poses, compass) up to its time at "
+        "most this long after it (in message time), then goes on without them [s]; at least the KISS-ICP gap "
+        "(icp.max_gap_s) plus the precomputed odometry's time offset keeps the result equal to a whole-recording replay",
+    )
     bridge_gaps: bool = Field(
         True, description="carry the factor graph through GNSS gaps with odometry-only epochs"
     )

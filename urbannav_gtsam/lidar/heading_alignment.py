@@ -153,7 +153,6 @@ class GnssAlignedHeading:
         if min_fixes < 3:
             raise ValueError("min_fixes must be >= 3 (a 2D rigid fit has 3 unknowns)")
         self.odometry = odometry
-        self.segments = list(getattr(odometry, "segments", None) or [odometry])
         self.mount_yaw_rad = float(mount_yaw_rad)
         self.min_baseline_m = float(min_baseline_m)
         self.max_window_s = float(max_window_s)
@@ -167,6 +166,13 @@ class GnssAlignedHeading:
             f"sigma < {max_offset_sigma_deg:g} deg, offset walk {offset_walk_deg_per_sqrt_s:g} deg/sqrt(s)"
         )
         self.reset()
+
+    @property
+    def segments(self) -> list:
+        """The odometry's segments (one offset each), as many as it has so far (a streamed odometry
+        grows)."""
+        segs = getattr(self.odometry, "segments", None)
+        return list(segs) if segs is not None else [self.odometry]
 
     # ---- state --------------------------------------------------------------------------------
     def reset(self) -> None:

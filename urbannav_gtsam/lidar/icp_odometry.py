@@ -138,53 +138,121 @@ def kiss_icp_odometry(
 ) -> tuple[list[PrecomputedOdometry], IcpReport]:
     """Run KISS-ICP over ``scans`` (objects with ``week``, ``tow``, ``points``); returns one
     odometry per continuous segment (at least two scans) and the report."""
-    cfg = cfg or IcpConfig()
-    report = IcpReport()
-    segments: list[PrecomputedOdometry] = []
-    icp = None
-    ref: GpsTime | None = None
-    times: list[float] = []
-    poses: list[np.ndarray] = []
-    last_t: GpsTime | None = None
-    t_cpu = 0.0
+    icp = IncrementalKissIcp(cfg)
+    for scan in scans:
+        icp.add_scan(scan)
+    icp.close()
+    return icp.closed_segments, icp.report
 
-    ratios: list[tuple[np.ndarray, np.ndarray]] = []
 
-    carry: np.ndarray | None = None  # body-frame velocity [m/s] at the end of the last segment
+class _GrowingSegment:
+    """The poses of one KISS-ICP segment so far; ``odometry`` is a :class:`PrecomputedOdometry`
+    of them (rebuilt when a pose was added since the last query), or None below two poses."""
 
-    def close_segment() -> None:
-        nonlocal icp, ref, times, poses, ratios, carry
-        if len(times) >= 2:
-            dt = times[-1] - times[-2]
-            if dt > 0:
-                carry = poses[-2][:3, :3].T @ (poses[-1][:3, 3] - poses[-2][:3, 3]) / dt
-                carry[2] = 0.0
-        if len(times) >= 2:
-            mats = np.asarray(poses)
+    def __init__(self, ref: GpsTime, index: int) -> None:
+        self.ref, self.index = ref, index
+        self.times: list[float] = []
+        self.poses: list[np.ndarray] = []
+        self.ratios: list[tuple[np.ndarray, np.ndarray]] = []
+        self._odometry: PrecomputedOdometry | None = None
+
+    def append(self, t_s: float, pose: np.ndarray, ratio: tuple[np.ndarray, np.ndarray]) -> None:
+        self.times.append(t_s)
+        self.poses.append(pose)
+        self.ratios.append(ratio)
+        self._odometry = None
+
+    @property
+    def odometry(self) -> PrecomputedOdometry | None:
+        if self._odometry is None and len(self.times) >= 2:
+            mats = np.asarray(self.poses)
             seg = PrecomputedOdometry(
-                ref,
-                np.asarray(times),
+                self.ref,
+                np.asarray(self.times),
                 mats[:, :3, 3],
                 mats[:, :3, :3],
-                source=f"KISS-ICP segment {len(segments) + 1}",
+                source=f"KISS-ICP segment {self.index + 1}",
             )
             seg.information_ratio = np.array(
-                [r for r, _ in ratios]
+                [r for r, _ in self.ratios]
             )  # (N,3) ascending, of the strongest
-            seg.information_axes = np.array([v for _, v in ratios])  # (N,3,3) columns, sensor frame
-            n_deg = int(np.sum(seg.information_ratio[:, 0] < cfg.degeneracy_ratio))
-            report.degenerate_scans += n_deg
-            segments.append(seg)
-        icp, ref, times, poses, ratios = None, None, [], [], []
+            seg.information_axes = np.array(
+                [v for _, v in self.ratios]
+            )  # (N,3,3) columns, sensor frame
+            self._odometry = seg
+        return self._odometry
 
-    for scan in scans:
+
+class IncrementalKissIcp:
+    """KISS-ICP fed one scan at a time (``add_scan``), in time order: the odometry so far is
+    :attr:`segments` (closed ones and the open one once it holds two poses), behind the
+    one-odometry interface of :class:`SegmentedOdometry`. ``settled(t, now)`` says whether a later
+    scan can still change what the odometry says at ``t`` (``now``: the latest message time)."""
+
+    def __init__(self, cfg: IcpConfig | None = None) -> None:
+        self.cfg = cfg or IcpConfig()
+        self.report = IcpReport()
+        self.closed_segments: list[PrecomputedOdometry] = []
+        self._open: _GrowingSegment | None = None
+        self._icp = None
+        self._last_t: GpsTime | None = None  # the last scan used
+        self._carry: np.ndarray | None = (
+            None  # body-frame velocity [m/s] at the end of the last segment
+        )
+        self._t_cpu = 0.0
+
+    # ---- the odometry so far ------------------------------------------------------------------
+    @property
+    def segments(self) -> list[PrecomputedOdometry]:
+        """The segments so far (a segment starts after a scan gap or a failed registration)."""
+        open_ = self._open.odometry if self._open is not None else None
+        return self.closed_segments + ([open_] if open_ is not None else [])
+
+    @property
+    def last_used(self) -> GpsTime | None:
+        """Time of the last scan registered."""
+        return self._last_t
+
+    def settled(self, t: GpsTime, now: GpsTime) -> bool:
+        """True when no scan after ``now`` can change the odometry at ``t``: a scan at or after
+        ``t`` is registered, or the open segment must end before ``t`` (more than ``max_gap_s``
+        from its last scan to ``now``)."""
+        last = self._last_t
+        return last is not None and (last - t >= -1e-9 or now - last > self.cfg.max_gap_s)
+
+    # ---- feeding ------------------------------------------------------------------------------
+    def close(self) -> None:
+        """End the open segment (a gap, a failed registration, the end of the scans)."""
+        seg = self._open
+        if seg is not None and len(seg.times) >= 2:
+            times, poses = seg.times, seg.poses
+            dt = times[-1] - times[-2]
+            if dt > 0:
+                self._carry = poses[-2][:3, :3].T @ (poses[-1][:3, 3] - poses[-2][:3, 3]) / dt
+                self._carry[2] = 0.0
+            odom = seg.odometry
+            n_deg = int(np.sum(odom.information_ratio[:, 0] < self.cfg.degeneracy_ratio))
+            self.report.degenerate_scans += n_deg
+            self.closed_segments.append(odom)
+        self._icp, self._open = None, None
+        self.report.segments = len(self.closed_segments)
+
+    def _start(self, t: GpsTime) -> None:
+        self._icp = _new_icp(self.cfg)
+        self._open = _GrowingSegment(t, len(self.closed_segments))
+
+    def add_scan(self, scan) -> bool:
+        """Register one scan (``week``, ``tow``, sensor-frame ``points``); True if it was used."""
+        cfg, report = self.cfg, self.report
         t = GpsTime(int(scan.week), float(scan.tow))
+        last_t = self._last_t
+        n_used = len(self._open.times) if self._open is not None else 0
         if (
             last_t is not None
-            and len(times) >= cfg.warmup_scans
+            and n_used >= cfg.warmup_scans
             and t - last_t < cfg.scan_interval_s - 1e-6
         ):
-            continue
+            return False
         pts = np.asarray(scan.points, float).reshape(-1, 3)
         finite = np.all(np.isfinite(pts), axis=1)
         if not finite.all():
@@ -193,23 +261,24 @@ def kiss_icp_odometry(
         if len(pts) < cfg.min_points:
             report.skip("too few points")
             log.info("LiDAR scan at %s skipped: %d points (need %d)", t, len(pts), cfg.min_points)
-            continue
+            return False
         if last_t is not None and t - last_t > cfg.max_gap_s:
             log.warning("LiDAR gap of %.1f s before %s: odometry segment ends", t - last_t, t)
             report.skip("gap: new segment")
-            close_segment()
+            self.close()
         c0 = time.perf_counter()
-        if icp is None:
-            icp, ref = _new_icp(cfg), t
-        elif len(poses) == 1 and carry is not None:
+        if self._icp is None:
+            self._start(t)
+        elif len(self._open.poses) == 1 and self._carry is not None:
             # a segment that starts moving: KISS-ICP's first guess would be "at rest", which locks
             # onto the wrong recess of a self-similar street; take the body velocity from before the gap
             guess = np.eye(4)
-            guess[:3, 3] = carry * (t - last_t)
-            icp.last_delta = guess
-        icp.register_frame(pts, np.zeros(len(pts)))
-        pose = np.asarray(icp.last_pose, float).copy()
-        t_cpu += time.perf_counter() - c0
+            guess[:3, 3] = self._carry * (t - last_t)
+            self._icp.last_delta = guess
+        self._icp.register_frame(pts, np.zeros(len(pts)))
+        pose = np.asarray(self._icp.last_pose, float).copy()
+        self._t_cpu += time.perf_counter() - c0
+        poses = self._open.poses
         step_m = np.linalg.norm(pose[:3, 3] - poses[-1][:3, 3]) if poses else 0.0
         if poses and step_m > cfg.max_speed_mps * max(t - last_t, 1e-3):
             log.warning(
@@ -219,19 +288,15 @@ def kiss_icp_odometry(
                 t - last_t,
             )
             report.skip("failed registration: new segment")
-            close_segment()
-            icp, ref = _new_icp(cfg), t
-            icp.register_frame(pts, np.zeros(len(pts)))
-            pose = np.asarray(icp.last_pose, float).copy()
-        times.append(t - ref)
-        poses.append(pose)
-        ratios.append(_information(pts, cfg.normals_voxel_m))
+            self.close()
+            self._start(t)
+            self._icp.register_frame(pts, np.zeros(len(pts)))
+            pose = np.asarray(self._icp.last_pose, float).copy()
+        self._open.append(t - self._open.ref, pose, _information(pts, cfg.normals_voxel_m))
         report.used += 1
-        last_t = t
-    close_segment()
-    report.segments = len(segments)
-    report.ms_per_scan = 1e3 * t_cpu / max(report.used, 1)
-    return segments, report
+        report.ms_per_scan = 1e3 * self._t_cpu / max(report.used, 1)
+        self._last_t = t
+        return True
 
 
 class SegmentedOdometry:

@@ -44,6 +44,40 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return np.asarray(pc.voxel_down_sample(float(voxel_m)).points)
 
 
+class KeyframeMaker:
+    """Makes keyframes from scans offered one at a time in time order (see the module
+    docstring): ``offer(scan)`` returns the scan's keyframe, or None when it is off the grid,
+    too soon after the last keyframe, or has no finite point in range."""
+
+    def __init__(
+        self,
+        *,
+        mount_yaw_rad: float = 0.0,
+        every_s: float = 1.0,
+        max_offset_s: float = 0.06,
+        voxel_m: float = 0.5,
+        max_range_m: float = 100.0,
+    ) -> None:
+        self.every_s, self.max_offset_s = every_s, max_offset_s
+        self.voxel_m, self.max_range_m = voxel_m, max_range_m
+        self._turn = rot_z(mount_yaw_rad)
+        self._last = -math.inf
+
+    def offer(self, scan) -> Keyframe | None:
+        t = GpsTime(int(scan.week), float(scan.tow))
+        s = t.total_seconds
+        every, off = self.every_s, self.max_offset_s
+        if abs(s - every * round(s / every)) > off or s - self._last < every - off:
+            return None
+        pts = np.asarray(scan.points, float).reshape(-1, 3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        pts = pts[np.linalg.norm(pts, axis=1) <= self.max_range_m]
+        if len(pts) == 0:
+            return None
+        self._last = s
+        return Keyframe(t, voxel_downsample(pts @ self._turn.T, self.voxel_m).astype(np.float32))
+
+
 def build_keyframes(
     scans: Iterable,
     *,
@@ -55,24 +89,14 @@ def build_keyframes(
 ) -> list[Keyframe]:
     """Keyframes from ``scans`` (``week``, ``tow``, sensor-frame ``points``), see the module
     docstring. Scans with no finite point in range are left out."""
-    out: list[Keyframe] = []
-    last = -math.inf
-    turn = rot_z(mount_yaw_rad)
-    for scan in scans:
-        t = GpsTime(int(scan.week), float(scan.tow))
-        s = t.total_seconds
-        if (
-            abs(s - every_s * round(s / every_s)) > max_offset_s
-            or s - last < every_s - max_offset_s
-        ):
-            continue
-        pts = np.asarray(scan.points, float).reshape(-1, 3)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        pts = pts[np.linalg.norm(pts, axis=1) <= max_range_m]
-        if len(pts) == 0:
-            continue
-        last = s
-        out.append(Keyframe(t, voxel_downsample(pts @ turn.T, voxel_m).astype(np.float32)))
+    maker = KeyframeMaker(
+        mount_yaw_rad=mount_yaw_rad,
+        every_s=every_s,
+        max_offset_s=max_offset_s,
+        voxel_m=voxel_m,
+        max_range_m=max_range_m,
+    )
+    out = [kf for kf in (maker.offer(scan) for scan in scans) if kf is not None]
     log.info("LiDAR keyframes: %d (one per %.1f s)", len(out), every_s)
     return out
 
@@ -84,10 +108,17 @@ class KeyframeIndex:
     taken as ENU already (yaw 0)."""
 
     def __init__(self, keyframes: list[Keyframe], max_offset_s: float = 0.06, heading=None) -> None:
-        self.keyframes = keyframes
+        self.keyframes = list(keyframes)
         self.max_offset_s = max_offset_s
         self.heading = heading
-        self._t = np.array([k.time.total_seconds for k in keyframes])
+        self._times = [k.time.total_seconds for k in self.keyframes]
+        self._t = np.array(self._times)
+
+    def add(self, kf: Keyframe) -> None:
+        """Append a keyframe later than every one held (the streaming replay's order)."""
+        self.keyframes.append(kf)
+        self._times.append(kf.time.total_seconds)
+        self._t = np.array(self._times)
 
     def yaw(self, kf: Keyframe) -> float:
         """The heading [rad] at the keyframe's time; NaN when the heading does not cover it."""

@@ -1,6 +1,6 @@
 """The LiDAR map-matching front-end: walls in the scans, matched against the building map.
 
-At set-up the walls of every keyframe (one levelled scan per second, see ``keyframes``) are
+As each keyframe is made (one levelled scan per second, see ``keyframes``) its walls are
 fitted in its level body frame (a plumb wall stays plumb under a turn about the vertical) and
 the points Z_s sampled (``walls``); at use they are turned to ENU by the heading at that time. At each epoch of the replay the wall points of the scan at that time are
 matched by the particle filter (``map_matching``) around the estimate the front-end is handed,
@@ -139,25 +139,32 @@ class MapMatchingFrontEnd:
         self._new_walls: list[_NewWall] = []
         self._keyframes = keyframes
         self._scans: dict[int, _ScanWalls] = {}  # id(keyframe) -> its walls
-        rng = np.random.default_rng(cfg.matching.seed)
+        self._rng = np.random.default_rng(cfg.matching.seed)  # walls: one stream in keyframe order
         for kf in keyframes.keyframes:
-            body = np.asarray(kf.points, float)
-            walls, floors = fit_planes(body, cfg.walls, rng)
-            step = max(1, len(body) // max(cfg.view_points, 1))
-            zs = sample_wall_points(walls, cfg.walls.samples_per_wall, rng)
-            floor_pts = (
-                sample_floor_points(floors, cfg.walls.samples_per_wall, rng)
-                if cfg.match_height
-                else None
+            self.fit_keyframe(kf)
+        if len(self._scans):
+            log.info(
+                "map matching: %d scans fitted, %d with at least %d walls",
+                len(self._scans),
+                sum(len(s.walls) >= cfg.matching.min_walls for s in self._scans.values()),
+                cfg.matching.min_walls,
             )
-            self._scans[id(kf)] = _ScanWalls(kf.time, walls, zs, floor_pts, kf.points[::step])
-        self.stats.scans = len(self._scans)
-        log.info(
-            "map matching: %d scans fitted, %d with at least %d walls",
-            len(self._scans),
-            sum(len(s.walls) >= cfg.matching.min_walls for s in self._scans.values()),
-            cfg.matching.min_walls,
+
+    def fit_keyframe(self, kf) -> None:
+        """Fit the walls of a keyframe (in its level body frame) and sample their points; the
+        keyframes come in time order (as they are made), the walls' random draws one stream."""
+        cfg, rng = self.cfg, self._rng
+        body = np.asarray(kf.points, float)
+        walls, floors = fit_planes(body, cfg.walls, rng)
+        step = max(1, len(body) // max(cfg.view_points, 1))
+        zs = sample_wall_points(walls, cfg.walls.samples_per_wall, rng)
+        floor_pts = (
+            sample_floor_points(floors, cfg.walls.samples_per_wall, rng)
+            if cfg.match_height
+            else None
         )
+        self._scans[id(kf)] = _ScanWalls(kf.time, walls, zs, floor_pts, kf.points[::step])
+        self.stats.scans = len(self._scans)
 
     def reset(self) -> None:
         """Start a new pass: counts and the particle generator from the start (walls added to the map stay)."""

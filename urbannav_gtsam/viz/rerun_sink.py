@@ -63,6 +63,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from urbannav_gtsam.geodesy import LocalFrame
+from urbannav_gtsam.sinks import Sink
 
 log = logging.getLogger("urbannav_gtsam.viz")
 
@@ -199,7 +200,7 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout_s: float = 10.0) -> None:
     )
 
 
-class RerunSink:
+class RerunSink(Sink):
     """Pipeline sink logging a replay to Rerun (see the module docstring for the entities).
 
     ``save_path``: write an ``.rrd`` recording there (headless). ``spawn``: show it live in a
