@@ -216,9 +216,11 @@ class IncrementalKissIcp:
     def settled(self, t: GpsTime, now: GpsTime) -> bool:
         """True when no scan after ``now`` can change the odometry at ``t``: a scan at or after
         ``t`` is registered, or the open segment must end before ``t`` (more than ``max_gap_s``
-        from its last scan to ``now``)."""
+        from its last scan to ``now``), or none is open and ``now`` (the latest scan) is past ``t``."""
         last = self._last_t
-        return last is not None and (last - t >= -1e-9 or now - last > self.cfg.max_gap_s)
+        if last is None:  # nothing registered yet: a segment can only start after ``now``
+            return now is not None and now - t >= 0
+        return last - t >= -1e-9 or now - last > self.cfg.max_gap_s
 
     # ---- feeding ------------------------------------------------------------------------------
     def close(self) -> None:
