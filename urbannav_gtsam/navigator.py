@@ -12,7 +12,8 @@ Inside, a few named steps, in the spirit of ``KissICP.register_frame``:
    registers each scan as it arrives, a keyframe is made once a second and its walls fitted;
 2. a GNSS epoch waits until the LiDAR streams have arrived up to its time (a scan or pose that
    comes late, stamped before the epoch, is applied, not dropped; ``lidar.stream_wait_s`` bounds
-   the wait); then
+   the wait) and is stepped at the next push (a scan's own work and an epoch's step are never
+   one call); then
 3. the fix monitor (``fix_monitor``) checks the epoch's clean single-point fix (divergence, the
    odometry gate, the heading alignment),
 4. the GNSS front-end corrects the pseudoranges at the predicted position and the building map
@@ -129,11 +130,12 @@ class Navigator:
     # ------------------------------------------------------------------ the public interface
     def push(self, msg) -> Estimate | None:
         """Take one message (see the module docstring); returns the estimate published while
-        taking it (an epoch may wait for LiDAR messages and be published by a later push), or
-        None."""
+        taking it, or None. A GNSS epoch waits for the LiDAR messages up to its time; the push
+        after the one that completed them (any message, or ``finish``) steps it."""
         if self._finished:
             raise RuntimeError("the navigator has finished: make a new one for another stream")
         self._published = None
+        self._drain(final=False)  # epochs that earlier LiDAR messages completed
         if isinstance(msg, GnssEpoch):
             t = msg.time
             self._pending.append(msg)
@@ -155,7 +157,10 @@ class Navigator:
             )
         if self._now is None or t - self._now > 0:
             self._now = t
-        self._drain(final=False)
+        if isinstance(msg, GnssEpoch):
+            self._drain(final=False)
+        # an epoch a LiDAR message completes is stepped at the next push: the scan's own work
+        # (registration, keyframe, walls) and the epoch's step stay in separate calls
         return self._published
 
     def estimate(self) -> Estimate | None:
