@@ -325,7 +325,12 @@ def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None
         update={"lidar": full.lidar.model_copy(update={"compass": "gnss_aligned"})}
     )
     replay = Replay(ds, full)
-    assert replay.keyframes.heading is replay.lidar.compass and len(replay.keyframes) > 400
+    # keyframes are made as the scans stream in: none before the first message
+    assert replay.keyframes.heading is replay.lidar.compass and len(replay.keyframes) == 0
+    for msg in replay.messages():
+        replay.navigator.push(msg)
+        if len(replay.keyframes):
+            break
     assert not replay.keyframes.heading.covers(
         replay.keyframes.keyframes[0].time
     )  # nothing learned yet

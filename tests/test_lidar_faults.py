@@ -16,6 +16,7 @@ with lidar_gnss (no building map): without faults it scores 3.60 m 2D RMSE, max 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,17 +124,22 @@ def test_empty_and_nan_scans_are_skipped(default_scenario, tmp_path, monkeypatch
 def test_compass_spike_is_rejected(default_scenario, tmp_path, monkeypatch):
     """A +40 deg compass spike for 3 s disagrees with the ICP yaw increments and is replaced by
     the odometry-propagated heading."""
-    from urbannav_gtsam.lidar import compass as compass_mod
+    from urbannav_gtsam.datasets import base
 
-    real = compass_mod.CompassFile
+    real = base._heading_messages
 
-    class Spiked(real):
-        def heading_enu(self, t):
-            h = super().heading_enu(t)
-            rel = t - self.ref
-            return h + math.radians(40.0) if 100.0 <= rel < 103.0 else h
+    def spiked(path):  # the compass readings as they stream in, +40 deg for 3 s
+        msgs = list(real(path))
+        first = msgs[0].time
+        for h in msgs:
+            rel = h.time - first
+            yield (
+                dataclasses.replace(h, yaw_enu_rad=h.yaw_enu_rad + math.radians(40.0))
+                if 100.0 <= rel < 103.0
+                else h
+            )
 
-    monkeypatch.setattr(compass_mod, "CompassFile", Spiked)
+    monkeypatch.setattr(base, "_heading_messages", spiked)
     ds, _ = _window(default_scenario, 40.0, 150.0)
     metrics, _ = _replay(ds, _lidar_gnss(), tmp_path / "checked")
     assert metrics["faults"]["compass: readings rejected"] >= 3

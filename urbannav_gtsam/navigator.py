@@ -63,7 +63,12 @@ class Navigator:
     (what is known before the first message). Raises ``DatasetError`` when the config needs
     something the context says the recording lacks (a building map, LiDAR odometry)."""
 
-    def __init__(self, cfg: RunConfig, context: NavContext) -> None:
+    def __init__(
+        self, cfg: RunConfig, context: NavContext, lidar_from: Navigator | None = None
+    ) -> None:
+        """``lidar_from``: a finished navigator over the same messages whose LiDAR front-end
+        (odometry, heading, keyframes and their walls) this one takes over, reset, instead of
+        registering the scans again (a second pass; it then needs only the GNSS epochs)."""
         t0 = time.perf_counter()
         self.cfg = cfg
         self.context = context
@@ -76,15 +81,26 @@ class Navigator:
             )
         self.frontend = GnssFrontEnd(gnss_cfg, context.iono_params)
         self.nlos = make_nlos_stage(cfg, context) if cfg.nlos.enabled else None
-        self.lidar = make_lidar_odometry(cfg, context) if cfg.lidar.enabled else None
-        self.keyframes, maker = (
-            make_keyframes(cfg, context, self.lidar) if self.lidar is not None else (None, None)
-        )
-        self.map_frontend = (
-            make_map_frontend(cfg, context, self.keyframes, self.nlos)
-            if self.keyframes is not None
-            else None
-        )
+        self.reused_lidar = lidar_from is not None and lidar_from.lidar is not None
+        if self.reused_lidar:
+            if not lidar_from._finished:
+                raise ValueError("lidar_from: the navigator must have finished its stream")
+            self.lidar, self.keyframes, maker = lidar_from.lidar, lidar_from.keyframes, None
+            if hasattr(self.lidar.compass, "reset"):
+                self.lidar.compass.reset()  # the heading monitor / online alignment start again
+            self.map_frontend = lidar_from.map_frontend
+            if self.map_frontend is not None:
+                self.map_frontend.reset()  # counts and the particle generator from the start
+        else:
+            self.lidar = make_lidar_odometry(cfg, context) if cfg.lidar.enabled else None
+            self.keyframes, maker = (
+                make_keyframes(cfg, context, self.lidar) if self.lidar is not None else (None, None)
+            )
+            self.map_frontend = (
+                make_map_frontend(cfg, context, self.keyframes, self.nlos)
+                if self.keyframes is not None
+                else None
+            )
         self.loops = None
         if self.keyframes is not None and cfg.lidar.loop_closure.enabled:
             from .lidar.loop_closure import LoopCloser
@@ -106,7 +122,9 @@ class Navigator:
                 self._local_frame(),
                 self.fixes,
             )
-        self._waits_for_lidar = self.lidar is not None and cfg.method == "fgo"
+        self._waits_for_lidar = (
+            self.lidar is not None and cfg.method == "fgo" and not self.reused_lidar
+        )
         self._wait_s = max(
             cfg.lidar.stream_wait_s,
             cfg.lidar.icp.max_gap_s + abs(cfg.lidar.odometry_time_offset_s) + 0.5,
@@ -139,6 +157,8 @@ class Navigator:
         if isinstance(msg, GnssEpoch):
             t = msg.time
             self._pending.append(msg)
+        elif self.reused_lidar:  # the LiDAR front-end has seen these already
+            t = msg.time if hasattr(msg, "time") else GpsTime(int(msg.week), float(msg.tow))
         elif isinstance(msg, LidarPose):
             t = self._pose_time(msg.time)
             if self.lidar_constraints is not None and self.lidar.kind == "precomputed":
@@ -192,7 +212,7 @@ class Navigator:
             return self.result
         self._finished = True
         result = self.result
-        if self.lidar_constraints is not None:
+        if self.lidar_constraints is not None and not self.reused_lidar:
             self.lidar_constraints.close()
         if interrupted:
             result.interrupted = True

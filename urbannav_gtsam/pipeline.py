@@ -344,10 +344,11 @@ def _scan_reader(path: Path):
 
 
 def message_kinds(cfg: RunConfig, navigator) -> set[str]:
-    """The message kinds a run with ``cfg`` uses (no scans read for a GNSS-only run)."""
+    """The message kinds a run with ``cfg`` uses (no scans read for a GNSS-only run, nor for a
+    navigator that took over another's LiDAR front-end)."""
     kinds = {"gnss"}
     li = navigator.lidar
-    if li is not None:
+    if li is not None and not navigator.reused_lidar:
         kinds.add("pose" if li.kind == "precomputed" else "scan")
         if li.streamed_heading is not None:
             kinds.add("heading")
@@ -396,6 +397,7 @@ class Replay:
         for sink in self.sinks:
             sink.on_start(self)
         result = self._run_once(self.navigator, progress, self.sinks)
+        previous = self.navigator
         passes = (
             self.cfg.nlos.smoothed_passes
             if (self.nlos is not None and self.cfg.method == "fgo")
@@ -411,7 +413,11 @@ class Replay:
             }
             log.info("map pass %d: re-classifying satellites from the smoothed trajectory", i + 2)
             context = self.context.with_(map_positions=track, building_map=self.nlos.map)
-            again = self._run_once(Navigator(self.cfg, context), progress, [])
+            # the same messages; the LiDAR front-end's work (KISS-ICP, keyframes, walls) is the
+            # first pass's, taken over, so only the GNSS epochs need reading again
+            nav = Navigator(self.cfg, context, lidar_from=previous)
+            again = self._run_once(nav, progress, [])
+            previous = nav
             again.online, again.stats["map_passes"] = result.online, i + 2
             result = again
         result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the set-up is processing too
