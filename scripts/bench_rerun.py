@@ -180,16 +180,17 @@ def bench_tst(args, rrd: Path) -> int:
 def bench_lidar_stream(args, rrd: Path) -> int:
     from urbannav_gtsam.datasets.synthetic import SyntheticDataset
     from urbannav_gtsam.lidar.view import LidarView
+    from urbannav_gtsam.sinks import Sink
     from urbannav_gtsam.viz import RerunSink
 
-    class Keep:
+    class Keep(Sink):
         def __init__(self) -> None:
             self.records: list = []
 
         def on_epoch(self, record) -> None:
             self.records.append(record)
 
-    class Null:
+    class Null(Sink):
         def on_epoch(self, record) -> None:
             pass
 

@@ -131,5 +131,7 @@ def test_a_message_of_no_known_kind_is_a_type_error(flight45):
     with pytest.raises(TypeError, match="GnssEpoch"):
         nav.push("not a message")
     assert [type(m).__name__ for m in ds.messages(["gnss"])][:1] == ["GnssEpoch"]
+    gnss = ds.messages(["gnss"])
+    assert len(list(gnss)) == len(list(gnss)) == len(ds)  # iterable more than once
     with pytest.raises(ValueError, match="unknown message kinds"):
-        next(ds.messages(["imu"]))
+        ds.messages(["imu"])

@@ -108,9 +108,9 @@ class Dataset:
         *,
         scans: Path | None = None,
         scan_source: Callable[[Path], Iterable] | None = None,
-    ) -> Iterator:
+    ) -> Iterable:
         """The recording's messages in time order (GPST; a sensor message before a GNSS epoch of
-        the same time), read as they are iterated; iterable again by calling again.
+        the same time), read from the files as they are iterated; iterable more than once.
 
         ``kinds``: which of 'gnss' (``GnssEpoch``), 'pose' (``LidarPose`` of ``lidar_odometry/``,
         stamped as recorded: the navigator applies ``lidar.odometry_time_offset_s``), 'heading'
@@ -121,6 +121,9 @@ class Dataset:
         unknown = kinds - set(self.MESSAGE_KINDS)
         if unknown:
             raise ValueError(f"unknown message kinds {sorted(unknown)}; known {self.MESSAGE_KINDS}")
+        return _Messages(self, kinds, scans, scan_source)
+
+    def _messages(self, kinds: set[str], scans, scan_source) -> Iterator:
         streams: list[Iterator] = []
         if "gnss" in kinds:
             streams.append(((e.time.total_seconds, 1, i, e) for i, e in enumerate(self)))
@@ -162,6 +165,17 @@ class Dataset:
             f"{type(self).__name__}(name={self.name!r}, path={self.path}, epochs={len(self)}, "
             f"span_s={self.span_s:.1f}, truth={len(self.truth) if self.truth else 0})"
         )
+
+
+class _Messages:
+    """A dataset's messages (``Dataset.messages``): each iteration reads them again."""
+
+    def __init__(self, dataset: Dataset, kinds: set[str], scans, scan_source) -> None:
+        self._args = (dataset, kinds, scans, scan_source)
+
+    def __iter__(self) -> Iterator:
+        dataset, kinds, scans, scan_source = self._args
+        return dataset._messages(kinds, scans, scan_source)
 
 
 def _pose_messages(folder: Path) -> Iterator:
