@@ -5,8 +5,9 @@ the dataset, building the context and the Navigator included), and (2) each ``pu
 kind: scans (KISS-ICP registration, the 1 Hz keyframe and its walls, and, when the scan is the
 one an epoch waited for, that epoch's step), GNSS epochs and compass readings. Times are printed
 as ratios to the sensor's interval (scans 10 Hz: 0.1 s; GNSS 1 Hz: 1 s; compass 10 Hz): below 1
-keeps up with the sensor in real time. The push that completes a waiting epoch is counted under
-the message that completed it and also listed apart. No asserts: a benchmark, not a test.
+keeps up with the sensor in real time. An epoch a LiDAR message completes is stepped at the next
+push (usually a compass reading's); pushes that published one are also listed apart. The
+baseline in the same run is KISS-ICP's own registration time per scan. No asserts: a benchmark, not a test.
 
     python scripts/bench_navigator.py [--config full] [--seconds 0 (whole flight)] [--path DIR]
 """
@@ -112,6 +113,16 @@ def main() -> None:
         print(
             f"  scans without an epoch step: median {med * 1e3:.1f} ms ({med / 0.1:.2f}), p99 "
             f"{p99 * 1e3:.1f} ms ({p99 / 0.1:.2f})"
+        )
+    report = getattr(getattr(nav.lidar, "odometry", None), "report", None)
+    if report is not None and report.used:
+        # the baseline in this run: KISS-ICP's own registration per scan it used (what the old
+        # whole-recording pre-pass spent per scan; the machine's load moves both alike)
+        icp_ms = report.ms_per_scan
+        med, p99, _ = _stats(times["scan"])
+        print(
+            f"baseline: KISS-ICP register_frame {icp_ms:.1f} ms per registered scan ({report.used} of "
+            f"{len(times['scan'])}); scan push median {med * 1e3 / icp_ms:.2f}x, p99 {p99 * 1e3 / icp_ms:.2f}x of it"
         )
     print(f"reading the messages {read_s:.1f} s in all; finish (final solve) {finish_s:.1f} s")
 
