@@ -112,6 +112,8 @@ def test_streamed_lidar_sources_answer_like_the_whole_recording(flight45):
             np.testing.assert_allclose(streamed.delta(t1, t)[0], whole.delta(t1, t)[0], atol=1e-9)
             checked += 1
     assert checked > 50
+    assert not streamed.add_scan(scans[-50])  # out of order: counted, not registered
+    assert streamed.report.skipped["not after the last scan registered"] == 1
 
     compass = CompassFile(ds.compass)
     heading = StreamedHeading()

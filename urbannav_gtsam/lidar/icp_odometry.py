@@ -248,6 +248,9 @@ class IncrementalKissIcp:
         cfg, report = self.cfg, self.report
         t = GpsTime(int(scan.week), float(scan.tow))
         last_t = self._last_t
+        if last_t is not None and t - last_t <= 0:
+            report.skip("not after the last scan registered")  # out of order: ICP needs time order
+            return False
         n_used = len(self._open.times) if self._open is not None else 0
         if (
             last_t is not None
