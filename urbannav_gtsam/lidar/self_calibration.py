@@ -388,6 +388,13 @@ def resolve_lidar_calibration(cfg, dataset, odometry_kind: str) -> dict[str, Cal
     elif stored.get("mount_yaw_deg") is not None:
         mount = stored["mount_yaw_deg"]
     if (offset is None or mount is None) and odometry_kind == "precomputed":
+        if not hasattr(dataset, "gnss_epochs"):  # a navigator's context: no recording to pass over
+            raise DatasetError(
+                f"{dataset.name}: the LiDAR odometry's time offset and mount yaw are not given and the "
+                "calibration pass needs the whole recording: set lidar.odometry_time_offset_s and "
+                "lidar.mount_yaw_deg or lidar.calibration_file (urbannav calibrate), or build the context "
+                "with pipeline.calibrated_context(cfg, dataset)"
+            )
         log.info(
             "calibration pass over %s (no calibration file given: `urbannav calibrate` stores one)",
             dataset.name,
