@@ -118,10 +118,13 @@ class LidarConstraints:
 
     def settled(self, t: GpsTime, now: GpsTime) -> bool:
         """True when every LiDAR stream has arrived far enough past ``t`` (see the module
-        docstring): the odometry covers ``t`` or cannot any more, the compass has a reading at
-        or after it, and a scan later than the keyframe window around it has arrived."""
+        docstring): the odometry covers ``t`` (plus what the heading alignment reads past it,
+        ``odometry_lookahead_s``) or cannot any more, the compass has a reading at or after it,
+        and a scan later than the keyframe window around it has arrived."""
         li = self.lidar
-        if not li.odometry.settled(t, self._scan_time if li.kind == "kiss_icp" else now):
+        ahead = float(getattr(li.compass, "odometry_lookahead_s", 0.0))
+        t_odo = t.add(ahead) if ahead > 0 else t
+        if not li.odometry.settled(t_odo, self._scan_time if li.kind == "kiss_icp" else now):
             return False
         if li.streamed_heading is not None and not li.streamed_heading.settled(t, now):
             return False

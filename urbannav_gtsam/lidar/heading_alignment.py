@@ -64,6 +64,7 @@ _INLIER_NSIGMA = (
 )
 _GATE_NSIGMA = 3.0  # a window this many sigmas from a confident estimate is rejected
 _RESTART_AFTER = 3  # ... and this many rejected in a row restart the segment's filter
+_DOPPLER_HALF_S = 0.5  # the odometry's direction of travel at t: over t -/+ this [s]
 
 
 @dataclass
@@ -197,6 +198,12 @@ class GnssAlignedHeading:
         segs = getattr(self.odometry, "segments", None)
         return list(segs) if segs is not None else [self.odometry]
 
+    @property
+    def odometry_lookahead_s(self) -> float:
+        """How far past an epoch's time ``add_velocity`` reads the odometry [s]: a streamed
+        odometry must have arrived that far before the epoch is processed (the navigator waits)."""
+        return _DOPPLER_HALF_S if self.use_doppler else 0.0
+
     # ---- state --------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget every fix and offset (a new pass over the data)."""
@@ -318,7 +325,7 @@ class GnssAlignedHeading:
             self.velocities_ignored += 1
             return False
         seg = self.segments[i]
-        t0, t1 = t.add(-0.5), t.add(0.5)
+        t0, t1 = t.add(-_DOPPLER_HALF_S), t.add(_DOPPLER_HALF_S)
         if not seg.covers(t0, t1):
             self.velocities_ignored += 1
             return False
