@@ -170,9 +170,16 @@ class GnssAlignedHeading:
     @property
     def segments(self) -> list:
         """The odometry's segments (one offset each), as many as it has so far (a streamed odometry
-        grows)."""
+        grows), unless set to a fixed list."""
+        fixed = self.__dict__.get("_fixed_segments")
+        if fixed is not None:
+            return fixed
         segs = getattr(self.odometry, "segments", None)
         return list(segs) if segs is not None else [self.odometry]
+
+    @segments.setter
+    def segments(self, value) -> None:
+        self._fixed_segments = list(value)
 
     # ---- state --------------------------------------------------------------------------------
     def reset(self) -> None:
