@@ -37,7 +37,7 @@ class NavContext:
     iono_params: np.ndarray | None = None
     atmosphere_free: bool = False
     calibration: Path | None = None
-    lidar_mount_yaw_deg: float = 0.0
+    lidar_mount_yaw_deg: float | None = 0.0  # None: the dataset does not state it
     lidar_odometry: Path | None = None
     lidar_scans: Path | None = None
     compass: Path | None = None

@@ -127,7 +127,7 @@ class Navigator:
         )
         self._wait_s = max(
             cfg.lidar.stream_wait_s,
-            cfg.lidar.icp.max_gap_s + abs(cfg.lidar.odometry_time_offset_s) + 0.5,
+            cfg.lidar.icp.max_gap_s + abs(cfg.lidar.odometry_time_offset_s or 0.0) + 0.5,
         )
         self.gate = IntegrityGate(cfg.integrity, context.platform)  # before publication
         self._setup_warnings = calibration_warnings(cfg, context)
@@ -250,7 +250,8 @@ class Navigator:
     # ------------------------------------------------------------------ waiting for LiDAR
     def _pose_time(self, t: GpsTime) -> GpsTime:
         """A precomputed pose's stamp on the GPS time line (``lidar.odometry_time_offset_s``)."""
-        return t.add(self.cfg.lidar.odometry_time_offset_s) if self.lidar is not None else t
+        offset = self.cfg.lidar.odometry_time_offset_s or 0.0
+        return t.add(offset) if self.lidar is not None else t
 
     def _ready(self, epoch: GnssEpoch) -> bool:
         if not self._waits_for_lidar:

@@ -95,7 +95,9 @@ class Dataset:
             iono_params=self.iono_params,
             atmosphere_free=bool(self.atmosphere_free),
             calibration=getattr(self, "calibration", None),
-            lidar_mount_yaw_deg=float(self.lidar_mount_yaw_deg),
+            lidar_mount_yaw_deg=(
+                None if self.lidar_mount_yaw_deg is None else float(self.lidar_mount_yaw_deg)
+            ),
             lidar_odometry=self.lidar_odometry,
             lidar_scans=self.lidar_scans,
             compass=compass,
