@@ -326,3 +326,30 @@ def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 2.5
     with pytest.raises(DatasetError, match="urbannav simulate --platform car --path"):
         Replay(ds, load_config("full"))
+
+
+def test_streamed_epoch_waits_for_the_odometry_the_doppler_alignment_reads() -> None:
+    """add_velocity(t) reads the odometry over t -/+ 0.5 s: with a streamed odometry the epoch at
+    t is settled only once the poses reach t + 0.5 s (else every Doppler measurement is ignored:
+    TST lidar_gnss 2.34 m instead of 1.97 m); without the Doppler feed, at t."""
+    from urbannav_gtsam.config import load_config
+    from urbannav_gtsam.lidar.constraints import LidarConstraints
+    from urbannav_gtsam.lidar.streaming import StreamedPoses
+    from urbannav_gtsam.pipeline import LidarInputs
+    from urbannav_gtsam.records import GpsTime, LidarPose
+
+    cfg = load_config("lidar_gnss")
+    t0 = GpsTime(2050, 1000.0)
+    for use_doppler, ahead in ((True, 0.5), (False, 0.0)):
+        odom = StreamedPoses()
+        heading = GnssAlignedHeading(odom, use_doppler=use_doppler)
+        assert heading.odometry_lookahead_s == ahead
+        li = LidarInputs(odom, heading, 0.0, False, 0.1, "precomputed")
+        lc = LidarConstraints(cfg, li, None, None, None, None, None, None)
+        t = t0.add(5.0)
+        for k in range(51):  # 10 Hz poses up to t exactly
+            odom.add_pose(LidarPose(t0.add(0.1 * k), np.array([0.1 * k, 0.0, 0.0]), np.eye(3)))
+        assert lc.settled(t, t) is (ahead == 0.0)
+        for k in range(51, 57):  # ... and on to t + 0.6 s
+            odom.add_pose(LidarPose(t0.add(0.1 * k), np.array([0.1 * k, 0.0, 0.0]), np.eye(3)))
+        assert lc.settled(t, t.add(0.6))
