@@ -87,13 +87,16 @@ def calibration_entry(value) -> dict:
 def _heading_entry(compass, dataset) -> dict:
     from .lidar.compass import CompassFile, SimulatedCompass
     from .lidar.heading_alignment import GnssAlignedHeading, SmoothedGnssHeading
+    from .lidar.streaming import StreamedHeading
 
     raw = getattr(compass, "compass", compass)  # a HeadingMonitor wraps the compass
     if isinstance(raw, (GnssAlignedHeading, SmoothedGnssHeading)):
         return _entry("estimated_online", None, raw.description)
     if isinstance(raw, SimulatedCompass):
         return _entry("derived_from_truth", getattr(raw, "truth_file", None), raw.description)
-    if isinstance(raw, CompassFile):
+    if isinstance(
+        raw, (CompassFile, StreamedHeading)
+    ):  # read whole, or streamed as Heading messages
         return _entry(_data_kind(dataset), getattr(raw, "path", None), "the dataset's compass file")
     return _entry(
         "derived_from_truth" if getattr(raw, "simulated", False) else _data_kind(dataset),

@@ -64,6 +64,7 @@ _INLIER_NSIGMA = (
 )
 _GATE_NSIGMA = 3.0  # a window this many sigmas from a confident estimate is rejected
 _RESTART_AFTER = 3  # ... and this many rejected in a row restart the segment's filter
+_DOPPLER_HALF_S = 0.5  # the odometry's direction of travel at t: over t -/+ this [s]
 
 
 @dataclass
@@ -163,7 +164,6 @@ class GnssAlignedHeading:
         if min_fixes < 3:
             raise ValueError("min_fixes must be >= 3 (a 2D rigid fit has 3 unknowns)")
         self.odometry = odometry
-        self.segments = list(getattr(odometry, "segments", None) or [odometry])
         self.mount_yaw_rad = float(mount_yaw_rad)
         self.min_baseline_m = float(min_baseline_m)
         self.max_window_s = float(max_window_s)
@@ -190,6 +190,26 @@ class GnssAlignedHeading:
             )
         )
         self.reset()
+
+    @property
+    def segments(self) -> list:
+        """The odometry's segments (one offset each), as many as it has so far (a streamed odometry
+        grows), unless set to a fixed list."""
+        fixed = self.__dict__.get("_fixed_segments")
+        if fixed is not None:
+            return fixed
+        segs = getattr(self.odometry, "segments", None)
+        return list(segs) if segs is not None else [self.odometry]
+
+    @segments.setter
+    def segments(self, value) -> None:
+        self._fixed_segments = list(value)
+
+    @property
+    def odometry_lookahead_s(self) -> float:
+        """How far past an epoch's time ``add_velocity`` reads the odometry [s]: a streamed
+        odometry must have arrived that far before the epoch is processed (the navigator waits)."""
+        return _DOPPLER_HALF_S if self.use_doppler else 0.0
 
     # ---- state --------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -312,7 +332,7 @@ class GnssAlignedHeading:
             self.velocities_ignored += 1
             return False
         seg = self.segments[i]
-        t0, t1 = t.add(-0.5), t.add(0.5)
+        t0, t1 = t.add(-_DOPPLER_HALF_S), t.add(_DOPPLER_HALF_S)
         if not seg.covers(t0, t1):
             self.velocities_ignored += 1
             return False
