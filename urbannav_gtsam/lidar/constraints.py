@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from ..geodesy import ecef_to_lla, enu_rotation
-from ..gnss.wls import wls_velocity
 from ..records import SECONDS_PER_WEEK, GpsTime, Heading, LidarPose, PseudorangeSet
 
 log = logging.getLogger("urbannav_gtsam.lidar")
@@ -260,22 +259,10 @@ class LidarConstraints:
         GNSS epoch's when that one is at ``step_start``: the odometry's step is a mean over the step."""
         if self.doppler_check is None:
             return None
-        from .doppler_check import DopplerVelocity, doppler_velocity_enu
+        from .doppler_check import DopplerVelocity, doppler_velocity_at
 
-        dk = (
-            self.cfg.fgo.doppler_kernel
-        )  # the graph's own kernel: an NLOS range rate weighs as little
-        fix = wls_velocity(prs, rx_ecef_m, cauchy_k=dk.k if dk.kind != "none" else None)
-        cur = None
-        if fix is not None:
-            lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
-            cur = doppler_velocity_enu(
-                fix.vel_ecef_mps,
-                fix.covariance,
-                fix.residuals_mps,
-                fix.sigmas_mps,
-                enu_rotation(float(lat), float(lon)),
-            )
+        dk = self.cfg.fgo.doppler_kernel  # the graph's own: an NLOS range rate weighs as little
+        cur = doppler_velocity_at(prs, rx_ecef_m, cauchy_k=dk.k if dk.kind != "none" else None)
         prev, self._doppler = self._doppler, (prs.time, cur)
         if cur is None or prev is None or prev[1] is None or abs(step_start - prev[0]) > 1e-3:
             return cur

@@ -64,6 +64,28 @@ def doppler_velocity_enu(
     )
 
 
+def doppler_velocity_at(
+    prs, rx_ecef_m: np.ndarray, cauchy_k: float | None = None, min_satellites: int = 4
+) -> DopplerVelocity | None:
+    """The epoch's WLS Doppler velocity (``gnss.wls.wls_velocity`` on a ``PseudorangeSet``, with a
+    Cauchy kernel of ``cauchy_k`` when given) at ``rx_ecef_m`` (ECEF [m]), in the ENU frame there,
+    as :func:`doppler_velocity_enu` scales it; None with fewer than ``min_satellites`` range rates."""
+    from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
+    from urbannav_gtsam.gnss.wls import wls_velocity
+
+    fix = wls_velocity(prs, rx_ecef_m, cauchy_k=cauchy_k)
+    if fix is None or fix.n_sats < min_satellites:
+        return None
+    lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
+    return doppler_velocity_enu(
+        fix.vel_ecef_mps,
+        fix.covariance,
+        fix.residuals_mps,
+        fix.sigmas_mps,
+        enu_rotation(float(lat), float(lon)),
+    )
+
+
 def match_to_doppler(
     delta_enu_m: np.ndarray,
     cov_enu_m2: np.ndarray,

@@ -81,24 +81,12 @@ def doppler_velocity_at(
     """The epoch's Doppler velocity at a position (ECEF [m], e.g. its single-point fix): (ENU
     velocity (3,) [m/s], horizontal 1-sigma per axis [m/s], the covariance scaled by the
     residuals), or None (fewer than ``min_satellites`` range rates)."""
-    from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
-    from urbannav_gtsam.gnss.wls import wls_velocity
-    from urbannav_gtsam.lidar.doppler_check import doppler_velocity_enu
+    from urbannav_gtsam.lidar.doppler_check import doppler_velocity_at
 
     prs = frontend.measurements(epoch, pos_ecef_m)
     if prs is None:
         return None
-    vel = wls_velocity(prs, pos_ecef_m, cauchy_k=cauchy_k)
-    if vel is None or vel.n_sats < min_satellites:
-        return None
-    lat, lon, _ = ecef_to_lla(np.asarray(pos_ecef_m, float))
-    d = doppler_velocity_enu(
-        vel.vel_ecef_mps,
-        vel.covariance,
-        vel.residuals_mps,
-        vel.sigmas_mps,
-        enu_rotation(float(lat), float(lon)),
-    )
+    d = doppler_velocity_at(prs, pos_ecef_m, cauchy_k=cauchy_k, min_satellites=min_satellites)
     if d is None or not np.all(np.isfinite(d.vel_enu_mps)):
         return None
     return d.vel_enu_mps, math.sqrt(max(0.5 * (d.cov_enu[0, 0] + d.cov_enu[1, 1]), 0.0))
