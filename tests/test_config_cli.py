@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from cli_helpers import cli_output
+from cli_helpers import METRIC_KEYS, cli_output
 from typer.testing import CliRunner
 
 from urbannav_gtsam.cli import app
@@ -18,21 +18,6 @@ from urbannav_gtsam.config import (
     resolve_config_path,
 )
 
-METRIC_KEYS = (
-    "dataset",
-    "config",
-    "epochs",
-    "availability",
-    "rmse_2d_m",
-    "rmse_3d_m",
-    "mean_2d_m",
-    "median_2d_m",
-    "p95_2d_m",
-    "max_2d_m",
-    "runtime_s",
-    "realtime_factor",
-    "regions",
-)
 OUTPUT_FILES = ("trajectory.csv", "trajectory_tum.txt", "metrics.json")
 LIDAR_OUTPUT_FILES = (
     "pointcloud_map.ply",

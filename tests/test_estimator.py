@@ -14,6 +14,7 @@ import logging
 import gtsam
 import numpy as np
 import pytest
+from cli_helpers import METRIC_KEYS
 
 import factors as F
 from urbannav_gtsam.config import load_config
@@ -30,21 +31,6 @@ from urbannav_gtsam.records import SPEED_OF_LIGHT, Estimate
 from urbannav_gtsam.results import write_outputs
 
 N_EPOCHS = 60
-METRIC_KEYS = (
-    "dataset",
-    "config",
-    "epochs",
-    "availability",
-    "rmse_2d_m",
-    "rmse_3d_m",
-    "mean_2d_m",
-    "median_2d_m",
-    "p95_2d_m",
-    "max_2d_m",
-    "runtime_s",
-    "realtime_factor",
-    "regions",
-)
 
 
 # ---------------------------------------------------------------------------- helpers
