@@ -83,3 +83,26 @@ def test_reader_skips_a_cut_last_line(tmp_path):
         + "2051,1.000000,-2418293.259,5385974.000,2405184.731,22.3,114.18,10.0,1,1,1\n2051,2.0"
     )
     assert len(read_trajectory_csv(p)) == 1
+
+
+def test_ctrl_c_waits_for_the_message_being_pushed():
+    """A SIGINT that arrives while a message is pushed is raised at the next check, not inside
+    the push (where it could leave an epoch half-added to the graph)."""
+    import os
+
+    import pytest
+
+    from urbannav_gtsam.interrupts import BetweenMessages
+
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        pushed = []
+        with pytest.raises(KeyboardInterrupt), BetweenMessages() as signals:
+            for i in range(3):
+                os.kill(os.getpid(), signal.SIGINT)  # delivered "inside the push"
+                pushed.append(i)
+                signals.check()
+        assert pushed == [0]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, old)

@@ -29,6 +29,7 @@ from .estimator.estimators import clock_without_tag as _clock_without_tag
 from .estimator.fgo import FactorGraphEstimator
 from .gnss.frontend import GnssFrontEnd
 from .gnss.nlos import NlosStage
+from .interrupts import BetweenMessages
 from .records import Estimate, GnssEpoch
 from .sinks import EpochRecord, Sink
 
@@ -490,11 +491,14 @@ class Replay:
                 desc=f"{self.cfg.name} on {self.dataset.name}",
             )
         try:
-            for msg in self.messages(nav):
-                nav.push(msg)
-                if bar is not None and isinstance(msg, GnssEpoch):
-                    bar.update(1)
-                self._hand(nav, sinks)
+            # a Ctrl-C lands between two messages, never half-way through adding one
+            with BetweenMessages() as signals:
+                for msg in self.messages(nav):
+                    nav.push(msg)
+                    if bar is not None and isinstance(msg, GnssEpoch):
+                        bar.update(1)
+                    self._hand(nav, sinks)
+                    signals.check()
             result = nav.finish()
         except KeyboardInterrupt:
             result = nav.finish(interrupted=True)
