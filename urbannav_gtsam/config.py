@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import UrbanNavError
 from .estimator.config import EkfConfig, FgoConfig
@@ -64,6 +64,31 @@ class DivergenceCheck(BaseModel):
     )
 
 
+class OutputsConfig(BaseModel):
+    """What the online outputs carry besides the estimate (see ``protection`` and ``lagged``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    integrity_risk_per_epoch: float = Field(
+        1e-7,
+        gt=0,
+        lt=1,
+        description="probability per epoch that the error exceeds the protection level "
+        "(HPL/VPL K factors, Gaussian errors and honest covariance assumed)",
+    )
+    lags_s: list[float] = Field(
+        default_factory=lambda: [2.0, 10.0],
+        description="fixed lags [s] of trajectory_lag{L}s.csv: each epoch as known L seconds "
+        "after it (factor graph: the iSAM2 estimate then; causal estimators: the online one)",
+    )
+
+    @field_validator("lags_s")
+    @classmethod
+    def _positive_unique(cls, v: list[float]) -> list[float]:
+        if any(not (x > 0 and x < 1e6) for x in v):
+            raise ValueError("lags must be positive seconds")
+        return sorted(set(float(x) for x in v))
+
+
 class RunConfig(BaseModel):
     """Everything a replay needs besides the data."""
 
@@ -78,6 +103,7 @@ class RunConfig(BaseModel):
     dataset: DatasetOptions = DatasetOptions()
     divergence: DivergenceCheck = DivergenceCheck()
     integrity: IntegrityConfig = IntegrityConfig()
+    outputs: OutputsConfig = OutputsConfig()
 
 
 def _preset_dirs() -> list[Path]:

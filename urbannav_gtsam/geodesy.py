@@ -80,3 +80,12 @@ def sigma_enu(cov_ecef: np.ndarray, pos_ecef_m: np.ndarray) -> np.ndarray:
     lat, lon, _ = ecef_to_lla(np.asarray(pos_ecef_m, float))
     r = enu_rotation(float(lat), float(lon))
     return np.sqrt(np.clip(np.diag(r @ np.asarray(cov_ecef, float) @ r.T), 0.0, None))
+
+
+def covariance_enu(cov_ecef: np.ndarray, pos_ecef_m: np.ndarray) -> np.ndarray:
+    """A 3x3 ECEF position covariance [m^2] rotated into ENU [m^2] at a position (E, N, U order,
+    cross terms kept: the horizontal error ellipse needs the E/N one)."""
+    lat, lon, _ = ecef_to_lla(np.asarray(pos_ecef_m, float))
+    r = enu_rotation(float(lat), float(lon))
+    c = r @ np.asarray(cov_ecef, float).reshape(3, 3) @ r.T
+    return 0.5 * (c + c.T)

@@ -12,13 +12,17 @@ the truth point; 2D error = horizontal (E, N) norm, 3D = full norm. All distance
 ``metrics.json`` contract (``None`` -> JSON ``null`` where a value cannot be computed)::
 
     dataset, config, epochs, availability, rmse_2d_m, rmse_3d_m, mean_2d_m, median_2d_m,
-    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, runtime_s, realtime_factor, regions
+    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, misleading_epochs, misleading_share,
+    protected_epochs, hpl_m_median, vpl_m_median, runtime_s, realtime_factor, regions
 
 ``epochs`` = number of truth epochs evaluated, ``availability`` = fraction of them with an
 estimate, ``beyond_3sigma`` = share of the scored epochs whose E, N or U error exceeds 3 reported
 sigmas (:func:`beyond_sigma_share`; ``None`` without sigmas), ``realtime_factor`` = data span /
 runtime, ``regions`` = {label: {epochs, availability, rmse_2d_m, ..., max_3d_m, beyond_3sigma}}
-when the truth has region labels, else {}.
+when the truth has region labels, else {}. ``misleading_epochs`` = scored epochs whose 2D error
+exceeds the horizontal protection level or whose vertical error exceeds the vertical one (the
+levels matched and interpolated like the positions; ``protection.py``), ``misleading_share`` =
+that over ``protected_epochs`` (the scored epochs with both levels known; ``None`` if none).
 """
 
 from __future__ import annotations
@@ -95,6 +99,47 @@ def _at_truth(
     return out
 
 
+def protection_at_truth(
+    estimates: list[Estimate], truth: Truth, match_tol_s: float = 0.5, interp_max_gap_s: float = 1.5
+) -> np.ndarray:
+    """(HPL, VPL) [m] at each truth epoch, (N,2), matched and interpolated like the positions;
+    NaN where unavailable or unknown."""
+    out = _at_truth(
+        estimates,
+        truth,
+        lambda e: (e.hpl_m, e.vpl_m, 0.0),
+        match_tol_s,
+        interp_max_gap_s,
+    )
+    return out[:, :2]
+
+
+def misleading_stats(err_enu: np.ndarray, pl: np.ndarray) -> dict[str, Any]:
+    """``misleading_epochs`` (2D error > HPL or |U error| > VPL), ``misleading_share`` of the
+    ``protected_epochs`` (scored, both levels finite) and the median HPL / VPL [m] of those."""
+    err = np.asarray(err_enu, float).reshape(-1, 3)
+    pl = np.asarray(pl, float).reshape(-1, 2)
+    ok = np.all(np.isfinite(err), axis=1) & np.all(np.isfinite(pl), axis=1)
+    n = int(ok.sum())
+    if not n:
+        return {
+            "misleading_epochs": 0,
+            "misleading_share": None,
+            "protected_epochs": 0,
+            "hpl_m_median": None,
+            "vpl_m_median": None,
+        }
+    e, p = err[ok], pl[ok]
+    bad = (np.hypot(e[:, 0], e[:, 1]) > p[:, 0]) | (np.abs(e[:, 2]) > p[:, 1])
+    return {
+        "misleading_epochs": int(bad.sum()),
+        "misleading_share": float(bad.mean()),
+        "protected_epochs": n,
+        "hpl_m_median": float(np.median(p[:, 0])),
+        "vpl_m_median": float(np.median(p[:, 1])),
+    }
+
+
 def beyond_sigma_share(err_enu: np.ndarray, sigma_enu: np.ndarray, k: float = 3.0) -> float | None:
     """Share of the epochs whose E, N or U error exceeds ``k`` times its reported sigma.
 
@@ -165,6 +210,7 @@ def compute_metrics(
     """The ``metrics.json`` dictionary (see the module docstring); runtime and span in seconds."""
     err = epoch_errors_enu(estimates, truth, match_tol_s, interp_max_gap_s)
     sig = sigmas_at_truth(estimates, truth, match_tol_s, interp_max_gap_s)
+    pl = protection_at_truth(estimates, truth, match_tol_s, interp_max_gap_s)
     stats = accuracy_stats(err)
     regions: dict[str, Any] = {}
     if truth.region is not None and len(truth.region) == len(truth):
@@ -183,11 +229,27 @@ def compute_metrics(
         "availability": stats["availability"],
         **{key: stats[key] for key in ACCURACY_KEYS},
         "beyond_3sigma": beyond_sigma_share(err, sig),
+        **misleading_stats(err, pl),
         "runtime_s": float(runtime_s),
         "realtime_factor": rtf,
         "regions": regions,
     }
     return _json_safe(metrics)
+
+
+def latency_stats(epoch_times_s: list[float]) -> dict[str, Any]:
+    """Per-GNSS-epoch processing time [ms]: ``epochs``, ``p50``, ``p99``, ``max``, ``mean``
+    (``None`` without epochs)."""
+    t = np.asarray(epoch_times_s, float) * 1e3
+    if not len(t):
+        return {"epochs": 0, "p50": None, "p99": None, "max": None, "mean": None}
+    return {
+        "epochs": len(t),
+        "p50": float(np.percentile(t, 50)),
+        "p99": float(np.percentile(t, 99)),
+        "max": float(t.max()),
+        "mean": float(t.mean()),
+    }
 
 
 def nlos_classification(

@@ -39,6 +39,7 @@ from .geodesy import sigma_enu
 from .gnss.frontend import GnssFrontEnd
 from .gnss.wls import first_fix
 from .integrity import RESIDUALS, SOLVER, Failure, IntegrityGate
+from .lagged import LagRecorder
 from .lidar.constraints import LidarConstraints, LidarRecord
 from .pipeline import (
     ReplayResult,
@@ -49,6 +50,7 @@ from .pipeline import (
     make_map_frontend,
     make_nlos_stage,
 )
+from .protection import NO_GNSS_MOTION_MODEL, NO_GNSS_ODOMETRY, k_factors, label, refused
 from .records import Estimate, GnssEpoch, GpsTime, Heading, LidarPose, PseudorangeSet
 from .sinks import EpochRecord
 
@@ -143,6 +145,8 @@ class Navigator:
             + 0.5,
         )
         self.gate = IntegrityGate(cfg.integrity, context.platform)  # before publication
+        self._k = k_factors(cfg.outputs.integrity_risk_per_epoch)  # protection-level factors
+        self.lags = LagRecorder(cfg.outputs.lags_s, self._k)  # the fixed-lag outputs
         self._setup_warnings = calibration_warnings(cfg, context)
         self.result = ReplayResult([], [])
         self._pending: deque[GnssEpoch] = deque()
@@ -234,6 +238,7 @@ class Navigator:
             )
         else:
             self._drain(final=True)
+        self.result.lagged = self.lags.out
         if self._est is not None:
             try:
                 self._finish_estimator(self._est)
@@ -286,6 +291,7 @@ class Navigator:
                 "epoch %s skipped: time does not increase (previous %s)", epoch.time, last_time
             )
             return
+        t0 = time.perf_counter()
         try:
             estimate, self._est, self._last_time = self._epoch(epoch)
         except RuntimeError as exc:  # gtsam's IndeterminantLinearSystem and kin: restart
@@ -294,6 +300,7 @@ class Navigator:
             )
             self._finish_estimator(self._est)  # the estimator that was stepping
             estimate, self._est = None, None
+        result.epoch_times_s.append(time.perf_counter() - t0)  # bridging and re-solves included
         if estimate is None:
             return
         self._last_time = epoch.time
@@ -372,7 +379,13 @@ class Navigator:
             rec.position, rec.view = lc.map_match(graph, t, odo)
             rec.loops = lc.loop_closure(graph, t, odo)
             estimate = est.add(PseudorangeSet.empty(t), rec)
+            label(
+                estimate,
+                self._k,
+                coast_reason=NO_GNSS_ODOMETRY if odo is not None else NO_GNSS_MOTION_MODEL,
+            )
             result.online.append(estimate)
+            self.lags.record(estimate, graph, graph.num_epochs - 1)
             added += 1
             t = t.add(step)
         if added:
@@ -404,6 +417,7 @@ class Navigator:
                     return None, est
                 result.estimates.append(estimate)
                 result.online.append(estimate)
+                self.lags.record(estimate)
                 self._emit(epoch, prs, estimate)
                 return estimate, est
             est = self._est = new
@@ -440,6 +454,8 @@ class Navigator:
         if not est.smoother:
             result.estimates.append(estimate)
         result.online.append(estimate)
+        graph = est.graph
+        self.lags.record(estimate, graph, graph.num_epochs - 1 if graph is not None else None)
         self._emit(epoch, prs, estimate)
         return estimate, est
 
@@ -499,10 +515,13 @@ class Navigator:
     def _passes(self, estimate: Estimate, residuals) -> bool:
         """True if the estimate may be published (``integrity.IntegrityGate``; ``residuals``:
         (residuals [m], systems or None) or None); else the epoch is recorded as failed."""
+        label(estimate, self._k)  # status, reason, protection levels (the gate reads none)
         failed = self.gate.check(estimate, *(residuals or (None, None)))
         self._failed_reason = None if failed is None else failed[0]
         if failed is None:
             return True
+        if _key(estimate.time) not in self._failed:
+            self.result.refused_online.append(refused(estimate, failed[0], self._k))
         self._fail(estimate.time, *failed)
         return False
 
@@ -536,6 +555,7 @@ class Navigator:
         if est is None or not est.smoother or any(e is est.graph for e in result.estimators):
             return  # not a graph, or finished already
         graph = est.graph
+        self.lags.flush(graph)  # epochs whose lag it did not reach: as it knows them now
         result.estimators.append(graph)
         try:
             graph.finish()
@@ -555,12 +575,16 @@ class Navigator:
             result.stats["final_solve_failures"] = result.stats.get("final_solve_failures", 0) + 1
             traj, labels = graph.online_trajectory(), {}
         gate = IntegrityGate(self.cfg.integrity, self.context.platform)
+        online = {_key(e.time): e for e in result.online[-len(traj) :]} if traj else {}
         for e in traj:
             key = _key(e.time)
             if key in self._failed:
                 continue
+            was = online.get(key)  # a coast epoch stays one: the smoother had no GNSS either
+            label(e, self._k, coast_reason=was.reason if was and was.status == "coast" else None)
             failed = gate.check(e, *labels.get(key, (None, None)))
             if failed is not None:
+                result.refused.append(refused(e, failed[0], self._k))
                 self._fail(e.time, *failed)
                 continue
             result.estimates.append(e)

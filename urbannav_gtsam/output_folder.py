@@ -31,6 +31,7 @@ OWN_FILES: dict[str, tuple[str, ...]] = {
     "replay": (
         "trajectory.csv",
         "trajectory_online.csv",
+        "trajectory_lag*s.csv",
         "trajectory_tum.txt",
         "trajectory_kitti.txt",
         "trajectory.kml",

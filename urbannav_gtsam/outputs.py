@@ -3,10 +3,15 @@ KML and GeoJSON in WGS84) and the run provenance file ``run.json``.
 
 CSV header (one row per estimate, in the given order)::
 
-    gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m
+    gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m,
+    status,reason,hpl_m,vpl_m
 
 ``tow_s`` GPS seconds of week [s] (6 decimals), ECEF [m] (mm), lat/lon [deg] (9 decimals),
-ellipsoidal height [m], 1-sigma ENU [m] (``nan`` when unknown).
+ellipsoidal height [m], 1-sigma ENU [m] (``nan`` when unknown); ``status`` ``fix`` | ``coast`` |
+``failed``, ``reason`` a snake_case key (empty when fine), ``hpl_m`` / ``vpl_m`` the protection
+levels [m] (``nan`` when unknown); see :mod:`urbannav_gtsam.protection`. A ``failed`` row is an
+estimate the integrity gate refused (its position is the refused one, for diagnosis: never use
+it). Files written before these four columns (:data:`CSV_HEADER_V1`) are read as well.
 
 TUM rows ``t x y z qx qy qz qw``: ``t`` = UNIX time [s] (UTC-based: GPS time minus the GPS-UTC
 leap seconds, 6 decimals), the time base of ROS stamps and of the simulator's
@@ -34,9 +39,11 @@ from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 from urbannav_gtsam.records import Estimate, GpsTime, SatelliteLabels
 from urbannav_gtsam.sinks import Sink
 
-CSV_HEADER = (
+CSV_HEADER_V1 = (
     "gps_week,tow_s,x_ecef_m,y_ecef_m,z_ecef_m,lat_deg,lon_deg,h_m,sigma_e_m,sigma_n_m,sigma_u_m"
 )
+#: The trajectory CSV header: the first version's columns, then the integrity columns.
+CSV_HEADER = CSV_HEADER_V1 + ",status,reason,hpl_m,vpl_m"
 
 
 def _prepare(path: Path) -> Path:
@@ -70,9 +77,14 @@ class LiveTrajectoryWriter(Sink):
             self._f.close()
 
 
-def write_trajectory_csv(path: Path, estimates: list[Estimate]) -> Path:
-    """Write estimates as CSV (header :data:`CSV_HEADER`); creates parent folders."""
+def write_trajectory_csv(
+    path: Path, estimates: list[Estimate], refused: list[Estimate] | None = None
+) -> Path:
+    """Write estimates as CSV (header :data:`CSV_HEADER`); creates parent folders. ``refused``:
+    estimates the integrity gate refused, merged in time order as ``failed`` rows."""
     path = _prepare(path)
+    if refused:
+        estimates = sorted([*estimates, *refused], key=lambda e: e.time)
     return atomic_write_text(
         path, "\n".join([CSV_HEADER] + [_csv_line(e) for e in estimates]) + "\n"
     )
@@ -82,32 +94,44 @@ def _csv_line(est: Estimate) -> str:
     xyz = np.asarray(est.pos_ecef_m, float).reshape(3)
     lat, lon, h = ecef_to_lla(xyz)
     sig = np.asarray(est.sigma_enu_m, float).reshape(3)
+    reason = str(est.reason).replace(",", ";")
     return (
         f"{est.time.week:d},{est.time.tow:.6f},{xyz[0]:.3f},{xyz[1]:.3f},{xyz[2]:.3f},"
-        f"{np.degrees(lat):.9f},{np.degrees(lon):.9f},{h:.3f},{sig[0]:.3f},{sig[1]:.3f},{sig[2]:.3f}"
+        f"{np.degrees(lat):.9f},{np.degrees(lon):.9f},{h:.3f},{sig[0]:.3f},{sig[1]:.3f},{sig[2]:.3f},"
+        f"{est.status},{reason},{float(est.hpl_m):.3f},{float(est.vpl_m):.3f}"
     )
 
 
-def read_trajectory_csv(path: Path) -> list[Estimate]:
+def read_trajectory_csv(path: Path, include_failed: bool = False) -> list[Estimate]:
     """Read a CSV written by :func:`write_trajectory_csv` or :class:`LiveTrajectoryWriter` back
-    (velocities unknown -> NaN); an unterminated last line is skipped."""
+    (velocities unknown -> NaN); an unterminated last line is skipped. Files of the first
+    version (:data:`CSV_HEADER_V1`, no integrity columns) read as ``fix`` rows with unknown
+    protection levels; rows cut short of the integrity columns too. ``failed`` rows (estimates
+    the gate refused) are left out unless ``include_failed``."""
     text = Path(path).read_text(encoding="utf-8")
     lines = text.splitlines()
     if lines and not text.endswith("\n"):
         lines = lines[:-1]  # a line cut by a killed writer (see LiveTrajectoryWriter)
-    if not lines or lines[0].strip() != CSV_HEADER:
+    if not lines or lines[0].strip() not in (CSV_HEADER, CSV_HEADER_V1):
         raise ValueError(f"{path}: not a trajectory CSV (expected header {CSV_HEADER!r})")
     out: list[Estimate] = []
     for line in lines[1:]:
         if not line.strip():
             continue
         f = line.split(",")
+        status = f[11].strip() if len(f) > 11 and f[11].strip() else "fix"
+        if status == "failed" and not include_failed:
+            continue
         out.append(
             Estimate(
                 time=GpsTime(int(f[0]), float(f[1])),
                 pos_ecef_m=np.array([float(f[2]), float(f[3]), float(f[4])]),
                 vel_ecef_mps=np.full(3, np.nan),
                 sigma_enu_m=np.array([float(f[8]), float(f[9]), float(f[10])]),
+                status=status,
+                reason=f[12].strip() if len(f) > 12 else "",
+                hpl_m=float(f[13]) if len(f) > 13 and f[13].strip() else float("nan"),
+                vpl_m=float(f[14]) if len(f) > 14 and f[14].strip() else float("nan"),
             )
         )
     return out

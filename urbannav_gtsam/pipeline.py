@@ -89,6 +89,11 @@ class ReplayResult:
     provenance: dict = field(
         default_factory=dict
     )  # what the estimator consumed, truth_in_loop (provenance.replay_provenance)
+    # the online pass's outputs besides ``online`` (kept from the first pass like it):
+    lagged: dict = field(default_factory=dict)  # lag [s] -> fixed-lag estimates (lagged.py)
+    refused_online: list = field(default_factory=list)  # online estimates the gate refused
+    epoch_times_s: list = field(default_factory=list)  # processing time of each GNSS epoch [s]
+    refused: list = field(default_factory=list)  # smoothed estimates the gate refused
 
 
 def make_nlos_stage(cfg: RunConfig, dataset: Dataset | NavContext) -> NlosStage:
@@ -438,6 +443,7 @@ class Replay:
             again = self._run_once(nav, progress, [])
             previous = nav
             again.online, again.stats["heading_passes"] = result.online, 2
+            _keep_online_outputs(again, result)
             result = again
         passes = (
             self.cfg.nlos.smoothed_passes
@@ -458,6 +464,7 @@ class Replay:
             again = self._run_once(nav, progress, [])
             previous = nav
             again.online, again.stats["map_passes"] = result.online, i + 2
+            _keep_online_outputs(again, result)
             result = again
         self.provenance = result.provenance = self._provenance(previous)
         result.runtime_s = time.perf_counter() - t0 + self.setup_s  # the set-up is processing too
@@ -514,6 +521,12 @@ class Replay:
         for rec in records:
             for sink in sinks:
                 sink.on_epoch(rec)
+
+
+def _keep_online_outputs(again: ReplayResult, first: ReplayResult) -> None:
+    """A later pass reports the first pass's online outputs (they are what ran in real time)."""
+    again.lagged, again.refused_online = first.lagged, first.refused_online
+    again.epoch_times_s = first.epoch_times_s
 
 
 def _outlier_epochs(result: ReplayResult, weight: float = 0.5, share: float = 0.5) -> int:

@@ -177,7 +177,15 @@ class Truth:
 
 @dataclass
 class Estimate:
-    """One output state: time, ECEF position [m], velocity [m/s], and 1-sigma ENU [m]."""
+    """One output state: time, ECEF position [m], velocity [m/s], and 1-sigma ENU [m].
+
+    Integrity (``protection``): ``status`` is ``fix`` (GNSS used), ``coast`` (no usable GNSS:
+    odometry or the motion model carried the state) or ``failed`` (the integrity gate refused
+    it; such an estimate is not published); ``reason`` a snake_case key saying why (empty when
+    fine); ``hpl_m`` / ``vpl_m`` the horizontal / vertical protection levels [m] at the run's
+    integrity risk (NaN until set, or without a covariance); ``cov_enu_m2`` the 3x3 ENU position
+    covariance [m^2] where the estimator computed one (else None: the sigmas alone are known).
+    """
 
     time: GpsTime
     pos_ecef_m: np.ndarray
@@ -185,6 +193,11 @@ class Estimate:
     sigma_enu_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     clock_bias_m: dict[str, float] = field(default_factory=dict)
     n_sats: int = 0
+    status: str = "fix"
+    reason: str = ""
+    hpl_m: float = float("nan")
+    vpl_m: float = float("nan")
+    cov_enu_m2: np.ndarray | None = None
 
 
 @dataclass

@@ -134,6 +134,31 @@ def truth_mismatch(estimates: list, truth, far_m: float = TRUTH_FAR_M) -> list[s
     return []
 
 
+#: The keys of metrics.json ``online`` and of each fixed lag's ``lag{L}s`` (lagged.py).
+ONLINE_KEYS = (
+    "availability",
+    "rmse_2d_m",
+    "rmse_3d_m",
+    "median_2d_m",
+    "p95_2d_m",
+    "max_2d_m",
+    "beyond_3sigma",
+    "misleading_epochs",
+    "misleading_share",
+    "protected_epochs",
+    "hpl_m_median",
+    "vpl_m_median",
+)
+
+
+def status_counts(online: list, refused: list) -> dict[str, int]:
+    """How many online epochs were published as ``fix`` / ``coast`` and refused (``failed``)."""
+    out = {"fix": 0, "coast": 0, "failed": len(refused)}
+    for e in online:
+        out[e.status] = out.get(e.status, 0) + 1
+    return out
+
+
 #: At most this many failed epochs are listed in metrics.json (all are counted in ``faults``).
 MAX_FAILED_LISTED = 1000
 
@@ -250,7 +275,7 @@ def write_outputs(
     "interrupted" for a replay stopped early) and, with truth, metrics.json; return the metrics."""
     from datetime import UTC, datetime, timedelta
 
-    from .metrics import compute_metrics, nlos_classification, write_metrics
+    from .metrics import compute_metrics, latency_stats, nlos_classification, write_metrics
     from .outputs import (
         write_run_json,
         write_satellites_csv,
@@ -263,7 +288,14 @@ def write_outputs(
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_trajectory_csv(out_dir / "trajectory.csv", result.estimates)
+    write_trajectory_csv(out_dir / "trajectory.csv", result.estimates, result.refused)
+    # the live file, complete now: every online epoch (odometry-only ones too), refused ones
+    # as failed rows, with their status and protection levels
+    write_trajectory_csv(out_dir / "trajectory_online.csv", result.online, result.refused_online)
+    from .lagged import lag_name
+
+    for lag, lagged in sorted(result.lagged.items()):
+        write_trajectory_csv(out_dir / f"trajectory_{lag_name(lag)}.csv", lagged)
     origin = (
         dataset.origin_ecef_m
         if dataset.origin_ecef_m is not None
@@ -301,26 +333,26 @@ def write_outputs(
             runtime_s=result.runtime_s,
             data_span_s=span,
         )
-        if result.online is not result.estimates and result.estimators:
-            online = compute_metrics(
-                result.online,
+
+        def scored(estimates: list) -> dict:
+            m = compute_metrics(
+                estimates,
                 dataset.truth,
                 dataset=dataset.name,
                 config=cfg.name,
                 runtime_s=result.runtime_s,
                 data_span_s=span,
             )
-            metrics["online"] = {
-                k: online[k]
-                for k in (
-                    "availability",
-                    "rmse_2d_m",
-                    "rmse_3d_m",
-                    "median_2d_m",
-                    "p95_2d_m",
-                    "max_2d_m",
-                )
-            }
+            return {k: m[k] for k in ONLINE_KEYS}
+
+        if result.online is not result.estimates and result.estimators:
+            metrics["online"] = scored(result.online)
+            metrics["online"]["status"] = status_counts(result.online, result.refused_online)
+        from .lagged import lag_name
+
+        for lag, lagged in sorted(result.lagged.items()):
+            metrics[lag_name(lag)] = scored(lagged)
+        metrics["latency_ms"] = latency_stats(result.epoch_times_s)
         metrics["stats"] = run_stats(result)
         metrics["faults"] = result.faults
         metrics["failed_epochs"] = failed_epochs(result)
@@ -359,6 +391,7 @@ def write_outputs(
             "skipped": len(result.skipped),
             "failed_epochs": len(result.failures),
             "stats": run_stats(result),
+            "latency_ms": latency_stats(result.epoch_times_s),
         },
     )
     return metrics

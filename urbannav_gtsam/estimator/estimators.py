@@ -17,7 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..geodesy import sigma_enu
+from ..geodesy import covariance_enu, sigma_enu
 from ..gnss.wls import WlsSolution, solve_wls
 from ..records import SPEED_OF_LIGHT, Estimate, GpsTime, PseudorangeSet
 from .ekf import GnssEkf
@@ -85,6 +85,7 @@ class WlsEstimator:
             sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m),
             dict(fix.clock_bias_m),
             int(fix.n_sats),
+            cov_enu_m2=covariance_enu(np.asarray(fix.covariance)[:3, :3], fix.pos_ecef_m),
         )
         return self._estimate
 
@@ -115,12 +116,17 @@ class EkfEstimator:
 
     def start(self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool) -> Estimate:
         clocks = clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
-        self._estimate = self.ekf.step(prs, fix.pos_ecef_m, clocks)
+        self._estimate = self._with_cov(self.ekf.step(prs, fix.pos_ecef_m, clocks))
         return self._estimate
 
     def add(self, prs: PseudorangeSet, lidar=None) -> Estimate:
-        self._estimate = self.ekf.step(prs)
+        self._estimate = self._with_cov(self.ekf.step(prs))
         return self._estimate
+
+    def _with_cov(self, est: Estimate) -> Estimate:
+        """The ENU position covariance (for the protection levels' E/N cross term)."""
+        est.cov_enu_m2 = covariance_enu(np.asarray(self.ekf.P[:3, :3]), est.pos_ecef_m)
+        return est
 
     def predicted_position(self, t: GpsTime) -> np.ndarray:
         return self.ekf.predicted_position(t)

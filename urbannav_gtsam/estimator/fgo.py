@@ -23,7 +23,7 @@ import numpy as np
 
 import factors as F
 
-from ..geodesy import sigma_enu
+from ..geodesy import covariance_enu, sigma_enu
 from ..records import (
     SPEED_OF_LIGHT,
     SYSTEMS,
@@ -213,9 +213,9 @@ class FactorGraphEstimator:
         for ep in self._epochs:
             est = self._estimate_from(self._values, ep.k)
             if marg is not None:
-                est.sigma_enu_m = sigma_enu(
-                    np.asarray(marg.marginalCovariance(F.X(ep.k))), est.pos_ecef_m
-                )
+                cov = np.asarray(marg.marginalCovariance(F.X(ep.k)))
+                est.sigma_enu_m = sigma_enu(cov, est.pos_ecef_m)
+                est.cov_enu_m2 = covariance_enu(cov, est.pos_ecef_m)
             out.append(est)
         return out
 
@@ -701,8 +701,25 @@ class FactorGraphEstimator:
     def _current_estimate(self, k: int, n_sats: int) -> Estimate:
         est = self._estimate_from(self._values, k)
         with contextlib.suppress(RuntimeError):
-            est.sigma_enu_m = sigma_enu(self.covariance(k), est.pos_ecef_m)
+            cov = self.covariance(k)
+            est.sigma_enu_m = sigma_enu(cov, est.pos_ecef_m)
+            est.cov_enu_m2 = covariance_enu(cov, est.pos_ecef_m)
         est.n_sats = n_sats
+        return est
+
+    def lagged_estimate(self, k: int) -> Estimate:
+        """Epoch k as iSAM2 knows it now (position, velocity, sigma; no full re-estimate: a
+        fixed-lag output reads one epoch per call, see ``lagged``)."""
+        ep = self._epochs[k]
+        if not self._isam.valueExists(F.X(k)):
+            return self._estimate_from(self._values, k)
+        pos = np.asarray(self._isam.calculateEstimatePoint3(F.X(k)))
+        vel = np.asarray(self._isam.calculateEstimatePoint3(F.V(k)))
+        est = Estimate(ep.time, pos, vel, n_sats=len(ep.sat_id))
+        with contextlib.suppress(RuntimeError):
+            cov = self.covariance(k)
+            est.sigma_enu_m = sigma_enu(cov, pos)
+            est.cov_enu_m2 = covariance_enu(cov, pos)
         return est
 
     def _estimate_from(self, values: gtsam.Values, k: int) -> Estimate:

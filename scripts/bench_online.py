@@ -1,0 +1,133 @@
+#!/usr/bin/env python3
+"""Benchmark the online estimate's latency; prints ratios, never asserts a time.
+
+The per-GNSS-epoch processing time is the navigator's own (``ReplayResult.epoch_times_s``: fix
+monitor, front-ends, the estimator's update, merged re-solves and the integrity gate; not the
+reading of the files, not the final solve, not a later pass), the online pass only.
+
+1. The real TST drive with ``--config`` (default ``gnss_fgo_nlos``), in one run: its truth window
+   (``dataset.clip_to_truth``, the default: 485 truth epochs plus the margin) and the whole file
+   (clip off, 1760 epochs). Per replay: p50 / p99 / max per epoch [ms], p99 over the epoch
+   interval, the realtime factor (data span / replay wall time, as metrics.json's, and data span /
+   the online pass's summed epoch time); then the whole file over its truth window (per-epoch
+   cost ratio, mean and p99).
+2. Synthetic open-sky scenarios (``make_open_sky_scenario``, seed 1, as
+   ``scripts/bench_estimator.py`` makes them) of 500, 2000 and 5000 epochs through the same
+   replay with ``gnss_fgo`` (the synthetic world has no building map): p99 per epoch, its ratio
+   to the epoch interval and to the 500-epoch run.
+
+Usage: python scripts/bench_online.py [--config gnss_fgo_nlos] [--epochs 500,2000,5000]
+       [--skip-real] [--skip-synthetic]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from urbannav_gtsam.config import load_config
+from urbannav_gtsam.datasets import open_dataset
+from urbannav_gtsam.datasets.synthetic import SyntheticDataset, make_open_sky_scenario
+from urbannav_gtsam.pipeline import Replay
+
+ROOT = Path(__file__).resolve().parents[1]
+TST = ROOT.parent / "shared" / "data" / "urbannav_hk_tst_20190428"
+
+
+def _interval_s(dataset) -> float:
+    """Median GNSS epoch interval [s] of a dataset."""
+    if getattr(dataset, "scenario", None) is not None:
+        return 1.0 / float(dataset.scenario.rate_hz)
+    times = [e.time for e in dataset.gnss_epochs] if hasattr(dataset, "gnss_epochs") else []
+    if len(times) < 2:
+        return 1.0
+    return float(np.median([b - a for a, b in itertools.pairwise(times)]))
+
+
+def _run(dataset, cfg) -> dict:
+    t0 = time.perf_counter()
+    result = Replay(dataset, cfg).run()
+    wall = time.perf_counter() - t0
+    t = np.asarray(result.epoch_times_s, float) * 1e3
+    span = float(dataset.span_s)
+    return {
+        "epochs": len(t),
+        "p50": float(np.percentile(t, 50)),
+        "p99": float(np.percentile(t, 99)),
+        "max": float(t.max()),
+        "mean": float(t.mean()),
+        "wall_s": wall,
+        "online_s": float(t.sum() / 1e3),
+        "span_s": span,
+        "interval_s": _interval_s(dataset),
+    }
+
+
+def _line(name: str, r: dict) -> str:
+    return (
+        f"  {name}: {r['epochs']} epochs over {r['span_s']:.0f} s; per epoch p50 {r['p50']:.1f} ms, "
+        f"p99 {r['p99']:.1f} ms, max {r['max']:.0f} ms, mean {r['mean']:.1f} ms; "
+        f"p99 / epoch interval {r['p99'] / (1e3 * r['interval_s']):.3f}; realtime factor "
+        f"{r['span_s'] / r['wall_s']:.1f}x (replay wall {r['wall_s']:.1f} s), "
+        f"{r['span_s'] / r['online_s']:.1f}x (online pass {r['online_s']:.1f} s)"
+    )
+
+
+def bench_real(config: str) -> None:
+    if not (TST / "gnss").is_dir():
+        print(f"real TST data absent ({TST}): skipped")
+        return
+    cfg = load_config(config)
+    window = open_dataset(TST, systems=tuple(cfg.gnss.systems), clip_to_truth=True)
+    whole = open_dataset(TST, systems=tuple(cfg.gnss.systems), clip_to_truth=False)
+    print(f"TST with {config} (the truth window first, then the whole file; same process)")
+    rw = _run(window, cfg)
+    print(_line("truth window", rw))
+    rf = _run(whole, cfg)
+    print(_line("whole file  ", rf))
+    print(
+        f"  whole file / truth window: per-epoch cost mean {rf['mean'] / rw['mean']:.2f}x, "
+        f"p99 {rf['p99'] / rw['p99']:.2f}x; realtime factor {rf['span_s'] / rf['wall_s']:.1f}x "
+        f"vs {rw['span_s'] / rw['wall_s']:.1f}x"
+    )
+
+
+def bench_synthetic(sizes: list[int]) -> None:
+    cfg = load_config("gnss_fgo")
+    print("synthetic open sky (seed 1) with gnss_fgo")
+    base = None
+    for n in sizes:
+        ds = SyntheticDataset(scenario=make_open_sky_scenario(n_epochs=n, seed=1))
+        r = _run(ds, cfg)
+        base = base or r
+        print(
+            _line(f"{n:5d} epochs", r)
+            + f"; p99 / {sizes[0]}-epoch p99 {r['p99'] / base['p99']:.2f}x"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--config", default="gnss_fgo_nlos")
+    ap.add_argument("--epochs", default="500,2000,5000")
+    ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--skip-synthetic", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.ERROR)
+    if not args.skip_real:
+        bench_real(args.config)
+    if not args.skip_synthetic:
+        bench_synthetic([int(x) for x in args.epochs.split(",") if x.strip()])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
