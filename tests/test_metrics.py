@@ -176,7 +176,8 @@ def test_trajectory_csv_roundtrip(tmp_path: Path, truth: Truth) -> None:
     assert lines[0] == CSV_HEADER
     assert len(lines) == 41
     fields = lines[1].split(",")
-    assert len(fields) == 11 and fields[1] == f"{est[0].time.tow:.6f}" and fields[8] == "nan"
+    assert len(fields) == len(CSV_HEADER.split(",")) and fields[1] == f"{est[0].time.tow:.6f}"
+    assert fields[8] == "nan" and fields[11] == "fix"  # status ... (test_online_outputs.py)
     back = read_trajectory_csv(path)
     assert len(back) == 40
     for a, b in zip(est, back):

@@ -337,6 +337,69 @@ def markdown_table(runs: list[RunData]) -> str:
     return "\n".join([line(TABLE_COLUMNS), sep, *(line(r) for r in rows)])
 
 
+INTEGRITY_COLUMNS = (
+    "run",
+    "output",
+    "RMSE 2D [m]",
+    "beyond 3 sigma",
+    "median HPL [m]",
+    "median VPL [m]",
+    "misleading",
+    "misleading share",
+)
+
+
+def integrity_rows(runs: list[RunData]) -> list[list[str]]:
+    """Per run and output (the smoothed result, ``online``, each ``lag{L}s``): the protection
+    levels and the misleading epochs (2D error > HPL or vertical > VPL) from metrics.json; runs
+    scored before the protection levels existed give no rows."""
+    rows = []
+    for r in runs:
+        m = r.metrics or {}
+        if "misleading_epochs" not in m:
+            continue
+        outputs = [("smoothed", m), ("online", m.get("online") or {})]
+        outputs += [(k, v) for k, v in m.items() if k.startswith("lag") and isinstance(v, dict)]
+        for name, o in outputs:
+            if "misleading_epochs" not in o:
+                continue
+            rows.append(
+                [
+                    r.name,
+                    name,
+                    _fmt(o.get("rmse_2d_m")),
+                    _fmt(o.get("beyond_3sigma"), 3),
+                    _fmt(o.get("hpl_m_median")),
+                    _fmt(o.get("vpl_m_median")),
+                    f"{o.get('misleading_epochs')} / {o.get('protected_epochs')}",
+                    _fmt(o.get("misleading_share"), 3),
+                ]
+            )
+    return rows
+
+
+def integrity_markdown(runs: list[RunData]) -> str:
+    """The integrity table (:func:`integrity_rows`) as Markdown, with each run's latency; empty
+    when no run has protection levels."""
+    rows = integrity_rows(runs)
+    if not rows:
+        return ""
+    out = [
+        "| " + " | ".join(INTEGRITY_COLUMNS) + " |",
+        "|" + "|".join("---" if i < 2 else "---:" for i in range(len(INTEGRITY_COLUMNS))) + "|",
+    ]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    lat = [
+        f"{r.name}: p50 {_fmt(lm.get('p50'), 1)} ms, p99 {_fmt(lm.get('p99'), 1)} ms, "
+        f"max {_fmt(lm.get('max'), 0)} ms over {lm.get('epochs')} epochs"
+        for r in runs
+        if isinstance(lm := (r.metrics or {}).get("latency_ms"), dict) and lm.get("epochs")
+    ]
+    if lat:
+        out += ["", "Processing time per GNSS epoch (online pass): " + "; ".join(lat) + "."]
+    return "\n".join(out)
+
+
 # ------------------------------------------------------------------------------------ plots
 def _plt():
     import matplotlib
@@ -958,6 +1021,17 @@ def evaluate(
         table,
         "",
     ]
+    integrity = integrity_markdown(runs)
+    if integrity:
+        md += [
+            "## Integrity",
+            "",
+            "Protection levels at the run's integrity risk; misleading = 2D error above HPL or "
+            "vertical error above VPL (scored epochs with both levels).",
+            "",
+            integrity,
+            "",
+        ]
     if notes:
         md += ["## Notes", "", *(f"- {n}" for n in notes), ""]
     md += ["## Plots", "", *(f"![{name}]({name})" for name in plots), ""]

@@ -12,17 +12,20 @@ the truth point; 2D error = horizontal (E, N) norm, 3D = full norm. All distance
 ``metrics.json`` contract (``None`` -> JSON ``null`` where a value cannot be computed)::
 
     dataset, config, epochs, availability, rmse_2d_m, rmse_3d_m, mean_2d_m, median_2d_m,
-    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, misleading_epochs, misleading_share,
-    protected_epochs, hpl_m_median, vpl_m_median, runtime_s, realtime_factor, regions
+    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, runtime_s, realtime_factor, regions
 
 ``epochs`` = number of truth epochs evaluated, ``availability`` = fraction of them with an
 estimate, ``beyond_3sigma`` = share of the scored epochs whose E, N or U error exceeds 3 reported
 sigmas (:func:`beyond_sigma_share`; ``None`` without sigmas), ``realtime_factor`` = data span /
 runtime, ``regions`` = {label: {epochs, availability, rmse_2d_m, ..., max_3d_m, beyond_3sigma}}
-when the truth has region labels, else {}. ``misleading_epochs`` = scored epochs whose 2D error
-exceeds the horizontal protection level or whose vertical error exceeds the vertical one (the
-levels matched and interpolated like the positions; ``protection.py``), ``misleading_share`` =
-that over ``protected_epochs`` (the scored epochs with both levels known; ``None`` if none).
+when the truth has region labels, else {}.
+
+:func:`integrity_metrics` adds (``results.write_outputs`` puts them beside the keys above and in
+``online`` / ``lag{L}s``): ``misleading_epochs`` = scored epochs whose 2D error exceeds the
+horizontal protection level or whose vertical error exceeds the vertical one (the levels matched
+and interpolated like the positions; ``protection.py``), ``misleading_share`` = that over
+``protected_epochs`` (the scored epochs with both levels known; ``None`` if none), and the
+median ``hpl_m_median`` / ``vpl_m_median`` [m] of those.
 """
 
 from __future__ import annotations
@@ -210,7 +213,6 @@ def compute_metrics(
     """The ``metrics.json`` dictionary (see the module docstring); runtime and span in seconds."""
     err = epoch_errors_enu(estimates, truth, match_tol_s, interp_max_gap_s)
     sig = sigmas_at_truth(estimates, truth, match_tol_s, interp_max_gap_s)
-    pl = protection_at_truth(estimates, truth, match_tol_s, interp_max_gap_s)
     stats = accuracy_stats(err)
     regions: dict[str, Any] = {}
     if truth.region is not None and len(truth.region) == len(truth):
@@ -229,12 +231,20 @@ def compute_metrics(
         "availability": stats["availability"],
         **{key: stats[key] for key in ACCURACY_KEYS},
         "beyond_3sigma": beyond_sigma_share(err, sig),
-        **misleading_stats(err, pl),
         "runtime_s": float(runtime_s),
         "realtime_factor": rtf,
         "regions": regions,
     }
     return _json_safe(metrics)
+
+
+def integrity_metrics(
+    estimates: list[Estimate], truth: Truth, match_tol_s: float = 0.5, interp_max_gap_s: float = 1.5
+) -> dict[str, Any]:
+    """The misleading-epoch keys (:func:`misleading_stats`) of ``estimates`` against ``truth``."""
+    err = epoch_errors_enu(estimates, truth, match_tol_s, interp_max_gap_s)
+    pl = protection_at_truth(estimates, truth, match_tol_s, interp_max_gap_s)
+    return _json_safe(misleading_stats(err, pl))
 
 
 def latency_stats(epoch_times_s: list[float]) -> dict[str, Any]:

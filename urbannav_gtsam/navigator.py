@@ -146,7 +146,8 @@ class Navigator:
         )
         self.gate = IntegrityGate(cfg.integrity, context.platform)  # before publication
         self._k = k_factors(cfg.outputs.integrity_risk_per_epoch)  # protection-level factors
-        self.lags = LagRecorder(cfg.outputs.lags_s, self._k)  # the fixed-lag outputs
+        first_pass = lidar_from is None and context.map_positions is None  # later: offline
+        self.lags = LagRecorder(cfg.outputs.lags_s if first_pass else [], self._k)  # fixed lags
         self._setup_warnings = calibration_warnings(cfg, context)
         self.result = ReplayResult([], [])
         self._pending: deque[GnssEpoch] = deque()

@@ -275,7 +275,13 @@ def write_outputs(
     "interrupted" for a replay stopped early) and, with truth, metrics.json; return the metrics."""
     from datetime import UTC, datetime, timedelta
 
-    from .metrics import compute_metrics, latency_stats, nlos_classification, write_metrics
+    from .metrics import (
+        compute_metrics,
+        integrity_metrics,
+        latency_stats,
+        nlos_classification,
+        write_metrics,
+    )
     from .outputs import (
         write_run_json,
         write_satellites_csv,
@@ -333,6 +339,7 @@ def write_outputs(
             runtime_s=result.runtime_s,
             data_span_s=span,
         )
+        metrics.update(integrity_metrics(result.estimates, dataset.truth))
 
         def scored(estimates: list) -> dict:
             m = compute_metrics(
@@ -343,6 +350,7 @@ def write_outputs(
                 runtime_s=result.runtime_s,
                 data_span_s=span,
             )
+            m.update(integrity_metrics(estimates, dataset.truth))
             return {k: m[k] for k in ONLINE_KEYS}
 
         if result.online is not result.estimates and result.estimators:
