@@ -848,6 +848,17 @@ def _html_report(ev: Evaluation) -> str:
             f"<figcaption>{html.escape(captions.get(name, name))}</figcaption></figure>"
         )
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in ev.notes)
+    irows = integrity_rows(ev.runs)
+    integrity = ""
+    if irows:
+        ith = "".join(f"<th>{html.escape(h)}</th>" for h in INTEGRITY_COLUMNS)
+        ibody = "".join(
+            "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in irows
+        )
+        integrity = (
+            "<h2>Integrity</h2><p>Misleading: 2D error above HPL or vertical error above VPL.</p>"
+            f"<table><thead><tr>{ith}</tr></thead><tbody>{ibody}</tbody></table>"
+        )
     runs = "".join(
         f"<li><b>{html.escape(r.name)}</b>: {html.escape(str(r.path))}</li>" for r in ev.runs
     )
@@ -865,6 +876,7 @@ figcaption {{ font-size: 0.9em; color: #555; }}
 <h1>Evaluation of {len(ev.runs)} run(s)</h1>
 <p>Metrics from each run's metrics.json; errors in metres at the truth epochs (2D = horizontal).</p>
 <table><thead><tr>{th}</tr></thead><tbody>{"".join(body)}</tbody></table>
+{integrity}
 {f"<h2>Notes</h2><ul>{notes}</ul>" if notes else ""}
 <h2>Runs</h2><ul>{runs}</ul>
 <h2>Plots</h2>
