@@ -218,3 +218,22 @@ def test_a_replay_writes_the_online_outputs(tmp_path: Path):
         assert all(np.isfinite(r.hpl_m) and np.isfinite(r.vpl_m) for r in rows), f
     # later knowledge is no worse on average than the online estimate here (open sky)
     assert m["lag10s"]["rmse_2d_m"] <= m["online"]["rmse_2d_m"] * 1.05
+
+
+def test_a_refused_estimate_is_kept_as_a_failed_row(tmp_path: Path):
+    """The gate's refusal of an epoch (here: 1000 km up) is listed with status ``failed`` and the
+    gate's reason key in trajectory_online.csv, and not published (not in the online estimates)."""
+    from urbannav_gtsam.datasets.synthetic import SyntheticDataset
+    from urbannav_gtsam.navigator import Navigator
+
+    ds = SyntheticDataset(n_epochs=5)
+    nav = Navigator(load_config("gnss_fgo"), ds.context)
+    up = _est(0.0)
+    up.pos_ecef_m = ORIGIN * (1 + 1e6 / np.linalg.norm(ORIGIN))
+    assert not nav._passes(up, None)
+    (row,) = nav.result.refused_online
+    assert (row.status, row.reason) == ("failed", "height_out_of_bounds")
+    assert nav.result.online == [] and nav.result.failures[0].time == up.time
+    path = write_trajectory_csv(tmp_path / "o.csv", nav.result.online, nav.result.refused_online)
+    assert read_trajectory_csv(path) == []
+    assert read_trajectory_csv(path, include_failed=True)[0].reason == "height_out_of_bounds"
