@@ -32,6 +32,7 @@ error exceeds HPL or its vertical error exceeds VPL (``metrics.misleading_stats`
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 
@@ -61,9 +62,7 @@ def k_factors(risk_per_epoch: float) -> tuple[float, float]:
     p = float(risk_per_epoch)
     if not 0.0 < p < 1.0:
         raise ValueError(f"integrity risk {p!r} not in (0, 1)")
-    from scipy.special import ndtri
-
-    return math.sqrt(-2.0 * math.log(p)), float(ndtri(1.0 - p / 2.0))
+    return math.sqrt(-2.0 * math.log(p)), NormalDist().inv_cdf(1.0 - p / 2.0)
 
 
 def horizontal_major_sigma_m(est: Estimate) -> float:
