@@ -5,16 +5,26 @@ nothing here knows of datasets, configs or the CLI.
 """
 
 from .gnss import doppler, pseudorange
-from .keys import B, D, V, X, describe
+from .keys import B, D, H, V, X, describe
 from .motion import clock, constant_velocity, wnoa_covariance
 from .priors import between_point3, position, prior_point3, prior_scalar
 from .robust import m_estimator, robust, robust_weight
+from .vertical import (
+    barometer_bias_walk,
+    barometer_height,
+    up_noise,
+    vertical_velocity,
+    vertical_velocity_change,
+)
 
 __all__ = [
     "B",
     "D",
+    "H",
     "V",
     "X",
+    "barometer_bias_walk",
+    "barometer_height",
     "between_point3",
     "clock",
     "constant_velocity",
@@ -27,5 +37,8 @@ __all__ = [
     "pseudorange",
     "robust",
     "robust_weight",
+    "up_noise",
+    "vertical_velocity",
+    "vertical_velocity_change",
     "wnoa_covariance",
 ]

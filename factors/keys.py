@@ -2,7 +2,8 @@
 
 Per epoch k: ``X(k)`` ECEF position [m] (Point3), ``V(k)`` ECEF velocity [m/s] (Point3),
 ``B(system, k)`` receiver clock bias of one GNSS system [s] (double), ``D(k)`` receiver clock
-drift [m/s] (double; shared by all systems: one oscillator).
+drift [m/s] (double; shared by all systems: one oscillator), ``H(k)`` barometer bias [m] (double;
+pressure altitude minus ellipsoidal height).
 """
 
 from __future__ import annotations
@@ -37,6 +38,11 @@ def D(k: int) -> int:
     return gtsam.symbol("d", k)
 
 
+def H(k: int) -> int:
+    """Key of the barometer bias [m] (reading minus height) at epoch k."""
+    return gtsam.symbol("h", k)
+
+
 def describe(key: int) -> str:
     """Human-readable name of a key, e.g. 'x12' or 'clock G 12', for logs."""
     sym = gtsam.Symbol(key)
@@ -44,5 +50,5 @@ def describe(key: int) -> str:
     for system, c in _CLOCK_CHARS.items():
         if ch == c:
             return f"clock {system} {idx}"
-    names = {"x": "position", "v": "velocity", "d": "clock drift"}
+    names = {"x": "position", "v": "velocity", "d": "clock drift", "h": "barometer bias"}
     return f"{names.get(ch, ch)} {idx}"

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import UrbanNavError
 from .estimator.config import EkfConfig, FgoConfig
@@ -20,6 +20,7 @@ from .gnss.config import GnssConfig
 from .gnss.nlos import NlosConfig
 from .integrity import IntegrityConfig
 from .lidar.config import LidarConfig
+from .vertical import BarometerConfig, CarVerticalConfig
 
 
 class ConfigError(UrbanNavError):
@@ -65,11 +66,20 @@ class DivergenceCheck(BaseModel):
 
 
 class RunConfig(BaseModel):
-    """Everything a replay needs besides the data."""
+    """Everything a replay needs besides the data.
+
+    ``platform``: what carries the sensors, the one source of the integrity gate's speed limits
+    and of the vertical model (``car_vertical`` for a car; a UAV's ``barometer`` when the dataset
+    has one); ``auto`` takes the dataset's (UrbanNav drives: car; the simulator: its
+    ``--platform``; unknown: the looser limits of both, no vertical model).
+    """
 
     model_config = ConfigDict(extra="forbid")
     name: str = "custom"
     method: Literal["wls", "ekf", "fgo"] = "fgo"
+    platform: Literal["auto", "car", "uav"] = Field(
+        "auto", description="car, uav, or auto: the dataset's platform"
+    )
     gnss: GnssConfig = GnssConfig()
     nlos: NlosConfig = NlosConfig()
     lidar: LidarConfig = LidarConfig()
@@ -78,6 +88,31 @@ class RunConfig(BaseModel):
     dataset: DatasetOptions = DatasetOptions()
     divergence: DivergenceCheck = DivergenceCheck()
     integrity: IntegrityConfig = IntegrityConfig()
+    car_vertical: CarVerticalConfig = CarVerticalConfig()
+    barometer: BarometerConfig = BarometerConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _integrity_platform_moved(cls, data):
+        """Configs before the top-level key set ``integrity.platform``: it moves up (the same
+        meaning); both set and different is an error."""
+        if not isinstance(data, dict):
+            return data
+        integ = data.get("integrity")
+        if not isinstance(integ, dict) or "platform" not in integ:
+            return data
+        data, integ = dict(data), dict(integ)
+        old = integ.pop("platform")
+        data["integrity"] = integ
+        top = data.get("platform", "auto")
+        if top not in ("auto", old) and old != "auto":
+            raise ValueError(
+                f"integrity.platform {old!r} contradicts platform {top!r}: integrity.platform "
+                "moved to the top-level platform key; remove it"
+            )
+        if top == "auto":
+            data["platform"] = old
+        return data
 
 
 def _preset_dirs() -> list[Path]:

@@ -37,7 +37,10 @@ class NavContext:
     buildings: Path | None = None
     building_ground_height_m: float | None = None
     building_map: Any = None
-    platform: str | None = None
+    platform: str | None = (
+        None  # the dataset's: 'car', 'uav' or None (see vertical.resolve_platform)
+    )
+    barometer: Path | None = None  # barometer file (its readings arrive through push)
     iono_params: np.ndarray | None = None
     atmosphere_free: bool = False
     calibration: Path | None = None

@@ -25,16 +25,12 @@ from .records import Estimate
 
 
 class IntegrityConfig(BaseModel):
-    """Physical bounds an estimate must meet to be published (units in the names)."""
+    """Physical bounds an estimate must meet to be published (units in the names). Which speed
+    limits apply is the run's top-level ``platform`` (``vertical.resolve_platform``); an old
+    config's ``integrity.platform`` is moved there when it loads (``config.RunConfig``)."""
 
     model_config = ConfigDict(extra="forbid")
     enabled: bool = True
-    platform: str = Field(
-        "auto",
-        pattern="^(auto|car|uav)$",
-        description="speed limits to apply; auto: the dataset's platform (UrbanNav drives: car, "
-        "the simulator: uav), else the looser of both",
-    )
     min_height_m: float = Field(-500.0, description="lowest ellipsoidal height of a fix [m]")
     max_height_m: float = Field(10_000.0, description="highest ellipsoidal height of a fix [m]")
     car_max_horizontal_speed_mps: float = Field(70.0, gt=0)
@@ -95,12 +91,10 @@ class IntegrityGate:
     """Checks estimates in time order against :class:`IntegrityConfig` (see the module docstring)."""
 
     def __init__(self, cfg: IntegrityConfig, platform: str | None = None) -> None:
+        """``platform``: the run's resolved platform ('car', 'uav'; None: unknown, the looser
+        limits of both)."""
         self.cfg = cfg
-        kind = (
-            cfg.platform
-            if cfg.platform != "auto"
-            else (platform if platform in ("car", "uav") else None)
-        )
+        kind = platform if platform in ("car", "uav") else None
         if kind is None:  # unknown platform: the looser limits of both
             self.max_h_mps = max(cfg.car_max_horizontal_speed_mps, cfg.uav_max_horizontal_speed_mps)
             self.max_v_mps = max(cfg.car_max_vertical_speed_mps, cfg.uav_max_vertical_speed_mps)

@@ -1,8 +1,8 @@
 """The streaming core: ``Navigator(cfg, context)`` takes one time-ordered message at a time.
 
 ``push(msg)`` accepts a ``GnssEpoch``, a raw LiDAR scan (``lidar.scan_format.LidarScan`` or any
-object with ``week``, ``tow`` and sensor-frame ``points``), a precomputed ``LidarPose`` or a
-``Heading``, the moment it arrives, and returns the estimate published during the call, if
+object with ``week``, ``tow`` and sensor-frame ``points``), a precomputed ``LidarPose``, a
+``Heading`` or a ``Barometer``, the moment it arrives, and returns the estimate published during the call, if
 any; ``estimate()`` and ``covariance()`` give the latest; ``finish()`` ends the stream and
 returns the :class:`~urbannav_gtsam.pipeline.ReplayResult` (the final smoother's trajectory).
 
@@ -12,7 +12,9 @@ Inside, a few named steps, in the spirit of ``KissICP.register_frame``:
    registers each scan as it arrives, a keyframe is made once a second and its walls fitted;
 2. a GNSS epoch waits until the LiDAR streams have arrived up to its time (a scan or pose that
    comes late, stamped before the epoch, is applied, not dropped; ``lidar.stream_wait_s`` bounds
-   the wait) and is stepped at the next push (a scan's own work and an epoch's step are never
+   the wait), and for the barometer readings of its window (``vertical.BarometerFrontEnd``: the
+   readings within ``barometer.window_s`` of the epoch, before and after, fitted by a line and
+   taken at the epoch's time; at most ``barometer.wait_s``), and is stepped at the next push (a scan's own work and an epoch's step are never
    one call); then
 3. the fix monitor (``fix_monitor``) checks the epoch's clean single-point fix (divergence, the
    odometry gate, the heading alignment),
@@ -49,8 +51,9 @@ from .pipeline import (
     make_map_frontend,
     make_nlos_stage,
 )
-from .records import Estimate, GnssEpoch, GpsTime, Heading, LidarPose, PseudorangeSet
+from .records import Barometer, Estimate, GnssEpoch, GpsTime, Heading, LidarPose, PseudorangeSet
 from .sinks import EpochRecord
+from .vertical import BarometerFrontEnd, resolve_platform
 
 log = logging.getLogger("urbannav_gtsam.navigator")
 
@@ -142,7 +145,14 @@ class Navigator:
             + abs(self.lidar.odometry_time_offset_s if self.lidar is not None else 0.0)
             + 0.5,
         )
-        self.gate = IntegrityGate(cfg.integrity, context.platform)  # before publication
+        # the platform (config, else the dataset's): speed limits and the vertical model
+        self.platform = resolve_platform(cfg.platform, context.platform)
+        self.baro = (
+            BarometerFrontEnd(cfg.barometer)
+            if cfg.barometer.enabled and context.barometer is not None and cfg.method == "fgo"
+            else None
+        )
+        self.gate = IntegrityGate(cfg.integrity, self.platform)  # before publication
         self._setup_warnings = calibration_warnings(cfg, context)
         self.result = ReplayResult([], [])
         self._pending: deque[GnssEpoch] = deque()
@@ -170,6 +180,10 @@ class Navigator:
         if isinstance(msg, GnssEpoch):
             t = msg.time
             self._pending.append(msg)
+        elif isinstance(msg, Barometer):
+            t = msg.time
+            if self.baro is not None:
+                self.baro.add(msg)
         elif self.reused_lidar:  # the LiDAR front-end has seen these already
             t = msg.time if hasattr(msg, "time") else GpsTime(int(msg.week), float(msg.tow))
         elif isinstance(msg, LidarPose):
@@ -186,11 +200,12 @@ class Navigator:
                 self.lidar_constraints.add_scan(msg)
         else:
             raise TypeError(
-                f"a message is a GnssEpoch, a LiDAR scan, a LidarPose or a Heading, not {type(msg).__name__}"
+                "a message is a GnssEpoch, a LiDAR scan, a LidarPose, a Heading or a Barometer, "
+                f"not {type(msg).__name__}"
             )
         if self._now is None or t - self._now > 0:
             self._now = t
-        if isinstance(msg, GnssEpoch):
+        if isinstance(msg, (GnssEpoch, Barometer)):
             self._drain(final=False)
         # an epoch a LiDAR message completes is stepped at the next push: the scan's own work
         # (registration, keyframe, walls) and the epoch's step stay in separate calls
@@ -249,6 +264,12 @@ class Navigator:
         if self.loops is not None:
             result.stats["loop_closure"] = self.loops.stats.as_dict()
             result.loop_candidates = list(self.loops.stats.candidates)
+        if self.baro is not None:
+            result.stats["barometer"] = {
+                "readings": self.baro.readings,
+                "epochs_with_reading": self.baro.used,
+                "epochs_without_reading": self.baro.missed,
+            }
         if self.map_frontend is not None:
             result.stats["map_matching"] = self.map_frontend.stats.as_dict()
             result.map_matches = list(self.map_frontend.stats.matches)
@@ -267,6 +288,8 @@ class Navigator:
         return t.add(self.lidar.odometry_time_offset_s) if self.lidar is not None else t
 
     def _ready(self, epoch: GnssEpoch) -> bool:
+        if self.baro is not None and not self.baro.settled(epoch.time, self._now):
+            return False
         if not self._waits_for_lidar:
             return True
         if self._now - epoch.time > self._wait_s:
@@ -371,7 +394,7 @@ class Navigator:
             rec = LidarRecord(odometry=odo)
             rec.position, rec.view = lc.map_match(graph, t, odo)
             rec.loops = lc.loop_closure(graph, t, odo)
-            estimate = est.add(PseudorangeSet.empty(t), rec)
+            estimate = est.add(PseudorangeSet.empty(t), rec, baro=self._baro_at(t))
             result.online.append(estimate)
             added += 1
             t = t.add(step)
@@ -397,8 +420,10 @@ class Navigator:
             if self.nlos is not None:
                 fix_sigma = sigma_enu(np.asarray(fix.covariance), fix.pos_ecef_m)
                 prs = self._map_stage(prs, fix.pos_ecef_m, fix_sigma)
-            new = make_estimator(self.cfg)
-            estimate = new.start(prs, fix, map_applied=self.nlos is not None)
+            new = make_estimator(self.cfg, self.platform, self.baro is not None)
+            estimate = new.start(
+                prs, fix, map_applied=self.nlos is not None, baro=self._baro_at(epoch.time)
+            )
             if new.stateless:  # WLS: published as it is, nothing carried to the next epoch
                 if not self._passes(estimate, new.residuals()):
                     return None, est
@@ -429,9 +454,9 @@ class Navigator:
             if est.takes_lidar and self.lidar_constraints is not None:
                 rec = self.lidar_constraints.epoch(est.graph, epoch.time, rx, prs)
                 self._view = rec.view
-                estimate = est.add(prs, rec)
+                estimate = est.add(prs, rec, baro=self._baro_at(epoch.time))
             else:
-                estimate = est.add(prs)
+                estimate = est.add(prs, baro=self._baro_at(epoch.time))
         if not self._passes(estimate, est.residuals()):
             if self._failed_reason != RESIDUALS:
                 self._finish_estimator(est)  # keep its earlier epochs; the failed one is left out
@@ -444,6 +469,10 @@ class Navigator:
         return estimate, est
 
     # ------------------------------------------------------------------ steps
+    def _baro_at(self, t: GpsTime) -> tuple[float, float] | None:
+        """The barometer's (pressure altitude [m], sigma [m]) at ``t``, or None."""
+        return self.baro.at(t) if self.baro is not None else None
+
     def _learn_from_fix(self, fix) -> None:
         """The online heading alignment learns from clean fixes (whoever holds the estimator)."""
         add_fix = getattr(self.lidar.compass, "add_fix", None) if self.lidar is not None else None
@@ -554,7 +583,7 @@ class Navigator:
             )
             result.stats["final_solve_failures"] = result.stats.get("final_solve_failures", 0) + 1
             traj, labels = graph.online_trajectory(), {}
-        gate = IntegrityGate(self.cfg.integrity, self.context.platform)
+        gate = IntegrityGate(self.cfg.integrity, self.platform)
         for e in traj:
             key = _key(e.time)
             if key in self._failed:

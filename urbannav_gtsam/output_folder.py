@@ -53,6 +53,7 @@ OWN_FILES: dict[str, tuple[str, ...]] = {
         "groundtruth/truth_tum.txt",
         "groundtruth/satellites.csv",
         "compass/heading.csv",
+        "barometer/pressure.csv",
         "buildings/city.geojson",
         "lidar/sensor.json",
         "lidar/scans_*.npz",

@@ -379,6 +379,8 @@ def message_kinds(cfg: RunConfig, navigator) -> set[str]:
             kinds.add("heading")
         if navigator.keyframes is not None:
             kinds.add("scan")
+    if getattr(navigator, "baro", None) is not None:
+        kinds.add("baro")
     return kinds
 
 
@@ -477,7 +479,10 @@ class Replay:
         """What ``nav``'s estimator consumed (its resolved front-ends) and the truth's uses."""
         from .provenance import replay_provenance
 
-        return replay_provenance(self.dataset, self.cfg, nav.lidar, nav.nlos, nav.map_frontend)
+        baro = nav.context.barometer if getattr(nav, "baro", None) is not None else None
+        return replay_provenance(
+            self.dataset, self.cfg, nav.lidar, nav.nlos, nav.map_frontend, barometer=baro
+        )
 
     def _run_once(self, nav, progress: bool, sinks: list[Sink]) -> ReplayResult:
         t0 = time.perf_counter()

@@ -2,8 +2,8 @@
 
 Built from what a replay actually resolved (its front-ends' objects, not the config's ``auto``):
 
-* ``inputs``: ``gnss``, ``heading``, ``odometry``, ``scans``, ``buildings`` (each None when not
-  used, else ``{"kind", "file", "detail"}``) and ``calibration`` (name -> ``{"kind", "value",
+* ``inputs``: ``gnss``, ``heading``, ``odometry``, ``scans``, ``buildings``, ``barometer`` (each
+  None when not used, else ``{"kind", "file", "detail"}``) and ``calibration`` (name -> ``{"kind", "value",
   "unit", "method", "source", "details"}``);
 * ``truth_in_loop``: True when any input is of kind ``derived_from_truth``;
 * ``truth_use``: how the truth file is used besides scoring, none of it by the estimator (the
@@ -105,10 +105,13 @@ def _heading_entry(compass, dataset) -> dict:
     )
 
 
-def replay_provenance(dataset, cfg, lidar=None, nlos=None, map_frontend=None) -> dict:
+def replay_provenance(
+    dataset, cfg, lidar=None, nlos=None, map_frontend=None, barometer=None
+) -> dict:
     """``{"inputs": ..., "truth_in_loop": ..., "truth_use": ...}`` of a replay set up with these
     front-ends (``pipeline.LidarInputs`` or None, ``NlosStage`` or None, the map-matching
-    front-end or None); see the module docstring."""
+    front-end or None, the barometer file the estimator read or None); see the module
+    docstring."""
     kind = _data_kind(dataset)
     obs = getattr(dataset, "obs_paths", None) or getattr(dataset, "path", None)
     inputs: dict[str, Any] = {
@@ -117,8 +120,13 @@ def replay_provenance(dataset, cfg, lidar=None, nlos=None, map_frontend=None) ->
         "odometry": None,
         "scans": None,
         "buildings": None,
+        "barometer": None,
         "calibration": {},
     }
+    if barometer is not None:
+        inputs["barometer"] = _entry(
+            kind, barometer, "pressure altitude: height factor, its bias estimated online"
+        )
     if lidar is not None:
         inputs["heading"] = _heading_entry(lidar.compass, dataset)
         source = getattr(lidar.odometry, "source", None)

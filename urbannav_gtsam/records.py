@@ -227,3 +227,14 @@ class Heading:
     time: GpsTime
     yaw_enu_rad: float
     sigma_rad: float
+
+
+@dataclass
+class Barometer:
+    """One barometer reading: GPS ``time`` and the pressure altitude ``pressure_altitude_m`` [m]
+    (the sensor's altitude from pressure: ellipsoidal height plus an unknown, slowly drifting
+    offset; ``sigma_m`` its stated white-noise 1-sigma [m], NaN when the file states none)."""
+
+    time: GpsTime
+    pressure_altitude_m: float
+    sigma_m: float = float("nan")

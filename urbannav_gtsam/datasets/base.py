@@ -21,7 +21,10 @@ A dataset is a time-ordered stream of records plus the static context a run need
   ``None`` when the dataset does not state it (the calibration pass estimates it).
 * ``building_height_offset_m``: the building file's height datum to the WGS84 ellipsoid [m]
   (absolute heights), with ``building_height_source`` saying where it comes from; 0 by default.
-* ``platform``: 'car', 'uav' or None (unknown): the speed limits of the integrity gate.
+* ``platform``: 'car', 'uav' or None (unknown): the platform the config's ``platform: auto``
+  takes (the integrity gate's speed limits, the vertical models: ``vertical``).
+* ``barometer``: a barometer file (``week,tow,pressure_altitude_m,sigma_m``, see
+  ``datasets.barometer``), or ``None``.
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ class Dataset:
     building_height_offset_m: float = 0.0
     building_height_source: str = "none: the building file's heights are taken as ellipsoidal"
     platform: str | None = None
+    barometer: Path | None = None
     iono_params: np.ndarray | None = None
     atmosphere_free: bool = False
     gnss_epochs: list[GnssEpoch]
@@ -74,7 +78,7 @@ class Dataset:
         return len(self.gnss_epochs)
 
     #: message kinds of :meth:`messages`
-    MESSAGE_KINDS = ("gnss", "pose", "heading", "scan")
+    MESSAGE_KINDS = ("gnss", "pose", "heading", "scan", "baro")
 
     @property
     def context(self):
@@ -97,6 +101,7 @@ class Dataset:
             buildings=self.buildings,
             building_ground_height_m=self.building_ground_height_m,
             platform=self.platform,
+            barometer=getattr(self, "barometer", None),
             iono_params=self.iono_params,
             atmosphere_free=bool(self.atmosphere_free),
             calibration=getattr(self, "calibration", None),
@@ -123,7 +128,8 @@ class Dataset:
 
         ``kinds``: which of 'gnss' (``GnssEpoch``), 'pose' (``LidarPose`` of ``lidar_odometry/``,
         stamped as recorded: the navigator applies ``lidar.odometry_time_offset_s``), 'heading'
-        (``Heading`` of the compass file) and 'scan' (raw scans) to include (default: all the
+        (``Heading`` of the compass file), 'scan' (raw scans) and 'baro' (``Barometer`` of the
+        barometer file) to include (default: all the
         recording has). ``scans``: the scan folder (default ``lidar_scans``); ``scan_source``:
         the reader factory (default ``lidar.scan_files.open_scan_source``)."""
         kinds = set(self.MESSAGE_KINDS if kinds is None else kinds)
@@ -140,6 +146,10 @@ class Dataset:
             streams.append(self._keyed(_pose_messages(Path(self.path))))
         if "heading" in kinds and getattr(self, "compass", None) is not None:
             streams.append(self._keyed(_heading_messages(Path(self.compass))))
+        if "baro" in kinds and getattr(self, "barometer", None) is not None:
+            from urbannav_gtsam.datasets.barometer import read_barometer
+
+            streams.append(self._keyed(read_barometer(Path(self.barometer))))
         folder = scans if scans is not None else self.lidar_scans
         if "scan" in kinds and folder is not None:
             if scan_source is None:

@@ -5,7 +5,8 @@ The GNSS data go through the same RINEX reader as real data. Beyond the RINEX-fo
 dataset carries: per-epoch ``region`` labels in its truth, ``satellite_truth`` (the simulator's
 LOS/NLOS label of every measured satellite, to score the building-map classifier),
 ``building_ground_height_m`` (the ellipsoidal ground the relative building heights stand on),
-the ``lidar_scans`` folder and ``compass`` file, and ``platform`` ("uav" or "car"). The
+the ``lidar_scans`` folder, ``compass`` and ``barometer`` files, and ``platform`` ("uav" or
+"car"). The
 ``buildings`` file is the MAP the estimator may use; the world the sensors saw (``world/``) is
 not exposed. ``origin_ecef_m`` is the scenario origin (the city's ENU anchor), not the first
 truth point.
@@ -139,6 +140,8 @@ class SimulatedDataset(Dataset):
             if (path / "compass" / "heading.csv").is_file()
             else None
         )
+        baro = path / "barometer" / "pressure.csv"
+        self.barometer = baro if baro.is_file() else None  # a UAV's (simulator v5 on)
         self.lidar_odometry = None
         self._satellite_truth: dict | None = None
 

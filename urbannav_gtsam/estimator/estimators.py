@@ -41,13 +41,17 @@ class Estimator(Protocol):
     smoother: bool
     graph: FactorGraphEstimator | None
 
-    def start(self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool) -> Estimate:
+    def start(
+        self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool, baro=None
+    ) -> Estimate:
         """The first epoch, from its single-point ``fix`` (``map_applied``: the building map
-        changed ``prs`` after the fix)."""
+        changed ``prs`` after the fix; ``baro``: (pressure altitude [m], sigma [m]) or None,
+        used by the factor graph only)."""
         ...
 
-    def add(self, prs: PseudorangeSet, lidar=None) -> Estimate:
-        """A later epoch (``lidar``: a ``lidar.constraints.LidarRecord`` or None)."""
+    def add(self, prs: PseudorangeSet, lidar=None, baro=None) -> Estimate:
+        """A later epoch (``lidar``: a ``lidar.constraints.LidarRecord`` or None; ``baro`` as
+        in ``start``)."""
         ...
 
     def predicted_position(self, t: GpsTime) -> np.ndarray:
@@ -74,7 +78,9 @@ class WlsEstimator:
         self._fix: WlsSolution | None = None
         self._estimate: Estimate | None = None
 
-    def start(self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool) -> Estimate:
+    def start(
+        self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool, baro=None
+    ) -> Estimate:
         refit = solve_wls(prs, x0=fix.pos_ecef_m) if map_applied else None
         fix = refit if refit is not None else fix
         self._fix = fix
@@ -88,7 +94,7 @@ class WlsEstimator:
         )
         return self._estimate
 
-    def add(self, prs: PseudorangeSet, lidar=None) -> Estimate:
+    def add(self, prs: PseudorangeSet, lidar=None, baro=None) -> Estimate:
         raise RuntimeError("WLS has no state to add an epoch to: every epoch starts anew")
 
     def predicted_position(self, t: GpsTime) -> np.ndarray:
@@ -113,12 +119,14 @@ class EkfEstimator:
         self.ekf = GnssEkf(cfg)
         self._estimate: Estimate | None = None
 
-    def start(self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool) -> Estimate:
+    def start(
+        self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool, baro=None
+    ) -> Estimate:
         clocks = clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
         self._estimate = self.ekf.step(prs, fix.pos_ecef_m, clocks)
         return self._estimate
 
-    def add(self, prs: PseudorangeSet, lidar=None) -> Estimate:
+    def add(self, prs: PseudorangeSet, lidar=None, baro=None) -> Estimate:
         self._estimate = self.ekf.step(prs)
         return self._estimate
 
@@ -140,18 +148,24 @@ class GraphEstimator:
 
     stateless, takes_lidar, smoother = False, True, True
 
-    def __init__(self, cfg) -> None:
-        self.graph = FactorGraphEstimator(cfg)
+    def __init__(self, cfg, car_vertical=None, barometer=None) -> None:
+        """``cfg``: ``FgoConfig``; ``car_vertical`` / ``barometer``: the vertical models'
+        configs (``vertical``), None when off."""
+        self.graph = FactorGraphEstimator(cfg, car_vertical=car_vertical, barometer=barometer)
 
-    def start(self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool) -> Estimate:
+    def start(
+        self, prs: PseudorangeSet, fix: WlsSolution, map_applied: bool, baro=None
+    ) -> Estimate:
         clocks = clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
-        return self.graph.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
-
-    def add(self, prs: PseudorangeSet, lidar=None) -> Estimate:
-        if lidar is None:
-            return self.graph.add_epoch(prs)
         return self.graph.add_epoch(
-            prs, odometry=lidar.odometry, position=lidar.position, loops=lidar.loops
+            prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance), baro=baro
+        )
+
+    def add(self, prs: PseudorangeSet, lidar=None, baro=None) -> Estimate:
+        if lidar is None:
+            return self.graph.add_epoch(prs, baro=baro)
+        return self.graph.add_epoch(
+            prs, odometry=lidar.odometry, position=lidar.position, loops=lidar.loops, baro=baro
         )
 
     def predicted_position(self, t: GpsTime) -> np.ndarray:
@@ -168,12 +182,19 @@ class GraphEstimator:
         return self.graph.residuals_m()
 
 
-def make_estimator(cfg) -> Estimator:
-    """A fresh estimator for ``cfg.method`` ('wls', 'ekf' or 'fgo'; ``cfg``: a ``RunConfig``)."""
+def make_estimator(cfg, platform: str | None = None, barometer: bool = False) -> Estimator:
+    """A fresh estimator for ``cfg.method`` ('wls', 'ekf' or 'fgo'; ``cfg``: a ``RunConfig``).
+    The factor graph gets the car's vertical model when ``platform`` is 'car' (and
+    ``cfg.car_vertical.enabled``), the barometer factor when ``barometer`` (a barometer feeds
+    the run)."""
     if cfg.method == "wls":
         return WlsEstimator()
     if cfg.method == "ekf":
         return EkfEstimator(cfg.ekf)
     if cfg.method == "fgo":
-        return GraphEstimator(cfg.fgo)
+        return GraphEstimator(
+            cfg.fgo,
+            car_vertical=cfg.car_vertical if platform == "car" else None,
+            barometer=cfg.barometer if barometer else None,
+        )
     raise ValueError(f"unknown method {cfg.method!r} (wls, ekf or fgo)")

@@ -23,7 +23,7 @@ import numpy as np
 
 import factors as F
 
-from ..geodesy import sigma_enu
+from ..geodesy import ecef_to_lla, enu_rotation, sigma_enu
 from ..records import (
     SPEED_OF_LIGHT,
     SYSTEMS,
@@ -32,6 +32,7 @@ from ..records import (
     PseudorangeSet,
     SatelliteLabels,
 )
+from ..vertical import BarometerConfig, CarVerticalConfig
 from .config import FgoConfig
 from .executor import BatchExecutor, BatchJob, BatchResult, make_executor, solve
 
@@ -67,8 +68,21 @@ class FactorGraphEstimator:
     >>> est.estimate().pos_ecef_m                                                        # doctest: +SKIP
     """
 
-    def __init__(self, cfg: FgoConfig | None = None, executor: BatchExecutor | None = None) -> None:
+    def __init__(
+        self,
+        cfg: FgoConfig | None = None,
+        executor: BatchExecutor | None = None,
+        car_vertical: CarVerticalConfig | None = None,
+        barometer: BarometerConfig | None = None,
+    ) -> None:
+        """``car_vertical``: the road vehicle's vertical model (None: off); ``barometer``: the
+        barometer factor's settings, used at the epochs given a reading (None: off)."""
         self.cfg = cfg or FgoConfig()
+        self.car_vertical = (
+            car_vertical if car_vertical is not None and car_vertical.enabled else None
+        )
+        self.barometer = barometer
+        self.barometer_epochs = 0  # epochs with a barometer factor
         self._executor = executor or make_executor(
             self.cfg.batch.executor, self.cfg.batch.ray_address
         )
@@ -105,6 +119,7 @@ class FactorGraphEstimator:
         odometry: tuple[np.ndarray, np.ndarray] | None = None,
         position: tuple[np.ndarray, np.ndarray] | None = None,
         loops: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
+        baro: tuple[float, float] | None = None,
     ) -> Estimate:
         """Add one epoch of corrected pseudoranges (and Doppler); returns its online estimate.
 
@@ -118,6 +133,8 @@ class FactorGraphEstimator:
         solve may reject like a pseudorange.
         ``loops``: loop closures (earlier epoch j, ECEF delta X(k) - X(j) [m], 3x3 covariance
         [m^2]): a ``BetweenFactorPoint3`` each, with ``loop_closure_kernel``.
+        ``baro``: (pressure altitude [m], 1-sigma [m]) at this epoch (with ``barometer`` set):
+        the barometer factor on the height and the barometer bias (``_add_vertical``).
         """
         t_start = time.perf_counter()
         k = len(self._epochs)
@@ -152,6 +169,7 @@ class FactorGraphEstimator:
             )
         else:
             self._predict(prs, ep, new_f, new_v, init_clock_m or {}, odometry)
+        self._add_vertical(ep, new_f, new_v, baro)
         self._add_gnss_factors(prs, ep, new_f, new_v)
         if position is not None:
             mk = self.cfg.map_match_kernel
@@ -306,7 +324,7 @@ class FactorGraphEstimator:
                     merged.insert(key, self._values.atPoint3(key) + dx)
                 elif ch == "v":
                     merged.insert(key, self._values.atPoint3(key))
-                elif ch == "d":
+                elif ch in "dh":  # clock drift, barometer bias
                     merged.insert(key, self._values.atDouble(key))
                 else:
                     system = next(s for s in SYSTEMS if F.B(s, ep.k) == key)
@@ -513,6 +531,51 @@ class FactorGraphEstimator:
             )
             self._robust_idx.append(self.graph.size() + new_f.size() - 1)
 
+    # ------------------------------------------------------------------ the vertical
+    def _add_vertical(self, ep: _Epoch, new_f, new_v, baro: tuple[float, float] | None) -> None:
+        """The vertical models of epoch k (``vertical``): a car's vertical velocity near zero and
+        its random walk between epochs; the barometer: its bias chain (a random-walk state from
+        the first epoch with a reading on) and the height factor at an epoch with a reading."""
+        k = ep.k
+        cv, bc = self.car_vertical, self.barometer
+        if cv is None and (bc is None or (baro is None and not self._key_known(F.H(k - 1)))):
+            return
+        x = np.asarray(new_v.atPoint3(F.X(k)))
+        lat, lon, h = (float(v) for v in ecef_to_lla(x))
+        up = enu_rotation(lat, lon)[2]
+        if cv is not None:
+            hs = cv.horizontal_sigma_mps
+            v = np.asarray(new_v.atPoint3(F.V(k)))
+            speed = float(np.linalg.norm(v - up * float(up @ v)))  # horizontal [m/s]
+            sig_v = float(
+                np.hypot(cv.vertical_velocity_floor_sigma_mps, cv.grade_sigma_m_per_m * speed)
+            )
+            new_f.add(F.vertical_velocity(F.V(k), up, sig_v, hs))
+            if k > 0:
+                dt = ep.t_s - self._epochs[-1].t_s
+                sig = cv.vertical_velocity_walk_mps_per_sqrt_s * np.sqrt(dt)
+                new_f.add(F.vertical_velocity_change(F.V(k - 1), F.V(k), up, sig, hs))
+        if bc is None:
+            return
+        hk = F.H(k)
+        if k > 0 and self._key_known(F.H(k - 1)):
+            b0 = self._values.atDouble(F.H(k - 1))
+            dt = ep.t_s - self._epochs[-1].t_s
+            new_f.add(
+                F.barometer_bias_walk(F.H(k - 1), hk, bc.bias_walk_m_per_sqrt_s * np.sqrt(dt))
+            )
+        else:  # the chain starts: the bias from this reading at the predicted height
+            b0 = float(baro[0]) - h
+            new_f.add(F.prior_scalar(hk, b0, bc.bias_prior_sigma_m))
+        new_v.insert(hk, b0)
+        self._values.insert(hk, b0)
+        if baro is not None and np.isfinite(baro[0]):
+            lin = gtsam.Values()
+            lin.insert(F.X(k), x)
+            lin.insert(hk, b0)
+            new_f.add(F.barometer_height(F.X(k), hk, up, x, h, baro[0], baro[1], lin))
+            self.barometer_epochs += 1
+
     # ------------------------------------------------------------------ iSAM2
     def _new_isam(self, factorization: str) -> gtsam.ISAM2:
         p = gtsam.ISAM2Params()
@@ -532,6 +595,7 @@ class FactorGraphEstimator:
         m.insert(("x", np.full(3, th)))
         m.insert(("v", np.full(3, th)))
         m.insert(("d", np.full(1, th)))
+        m.insert(("h", np.full(1, th)))  # barometer bias [m]
         for s in SYSTEMS:
             m.insert((chr(gtsam.Symbol(F.B(s, 0)).chr()), np.full(1, th / SPEED_OF_LIGHT)))
         return m
@@ -679,6 +743,8 @@ class FactorGraphEstimator:
     def _epoch_keys(self, k: int) -> list[int]:
         keys = [F.X(k), F.V(k), F.D(k)]
         keys += [F.B(s, k) for s in self._bias_systems if self._key_known(F.B(s, k))]
+        if self._key_known(F.H(k)):
+            keys.append(F.H(k))
         return keys
 
     def _key_known(self, key: int) -> bool:

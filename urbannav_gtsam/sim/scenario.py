@@ -16,6 +16,7 @@ Layout of the output folder (every file deterministic in the seed: same seed, sa
     groundtruth/satellites.csv    per epoch and satellite: los / nlos / blocked, measured, excess, error, C/N0
     lidar/sensor.json, scans_*.npz   simulated VLP-16 range images (see urbannav_gtsam.sim.lidar)
     compass/heading.csv           week,tow,heading_deg (from north, clockwise),sigma_deg
+    barometer/pressure.csv        week,tow,pressure_altitude_m,sigma_m (platform uav only)
 
 Everything here is SIMULATED; scenario.json says so and lists what is and is not modelled.
 """
@@ -68,8 +69,9 @@ SCENARIO_FILE = "scenario.json"
 GENERATOR = "urbannav-gtsam simulator"
 #: Bumped when the simulator's output for a given seed changes (invalidates cached scenarios).
 # 2: facade recesses; 3: the return leg passes the canyon entrance again (loop closure);
-# 4: the sensors see a world that differs from the map (map_error "realistic" by default)
-SIM_VERSION = 4
+# 4: the sensors see a world that differs from the map (map_error "realistic" by default);
+# 5: a UAV carries a barometer (barometer/pressure.csv)
+SIM_VERSION = 5
 UNIX_TO_GPS_EPOCH_S = 315964800.0
 LEAP_S = 18.0
 
@@ -90,6 +92,28 @@ class CompassSimSettings(BaseModel):
     bias_walk_deg_per_sqrt_s: float = Field(
         0.05, ge=0, description="bias random walk [deg/sqrt(s)]"
     )
+
+
+class BarometerSimSettings(BaseModel):
+    """A drone's barometer (MS5611 / BMP388 class on a flight controller), platform uav only.
+
+    reading = ellipsoidal height + bias(t) + white noise, at ``rate_hz``. The white noise
+    (``noise_m``, 0.3 m) is the in-flight figure (prop wash and airflow over the port; the sensor
+    alone resolves ~0.1 m). The bias: an offset of the pressure altitude from the ellipsoidal
+    height (the unknown sea-level pressure, 1 hPa ~ 8.3 m, and the geoid; ``bias0_m``, 1-sigma
+    30 m), a weather trend (``drift_mps``, 1-sigma 3 mm/s: 1.3 hPa per hour) and a thermal random
+    walk (``bias_walk_m_per_sqrt_s``, 0.01 m/sqrt(s): ~0.25 m over 10 minutes). Not modelled:
+    the scale error of pressure altitude against geometric height (a few % of the height
+    change with the air temperature off the standard atmosphere), ground effect, dynamic
+    pressure with airspeed."""
+
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = True
+    rate_hz: float = Field(10.0, gt=0, le=100)
+    noise_m: float = Field(0.3, ge=0, description="white noise 1-sigma [m]")
+    bias0_m: float = Field(30.0, ge=0, description="1-sigma of the initial offset [m]")
+    drift_mps: float = Field(0.003, ge=0, description="1-sigma of the linear bias trend [m/s]")
+    bias_walk_m_per_sqrt_s: float = Field(0.01, ge=0, description="bias random walk [m/sqrt(s)]")
 
 
 class SimConfig(BaseModel):
@@ -119,6 +143,9 @@ class SimConfig(BaseModel):
     gnss: GnssSimConfig = Field(default_factory=GnssSimConfig)
     lidar: LidarSimSettings = Field(default_factory=LidarSimSettings)
     compass: CompassSimSettings = Field(default_factory=CompassSimSettings)
+    barometer: BarometerSimSettings = Field(
+        default_factory=BarometerSimSettings, description="platform uav only"
+    )
     map_error: MapErrorSettings = Field(
         default_factory=MapErrorSettings,
         description="how the world the sensors see differs from the map ('none': a perfect map)",
@@ -151,7 +178,7 @@ class SimSummary:
 
 
 def _rngs(seed: int) -> dict[str, np.random.Generator]:
-    names = ("constellation", "gnss", "lidar", "compass", "world")  # spawn keys: add at the end
+    names = ("constellation", "gnss", "lidar", "compass", "world", "barometer")  # add at the end
     return dict(
         zip(
             names,
@@ -295,6 +322,38 @@ def _write_compass(
     cdir = out / "compass"
     cdir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(cdir / "heading.csv", "".join(lines))
+
+
+def _write_barometer(
+    out: Path,
+    fp: FlightPath,
+    start: GpsTime,
+    frame: LocalFrame,
+    cfg: BarometerSimSettings,
+    rng: np.random.Generator,
+) -> None:
+    """``barometer/pressure.csv``: pressure altitude [m] = ellipsoidal height + bias + noise
+    (:class:`BarometerSimSettings`)."""
+    t = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / cfg.rate_hz)
+    pos, _, _ = fp.at(t)
+    h = ecef_to_lla(frame.to_ecef(pos))[:, 2]
+    dt = 1.0 / cfg.rate_hz
+    bias = (
+        rng.normal(0.0, cfg.bias0_m)
+        + rng.normal(0.0, cfg.drift_mps) * t
+        + np.cumsum(rng.normal(0.0, cfg.bias_walk_m_per_sqrt_s * math.sqrt(dt), len(t)))
+    )
+    meas = h + bias + rng.normal(0.0, cfg.noise_m, len(t))
+    lines = [
+        "# SIMULATED barometer: week,tow [GPST s],pressure_altitude_m (ellipsoidal height + "
+        "drifting offset),sigma_m\n"
+    ]
+    for tt, a in zip(t, meas):
+        g = start.add(float(tt))
+        lines.append(f"{g.week},{g.tow:.4f},{a:.3f},{cfg.noise_m:.3f}\n")
+    bdir = out / "barometer"
+    bdir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(bdir / "pressure.csv", "".join(lines))
 
 
 def _geometric_regions(epochs: list[SimEpoch]) -> np.ndarray:
@@ -496,6 +555,8 @@ def _simulate(
     _write_truth(out, fp, tags, t_s, regions, frame, start, cfg.lidar.rate_hz)
     _write_satellites(out, epochs)
     _write_compass(out, fp, start, cfg.compass, rngs["compass"])
+    if not car and cfg.barometer.enabled:
+        _write_barometer(out, fp, start, frame, cfg.barometer, rngs["barometer"])
     timings["gnss_truth_compass"] = time.perf_counter() - t_stage
     t_stage = time.perf_counter()
     n_scans, mean_pts, lidar_regions = 0, 0.0, {}
@@ -554,6 +615,7 @@ def _simulate(
             "C/N0 by elevation, fading and reflection loss",
             "VLP-16 ray casting (level sensor)",
             "compass noise and bias",
+            "barometer (UAV): white noise, offset, weather trend and thermal random walk",
             "a world that differs from the map: footprint shifts and rotations, roof errors, "
             "new and demolished buildings (map_error)",
             "street clutter: buses and cars (GNSS and LiDAR), trees and poles (LiDAR)",
