@@ -65,6 +65,14 @@ def test_world_differs_from_the_map_and_the_replay_reads_only_the_map(tmp_path):
     # the estimator's dataset points at the map, never at the world
     ds = open_dataset(out)
     assert ds.buildings == out / "buildings" / "city.geojson" and ds.platform == "uav"
+    # a UAV carries a barometer: pressure altitude = height + a drifting offset + 0.3 m noise
+    from urbannav_gtsam.datasets.barometer import read_barometer
+
+    baro = list(read_barometer(ds.barometer))
+    assert len(baro) == 601 and abs(baro[0].time - ds.truth.times[0]) < 1e-3  # 10 Hz, 60 s
+    h = ecef_to_lla(ds.truth.pos_ecef_m)[:, 2]
+    off = np.array([b.pressure_altitude_m for b in baro[::10]]) - h
+    assert np.std(np.diff(off)) < 0.6 and abs(np.mean(off)) < 150.0  # noise; offset ~30 m rms
 
 
 #: sha256 (first 16 hex) of a seed-7, 25 s, 2 Hz LiDAR simulation before the world existed
@@ -137,7 +145,7 @@ def test_car_platform_drives_a_road_path(tmp_path, caplog):
     meta = json.loads((out / "scenario.json").read_text())
     assert meta["platform"] == "car"
     ds = open_dataset(out)
-    assert ds.platform == "car"
+    assert ds.platform == "car" and ds.barometer is None  # a car carries no barometer
     enu = LocalFrame(ds.origin_ecef_m).to_enu(ds.truth.pos_ecef_m)
     assert np.allclose(enu[:, 2], 0.2 + 1.9, atol=0.05)  # the sensor head above the road
     # the road is in the scans: returns below the sensor at about its height
