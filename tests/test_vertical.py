@@ -145,3 +145,25 @@ def test_barometer_front_end_fits_the_epoch_window():
     assert value == pytest.approx(50.0, abs=1e-9) and sigma == 0.5
     assert fe.at(t0.add(5.0)) is None and fe.missed == 1  # nothing within the window
     assert BarometerFrontEnd(BarometerConfig()).settled(t0, t0.add(1.3))  # waited enough
+
+
+def test_navigator_takes_barometer_messages_and_the_platform(tmp_path):
+    from urbannav_gtsam.context import NavContext
+    from urbannav_gtsam.navigator import Navigator
+    from urbannav_gtsam.pipeline import message_kinds
+
+    f = tmp_path / "pressure.csv"
+    f.write_text("2100,10.0,55.0,0.3\n")
+    cfg = load_config("gnss_fgo")
+    nav = Navigator(cfg, NavContext(platform="uav", barometer=f))
+    assert nav.platform == "uav" and nav.gate.max_h_mps == 40.0
+    assert "baro" in message_kinds(cfg, nav)
+    assert nav.push(Barometer(GpsTime(2100, 10.0), 55.0, 0.3)) is None
+    assert nav.baro.readings == 1
+    off = Navigator(
+        cfg.model_copy(update={"barometer": BarometerConfig(enabled=False)}),
+        NavContext(barometer=f),
+    )
+    assert off.baro is None and off.platform is None and "baro" not in message_kinds(cfg, off)
+    car = Navigator(cfg.model_copy(update={"platform": "car"}), NavContext(platform="uav"))
+    assert car.platform == "car" and car.gate.max_v_mps == 10.0
