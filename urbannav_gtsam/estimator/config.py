@@ -76,6 +76,69 @@ class BatchConfig(BaseModel):
     )
 
 
+class ConsistencyConfig(BaseModel):
+    """Per-epoch RAIM/FDE of the pseudoranges at the predicted state, before they enter the graph
+    (``urbannav_gtsam.gnss.consistency``), and the online sigma scale from its variance factor."""
+
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = Field(False, description="run the check on every epoch")
+    false_alarm_probability: float = Field(
+        1e-3, gt=0, lt=0.5, description="chi-square test: probability of a false alarm per epoch"
+    )
+    max_exclusions: int = Field(4, ge=0, description="pseudoranges excluded per epoch at most")
+    min_redundancy: int = Field(
+        2, ge=1, description="degrees of freedom that must remain after an exclusion"
+    )
+    min_standardized_residual: float = Field(
+        3.0, gt=0, description="exclude only a pseudorange whose standardised residual exceeds this"
+    )
+    excluded_sigma_scale: float = Field(
+        10.0,
+        ge=1,
+        description="an excluded pseudorange still enters the graph with its sigma times this; "
+        "the final re-solve takes it back at its own sigma (restore_in_final)",
+    )
+    restore_in_final: bool = Field(
+        True, description="the final re-solve sees the excluded pseudoranges at their own sigma"
+    )
+    use_prediction_prior: bool = Field(
+        True,
+        description="test against the predicted position and its (scaled) covariance, not the "
+        "satellites alone",
+    )
+
+
+class OnlineSigmaConfig(BaseModel):
+    """Online sigma: the iSAM2 marginal scaled per ENU axis by the square root of an a-posteriori
+    variance factor so that it covers the online error: the larger of how far the next
+    ``revision_lag_epochs`` epochs revise each online position against what its covariance
+    predicts (``gnss.consistency.RevisionTracker``) and, with ``consistency.enabled``, the
+    consistency check's test statistic over its degrees of freedom, each pooled over a window."""
+
+    model_config = ConfigDict(extra="forbid")
+    scale_by_variance_factor: bool = Field(
+        False, description="scale the online sigma by the variance factors"
+    )
+    window_epochs: int = Field(30, ge=1, description="epochs pooled in the variance factor")
+    revision_lag_epochs: int = Field(
+        20,
+        ge=0,
+        description="also scale by how far this many later epochs move an epoch's online position "
+        "against the covariance's prediction (gnss.consistency.RevisionTracker); 0 = off",
+    )
+    revision_window_epochs: int = Field(
+        60, ge=1, description="epochs pooled in the revision variance factor"
+    )
+    min_scale: float = Field(1.0, gt=0, description="floor of the sigma scale [-]")
+    max_scale: float = Field(10.0, gt=0, description="cap of the sigma scale [-]")
+    extra_scale: float = Field(
+        1.0,
+        gt=0,
+        description="a constant factor on top [-]: time-correlated errors (NLOS, multipath) the "
+        "per-epoch variance factor does not see",
+    )
+
+
 class FgoConfig(BaseModel):
     """Factor-graph estimator: process noise, priors, kernels, iSAM2 and the batch re-solve."""
 
@@ -113,6 +176,8 @@ class FgoConfig(BaseModel):
     )
     isam2: Isam2Config = Isam2Config()
     batch: BatchConfig = BatchConfig()
+    consistency: ConsistencyConfig = ConsistencyConfig()
+    online_sigma: OnlineSigmaConfig = OnlineSigmaConfig()
     output: Literal["smoothed", "online"] = Field(
         "smoothed",
         description="trajectory written and scored: the final smoothed graph, or each epoch as it was known then",

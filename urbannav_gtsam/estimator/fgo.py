@@ -23,7 +23,8 @@ import numpy as np
 
 import factors as F
 
-from ..geodesy import sigma_enu
+from ..geodesy import ecef_to_lla, enu_rotation, sigma_enu
+from ..gnss.consistency import RevisionTracker, VarianceFactorTracker, check_pseudoranges
 from ..records import (
     SPEED_OF_LIGHT,
     SYSTEMS,
@@ -57,6 +58,9 @@ class _Epoch:
     weights: np.ndarray | None = None  # per satellite: robust / GNC inlier weight in [0, 1]
     clock_jump: bool = False  # a receiver clock step was detected at this epoch
     online: Estimate | None = None
+    pred_cov: np.ndarray | None = None  # 3x3 ECEF covariance of the predicted position [m^2]
+    excluded: np.ndarray | None = None  # per pseudorange: excluded by the consistency check
+    online_cov: np.ndarray | None = None  # 3x3 ECEF iSAM2 covariance when published [m^2]
 
 
 class FactorGraphEstimator:
@@ -90,6 +94,15 @@ class FactorGraphEstimator:
         self.map_matches = 0  # position factors from map matching
         self.loop_closures = 0  # loop-closure factors
         self.isam2_vs_batch_m: np.ndarray | None = None  # per epoch, set by finish()
+        # Consistency check (gnss.consistency): factor index -> the pseudorange factor at its own
+        # sigma, for those entered down-weighted; the online sigma scale; the last online
+        # position / velocity covariances [m^2, m^2/s^2] (scaled) that predict the next epoch's.
+        self._held: dict[int, gtsam.NonlinearFactor] = {}
+        os_cfg = self.cfg.online_sigma
+        self._vf = VarianceFactorTracker(os_cfg.window_epochs, os_cfg.min_scale, os_cfg.max_scale)
+        self._revision = RevisionTracker(os_cfg.revision_window_epochs)
+        self._last_cov: tuple[np.ndarray, np.ndarray] | None = None
+        self.excluded_pseudoranges = 0
 
     # ------------------------------------------------------------------ public API
     @property
@@ -152,6 +165,7 @@ class FactorGraphEstimator:
             )
         else:
             self._predict(prs, ep, new_f, new_v, init_clock_m or {}, odometry)
+            ep.pred_cov = self._predicted_cov(ep, odometry)
         self._add_gnss_factors(prs, ep, new_f, new_v)
         if position is not None:
             mk = self.cfg.map_match_kernel
@@ -180,7 +194,11 @@ class FactorGraphEstimator:
         k = self.num_epochs - 1 if k is None else k
         if k < self.num_epochs - 1:
             self._refresh_values()
-        return self._estimate_from(self._values, k)
+        est = self._estimate_from(self._values, k)
+        online = self._epochs[k].online
+        if k == self.num_epochs - 1 and online is not None:
+            est.sigma_enu_m = np.array(online.sigma_enu_m, float)  # the online sigma, not NaN
+        return est
 
     def positions(self, ks: list[int]) -> np.ndarray:
         """(M, 3) current (smoothed-so-far) ECEF positions [m] of epochs ``ks`` (one iSAM2 estimate)."""
@@ -341,6 +359,8 @@ class FactorGraphEstimator:
         if self._pending is not None:
             self._collect(wait=True)
         if self.cfg.batch.final and self.num_epochs > 0:
+            if self.cfg.consistency.restore_in_final:
+                self._restore_held()
             self.converge()
             isam_values = self._isam.calculateEstimate()
             self._pending = self.batch_resolve(self.cfg.batch.final_solver or self.cfg.batch.solver)
@@ -467,20 +487,22 @@ class FactorGraphEstimator:
         pk, dk = cfg.pseudorange_kernel, cfg.doppler_kernel
         base = self.graph.size() + new_f.size()
         tag = prs.clock_tag_offset_s
+        excluded = self._check_consistency(prs, ep, new_v)
         for i in range(len(prs)):
             s = str(prs.system[i])
-            new_f.add(
-                F.pseudorange(
-                    F.X(ep.k),
-                    F.B(s, ep.k),
-                    prs.pseudorange_m[i],
-                    prs.sat_pos_ecef_m[i],
-                    prs.sat_clock_s[i] - tag,
-                    prs.sigma_m[i],
-                    pk.kind,
-                    pk.k,
-                )
+            args = (
+                F.X(ep.k),
+                F.B(s, ep.k),
+                prs.pseudorange_m[i],
+                prs.sat_pos_ecef_m[i],
+                prs.sat_clock_s[i] - tag,
             )
+            if excluded[i]:  # enters down-weighted; the final re-solve may take it back
+                scale = cfg.consistency.excluded_sigma_scale
+                self._held[base + i] = F.pseudorange(*args, prs.sigma_m[i], pk.kind, pk.k)
+                new_f.add(F.pseudorange(*args, prs.sigma_m[i] * scale, pk.kind, pk.k))
+            else:
+                new_f.add(F.pseudorange(*args, prs.sigma_m[i], pk.kind, pk.k))
         ep.pr_factor_idx = [base + i for i in range(len(prs))]
         self._robust_idx.extend(ep.pr_factor_idx)
         if ep.k == 0 or ep.clock_jump:  # Doppler reads the drift from the bias change
@@ -512,6 +534,92 @@ class FactorGraphEstimator:
                 )
             )
             self._robust_idx.append(self.graph.size() + new_f.size() - 1)
+
+    # ------------------------------------------------------------------ consistency
+    def _predicted_cov(self, ep: _Epoch, odometry) -> np.ndarray | None:
+        """3x3 ECEF covariance [m^2] of the predicted position of epoch ``ep``: the previous
+        online position covariance (scaled), plus its velocity covariance times dt^2 and the
+        white-acceleration growth q dt^3 / 3 (constant velocity), or plus the odometry's."""
+        if self._last_cov is None:
+            return None
+        p_x, p_v = self._last_cov
+        dt = ep.t_s - self._epochs[-1].t_s
+        if odometry is not None:
+            return p_x + np.asarray(odometry[1], float)
+        return p_x + p_v * dt**2 + np.eye(3) * self.cfg.accel_psd_m2s3 * dt**3 / 3.0
+
+    def _check_consistency(self, prs: PseudorangeSet, ep: _Epoch, new_v) -> np.ndarray:
+        """Per pseudorange, True if the RAIM/FDE check at the predicted state excludes it (all
+        False when the check is off); feeds the online sigma's variance factor."""
+        cc = self.cfg.consistency
+        n = len(prs)
+        if not cc.enabled or n == 0:
+            return np.zeros(n, bool)
+        x_pred = np.asarray(new_v.atPoint3(F.X(ep.k)))
+        res = check_pseudoranges(
+            prs.pseudorange_m,
+            prs.sat_pos_ecef_m,
+            np.asarray(prs.sat_clock_s) - prs.clock_tag_offset_s,
+            prs.sigma_m,
+            prs.system,
+            x_pred,
+            ep.pred_cov if cc.use_prediction_prior else None,
+            cc.false_alarm_probability,
+            cc.max_exclusions,
+            cc.min_redundancy,
+            cc.min_standardized_residual,
+        )
+        self._vf.add(res.test_statistic, res.dof)
+        if res.n_excluded:
+            self.excluded_pseudoranges += res.n_excluded
+            log.debug(
+                "epoch %d: %d pseudorange(s) excluded (%s)",
+                ep.k,
+                res.n_excluded,
+                ", ".join(map(str, np.asarray(prs.sat_id)[res.excluded])),
+            )
+        ep.excluded = res.excluded
+        return res.excluded
+
+    def _restore_held(self) -> None:
+        """Put the excluded pseudoranges back at their own sigma (before the final re-solve)."""
+        for i, f in self._held.items():
+            self.graph.replace(i, f)
+        self._held.clear()
+
+    def sigma_scale(self) -> np.ndarray:
+        """Per ENU axis, the factor [-] on the iSAM2 sigmas of the online estimate: the square
+        root of the larger of the consistency check's variance factor and the axis's revision
+        variance factor, clipped to [min_scale, max_scale], times extra_scale (all 1 unless
+        ``online_sigma.scale_by_variance_factor``)."""
+        os_cfg = self.cfg.online_sigma
+        if not os_cfg.scale_by_variance_factor:
+            return np.ones(3)
+        vf = np.full(3, self._vf.variance_factor)
+        if os_cfg.revision_lag_epochs > 0:
+            vf = np.fmax(vf, self._revision.variance_factors)
+        scale = np.where(np.isfinite(vf), np.sqrt(np.where(np.isfinite(vf), vf, 1.0)), 1.0)
+        return np.clip(scale, os_cfg.min_scale, os_cfg.max_scale) * os_cfg.extra_scale
+
+    def _track_revision(self, k: int) -> None:
+        """Feed the revision tracker with epoch k - lag: its online position against the iSAM2
+        estimate now, and its covariance then against now."""
+        lag = self.cfg.online_sigma.revision_lag_epochs
+        if lag <= 0 or not self.cfg.online_sigma.scale_by_variance_factor or k - lag < 0:
+            return
+        ep = self._epochs[k - lag]
+        if ep.online is None or ep.online_cov is None:
+            return
+        key = F.X(ep.k)
+        with contextlib.suppress(RuntimeError):
+            now = np.asarray(self._isam.calculateEstimatePoint3(key))
+            cov_now = np.asarray(self._isam.marginalCovariance(key))
+            r = _enu_rotation_at(now)
+            self._revision.add(
+                r @ (np.asarray(ep.online.pos_ecef_m) - now),
+                np.diag(r @ ep.online_cov @ r.T),
+                np.diag(r @ cov_now @ r.T),
+            )
 
     # ------------------------------------------------------------------ iSAM2
     def _new_isam(self, factorization: str) -> gtsam.ISAM2:
@@ -700,8 +808,20 @@ class FactorGraphEstimator:
 
     def _current_estimate(self, k: int, n_sats: int) -> Estimate:
         est = self._estimate_from(self._values, k)
+        self._track_revision(k)
+        scale = self.sigma_scale()
         with contextlib.suppress(RuntimeError):
-            est.sigma_enu_m = sigma_enu(self.covariance(k), est.pos_ecef_m)
+            cov0 = self.covariance(k)
+            self._epochs[k].online_cov = cov0
+            # Scaled along ENU: S R P R' S in ENU, back to ECEF (the prediction of the next epoch).
+            r = _enu_rotation_at(est.pos_ecef_m)
+            cov = r.T @ (scale[:, None] * (r @ cov0 @ r.T) * scale[None, :]) @ r
+            est.sigma_enu_m = sigma_enu(cov, est.pos_ecef_m)
+            if self.cfg.consistency.enabled:
+                cov_v = (
+                    np.asarray(self._isam.marginalCovariance(F.V(k))) * float(np.max(scale)) ** 2
+                )
+                self._last_cov = (cov, cov_v)
         est.n_sats = n_sats
         return est
 
@@ -719,6 +839,12 @@ class FactorGraphEstimator:
             clock_bias_m=clocks,
             n_sats=len(ep.sat_id),
         )
+
+
+def _enu_rotation_at(pos_ecef_m: np.ndarray) -> np.ndarray:
+    """3x3 rotation ECEF -> local ENU at an ECEF position [m]."""
+    lat, lon, _ = ecef_to_lla(np.asarray(pos_ecef_m, float))
+    return enu_rotation(float(lat), float(lon))
 
 
 __all__ = ["FactorGraphEstimator", "solve"]
