@@ -129,6 +129,12 @@ class OnlineSigmaConfig(BaseModel):
     revision_window_epochs: int = Field(
         60, ge=1, description="epochs pooled in the revision variance factor"
     )
+    revision_every_epochs: int = Field(
+        1,
+        ge=1,
+        description="take a revision every N epochs (its iSAM2 marginal of an older epoch costs "
+        "about one update; TST: every 5 epochs left 22 % beyond 3 sigma against 14 % every epoch)",
+    )
     min_scale: float = Field(1.0, gt=0, description="floor of the sigma scale [-]")
     max_scale: float = Field(10.0, gt=0, description="cap of the sigma scale [-]")
     extra_scale: float = Field(

@@ -604,8 +604,11 @@ class FactorGraphEstimator:
     def _track_revision(self, k: int) -> None:
         """Feed the revision tracker with epoch k - lag: its online position against the iSAM2
         estimate now, and its covariance then against now."""
-        lag = self.cfg.online_sigma.revision_lag_epochs
-        if lag <= 0 or not self.cfg.online_sigma.scale_by_variance_factor or k - lag < 0:
+        os_cfg = self.cfg.online_sigma
+        lag = os_cfg.revision_lag_epochs
+        if lag <= 0 or not os_cfg.scale_by_variance_factor or k - lag < 0:
+            return
+        if (k - lag) % os_cfg.revision_every_epochs:
             return
         ep = self._epochs[k - lag]
         if ep.online is None or ep.online_cov is None:
