@@ -24,8 +24,8 @@ fgo:
     gnc_loss: tls
     gnc_inlier_probability: 0.99
     final: true
-  online_sigma:              # online sigma x sqrt(variance factor) per ENU axis: how far the
-    scale_by_variance_factor: true   # next 20 epochs revise each online position vs its covariance
+  online_sigma:              # online sigma x sqrt(variance factor) per ENU axis: how far the next
+    scale_by_variance_factor: true   # 20 (and 5) epochs revise each online position vs its covariance
     revision_lag_epochs: 20
     revision_window_epochs: 60
   output: smoothed

@@ -129,6 +129,15 @@ class OnlineSigmaConfig(BaseModel):
     revision_window_epochs: int = Field(
         60, ge=1, description="epochs pooled in the revision variance factor"
     )
+    revision_short_lag_epochs: int = Field(
+        5,
+        ge=0,
+        description="a second, faster revision factor at this lag (the larger of the two per "
+        "axis is used): reacts sooner when the error grows; 0 = off",
+    )
+    revision_short_window_epochs: int = Field(
+        20, ge=1, description="epochs pooled in the short-lag revision variance factor"
+    )
     revision_every_epochs: int = Field(
         1,
         ge=1,

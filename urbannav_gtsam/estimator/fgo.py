@@ -100,7 +100,15 @@ class FactorGraphEstimator:
         self._held: dict[int, gtsam.NonlinearFactor] = {}
         os_cfg = self.cfg.online_sigma
         self._vf = VarianceFactorTracker(os_cfg.window_epochs, os_cfg.min_scale, os_cfg.max_scale)
-        self._revision = RevisionTracker(os_cfg.revision_window_epochs)
+        # (lag [epochs], tracker): the revision variance factors, the larger per axis is used
+        self._revisions = [
+            (lag, RevisionTracker(window))
+            for lag, window in (
+                (os_cfg.revision_lag_epochs, os_cfg.revision_window_epochs),
+                (os_cfg.revision_short_lag_epochs, os_cfg.revision_short_window_epochs),
+            )
+            if lag > 0
+        ]
         self._last_cov: tuple[np.ndarray, np.ndarray] | None = None
         self.excluded_pseudoranges = 0
 
@@ -596,33 +604,34 @@ class FactorGraphEstimator:
         if not os_cfg.scale_by_variance_factor:
             return np.ones(3)
         vf = np.full(3, self._vf.variance_factor)
-        if os_cfg.revision_lag_epochs > 0:
-            vf = np.fmax(vf, self._revision.variance_factors)
+        for _, tracker in self._revisions:
+            vf = np.fmax(vf, tracker.variance_factors)
         scale = np.where(np.isfinite(vf), np.sqrt(np.where(np.isfinite(vf), vf, 1.0)), 1.0)
         return np.clip(scale, os_cfg.min_scale, os_cfg.max_scale) * os_cfg.extra_scale
 
     def _track_revision(self, k: int) -> None:
-        """Feed the revision tracker with epoch k - lag: its online position against the iSAM2
-        estimate now, and its covariance then against now."""
+        """Feed each revision tracker with epoch k - lag: its online position against the iSAM2
+        estimate now, and its covariance then against now (per ENU axis)."""
         os_cfg = self.cfg.online_sigma
-        lag = os_cfg.revision_lag_epochs
-        if lag <= 0 or not os_cfg.scale_by_variance_factor or k - lag < 0:
+        if not os_cfg.scale_by_variance_factor:
             return
-        if (k - lag) % os_cfg.revision_every_epochs:
-            return
-        ep = self._epochs[k - lag]
-        if ep.online is None or ep.online_cov is None:
-            return
-        key = F.X(ep.k)
-        with contextlib.suppress(RuntimeError):
-            now = np.asarray(self._isam.calculateEstimatePoint3(key))
-            cov_now = np.asarray(self._isam.marginalCovariance(key))
-            r = _enu_rotation_at(now)
-            self._revision.add(
-                r @ (np.asarray(ep.online.pos_ecef_m) - now),
-                np.diag(r @ ep.online_cov @ r.T),
-                np.diag(r @ cov_now @ r.T),
-            )
+        for lag, tracker in self._revisions:
+            j = k - lag
+            if j < 0 or j % os_cfg.revision_every_epochs:
+                continue
+            ep = self._epochs[j]
+            if ep.online is None or ep.online_cov is None:
+                continue
+            key = F.X(j)
+            with contextlib.suppress(RuntimeError):
+                now = np.asarray(self._isam.calculateEstimatePoint3(key))
+                cov_now = np.asarray(self._isam.marginalCovariance(key))
+                r = _enu_rotation_at(now)
+                tracker.add(
+                    r @ (np.asarray(ep.online.pos_ecef_m) - now),
+                    np.diag(r @ ep.online_cov @ r.T),
+                    np.diag(r @ cov_now @ r.T),
+                )
 
     # ------------------------------------------------------------------ iSAM2
     def _new_isam(self, factorization: str) -> gtsam.ISAM2:
