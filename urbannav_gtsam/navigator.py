@@ -423,9 +423,7 @@ class Navigator:
                     result.stats.get("epochs_below_4_satellites", 0) + 1
                 )
             if self.nlos is not None:
-                prs = self._map_stage(
-                    prs, rx, result.online[-1].sigma_enu_m if result.online else None
-                )
+                prs = self._map_stage(prs, rx, self._map_sigma(est))
             if est.takes_lidar and self.lidar_constraints is not None:
                 rec = self.lidar_constraints.epoch(est.graph, epoch.time, rx, prs)
                 self._view = rec.view
@@ -515,6 +513,18 @@ class Navigator:
         self.result.failures.append(Failure(t, reason, detail))
         self.result.skipped.append((str(t), reason))
         log.warning("epoch %s not published: %s (%s)", t, reason, detail)
+
+    def _map_sigma(self, est: Estimator) -> np.ndarray | None:
+        """ENU 1-sigma [m] the building map samples the last estimate within: the graph's own
+        (model) sigma, not the online sigma scaled to cover the error (fgo.online_sigma) - the
+        map stage's sample_sigma was tuned on it, and on TST the scaled one moved the smoothed
+        gnss_fgo_nlos result from 3.35 to 3.47 m."""
+        graph = getattr(est, "graph", None)
+        if graph is not None and graph.num_epochs:
+            model = graph.model_sigma_enu()
+            if model is not None:
+                return model
+        return self.result.online[-1].sigma_enu_m if self.result.online else None
 
     def _map_stage(
         self, prs: PseudorangeSet, rx_ecef_m: np.ndarray, sigma_enu_m: np.ndarray | None

@@ -595,6 +595,15 @@ class FactorGraphEstimator:
             self.graph.replace(i, f)
         self._held.clear()
 
+    def model_sigma_enu(self, k: int | None = None) -> np.ndarray | None:
+        """ENU 1-sigma [m] of epoch k's online position from the iSAM2 covariance alone, before
+        the online sigma scale (default: the latest; None if not known)."""
+        k = self.num_epochs - 1 if k is None else k
+        ep = self._epochs[k]
+        if ep.online_cov is None or ep.online is None:
+            return None
+        return sigma_enu(ep.online_cov, ep.online.pos_ecef_m)
+
     def sigma_scale(self) -> np.ndarray:
         """Per ENU axis, the factor [-] on the iSAM2 sigmas of the online estimate: the square
         root of the larger of the consistency check's variance factor and the axis's revision
