@@ -152,7 +152,8 @@ def _run(cfg, epochs):
             est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
             continue
         last = est.estimate()
-        assert np.all(np.isfinite(last.sigma_enu_m))  # the front-ends' estimate has a sigma
+        assert np.all(np.isfinite(est.online_sigma_enu()))  # the online sigma, for front-ends
+        assert np.all(np.isfinite(est.model_sigma_enu()))
         prs = fe.measurements(ep, last.pos_ecef_m + last.vel_ecef_mps * (ep.time - last.time))
         est.add_epoch(prs)
     return est

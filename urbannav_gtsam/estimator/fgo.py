@@ -202,11 +202,7 @@ class FactorGraphEstimator:
         k = self.num_epochs - 1 if k is None else k
         if k < self.num_epochs - 1:
             self._refresh_values()
-        est = self._estimate_from(self._values, k)
-        online = self._epochs[k].online
-        if k == self.num_epochs - 1 and online is not None:
-            est.sigma_enu_m = np.array(online.sigma_enu_m, float)  # the online sigma, not NaN
-        return est
+        return self._estimate_from(self._values, k)
 
     def positions(self, ks: list[int]) -> np.ndarray:
         """(M, 3) current (smoothed-so-far) ECEF positions [m] of epochs ``ks`` (one iSAM2 estimate)."""
@@ -594,6 +590,15 @@ class FactorGraphEstimator:
         for i, f in self._held.items():
             self.graph.replace(i, f)
         self._held.clear()
+
+    def online_sigma_enu(self, k: int | None = None) -> np.ndarray | None:
+        """ENU 1-sigma [m] of epoch k's online estimate as published (scaled by
+        ``online_sigma``; default: the latest; None before it is known). ``estimate()`` keeps
+        NaN sigmas: the LiDAR map matching searches ``search_sigma_max_m`` then, and was tuned
+        so (a finite sigma there moved the default scenario's ``full`` from 0.47 to 1.40 m)."""
+        k = self.num_epochs - 1 if k is None else k
+        online = self._epochs[k].online if 0 <= k < self.num_epochs else None
+        return None if online is None else np.array(online.sigma_enu_m, float)
 
     def model_sigma_enu(self, k: int | None = None) -> np.ndarray | None:
         """ENU 1-sigma [m] of epoch k's online position from the iSAM2 covariance alone, before
