@@ -202,3 +202,20 @@ def test_online_sigma_scale_stays_near_one_on_consistent_data(open_sky):
     base = plain.online_trajectory()[-1].sigma_enu_m
     assert np.all(on >= base * 0.99)
     assert np.all(on <= base * 2.0)
+
+
+def test_a_collapsed_final_gnc_solve_is_redone_by_lm(open_sky, caplog):
+    """GNC-TLS may reject every range over a stretch (at a lower cost than keeping them): an
+    epoch of >= 8 ranges left with < 4 inliers counts as collapsed, and more than
+    ``gnc_max_collapsed_epochs`` of them send the final solve to LM."""
+    scen = open_sky[0]
+    base = _cfg()
+    cfg = base.model_copy(update={"batch": base.batch.model_copy(update={"final_solver": "gnc"})})
+    est = _run(cfg, scen.epochs)
+    n_pr = est.graph.size()
+    assert est.collapsed_epochs(np.ones(n_pr)) == []
+    everyone_out = est.collapsed_epochs(np.zeros(n_pr))
+    assert everyone_out == [ep.k for ep in est._epochs if len(ep.pr_factor_idx) >= 8]
+    assert len(everyone_out) > cfg.batch.gnc_max_collapsed_epochs
+    est.finish()  # the open sky: GNC keeps its ranges, no fallback
+    assert est.gnc_fallbacks == 0 and est.batch_results[-1].weights is not None

@@ -49,6 +49,19 @@ class BatchConfig(BaseModel):
     gnc_inlier_probability: float = Field(
         0.99, gt=0, lt=1, description="chi2 probability of the GNC inlier threshold"
     )
+    gnc_min_inliers: int = Field(
+        4,
+        ge=0,
+        description="an epoch of at least twice this many pseudoranges where GNC keeps fewer "
+        "inliers has lost its GNSS fix to the solver (a position needs 4 ranges)",
+    )
+    gnc_max_collapsed_epochs: int = Field(
+        3,
+        ge=0,
+        description="more such epochs in a final GNC solve than this: it collapsed (it traded "
+        "the ranges for a bent track), and the final solve is redone by LM with the robust "
+        "kernels",
+    )
     max_iterations: int = Field(100, ge=1)
     relative_error_tol: float = Field(
         1e-5, gt=0, description="LM stops when the cost falls by less than this fraction"

@@ -108,6 +108,7 @@ class FactorGraphEstimator:
         self.map_matches = 0  # position factors from map matching
         self.loop_closures = 0  # loop-closure factors
         self.isam2_vs_batch_m: np.ndarray | None = None  # per epoch, set by finish()
+        self.gnc_fallbacks = 0  # final GNC solves that collapsed and were redone by LM
         # Consistency check (gnss.consistency): factor index -> the pseudorange factor at its own
         # sigma, for those entered down-weighted; the online sigma scale; the last online
         # position / velocity covariances [m^2, m^2/s^2] (scaled) that predict the next epoch's.
@@ -385,7 +386,10 @@ class FactorGraphEstimator:
                 self._restore_held()
             self.converge()
             isam_values = self._isam.calculateEstimate()
-            self._pending = self.batch_resolve(self.cfg.batch.final_solver or self.cfg.batch.solver)
+            solver = self.cfg.batch.final_solver or self.cfg.batch.solver
+            self._pending = self.batch_resolve(solver)
+            if solver == "gnc":
+                self._final_gnc_or_lm()
             self._collect(wait=True)
             if self.batch_results:
                 final = self.batch_results[-1].values
@@ -396,6 +400,44 @@ class FactorGraphEstimator:
                     ]
                 )
         self._executor.shutdown()
+
+    def collapsed_epochs(self, weights: np.ndarray) -> list[int]:
+        """Epochs of at least ``2 * gnc_min_inliers`` pseudoranges to which the GNC ``weights``
+        (one per factor of the graph) leave fewer than ``gnc_min_inliers`` inliers."""
+        m = self.cfg.batch.gnc_min_inliers
+        out = []
+        for ep in self._epochs:
+            idx = [i for i in ep.pr_factor_idx if i < weights.shape[0]]
+            if len(idx) >= 2 * m and int(np.sum(weights[idx] >= 0.5)) < m:
+                out.append(ep.k)
+        return out
+
+    def _final_gnc_or_lm(self) -> None:
+        """Check the pending final GNC solve for collapse (``collapsed_epochs``: TLS prefers
+        bending the track and rejecting every range over a stretch to keeping them, at a lower
+        cost, so no cost comparison can catch it); if it collapsed, redo the final solve by LM on
+        the graph with its robust kernels (logged, counted in ``gnc_fallbacks``)."""
+        try:
+            result = self._pending.result()
+        except RuntimeError:
+            return  # _collect reports it
+        if result.weights is None:
+            return
+        bad = self.collapsed_epochs(result.weights)
+        log.info("final GNC solve: %d epoch(s) left with too few inliers", len(bad))
+        if len(bad) <= self.cfg.batch.gnc_max_collapsed_epochs:
+            return
+        log.warning(
+            "final GNC solve left %d epoch(s) with fewer than %d inlier pseudoranges (first at "
+            "epoch %d, %s): it collapsed; the final solve is LM with the robust kernels instead",
+            len(bad),
+            self.cfg.batch.gnc_min_inliers,
+            bad[0],
+            self._epochs[bad[0]].time,
+        )
+        self.gnc_fallbacks += 1
+        self.recoveries.append(f"final GNC collapsed on {len(bad)} epochs: LM instead")
+        self._pending = self.batch_resolve("lm")
 
     # ------------------------------------------------------------------ building the graph
     def _init_first(self, prs, ep, pos, clock_m, pos_cov, new_f, new_v) -> None:
