@@ -21,7 +21,7 @@ prediction *and* the other satellites: an NLOS outlier, not the receiver's own m
 The a-posteriori variance factor ``T / dof`` of what is kept says how well the sigma model
 describes the epoch; :class:`VarianceFactorTracker` turns it into an online sigma scale.
 
-numpy only; knows nothing of GTSAM or datasets.
+numpy only; knows nothing of GTSAM or datasets (the constants are the package's own).
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ from statistics import NormalDist
 
 import numpy as np
 
-SPEED_OF_LIGHT = 299_792_458.0  # [m/s]
-OMEGA_E = 7.2921151467e-5  # [rad/s]
+from ..records import SPEED_OF_LIGHT
+from .wls import OMEGA_E
 
 
 def chi2_quantile(p: float, dof: int) -> float:
