@@ -34,6 +34,7 @@ import numpy as np
 from urbannav_gtsam.config import load_config
 from urbannav_gtsam.datasets import open_dataset
 from urbannav_gtsam.datasets.synthetic import SyntheticDataset, make_open_sky_scenario
+from urbannav_gtsam.metrics import latency_stats
 from urbannav_gtsam.pipeline import Replay
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,16 +55,11 @@ def _run(dataset, cfg) -> dict:
     t0 = time.perf_counter()
     result = Replay(dataset, cfg).run()
     wall = time.perf_counter() - t0
-    t = np.asarray(result.epoch_times_s, float) * 1e3
     span = float(dataset.span_s)
     return {
-        "epochs": len(t),
-        "p50": float(np.percentile(t, 50)),
-        "p99": float(np.percentile(t, 99)),
-        "max": float(t.max()),
-        "mean": float(t.mean()),
+        **latency_stats(result.epoch_times_s),
         "wall_s": wall,
-        "online_s": float(t.sum() / 1e3),
+        "online_s": float(np.sum(result.epoch_times_s)),
         "span_s": span,
         "interval_s": _interval_s(dataset),
     }
