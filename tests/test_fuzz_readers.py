@@ -127,7 +127,7 @@ def test_fuzz_ros1_bags(worker, case_dir) -> None:
     _fuzz("scan_bag", seeds_for("scan_bag", None), 100)(worker, case_dir)
 
 
-@pytest.mark.parametrize("reader", ["orientation", "calibration", "metrics"])
+@pytest.mark.parametrize("reader", ["orientation", "calibration", "barometer", "metrics"])
 def test_fuzz_issue16_readers(worker, case_dir, reader: str) -> None:
     """Orientation files (zero quaternions), calibration/extrinsic.yaml and metrics.json for
     `urbannav evaluate`: the documented error naming the file, or a sane result."""

@@ -34,6 +34,7 @@ READERS = (
     "scan_bag",
     "orientation",
     "calibration",
+    "barometer",
     "metrics",
 )
 

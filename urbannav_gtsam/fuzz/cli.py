@@ -4,7 +4,7 @@ Usage::
 
     python -m urbannav_gtsam.fuzz [--cases 10000] [--reader all|rinex|truth|buildings|config|
                                    odometry|scan_pcd|scan_ply|scan_bin|scan_bag|orientation|
-                                   calibration|metrics] (or a comma-separated list)
+                                   calibration|barometer|metrics] (or a comma-separated list)
                                   [--seed 0] [--timeout 10] [--out /tmp/fuzz_crashes]
                                   [--data-dir ../shared/data] [--time-budget S] [--progress]
 
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m urbannav_gtsam.fuzz",
         description="Mutation fuzzer for the project's file readers (RINEX, truth, buildings, "
-        "config, odometry, LiDAR scans, ROS bags, orientation, calibration, metrics.json).",
+        "config, odometry, LiDAR scans, ROS bags, orientation, calibration, barometer, metrics.json).",
     )
     ap.add_argument("--cases", type=int, default=10000, help="cases per reader (default 10000)")
     ap.add_argument(

@@ -8,6 +8,7 @@ only the worker process (:mod:`urbannav_gtsam.fuzz.worker`) loads them.
 
 from __future__ import annotations
 
+import itertools
 import math
 import traceback
 from pathlib import Path
@@ -224,6 +225,29 @@ def call_calibration(paths: dict[str, str], extra: dict[str, Any]) -> Outcome:
     ]
 
 
+def call_barometer(paths: dict[str, str], extra: dict[str, Any]) -> Outcome:
+    """barometer/pressure.csv: finite readings, positive (or unstated) sigmas, strictly
+    increasing times."""
+    from urbannav_gtsam.datasets.barometer import read_barometer
+    from urbannav_gtsam.datasets.base import DatasetError
+
+    try:
+        readings = list(read_barometer(Path(paths["baro"])))
+    except DatasetError as exc:
+        return "error", exc
+    problems = []
+    if not readings:
+        problems.append("no readings returned")
+    if not all(
+        math.isfinite(r.pressure_altitude_m) and (math.isnan(r.sigma_m) or r.sigma_m > 0)
+        for r in readings
+    ):
+        problems.append("a non-finite reading or a sigma <= 0 (NaN: none stated)")
+    if any(not (b.time - a.time) > 0.0 for a, b in itertools.pairwise(readings)):
+        problems.append("readings not strictly time-ordered")
+    return "ok", problems
+
+
 def call_metrics(paths: dict[str, str], extra: dict[str, Any]) -> Outcome:
     """metrics.json for ``urbannav evaluate``: its metrics a dict."""
     from urbannav_gtsam.evaluate import EvaluationError, load_run
@@ -248,6 +272,7 @@ CALLS = {
     "bag": call_bag,
     "orientation": call_orientation,
     "calibration": call_calibration,
+    "barometer": call_barometer,
     "metrics": call_metrics,
 }
 

@@ -15,6 +15,7 @@ from typing import Any
 
 from urbannav_gtsam.config import list_presets, resolve_config_path
 from urbannav_gtsam.fuzz.synthetic import (
+    synthetic_barometer,
     synthetic_extrinsics,
     synthetic_geojson,
     synthetic_geojson_projected,
@@ -212,7 +213,8 @@ def _odometry_seeds(data_dir: Path | None) -> list[Seed]:
 
 
 def _extra_seeds(reader: str, data_dir: Path | None) -> list[Seed]:
-    """Seeds of the readers issue 16 added: orientation (zero quaternions), calibration, metrics.json."""
+    """Seeds of the small readers: orientation (zero quaternions), calibration, barometer,
+    metrics.json."""
     if reader == "orientation":
         seeds = [
             Seed(
@@ -249,6 +251,14 @@ def _extra_seeds(reader: str, data_dir: Path | None) -> list[Seed]:
                 Seed("extrinsic.yaml (TST)", {"cal": (cal.name, cal.read_bytes())}, "calibration")
             )
         return seeds
+    if reader == "barometer":
+        return [
+            Seed(
+                "synthetic barometer",
+                {"baro": ("pressure.csv", synthetic_barometer())},
+                "barometer",
+            )
+        ]
     return [
         Seed(
             "synthetic metrics.json",
@@ -314,7 +324,7 @@ def seeds_for(reader: str, data_dir: Path | None = None, synthetic: bool = True)
         return _rinex_seeds(data_dir) if data_dir is not None else []
     if reader == "config":
         return _config_seeds()
-    if reader in ("orientation", "calibration", "metrics"):
+    if reader in ("orientation", "calibration", "barometer", "metrics"):
         seeds = _extra_seeds(reader, data_dir)
         return seeds if synthetic else [s for s in seeds if not s.label.startswith("synthetic")]
     if reader.startswith("scan_"):

@@ -161,6 +161,14 @@ def synthetic_extrinsics() -> bytes:
     ).encode()
 
 
+def synthetic_barometer() -> bytes:
+    """A barometer/pressure.csv as the simulator writes it (10 Hz, 3 s)."""
+    rows = [f"2400,{266700.0 + 0.1 * i:.1f},{35.0 + 0.02 * i:.3f},0.300" for i in range(30)]
+    return (
+        "# SIMULATED barometer: week,tow,pressure_altitude_m,sigma_m\n" + "\n".join(rows) + "\n"
+    ).encode()
+
+
 def synthetic_metrics_json() -> bytes:
     """A metrics.json as ``urbannav replay`` writes it (the keys evaluate reads)."""
     doc = {
