@@ -55,6 +55,12 @@ class BatchConfig(BaseModel):
         description="an epoch of at least twice this many pseudoranges where GNC keeps fewer "
         "inliers has lost its GNSS fix to the solver (a position needs 4 ranges)",
     )
+    gnc_consistent_whitened: float = Field(
+        3.0,
+        gt=0,
+        description="such an epoch counts as collapsed only if its ranges agree with the robust "
+        "estimate the solve started from: median |residual| / sigma there at most this [-]",
+    )
     gnc_max_collapsed_epochs: int = Field(
         3,
         ge=0,

@@ -403,12 +403,21 @@ class FactorGraphEstimator:
 
     def collapsed_epochs(self, weights: np.ndarray) -> list[int]:
         """Epochs of at least ``2 * gnc_min_inliers`` pseudoranges to which the GNC ``weights``
-        (one per factor of the graph) leave fewer than ``gnc_min_inliers`` inliers."""
-        m = self.cfg.batch.gnc_min_inliers
+        (one per factor of the graph) leave fewer than ``gnc_min_inliers`` inliers although the
+        ranges agree with the robust (Cauchy) estimate the solve started from: the median of
+        their absolute whitened residuals there at most ``gnc_consistent_whitened``. Ranges that
+        disagree there (every satellite NLOS) are GNC's to reject."""
+        b = self.cfg.batch
         out = []
         for ep in self._epochs:
             idx = [i for i in ep.pr_factor_idx if i < weights.shape[0]]
-            if len(idx) >= 2 * m and int(np.sum(weights[idx] >= 0.5)) < m:
+            if (
+                len(idx) < 2 * b.gnc_min_inliers
+                or int(np.sum(weights[idx] >= 0.5)) >= b.gnc_min_inliers
+            ):
+                continue
+            _, whitened = self._pseudorange_residuals(ep)
+            if float(np.median(np.abs(whitened))) <= b.gnc_consistent_whitened:
                 out.append(ep.k)
         return out
 
@@ -424,12 +433,15 @@ class FactorGraphEstimator:
         if result.weights is None:
             return
         bad = self.collapsed_epochs(result.weights)
-        log.info("final GNC solve: %d epoch(s) left with too few inliers", len(bad))
+        log.info(
+            "final GNC solve: %d epoch(s) of consistent ranges left with too few inliers", len(bad)
+        )
         if len(bad) <= self.cfg.batch.gnc_max_collapsed_epochs:
             return
         log.warning(
-            "final GNC solve left %d epoch(s) with fewer than %d inlier pseudoranges (first at "
-            "epoch %d, %s): it collapsed; the final solve is LM with the robust kernels instead",
+            "final GNC solve left %d epoch(s) with fewer than %d inlier pseudoranges that agree "
+            "with the robust estimate (first at epoch %d, %s): it collapsed; the final solve is "
+            "LM with the robust kernels instead",
             len(bad),
             self.cfg.batch.gnc_min_inliers,
             bad[0],
