@@ -313,15 +313,8 @@ def _write_compass(
         rng.normal(0.0, cfg.bias_walk_deg_per_sqrt_s * math.sqrt(dt), len(t))
     )
     meas = np.mod(heading + bias + rng.normal(0.0, cfg.noise_deg, len(t)), 360.0)
-    lines = [
-        "# SIMULATED compass: week,tow [GPST s],heading_deg (from north, clockwise),sigma_deg\n"
-    ]
-    for tt, h in zip(t, meas):
-        g = start.add(float(tt))
-        lines.append(f"{g.week},{g.tow:.4f},{h:.3f},{cfg.noise_deg:.3f}\n")
-    cdir = out / "compass"
-    cdir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(cdir / "heading.csv", "".join(lines))
+    header = "# SIMULATED compass: week,tow [GPST s],heading_deg (from north, clockwise),sigma_deg"
+    _write_series(out / "compass" / "heading.csv", header, start, t, meas, cfg.noise_deg)
 
 
 def _write_barometer(
@@ -344,16 +337,24 @@ def _write_barometer(
         + np.cumsum(rng.normal(0.0, cfg.bias_walk_m_per_sqrt_s * math.sqrt(dt), len(t)))
     )
     meas = h + bias + rng.normal(0.0, cfg.noise_m, len(t))
-    lines = [
+    header = (
         "# SIMULATED barometer: week,tow [GPST s],pressure_altitude_m (ellipsoidal height + "
-        "drifting offset),sigma_m\n"
-    ]
-    for tt, a in zip(t, meas):
+        "drifting offset),sigma_m"
+    )
+    _write_series(out / "barometer" / "pressure.csv", header, start, t, meas, cfg.noise_m)
+
+
+def _write_series(
+    path: Path, header: str, start: GpsTime, t: np.ndarray, values: np.ndarray, sigma: float
+) -> None:
+    """A simulated sensor's CSV: the header line, then ``week,tow,value,sigma`` per sample
+    (``t`` [s] after ``start``; value and sigma to 3 decimals), written atomically."""
+    lines = [header + "\n"]
+    for tt, v in zip(t, values):
         g = start.add(float(tt))
-        lines.append(f"{g.week},{g.tow:.4f},{a:.3f},{cfg.noise_m:.3f}\n")
-    bdir = out / "barometer"
-    bdir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(bdir / "pressure.csv", "".join(lines))
+        lines.append(f"{g.week},{g.tow:.4f},{v:.3f},{sigma:.3f}\n")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, "".join(lines))
 
 
 def _geometric_regions(epochs: list[SimEpoch]) -> np.ndarray:
