@@ -63,6 +63,23 @@ def test_memory_fades_and_carries_over_a_step_without_doppler():
     np.testing.assert_array_equal(check.widen(201.0, step, NOMINAL, 1.0, None), NOMINAL)
 
 
+def test_a_smaller_disagreement_in_another_direction_is_widened_along_its_own():
+    """After a large east misreading (a KISS-ICP restart stuck at rest), the next steps read north
+    short by less: the faded east memory must not leave them at their nominal centimetres across
+    their own disagreement (the default scenario's park: 2.6 m steps at 0.13 m, dragging the
+    smoothed track 8.5 m off against 18 satellites)."""
+    check = DopplerConsistency(memory_s=10.0)
+    check.widen(100.0, np.array([0.0, 0.0, 0.0]), NOMINAL, 1.0, _doppler(8.0, 0.0))  # east 8 m/s
+    step = np.array([0.0, 1.7, 0.0])  # north 1.7 m where the Doppler says 4.0 m/s
+    cov = check.widen(101.0, step, NOMINAL, 1.0, _doppler(0.0, 4.0))
+    own, _ = match_to_doppler(step, NOMINAL, 1.0, _doppler(0.0, 4.0))
+    assert cov[1, 1] == pytest.approx(own[1, 1])  # its own disagreement, along north
+    assert cov[0, 0] > 10 * NOMINAL[0, 0]  # and the faded east memory
+    innovation = step - np.array([0.0, 4.0, 0.0])
+    band = np.diag([0.2**2, 0.2**2, 0.0]) + cov
+    assert innovation[:2] @ np.linalg.solve(band[:2, :2], innovation[:2]) <= 9.0 + 1e-9
+
+
 def test_doppler_fix_with_inconsistent_residuals_is_made_weaker():
     r = np.eye(3)
     cov = np.eye(3) * 0.01

@@ -122,8 +122,9 @@ class DopplerConsistency:
     """Covariance matching of successive odometry steps against the Doppler velocity, with memory.
 
     The unexplained variance rate [m^2/s^2] of the last disagreement, and its direction (ENU),
-    fade as ``exp(-elapsed / memory_s)``; each step is widened by the larger of its own excess and
-    the faded one. ``reset()`` forgets (a new pass, a new estimator)."""
+    fade as ``exp(-elapsed / memory_s)``; each step is widened along its own innovation by its own
+    excess, and along the remembered direction by whatever of the faded rate that does not already
+    cover. ``reset()`` forgets (a new pass, a new estimator)."""
 
     def __init__(self, memory_s: float, sigmas: float = 3.0) -> None:
         self.memory_s = float(memory_s)
@@ -151,19 +152,24 @@ class DopplerConsistency:
         faded = 0.0
         if self._t_s is not None and self.memory_s > 0:
             faded = self._rate_m2s2 * float(np.exp(-max(t1_s - self._t_s, 0.0) / self.memory_s))
-        own, extra_m = cov, 0.0
+        own, own_m = cov, 0.0
         if doppler is not None:
-            own, extra_m = match_to_doppler(delta_enu_m, cov, dt_s, doppler, self.sigmas)
-        own_rate = extra_m**2 / dt_s**2 if dt_s > 0 else 0.0
-        if own_rate >= faded and extra_m > 0.0:  # a fresh disagreement: remember it
+            own, own_m = match_to_doppler(delta_enu_m, cov, dt_s, doppler, self.sigmas)
+        # the step's own disagreement always widens it along its own direction; the remembered
+        # one adds along its direction whatever the step's own widening does not already give
+        # there (a step that disagrees less, or in another direction, than the last one must not
+        # be left with its nominal centimetres across its own disagreement)
+        out, extra_m = own, own_m
+        if faded > 0.0 and dt_s > 0:
+            d = self._direction
+            remainder = faded * dt_s**2 - float(d @ (own - cov) @ d)
+            if remainder > 0.0:
+                out = own + remainder * np.outer(d, d)
+                extra_m = max(own_m, float(np.sqrt(faded) * dt_s))
+        own_rate = own_m**2 / dt_s**2 if dt_s > 0 else 0.0
+        if own_rate >= faded and own_m > 0.0:  # a fresh disagreement at least as large: remember it
             _, axes = np.linalg.eigh(own - cov)  # rank one: extra^2 u u^T
             self._rate_m2s2, self._direction, self._t_s = own_rate, axes[:, -1], t1_s
-            out = own
-        elif faded > 0.0 and dt_s > 0:
-            out = cov + faded * dt_s**2 * np.outer(self._direction, self._direction)
-            extra_m = float(np.sqrt(faded) * dt_s)
-        else:
-            out = cov
         if extra_m > 0.0:
             self.widened_steps += 1
             self.extra_sigma_m.append(extra_m)
