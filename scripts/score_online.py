@@ -2,7 +2,8 @@
 
     python scripts/score_online.py RUN_DIR [RUN_DIR ...]
 
-Per run: 2D / 3D RMSE [m] of trajectory.csv (smoothed) and trajectory_online.csv (online), the
+Per run: 2D / 3D RMSE [m] of trajectory.csv (smoothed), trajectory_online.csv (online) and the
+fixed-lag trajectory_lag{L}s.csv files, the
 share of epochs with an E, N or U error beyond 3 reported sigmas and the share within 1 sigma
 per axis (honest: <= 3 % and 50-85 %). The truth is the one recorded in the run's run.json.
 Writes score.json into each run folder.
@@ -30,7 +31,9 @@ def score(run: Path) -> dict:
     if ds is None or ds.truth is None:
         raise SystemExit(f"{run}: no truth ({'; '.join(notes)})")
     out = {}
-    for name, f in (("smoothed", "trajectory.csv"), ("online", "trajectory_online.csv")):
+    files = [("smoothed", "trajectory.csv"), ("online", "trajectory_online.csv")]
+    files += [(p.stem.split("_", 1)[1], p.name) for p in sorted(run.glob("trajectory_lag*s.csv"))]
+    for name, f in files:
         est = read_trajectory_csv(run / f)
         e, s = epoch_errors_enu(est, ds.truth), sigmas_at_truth(est, ds.truth)
         a = accuracy_stats(e)

@@ -959,9 +959,7 @@ class FactorGraphEstimator:
         with contextlib.suppress(RuntimeError):
             cov0 = self.covariance(k)
             self._epochs[k].online_cov = cov0
-            # Scaled along ENU: S R P R' S in ENU, back to ECEF (the prediction of the next epoch).
-            r = _enu_rotation_at(est.pos_ecef_m)
-            cov = r.T @ (scale[:, None] * (r @ cov0 @ r.T) * scale[None, :]) @ r
+            cov = _scaled_along_enu(cov0, est.pos_ecef_m, scale)
             est.sigma_enu_m = sigma_enu(cov, est.pos_ecef_m)
             est.cov_enu_m2 = covariance_enu(cov, est.pos_ecef_m)
             if self.cfg.consistency.enabled:
@@ -974,7 +972,9 @@ class FactorGraphEstimator:
 
     def lagged_estimate(self, k: int) -> Estimate:
         """Epoch k as iSAM2 knows it now (position, velocity, sigma; no full re-estimate: a
-        fixed-lag output reads one epoch per call, see ``lagged``)."""
+        fixed-lag output reads one epoch per call, see ``lagged``). Its iSAM2 covariance is
+        scaled by the online sigma's current per-axis factor (``sigma_scale``): the same white
+        GNSS model underestimates a lagged epoch's error as it does the online one's."""
         ep = self._epochs[k]
         if not self._isam.valueExists(F.X(k)):
             return self._estimate_from(self._values, k)
@@ -982,7 +982,7 @@ class FactorGraphEstimator:
         vel = np.asarray(self._isam.calculateEstimatePoint3(F.V(k)))
         est = Estimate(ep.time, pos, vel, n_sats=len(ep.sat_id))
         with contextlib.suppress(RuntimeError):
-            cov = self.covariance(k)
+            cov = _scaled_along_enu(self.covariance(k), pos, self.sigma_scale())
             est.sigma_enu_m = sigma_enu(cov, pos)
             est.cov_enu_m2 = covariance_enu(cov, pos)
         return est
@@ -1001,6 +1001,15 @@ class FactorGraphEstimator:
             clock_bias_m=clocks,
             n_sats=len(ep.sat_id),
         )
+
+
+def _scaled_along_enu(
+    cov_ecef: np.ndarray, pos_ecef_m: np.ndarray, scale: np.ndarray
+) -> np.ndarray:
+    """A 3x3 ECEF covariance [m^2] with its ENU sigmas at ``pos_ecef_m`` scaled by ``scale`` (3,)
+    [-]: S R P R' S in ENU, back to ECEF (correlations kept)."""
+    r = _enu_rotation_at(pos_ecef_m)
+    return r.T @ (scale[:, None] * (r @ cov_ecef @ r.T) * scale[None, :]) @ r
 
 
 def _enu_rotation_at(pos_ecef_m: np.ndarray) -> np.ndarray:
