@@ -14,6 +14,14 @@ cast for obstruction. The shortest valid reflection is the one tracked:
   the mirrored receiver velocity; C/N0 is lower by a reflection loss;
 * blocked, no reflection: no measurement.  Ground reflections and diffraction are not modelled.
 
+Moving traffic (:class:`urbannav_gtsam.sim.world.MovingVehicle`): the static world is the
+building map's mesh as above; at each epoch the moving vehicles within the reflection radius
+(plus their size) are boxes where they are at that epoch (``GnssSimulator(moving=...)``). They
+block every cast (the line of sight and both reflection legs, analytic ray-box tests in
+float64), and their four side faces are walls that reflect like the buildings'; an NLOS
+Doppler off a moving face follows the receiver mirrored in that moving plane
+(v_r - 2 ((v_r - v_wall) . n) n).
+
 Pseudorange model (the real-receiver one, so RTKLIB's ``satposs`` is exact): the time tag is the
 receiver clock reading t_tag = t + dt_rx (t the true GPST of reception) and
     P = |s(t - tau) - r(t)| + sagnac + c (dt_rx + isb_sys - dts) + I + T + e_sis + e_mp/nlos + noise
@@ -202,18 +210,41 @@ class ReflectionTracer:
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         return self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(float)
 
-    def trace(self, rx: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def trace(
+        self, rx: np.ndarray, dirs: np.ndarray, boxes=None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For unit directions ``dirs`` (N,3) from ``rx`` (3,): (blocked (N,), excess [m] of the
-        shortest valid reflection (N,) (nan: none), wall normal (N,3) of that reflection)."""
+        shortest valid reflection (N,) (nan: none), wall normal (N,3) of that reflection).
+        ``boxes``: moving vehicles at this instant (:class:`~urbannav_gtsam.sim.world.MovingBoxes`)
+        that block and reflect too (see :meth:`trace_moving`)."""
+        return self.trace_moving(rx, dirs, boxes)[:3]
+
+    def trace_moving(
+        self, rx: np.ndarray, dirs: np.ndarray, boxes=None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`trace` plus the velocity (N,3) [m/s ENU] of the reflecting wall (0: a building)."""
         n_sat = len(dirs)
-        blocked = np.isfinite(self._cast(np.repeat(rx[None], n_sat, 0), dirs))
+        moving = boxes is not None and len(boxes) > 0
+
+        def cast(origins: np.ndarray, d: np.ndarray) -> np.ndarray:
+            t = self._cast(origins, d)
+            return np.minimum(t, boxes.ray_hits(origins, d)) if moving and len(d) else t
+
+        blocked = np.isfinite(cast(np.repeat(rx[None], n_sat, 0), dirs))
         excess = np.full(n_sat, np.nan)
         normals = np.zeros((n_sat, 3))
+        wall_vel = np.zeros((n_sat, 3))
         idx = self.map.walls_within(rx, self.radius_m)
-        if len(idx) == 0 or n_sat == 0:
-            return blocked, excess, normals
         p0, p1 = self.map.walls[idx, 0], self.map.walls[idx, 1]
         zb, zt = self.map.wall_heights[idx, 0], self.map.wall_heights[idx, 1]
+        vel = np.zeros((len(idx), 3))
+        if moving:
+            seg, z, v = boxes.walls()
+            p0, p1 = np.concatenate([p0, seg[:, 0]]), np.concatenate([p1, seg[:, 1]])
+            zb, zt = np.concatenate([zb, z[:, 0]]), np.concatenate([zt, z[:, 1]])
+            vel = np.concatenate([vel, v])
+        if len(p0) == 0 or n_sat == 0:
+            return blocked, excess, normals, wall_vel
         seg = p1 - p0
         length = np.linalg.norm(seg, axis=1)
         u = seg / length[:, None]
@@ -231,8 +262,9 @@ class ReflectionTracer:
             & (np.abs(s_r)[None, :] > 0.05)
         )
         mirror = rx[None, :2] - 2.0 * s_r[:, None] * nrm  # (W,2)
-        pxy = mirror[None, :, :] + lam[..., None] * dirs[:, None, :2]
-        pz = rx[2] + lam * dirs[:, None, 2]
+        with np.errstate(invalid="ignore"):  # lam inf (d parallel to a wall): masked by ok
+            pxy = mirror[None, :, :] + lam[..., None] * dirs[:, None, :2]
+            pz = rx[2] + lam * dirs[:, None, 2]
         along = np.einsum("nwj,wj->nw", pxy - p0[None], u)
         ok &= (
             (along >= 0.0)
@@ -244,13 +276,13 @@ class ReflectionTracer:
         ok &= lam < 4.0 * self.radius_m
         si, wi = np.nonzero(ok)
         if len(si) == 0:
-            return blocked, excess, normals
+            return blocked, excess, normals, wall_vel
         P = np.column_stack([pxy[si, wi], pz[si, wi]])
         leg = P - rx[None]
         dist = np.linalg.norm(leg, axis=1)
-        t1 = self._cast(np.repeat(rx[None], len(si), 0), leg / dist[:, None])
+        t1 = cast(np.repeat(rx[None], len(si), 0), leg / dist[:, None])
         side = np.sign(s_r[wi])[:, None] * np.column_stack([nrm[wi], np.zeros(len(wi))])
-        t2 = self._cast(P + 0.02 * side, dirs[si])
+        t2 = cast(P + 0.02 * side, dirs[si])
         valid = (t1 >= dist - 0.05) & ~np.isfinite(t2)
         ex = 2.0 * np.abs(s_r[wi]) * np.abs(dn[si, wi])
         for k in np.flatnonzero(valid):
@@ -258,7 +290,8 @@ class ReflectionTracer:
             if not ex[k] >= excess[s]:  # nan-safe "smaller or first"
                 excess[s] = ex[k]
                 normals[s] = side[k]
-        return blocked, excess, normals
+                wall_vel[s] = vel[wi[k]]
+        return blocked, excess, normals, wall_vel
 
 
 def dll_multipath_error_m(
@@ -294,8 +327,12 @@ class GnssSimulator:
         frame: LocalFrame,
         iono_params: np.ndarray | None,
         rng: np.random.Generator,
+        moving: Sequence = (),
     ) -> None:
+        """``moving``: the world's moving vehicles (:class:`~urbannav_gtsam.sim.world.MovingVehicle`),
+        placed at each epoch's time ``t_s`` (module docstring); none by default."""
         self.cfg = cfg
+        self.moving = list(moving)
         self.orbits = orbits
         self.frame = frame
         self.map = building_map
@@ -316,6 +353,18 @@ class GnssSimulator:
         self._bias = float(rng.uniform(-cfg.clock_bias0_s, cfg.clock_bias0_s))
         self._drift = float(rng.normal(0.0, cfg.clock_drift0_sps))
         self._last_t: float | None = None
+
+    def _boxes_near(self, rx: np.ndarray, t_s: float):
+        """The moving vehicles at ``t_s`` [s] that can block or reflect for a receiver at ``rx``
+        [m ENU] (footprint centre within the reflection radius + 10 m), or None."""
+        if not self.moving:
+            return None
+        from urbannav_gtsam.sim.world import moving_boxes_at
+
+        boxes = moving_boxes_at(self.moving, t_s)
+        d = np.hypot(*(boxes.centre_xy_m - rx[None, :2]).T)
+        keep = d <= self.cfg.reflection_radius_m + 10.0
+        return boxes.select(keep) if np.any(keep) else None
 
     def _advance_clock(self, t_s: float) -> None:
         if self._last_t is not None:
@@ -366,8 +415,11 @@ class GnssSimulator:
         rng_geo = np.linalg.norm(dirs_ecef, axis=1)
         u_ecef = dirs_ecef / rng_geo[:, None]
         dirs_enu = u_ecef @ self.frame.rotation.T
+        wall_vel = np.zeros((n, 3))
         if self.tracer is not None:
-            blocked, excess, normals_enu = self.tracer.trace(np.asarray(pos_enu, float), dirs_enu)
+            rx = np.asarray(pos_enu, float)
+            boxes = self._boxes_near(rx, t_s)
+            blocked, excess, normals_enu, wall_vel = self.tracer.trace_moving(rx, dirs_enu, boxes)
         else:
             blocked, excess, normals_enu = np.zeros(n, bool), np.full(n, np.nan), np.zeros((n, 3))
         systems = np.array([sid[0] for sid in sat_ids])
@@ -414,7 +466,7 @@ class GnssSimulator:
         )
         # Doppler: NLOS follows the receiver mirrored in the reflecting wall
         vr_enu = np.repeat((vr @ self.frame.rotation.T)[None], n, 0)
-        dn = np.einsum("ij,ij->i", vr_enu, normals_enu)
+        dn = np.einsum("ij,ij->i", vr_enu - wall_vel, normals_enu)  # a moving mirror's image
         vr_eff_enu = np.where(nlos[:, None], vr_enu - 2.0 * dn[:, None] * normals_enu, vr_enu)
         vr_eff = vr_eff_enu @ self.frame.rotation
         rr = np.einsum("ij,ij->i", u_ecef, vs - vr_eff)

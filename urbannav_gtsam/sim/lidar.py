@@ -109,13 +109,20 @@ class LidarSimulator:
         return self.scans(p[None], np.array([yaw_rad], dtype=np.float64), rng)[0]
 
     def scans(
-        self, positions_enu: np.ndarray, yaws_rad: np.ndarray, rng: np.random.Generator
+        self,
+        positions_enu: np.ndarray,
+        yaws_rad: np.ndarray,
+        rng: np.random.Generator,
+        extra_meshes: list | None = None,
     ) -> np.ndarray:
         """(N, n_beams, n_az) float32 ranges [m] for (N,3) positions [m] and (N,) yaws [rad].
 
         Equal to N :meth:`scan` calls in order with the same ``rng``; rays are cast in batches of
         at most ``MAX_RAYS_PER_CAST``. A return is kept if the noisy range is within
-        ``[min_range_m, max_range_m]``.
+        ``[min_range_m, max_range_m]``. ``extra_meshes`` (N entries, each None or (vertices (V,3)
+        [m ENU], triangles (T,3))): geometry only that scan sees (moving traffic at the scan's
+        time), cast as a second tiny scene; each ray keeps the nearer hit. The noise draws are
+        the same with or without it.
         """
         p = np.asarray(positions_enu, dtype=np.float64)
         y = np.asarray(yaws_rad, dtype=np.float64)
@@ -129,6 +136,8 @@ class LidarSimulator:
         out = np.zeros((len(p), m.n_beams, m.n_az), np.float32)
         flat = out.reshape(len(p), n_rays)
         step = max(1, self.MAX_RAYS_PER_CAST // n_rays)
+        if extra_meshes is not None and len(extra_meshes) != len(p):
+            raise ValueError(f"extra_meshes: {len(extra_meshes)} entries for {len(p)} scans")
         for s in range(0, len(p), step):
             c = np.cos(y[s : s + step]).astype(np.float32)[:, None]
             sn = np.sin(y[s : s + step]).astype(np.float32)[:, None]
@@ -138,6 +147,10 @@ class LidarSimulator:
             rays[..., 4] = sn * d[:, 0] + c * d[:, 1]
             rays[..., 5] = d[:, 2]
             t_hit = self._scene.cast_rays(self._tensor(rays))["t_hit"].numpy()
+            for j in range(len(c)) if extra_meshes is not None else ():
+                mesh = extra_meshes[s + j]
+                if mesh is not None and len(mesh[1]):
+                    t_hit[j] = np.minimum(t_hit[j], self._cast_extra(mesh, rays[j]))
             for j, r in enumerate(t_hit):
                 if m.range_noise_m > 0.0:
                     r = r + np.float32(m.range_noise_m) * rng.standard_normal(
@@ -146,3 +159,17 @@ class LidarSimulator:
                 ok = np.isfinite(r) & (r >= m.min_range_m) & (r <= m.max_range_m)
                 flat[s + j, ok] = r[ok]
         return out
+
+    def _cast_extra(self, mesh: tuple[np.ndarray, np.ndarray], rays: np.ndarray) -> np.ndarray:
+        """Hit distances [m] (inf: none) of ``rays`` (R,6) float32 against a small mesh."""
+        import open3d as o3d
+
+        v = np.asarray(mesh[0], np.float64).reshape(-1, 3)
+        t = np.asarray(mesh[1])
+        _check_coords("extra_meshes", v)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            self._tensor(np.ascontiguousarray(v, np.float32)),
+            self._tensor(np.ascontiguousarray(t, np.uint32)),
+        )
+        return scene.cast_rays(self._tensor(rays))["t_hit"].numpy()

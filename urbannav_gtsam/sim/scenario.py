@@ -70,8 +70,10 @@ GENERATOR = "urbannav-gtsam simulator"
 #: Bumped when the simulator's output for a given seed changes (invalidates cached scenarios).
 # 2: facade recesses; 3: the return leg passes the canyon entrance again (loop closure);
 # 4: the sensors see a world that differs from the map (map_error "realistic" by default);
-# 5: a UAV carries a barometer (barometer/pressure.csv)
-SIM_VERSION = 5
+# 5: a UAV carries a barometer (barometer/pressure.csv);
+# 6: moving traffic (map_error moving_share of the buses and cars drive their lanes; GNSS and
+#    LiDAR see them where they are at each epoch and scan)
+SIM_VERSION = 6
 UNIX_TO_GPS_EPOCH_S = 315964800.0
 LEAP_S = 18.0
 
@@ -532,6 +534,7 @@ def _simulate(
         frame,
         iono if iono is not None else KLOBUCHAR_DEFAULT,
         rngs["gnss"],
+        moving=world.moving if world is not None else (),
     )
 
     timings = {"setup": time.perf_counter() - t_wall - world_s, "world": world_s}
@@ -563,7 +566,14 @@ def _simulate(
     n_scans, mean_pts, lidar_regions = 0, 0.0, {}
     if cfg.lidar.enabled:
         t_scan, points = _simulate_lidar(
-            out, fp, start, lidar_map, road_z, cfg.lidar, rngs["lidar"]
+            out,
+            fp,
+            start,
+            lidar_map,
+            road_z,
+            cfg.lidar,
+            rngs["lidar"],
+            world.moving if world is not None else (),
         )
         n_scans, mean_pts = len(points), float(np.mean(points)) if len(points) else 0.0
         scan_regions = fp.region_at(t_scan) if fp.region is not None else None
@@ -620,6 +630,8 @@ def _simulate(
             "a world that differs from the map: footprint shifts and rotations, roof errors, "
             "new and demolished buildings (map_error)",
             "street clutter: buses and cars (GNSS and LiDAR), trees and poles (LiDAR)",
+            "moving traffic: a share of the buses and cars drive their lanes at constant "
+            "speeds (GNSS blocking and reflection per epoch, LiDAR per scan)",
         ],
         "not_modelled": [
             "diffraction",
@@ -628,7 +640,8 @@ def _simulate(
             "UAV attitude other than yaw",
             "antenna pattern",
             "satellite signal outages",
-            "moving traffic (cars and buses are static boxes)",
+            "traffic dynamics (moving vehicles keep constant speeds and wrap at their "
+            "route's end; no stops, turns or lane changes)",
             "foliage attenuation of GNSS",
         ],
     }
@@ -688,9 +701,12 @@ def _simulate_lidar(
     road_z: np.ndarray | None,
     cfg: LidarSimSettings,
     rng: np.random.Generator,
+    moving: Sequence = (),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast and store the scans; returns the scan times [s from the start] and points per scan.
-    ``road_z`` (a car's road heights along the path, ENU z [m]): the ground follows the road."""
+    ``road_z`` (a car's road heights along the path, ENU z [m]): the ground follows the road.
+    ``moving`` (the world's moving vehicles): each scan also sees those it can reach at the scan's
+    time (within the maximum range and above the lowest beam), as a second tiny scene."""
     from urbannav_gtsam.sim.lidar import LidarSimulator, ScanWriter, Vlp16Model
 
     model = Vlp16Model(
@@ -711,12 +727,32 @@ def _simulate_lidar(
     chunk = writer.scans_per_file
     for a in range(0, len(t), chunk):
         b = min(a + chunk, len(t))
-        ranges = lsim.scans(pos[a:b], yaw[a:b], rng)
+        extra = _moving_meshes(moving, t[a:b], pos[a:b], model) if moving else None
+        ranges = lsim.scans(pos[a:b], yaw[a:b], rng, extra)
         points[a:b] = np.count_nonzero(ranges.reshape(b - a, -1), axis=1)
         times = [start.add(float(x)) for x in t[a:b]]
         writer.add(np.array([g.week for g in times]), np.array([g.tow for g in times]), ranges)
     writer.close()
     return t, points
+
+
+def _moving_meshes(moving: Sequence, t_s: np.ndarray, pos: np.ndarray, model) -> list:
+    """Per scan time ``t_s`` [s] and sensor position ``pos`` (N,3) [m ENU]: the box meshes of
+    the moving vehicles a VLP-16 can reach then (None: none), see :func:`_simulate_lidar`."""
+    from urbannav_gtsam.sim.world import moving_boxes_at
+
+    tan_low = math.tan(float(np.min(model.elevations_rad)))
+    out: list = []
+    for tt, p in zip(t_s, pos):
+        boxes = moving_boxes_at(list(moving), float(tt))
+        d = np.hypot(*(boxes.centre_xy_m - p[None, :2]).T)
+        half_diag = np.hypot(*boxes.half_size_m.T)
+        # in range, and not under the lowest beam even at the box's far side (horizontal [m])
+        keep = (d - half_diag <= model.max_range_m) & (
+            boxes.z_m[:, 1] >= p[2] + tan_low * (d + half_diag) - 0.1
+        )
+        out.append(boxes.select(keep).mesh() if np.any(keep) else None)
+    return out
 
 
 def default_scenario_dir() -> Path:

@@ -17,10 +17,20 @@ reads); the world is never handed to the estimator. With ``MapErrorSettings(mode
   double-decker buses (11 x 2.5 x 4.4 m) and cars (4.5 x 1.8 x 1.5 m) 2.8-4.0 m to either side
   of the path (the next lane or the kerb), only where a map building is within 40 m (a street);
   trees (a 0.4 m trunk under an octagonal canopy, 6-12 m tall) and poles (0.3 m, 6-10 m)
-  4.5-8 m to either side. Cars and buses are STATIC boxes: traffic that moves is not modelled.
+  4.5-8 m to either side;
+* moving traffic: ``moving_share`` of the buses and cars drive (:class:`MovingVehicle`). Each
+  drives its lane (the lateral offset a parked one gets, on its side of the path) in either
+  direction, at a constant speed along the path's arc length drawn in ``car_speed_mps`` /
+  ``bus_speed_mps``. Its route is the stretch of that lane around its start (at most
+  ``moving_route_max_m``, at least ``moving_route_min_m``) where it stays on the street and
+  clear of buildings, earlier clutter and the path (the same rules as a parked one, checked
+  every 1 m); the whole stretch is kept free of later clutter. At the stretch's end (a corner,
+  a parked vehicle, the end of the path, or the length cap) it WRAPS: it leaves and re-enters
+  at the other end, as the next vehicle of a stream would. Parked vehicles stay static.
 
-Vehicles block and reflect GNSS (they are in the GNSS world); trees and poles are in the LiDAR
-world only (foliage attenuation and thin-pole diffraction are not modelled). Nothing is placed
+Vehicles block and reflect GNSS (they are in the GNSS world; a moving one where it is at the
+epoch, see :mod:`urbannav_gtsam.sim.gnss`); LiDAR sees every object (a moving vehicle where it is
+at the scan's time); trees and poles are in the LiDAR world only (foliage attenuation and thin-pole diffraction are not modelled). Nothing is placed
 inside another object or a building, and nothing comes within ``clutter_clearance_m`` of a path
 sample lower than its top + 2 m (a car's own lane stays free; a UAV above the clutter is not
 constrained); a perturbed building that would come closer to the path than the map's building
@@ -77,11 +87,26 @@ class MapErrorSettings(BaseModel):
         8.0, ge=0, description="new buildings stay this far from the path [m]"
     )
     buses_per_km: float = Field(6.0, ge=0, description="double-decker buses per km of path")
-    cars_per_km: float = Field(40.0, ge=0, description="parked and (static) traffic cars per km")
+    cars_per_km: float = Field(40.0, ge=0, description="parked and moving cars per km of path")
     trees_per_km: float = Field(25.0, ge=0, description="street trees per km of path")
     poles_per_km: float = Field(25.0, ge=0, description="lamp and sign poles per km of path")
     clutter_clearance_m: float = Field(
         1.5, ge=0, description="clutter keeps this far from low path samples (a car's lane) [m]"
+    )
+    moving_share: float = Field(
+        0.25, ge=0, le=1, description="share of the buses and cars that drive (the rest park)"
+    )
+    car_speed_mps: tuple[float, float] = Field(
+        (3.0, 15.0), description="range of a moving car's constant speed [m/s]"
+    )
+    bus_speed_mps: tuple[float, float] = Field(
+        (3.0, 10.0), description="range of a moving bus's constant speed [m/s]"
+    )
+    moving_route_max_m: float = Field(
+        100.0, gt=0, description="a moving vehicle's route spans at most this much path [m]"
+    )
+    moving_route_min_m: float = Field(
+        30.0, ge=0, description="a moving vehicle needs a clear route at least this long [m]"
     )
 
     @model_validator(mode="before")
@@ -95,6 +120,12 @@ class MapErrorSettings(BaseModel):
         lo, hi = self.shift_m
         if not 0.0 <= lo <= hi:
             raise ValueError(f"shift_m {self.shift_m}: need 0 <= low <= high [m]")
+        for name in ("car_speed_mps", "bus_speed_mps"):
+            lo, hi = getattr(self, name)
+            if not 0.0 < lo <= hi:
+                raise ValueError(f"{name} {(lo, hi)}: need 0 < low <= high [m/s]")
+        if self.moving_route_min_m > self.moving_route_max_m:
+            raise ValueError("moving_route_min_m must not exceed moving_route_max_m [m]")
         return self
 
 
@@ -109,6 +140,7 @@ class WorldSummary:
     demolished: list[str] = field(default_factory=list)
     new: list[str] = field(default_factory=list)
     clutter: dict[str, int] = field(default_factory=dict)
+    moving: dict = field(default_factory=dict)
     shift_m_mean: float = 0.0
     rotation_deg_rms: float = 0.0
     roof_error_m_rms: float = 0.0
@@ -122,21 +154,205 @@ class WorldSummary:
             "demolished": self.demolished,
             "new": self.new,
             "clutter": self.clutter,
+            "moving": self.moving,
             "shift_m_mean": round(self.shift_m_mean, 3),
             "rotation_deg_rms": round(self.rotation_deg_rms, 3),
             "roof_error_m_rms": round(self.roof_error_m_rms, 3),
         }
 
 
+_EARTH_RADIUS_M = 6_371_000.0
+
+
+@dataclass
+class MovingBoxes:
+    """Moving vehicles at one instant, as upright boxes in local ENU [m] (K boxes).
+
+    ``centre_xy_m`` (K,2) footprint centres (E, N) [m]; ``heading_xy`` (K,2) unit vectors of the
+    long axis (the direction of travel); ``half_size_m`` (K,2) half length and half width [m];
+    ``z_m`` (K,2) ENU z of the bottom (1 m below the ground, as a parked vehicle's mesh reaches
+    below it) and of the roof [m]; ``velocity_enu_mps`` (K,3) [m/s]; ``names`` (K,)."""
+
+    centre_xy_m: np.ndarray
+    heading_xy: np.ndarray
+    half_size_m: np.ndarray
+    z_m: np.ndarray
+    velocity_enu_mps: np.ndarray
+    names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def select(self, keep: np.ndarray) -> MovingBoxes:
+        """The boxes where the boolean mask ``keep`` (K,) is True."""
+        k = np.asarray(keep, bool)
+        return MovingBoxes(
+            self.centre_xy_m[k],
+            self.heading_xy[k],
+            self.half_size_m[k],
+            self.z_m[k],
+            self.velocity_enu_mps[k],
+            [n for n, f in zip(self.names, k) if f],
+        )
+
+    def corners_xy(self) -> np.ndarray:
+        """(K,4,2) footprint corners [m ENU], counter-clockwise."""
+        u = self.heading_xy * self.half_size_m[:, :1]
+        v = (
+            np.column_stack([-self.heading_xy[:, 1], self.heading_xy[:, 0]])
+            * self.half_size_m[:, 1:]
+        )
+        c = self.centre_xy_m
+        return np.stack([c - u - v, c + u - v, c + u + v, c - u + v], axis=1)
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """Closed box meshes: vertices (8K,3) [m ENU] and triangles (12K,3) (Open3D, float32-safe)."""
+        k = len(self)
+        cxy = self.corners_xy()
+        bottom = np.concatenate([cxy, np.repeat(self.z_m[:, None, :1], 4, 1)], axis=2)
+        top = np.concatenate([cxy, np.repeat(self.z_m[:, None, 1:], 4, 1)], axis=2)
+        verts = np.concatenate([bottom, top], axis=1).reshape(-1, 3)
+        t = [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7]]
+        for i in range(4):
+            j = (i + 1) % 4
+            t += [[i, j, 4 + j], [i, 4 + j, 4 + i]]
+        tris = (np.asarray(t, np.int64)[None] + 8 * np.arange(k)[:, None, None]).reshape(-1, 3)
+        return verts, tris
+
+    def walls(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The 4K side faces: segments (4K,2,2) [m ENU], (bottom, top) z (4K,2) [m] and the
+        velocity (4K,3) [m/s] of the box each belongs to."""
+        cxy = self.corners_xy()
+        seg = np.stack([cxy, np.roll(cxy, -1, axis=1)], axis=2).reshape(-1, 2, 2)
+        return seg, np.repeat(self.z_m, 4, axis=0), np.repeat(self.velocity_enu_mps, 4, axis=0)
+
+    def ray_hits(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Distance [m] along each unit ray (N,3) from ``origins`` (N,3) (or (3,)) to the first box
+        it meets (inf: none; a ray starting inside a box hits its inside). Slab method, float64."""
+        d = np.asarray(dirs, float).reshape(-1, 3)
+        o = np.broadcast_to(np.asarray(origins, float), d.shape)
+        out = np.full(len(d), np.inf)
+        if len(self) == 0 or len(d) == 0:
+            return out
+        u = self.heading_xy  # (K,2)
+        v = np.column_stack([-u[:, 1], u[:, 0]])
+        rel = o[:, None, :2] - self.centre_xy_m[None]  # (N,K,2)
+        lo_ = np.stack(
+            [
+                np.einsum("nkj,kj->nk", rel, u),
+                np.einsum("nkj,kj->nk", rel, v),
+                np.repeat(o[:, 2:3], len(self), 1),
+            ],
+            axis=-1,
+        )  # ray origins in the box frames (N,K,3)
+        ld = np.stack([d[:, :2] @ u.T, d[:, :2] @ v.T, np.repeat(d[:, 2:3], len(self), 1)], axis=-1)
+        half = np.concatenate([self.half_size_m, np.zeros((len(self), 1))], axis=1)
+        lo_b = -half
+        hi_b = half.copy()
+        lo_b[:, 2], hi_b[:, 2] = self.z_m[:, 0], self.z_m[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (lo_b[None] - lo_) / ld
+            t2 = (hi_b[None] - lo_) / ld
+        par = ld == 0.0  # parallel to a slab: inside it or never
+        inside = (lo_ >= lo_b[None]) & (lo_ <= hi_b[None])
+        tmin = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+        tmax = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+        tn, tf = tmin.max(axis=-1), tmax.min(axis=-1)
+        hit = (tn <= tf) & (tf >= 0.0)
+        t = np.where(tn >= 0.0, tn, tf)
+        t = np.where(hit, t, np.inf)
+        return t.min(axis=1)
+
+
+@dataclass
+class MovingVehicle:
+    """A bus or car that drives its lane beside the path (module docstring), in local ENU [m].
+
+    ``route_xy_m`` (M,2): its footprint centre at every metre of its route [m ENU];
+    ``route_tangent`` (M,2): the unit direction of increasing path arc length there;
+    ``route_ground_z_m`` (M,): the ENU z of the ground under it [m] (Earth curvature included);
+    ``route_path_s_m`` (M,): the path's arc length [m] each route sample sits beside.
+    It moves at ``speed_mps`` [m/s] in ``direction`` (+1: with the path's arc length, -1:
+    against), starting ``start_m`` [m] along its route at t = 0 (times in seconds from the
+    scenario's start), and wraps from the route's end to its start (module docstring)."""
+
+    name: str
+    kind: str
+    size_m: tuple[float, float, float]
+    speed_mps: float
+    direction: int
+    start_m: float
+    route_xy_m: np.ndarray
+    route_tangent: np.ndarray
+    route_ground_z_m: np.ndarray
+    route_path_s_m: np.ndarray
+
+    @property
+    def route_length_m(self) -> float:
+        return float(len(self.route_xy_m) - 1)
+
+    def _along(self, t_s: np.ndarray) -> np.ndarray:
+        span = self.route_length_m
+        u = self.start_m + self.direction * self.speed_mps * np.asarray(t_s, float)
+        return np.mod(u, span) if span > 0 else np.zeros_like(u)
+
+    def pose_at(self, t_s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At times ``t_s`` [s]: footprint centre (…,2) [m ENU], unit heading (…,2) (the
+        direction of travel) and ground z (…) [m]."""
+        u = self._along(t_s)
+        i = np.clip(np.floor(u).astype(int), 0, max(len(self.route_xy_m) - 2, 0))
+        f = (u - i)[..., None]
+        j = np.minimum(i + 1, len(self.route_xy_m) - 1)
+        xy = (1.0 - f) * self.route_xy_m[i] + f * self.route_xy_m[j]
+        tan = (1.0 - f) * self.route_tangent[i] + f * self.route_tangent[j]
+        tan = self.direction * tan / np.linalg.norm(tan, axis=-1, keepdims=True)
+        z = (1.0 - f[..., 0]) * self.route_ground_z_m[i] + f[..., 0] * self.route_ground_z_m[j]
+        return xy, tan, z
+
+    def footprint_at(self, t_s: float) -> Polygon:
+        """The footprint polygon (E, N) [m ENU] at time ``t_s`` [s]."""
+        xy, tan, _ = self.pose_at(float(t_s))
+        return _rect(xy, tan, self.size_m[0], self.size_m[1])
+
+
+def moving_boxes_at(vehicles: list[MovingVehicle], t_s: float) -> MovingBoxes:
+    """Every vehicle of ``vehicles`` at time ``t_s`` [s from the scenario start] as boxes."""
+    k = len(vehicles)
+    if k == 0:
+        z2, z3 = np.zeros((0, 2)), np.zeros((0, 3))
+        return MovingBoxes(z2, z2, z2, z2, z3, [])
+    poses = [v.pose_at(float(t_s)) for v in vehicles]
+    xy = np.array([p[0] for p in poses])
+    tan = np.array([p[1] for p in poses])
+    g = np.array([p[2] for p in poses])
+    size = np.array([v.size_m for v in vehicles], float)
+    speed = np.array([v.speed_mps for v in vehicles])
+    vel = np.column_stack([tan * speed[:, None], np.zeros(k)])
+    return MovingBoxes(
+        xy,
+        tan,
+        0.5 * size[:, :2],
+        np.column_stack([g - 1.0, g + size[:, 2]]),
+        vel,
+        [v.name for v in vehicles],
+    )
+
+
 @dataclass
 class World:
-    """The world's records: ``structures`` (buildings, GNSS and LiDAR), ``vehicles`` (GNSS and
-    LiDAR) and ``street_furniture`` (trees and poles: LiDAR only), plus the summary."""
+    """The world's records: ``structures`` (buildings, GNSS and LiDAR), ``vehicles`` (parked:
+    GNSS and LiDAR), ``street_furniture`` (trees and poles: LiDAR only) and ``moving`` (the
+    vehicles that drive: GNSS and LiDAR at each epoch's and scan's time), plus the summary."""
 
     structures: list[Building]
     vehicles: list[Building]
     street_furniture: list[Building]
     summary: WorldSummary
+    moving: list[MovingVehicle] = field(default_factory=list)
+
+    def moving_at(self, t_s: float) -> MovingBoxes:
+        """The moving vehicles at time ``t_s`` [s from the scenario start] (boxes, ENU [m])."""
+        return moving_boxes_at(self.moving, t_s)
 
     @property
     def gnss_buildings(self) -> list[Building]:
@@ -358,10 +574,19 @@ def build_world(
     summary.rotation_deg_rms = float(np.sqrt(np.mean(np.square(rots)))) if rots else 0.0
     summary.roof_error_m_rms = float(np.sqrt(np.mean(np.square(roofs)))) if roofs else 0.0
 
-    vehicles, furniture, summary.clutter = _clutter(
+    vehicles, furniture, moving, summary.clutter = _clutter(
         cfg, rng, clear, pos, ground_z, world_polys, enu, geo
     )
-    return World(structures, vehicles, furniture, summary)
+    summary.moving = {
+        kind: {
+            "count": len(sel),
+            "speeds_mps": [round(v.speed_mps, 2) for v in sel],
+            "route_m": [round(v.route_length_m, 1) for v in sel],
+        }
+        for kind in VEHICLES
+        for sel in [[v for v in moving if v.kind == kind]]
+    }
+    return World(structures, vehicles, furniture, summary, moving)
 
 
 def _rel_height(bmap, value: float, relative: bool, ground_h: float) -> float:
@@ -389,15 +614,22 @@ def _clutter(cfg, rng, clear, pos, ground_z, world_polys, map_polys, geo):
         ("tree", cfg.trees_per_km, (4.5, 8.0)),
         ("pole", cfg.poles_per_km, (4.5, 8.0)),
     )
+    moving: list[MovingVehicle] = []
     for kind, per_km, (off_lo, off_hi) in specs:
         want = int(rng.poisson(per_km * length_km)) if per_km > 0 else 0
         got = 0
-        for _ in range(4 * want):
+        for _ in range(8 * want):  # (moving routes take room: more tries than 4 x)
             if got >= want:
                 break
             s = float(rng.uniform(0.0, clear.line.length))
             side = 1.0 if rng.uniform() < 0.5 else -1.0
             off = float(rng.uniform(off_lo, off_hi))
+            drives, speed, direction = False, 0.0, 1
+            if kind in VEHICLES and cfg.moving_share > 0.0:  # no draws: the static world of old
+                drives = bool(rng.uniform() < cfg.moving_share)
+                lo_v, hi_v = cfg.bus_speed_mps if kind == "bus" else cfg.car_speed_mps
+                speed = float(rng.uniform(lo_v, hi_v))
+                direction = 1 if rng.uniform() < 0.5 else -1
             p, t = clear.point_at(s)
             centre = p + side * off * np.array([-t[1], t[0]])
             # the ground under the object: the road height of the nearest path sample
@@ -437,8 +669,33 @@ def _clutter(cfg, rng, clear, pos, ground_z, world_polys, map_polys, geo):
                 cfg.clutter_clearance_m
             ):
                 continue
-            placed.append(poly)
             name = f"clutter_{kind}_{got}"
+            if drives:
+                size = BUS_SIZE_M if kind == "bus" else CAR_SIZE_M
+                route = _route(cfg, clear, s, side, off, size, placed, obstacles, map_tree)
+                if route is None:
+                    continue
+                xy, tan, s_route, strip = route
+                k = int(np.clip(np.round(s - s_route[0]), 0, len(xy) - 1))
+                g = ground_z[xy_tree.query(xy)[1]] - np.sum(xy**2, axis=1) / (2 * _EARTH_RADIUS_M)
+                moving.append(
+                    MovingVehicle(
+                        f"moving_{kind}_{sum(v.kind == kind for v in moving)}",
+                        kind,
+                        size,
+                        speed,
+                        direction,
+                        float(k),
+                        xy,
+                        tan,
+                        g,
+                        s_route,
+                    )
+                )
+                placed.append(strip)  # the whole route stays free of later clutter
+                got += 1
+                continue
+            placed.append(poly)
             for j, (part, h, base) in enumerate(parts):
                 rec = Building(
                     geo.to_lonlat(part),
@@ -451,7 +708,66 @@ def _clutter(cfg, rng, clear, pos, ground_z, world_polys, map_polys, geo):
                 (vehicles if kind in VEHICLES else furniture).append(rec)
             got += 1
         counts[kind] = got
-    return vehicles, furniture, counts
+    return vehicles, furniture, moving, counts
+
+
+def _lane_poses(clear, s_m: np.ndarray, side: float, off_m: float):
+    """Footprint centres (M,2) [m ENU] and unit path tangents (M,2) at path arc lengths ``s_m``
+    (M,) [m], ``off_m`` to the ``side`` (+1 left, -1 right) of the path."""
+    line, length = clear.line, clear.line.length
+    pt = shapely.get_coordinates(shapely.line_interpolate_point(line, s_m))
+    ahead = shapely.get_coordinates(
+        shapely.line_interpolate_point(line, np.minimum(s_m + 1, length))
+    )
+    behind = shapely.get_coordinates(shapely.line_interpolate_point(line, np.maximum(s_m - 1, 0)))
+    t = ahead - behind
+    n = np.linalg.norm(t, axis=1, keepdims=True)
+    t = np.where(n > 1e-9, t / np.maximum(n, 1e-12), np.array([1.0, 0.0]))
+    normal = np.column_stack([-t[:, 1], t[:, 0]])
+    return pt + side * off_m * normal, t
+
+
+def _rects(centres: np.ndarray, tangents: np.ndarray, length: float, width: float) -> np.ndarray:
+    """Rectangles (shapely array, M) of ``length`` x ``width`` [m] centred at ``centres`` (M,2)."""
+    u = tangents * (0.5 * length)
+    v = np.column_stack([-tangents[:, 1], tangents[:, 0]]) * (0.5 * width)
+    c = centres
+    ring = np.stack([c - u - v, c + u - v, c + u + v, c - u + v, c - u - v], axis=1)
+    return shapely.polygons(ring)
+
+
+def _route(cfg, clear, s0, side, off, size, placed, obstacles, map_tree):
+    """The clear route of a moving vehicle starting at path arc length ``s0`` [m] (module
+    docstring): (centres (M,2), tangents (M,2), path arc lengths (M,) at 1 m steps, the swept
+    strip polygon), or None if shorter than ``moving_route_min_m``."""
+    half = 0.5 * cfg.moving_route_max_m
+    s = np.arange(max(0.0, s0 - half), min(clear.line.length, s0 + half) + 1e-9, 1.0)
+    if len(s) < 2:
+        return None
+    xy, tan = _lane_poses(clear, s, side, off)
+    rects = _rects(xy, tan, size[0], size[1])
+    ok = np.zeros(len(s), bool)
+    if map_tree is not None:  # on a street
+        ok[np.unique(map_tree.query(rects, predicate="dwithin", distance=_STREET_RADIUS_M)[0])] = (
+            True
+        )
+    if obstacles is not None:  # clear of the buildings
+        ok[obstacles.query(rects, predicate="dwithin", distance=0.3)[0]] = False
+    if placed:  # clear of the clutter placed before
+        ok[shapely.STRtree(placed).query(rects, predicate="dwithin", distance=0.3)[0]] = False
+    ri, si = clear.tree.query(rects, predicate="dwithin", distance=cfg.clutter_clearance_m)
+    low = (clear.seg_low[si] < size[2] + _PATH_MARGIN_M) & (clear.seg_high[si] > -50.0)
+    ok[ri[low]] = False  # clear of the path's own lane (a UAV above it: no constraint)
+    k0 = int(np.argmin(np.abs(s - s0)))
+    if not ok[k0]:
+        return None
+    bad = np.flatnonzero(~ok)
+    a = int(bad[bad < k0].max()) + 1 if np.any(bad < k0) else 0
+    b = int(bad[bad > k0].min()) - 1 if np.any(bad > k0) else len(s) - 1
+    if s[b] - s[a] < max(cfg.moving_route_min_m, 1.0):
+        return None
+    sel = slice(a, b + 1)
+    return xy[sel], tan[sel], s[sel], shapely.union_all(rects[sel])
 
 
 def road_surface(
