@@ -73,6 +73,14 @@ def test_moving_traffic_is_deterministic_in_the_seed(street):
     assert key != [(v.name, v.speed_mps, v.direction, v.start_m) for v in c.moving]
     assert a.summary.moving == b.summary.moving
     assert sum(m["count"] for m in a.summary.moving.values()) == len(a.moving)
+    # the stacked look-up is the per-vehicle pose
+    for t in (0.0, 4.2, 33.3):
+        boxes = a.moving_at(t)
+        for k, v in enumerate(a.moving):
+            xy, tan, g = v.pose_at(t)
+            np.testing.assert_allclose(boxes.centre_xy_m[k], xy, atol=1e-9)
+            np.testing.assert_allclose(boxes.heading_xy[k], tan, atol=1e-9)
+            assert boxes.z_m[k, 1] == pytest.approx(g + v.size_m[2])
     # moving_share 0: nobody drives, and nothing moving reaches the GNSS or LiDAR worlds
     still = _world(street, 4, CFG.model_copy(update={"moving_share": 0.0}))
     assert not still.moving and len(still.moving_at(3.0)) == 0

@@ -331,8 +331,10 @@ class GnssSimulator:
     ) -> None:
         """``moving``: the world's moving vehicles (:class:`~urbannav_gtsam.sim.world.MovingVehicle`),
         placed at each epoch's time ``t_s`` (module docstring); none by default."""
+        from urbannav_gtsam.sim.world import MovingFleet
+
         self.cfg = cfg
-        self.moving = list(moving)
+        self.moving = MovingFleet(list(moving))
         self.orbits = orbits
         self.frame = frame
         self.map = building_map
@@ -357,11 +359,9 @@ class GnssSimulator:
     def _boxes_near(self, rx: np.ndarray, t_s: float):
         """The moving vehicles at ``t_s`` [s] that can block or reflect for a receiver at ``rx``
         [m ENU] (footprint centre within the reflection radius + 10 m), or None."""
-        if not self.moving:
+        if not len(self.moving):
             return None
-        from urbannav_gtsam.sim.world import moving_boxes_at
-
-        boxes = moving_boxes_at(self.moving, t_s)
+        boxes = self.moving.at(t_s)
         d = np.hypot(*(boxes.centre_xy_m - rx[None, :2]).T)
         keep = d <= self.cfg.reflection_radius_m + 10.0
         return boxes.select(keep) if np.any(keep) else None

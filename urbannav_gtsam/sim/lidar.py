@@ -8,6 +8,10 @@ Frames and units:
     Open3D casts rays in float32, so coordinates must stay small (never ECEF):
     ``|coordinate| <= MAX_COORD_M`` is enforced.
   * Sensor frame and scan grid: see :mod:`urbannav_gtsam.lidar.scan_format`.
+
+Moving traffic: :meth:`LidarSimulator.scans` takes per-scan extra meshes (the world's moving
+vehicles where they are at that scan's time, built by the scenario in local ENU); each is cast
+as a second tiny Open3D scene and every ray keeps the nearer of the two hits.
 """
 
 from __future__ import annotations

@@ -10,7 +10,9 @@ Layout of the output folder (every file deterministic in the seed: same seed, sa
     world/world.geojson           the world the sensors saw (the map with its errors, buildings it
                                   lacks and street clutter; ``map_error`` "realistic"); never read
                                   by the replay, only by scoring (absent with ``map_error`` "none")
-    world/world.json              what the world changed against the map (urbannav_gtsam.sim.world)
+    world/world.json              what the world changed against the map (urbannav_gtsam.sim.world),
+                                  with the moving vehicles (count, speeds, route lengths per kind;
+                                  world.geojson holds the static world only)
     groundtruth/truth_llh.csv     week,tow,lat_deg,lon_deg,h_m,region at the GNSS epochs
     groundtruth/truth_tum.txt     TUM at the LiDAR rate: UNIX time, ENU x y z [m] at the origin, yaw quaternion
     groundtruth/satellites.csv    per epoch and satellite: los / nlos / blocked, measured, excess, error, C/N0
@@ -719,6 +721,9 @@ def _simulate_lidar(
         verts = np.concatenate([bmap.vertices, gv])
         tris = np.concatenate([bmap.triangles, gt + len(bmap.vertices)])
         lsim = LidarSimulator(verts, tris, float(np.min(road_z)) - 30.0, model)
+    from urbannav_gtsam.sim.world import MovingFleet
+
+    fleet = MovingFleet(list(moving))
     t = np.arange(0.0, fp.duration_s + 1e-9, 1.0 / cfg.rate_hz)
     pos, _, yaw = fp.at(t)
     ldir = out / "lidar"  # an earlier simulation's scans were removed by claim_output_folder
@@ -727,7 +732,7 @@ def _simulate_lidar(
     chunk = writer.scans_per_file
     for a in range(0, len(t), chunk):
         b = min(a + chunk, len(t))
-        extra = _moving_meshes(moving, t[a:b], pos[a:b], model) if moving else None
+        extra = _moving_meshes(fleet, t[a:b], pos[a:b], model) if len(fleet) else None
         ranges = lsim.scans(pos[a:b], yaw[a:b], rng, extra)
         points[a:b] = np.count_nonzero(ranges.reshape(b - a, -1), axis=1)
         times = [start.add(float(x)) for x in t[a:b]]
@@ -739,12 +744,13 @@ def _simulate_lidar(
 def _moving_meshes(moving: Sequence, t_s: np.ndarray, pos: np.ndarray, model) -> list:
     """Per scan time ``t_s`` [s] and sensor position ``pos`` (N,3) [m ENU]: the box meshes of
     the moving vehicles a VLP-16 can reach then (None: none), see :func:`_simulate_lidar`."""
-    from urbannav_gtsam.sim.world import moving_boxes_at
+    from urbannav_gtsam.sim.world import MovingFleet
 
+    fleet = moving if isinstance(moving, MovingFleet) else MovingFleet(list(moving))
     tan_low = math.tan(float(np.min(model.elevations_rad)))
     out: list = []
     for tt, p in zip(t_s, pos):
-        boxes = moving_boxes_at(list(moving), float(tt))
+        boxes = fleet.at(float(tt))
         d = np.hypot(*(boxes.centre_xy_m - p[None, :2]).T)
         half_diag = np.hypot(*boxes.half_size_m.T)
         # in range, and not under the lowest beam even at the box's far side (horizontal [m])

@@ -315,27 +315,62 @@ class MovingVehicle:
         return _rect(xy, tan, self.size_m[0], self.size_m[1])
 
 
+class MovingFleet:
+    """Moving vehicles stacked for fast look-ups: :meth:`at` gives all of them at one time as
+    :class:`MovingBoxes` (the same poses as :meth:`MovingVehicle.pose_at`, vectorised)."""
+
+    def __init__(self, vehicles: list[MovingVehicle]) -> None:
+        self.vehicles = list(vehicles)
+        k = len(self.vehicles)
+        m = max((len(v.route_xy_m) for v in self.vehicles), default=1)
+        self._xy = np.zeros((k, m, 2))
+        self._tan = np.tile([1.0, 0.0], (k, m, 1))
+        self._z = np.zeros((k, m))
+        for i, v in enumerate(self.vehicles):
+            n = len(v.route_xy_m)
+            self._xy[i, :n], self._tan[i, :n], self._z[i, :n] = (
+                v.route_xy_m,
+                v.route_tangent,
+                v.route_ground_z_m,
+            )
+        self._len = np.array([v.route_length_m for v in self.vehicles])
+        self._start = np.array([v.start_m for v in self.vehicles])
+        self._dir = np.array([v.direction for v in self.vehicles], float)
+        self._speed = np.array([v.speed_mps for v in self.vehicles])
+        size = np.array([v.size_m for v in self.vehicles], float).reshape(k, 3)
+        self._half = 0.5 * size[:, :2]
+        self._height = size[:, 2]
+        self._names = [v.name for v in self.vehicles]
+
+    def __len__(self) -> int:
+        return len(self.vehicles)
+
+    def at(self, t_s: float) -> MovingBoxes:
+        """Every vehicle at time ``t_s`` [s from the scenario start] as boxes (ENU [m])."""
+        k = len(self)
+        if k == 0:
+            z2, z3 = np.zeros((0, 2)), np.zeros((0, 3))
+            return MovingBoxes(z2, z2, z2, z2, z3, [])
+        u = self._start + self._dir * self._speed * float(t_s)
+        u = np.where(self._len > 0, np.mod(u, np.where(self._len > 0, self._len, 1.0)), 0.0)
+        i = np.clip(np.floor(u).astype(int), 0, np.maximum(self._len.astype(int) - 1, 0))
+        j = np.minimum(i + 1, self._len.astype(int))
+        f = (u - i)[:, None]
+        r = np.arange(k)
+        xy = (1.0 - f) * self._xy[r, i] + f * self._xy[r, j]
+        tan = (1.0 - f) * self._tan[r, i] + f * self._tan[r, j]
+        tan = self._dir[:, None] * tan / np.linalg.norm(tan, axis=1, keepdims=True)
+        g = (1.0 - f[:, 0]) * self._z[r, i] + f[:, 0] * self._z[r, j]
+        vel = np.column_stack([tan * self._speed[:, None], np.zeros(k)])
+        return MovingBoxes(
+            xy, tan, self._half, np.column_stack([g - 1.0, g + self._height]), vel, self._names
+        )
+
+
 def moving_boxes_at(vehicles: list[MovingVehicle], t_s: float) -> MovingBoxes:
-    """Every vehicle of ``vehicles`` at time ``t_s`` [s from the scenario start] as boxes."""
-    k = len(vehicles)
-    if k == 0:
-        z2, z3 = np.zeros((0, 2)), np.zeros((0, 3))
-        return MovingBoxes(z2, z2, z2, z2, z3, [])
-    poses = [v.pose_at(float(t_s)) for v in vehicles]
-    xy = np.array([p[0] for p in poses])
-    tan = np.array([p[1] for p in poses])
-    g = np.array([p[2] for p in poses])
-    size = np.array([v.size_m for v in vehicles], float)
-    speed = np.array([v.speed_mps for v in vehicles])
-    vel = np.column_stack([tan * speed[:, None], np.zeros(k)])
-    return MovingBoxes(
-        xy,
-        tan,
-        0.5 * size[:, :2],
-        np.column_stack([g - 1.0, g + size[:, 2]]),
-        vel,
-        [v.name for v in vehicles],
-    )
+    """Every vehicle of ``vehicles`` at time ``t_s`` [s from the scenario start] as boxes (for
+    many times, build one :class:`MovingFleet`)."""
+    return MovingFleet(vehicles).at(t_s)
 
 
 @dataclass
@@ -352,7 +387,7 @@ class World:
 
     def moving_at(self, t_s: float) -> MovingBoxes:
         """The moving vehicles at time ``t_s`` [s from the scenario start] (boxes, ENU [m])."""
-        return moving_boxes_at(self.moving, t_s)
+        return MovingFleet(self.moving).at(t_s)
 
     @property
     def gnss_buildings(self) -> list[Building]:
