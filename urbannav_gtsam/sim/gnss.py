@@ -363,7 +363,9 @@ class GnssSimulator:
             return None
         boxes = self.moving.at(t_s)
         d = np.hypot(*(boxes.centre_xy_m - rx[None, :2]).T)
-        keep = d <= self.cfg.reflection_radius_m + 10.0
+        # every cast rises from the receiver or from a wall point above it (elevation mask >= 0):
+        # a box whose roof is below the receiver (under a UAV) can neither block nor reflect
+        keep = (d <= self.cfg.reflection_radius_m + 10.0) & (boxes.z_m[:, 1] > rx[2])
         return boxes.select(keep) if np.any(keep) else None
 
     def _advance_clock(self, t_s: float) -> None:
