@@ -61,7 +61,8 @@ fgo:
   batch:
     every_n_epochs: 100
     solver: lm
-    final_solver: gnc
+    final_solver: lm           # LM with the Cauchy kernels, not GNC-TLS: on the default city's seeds 0-8
+                               # (simulator v5) as good or better on every seed (seed 0 3D 1.00 vs 1.45 m)
     final: true
   online_sigma:              # online sigma x sqrt(variance factor) per ENU axis: how far the next
     scale_by_variance_factor: true   # 20 (and 5) epochs revise each online position vs its covariance

@@ -133,6 +133,30 @@ def test_matching_recovers_the_position(city_a: BuildingMap) -> None:
     assert np.isclose(m.weights.sum(), 1.0) and len(m.particles_enu_m) == len(m.weights)
 
 
+def test_height_is_matched_on_overhead_surfaces_only_by_default(city_a: BuildingMap) -> None:
+    """A drone above the roofs: with ``height_surfaces: all`` the roofs below fix its height (a
+    roof is a building map's weakest coordinate: on the default city's seeds 4 and 7 they pulled
+    the smoothed height 3-4 m off); by default ("overhead") only surfaces above the sensor do, so
+    the height is left to the estimate (``vertical_sigma_m``). Under the deck it still is fixed."""
+    above = np.array([0.0, -40.0, 40.0])  # over the street between blocks, 10 m above the roofs
+    _, floors = fit_planes(scan_enu(city_a, above))
+    fp = sample_floor_points(floors, 15)
+    guess = above + [0.0, 0.0, 2.0]
+    z_all, var_all = ParticleMapMatcher(
+        city_a, MapMatchConfig(height_surfaces="all")
+    )._match_height(fp, guess, 2.0)
+    assert abs(z_all - above[2]) < 0.3 and var_all < 1.0  # the roofs below fix it
+    default = ParticleMapMatcher(city_a, MapMatchConfig())
+    z, var = default._match_height(fp, guess, 2.0)
+    assert z == guess[2] and var == MapMatchConfig().vertical_sigma_m ** 2
+    under = np.array([60.0, 0.0, 20.0])  # under the deck: its underside is overhead
+    _, floors = fit_planes(scan_enu(city_a, under))
+    z, var = default._match_height(sample_floor_points(floors, 15), under + [0, 0, 2.0], 2.0)
+    assert abs(z - under[2]) < 0.3 and var < 1.0
+    none = ParticleMapMatcher(city_a, MapMatchConfig(height_surfaces="none"))
+    assert none._match_height(sample_floor_points(floors, 15), under, 2.0)[1] > 1e3
+
+
 def test_canyon_leaves_the_along_street_direction_free(city_b: BuildingMap) -> None:
     """Two parallel walls fix the position across the street only: the match's sigma along the
     street is huge (no information is made up), across it under 1 m."""

@@ -22,6 +22,7 @@ not fix height, so the factor's vertical sigma is ``vertical_sigma_m``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -72,6 +73,13 @@ class MapMatchConfig(BaseModel):
     )
     vertical_sigma_m: float = Field(
         100.0, gt=0, description="vertical sigma of the measurement [m] (walls fix no height)"
+    )
+    height_surfaces: Literal["overhead", "all", "none"] = Field(
+        "overhead",
+        description="horizontal surfaces the height is matched on: 'overhead' (above the sensor: "
+        "a deck's or a bridge's underside), 'all' (roofs below too) or 'none'. A roof is the "
+        "weakest coordinate of a building map (one extruded height per building, metres off) and "
+        "a drone sees the same roofs for tens of seconds, so its error does not average out",
     )
     seed: int = 0
 
@@ -284,14 +292,19 @@ class ParticleMapMatcher:
     ) -> tuple[float, float]:
         """Height [m, map ENU] and its variance [m^2] from points on horizontal surfaces (a deck's
         underside, roofs; points whose ray meets no map surface from ``at``, such as the ground,
-        are left out): eq. 14 over a grid of heights at the horizontal match. Without such
-        points, or when no height explains them, the estimate's height with ``vertical_sigma_m``."""
+        are left out; with ``height_surfaces`` "overhead" only the points above the sensor):
+        eq. 14 over a grid of heights at the horizontal match. Without such points, or when no
+        height explains them, the estimate's height with ``vertical_sigma_m``."""
         cfg = self.cfg
         none = (float(at[2]), cfg.vertical_sigma_m**2)
-        if floor_points is None or len(floor_points) < cfg.min_points // 2:
+        if cfg.height_surfaces == "none" or floor_points is None:
             return none
         fp = np.asarray(floor_points, float).reshape(-1, 3)
         fp = fp[np.all(np.isfinite(fp), axis=1)]
+        if cfg.height_surfaces == "overhead":
+            fp = fp[fp[:, 2] > 0.0]  # offsets from the sensor, ENU: above it
+        if len(fp) < cfg.min_points // 2:
+            return none
         ranges = np.linalg.norm(fp, axis=1)
         fp, ranges = fp[ranges > 0.5], ranges[ranges > 0.5]
         # only surfaces the map has (a deck's underside, a roof): the ground is not in a building map
