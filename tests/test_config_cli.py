@@ -146,11 +146,10 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
     its map (issue 13: moved footprints, roof errors, new and demolished buildings, clutter).
     Bars: max 3D error <= 3 m over the denied stretch, map matching median error <= 1 m where it
     fires (the map itself is 0.5-1 m off the world), at least one true loop closure and no false
-    one, NLOS precision and recall >= 0.9 against the world's labels. Issue 13's 3D RMSE target
-    of 1.5 m is MISSED on the realistic world (seed 0: 1.83 m, 2D 1.13 m; the perfect map gave
-    1.20 / 0.60 m): the smoothed estimate leaves the truth by up to 6 m in the open park after
-    the loop closure at the canyon entrance (a pull from the LiDAR constraints, not the GNSS):
-    the bars below hold the measured values with a margin until the estimator catches up."""
+    one, NLOS precision and recall >= 0.9 against the world's labels, and issue 13's 3D RMSE of
+    1.5 m (simulator v6, 2026-12-21: 0.61 m 2D, 0.72 m 3D; it had missed it at 1.92 m until the
+    Doppler check stopped leaving misread steps at their nominal sigma and roofs stopped fixing
+    the height)."""
     out = tmp_path / "run"
     result = runner.invoke(app, ["replay", "--out", str(out), "--no-progress"])
     assert result.exit_code == 0, _output(result)
@@ -162,8 +161,8 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
     assert set(metrics["regions"]) == {"friendly", "challenged", "denied"}
     for name, region in metrics["regions"].items():
         assert region["availability"] == pytest.approx(1.0)
-        assert region["rmse_2d_m"] < (2.0 if name == "friendly" else 1.0)  # friendly: 1.48 m
-    assert metrics["rmse_3d_m"] <= 2.2  # issue 13's 1.5 m missed: 1.83 m on the realistic world
+        assert region["rmse_2d_m"] < 1.0  # 0.51 / 0.68 / 0.65 m
+    assert metrics["rmse_3d_m"] <= 1.5  # issue 13's bar: 0.72 m on the realistic world
     assert metrics["regions"]["denied"]["max_3d_m"] <= 3.0
     mm, lc = metrics["stats"]["map_matching"], metrics["stats"]["loop_closure"]
     assert mm["accepted"] >= 200 and mm["median_error_2d_m"] <= 1.0
@@ -176,7 +175,7 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
     assert "Map matching:" in result.output and "Loop closure:" in result.output
     assert metrics["stats"]["odometry_only_epochs"] >= 60
     nc = metrics["nlos_classification"]
-    assert nc["precision"] >= 0.9 and nc["recall"] >= 0.9  # issue 13's bar (0.933 / 0.975)
+    assert nc["precision"] >= 0.9 and nc["recall"] >= 0.9  # issue 13's bar (0.949 / 0.961)
     assert "| challenged |" in result.output and "NLOS classification" in result.output
     # the point-cloud map: the scans anchored at the trajectory, read back by Open3D, on the walls
     import open3d as o3d
