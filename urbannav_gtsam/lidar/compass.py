@@ -182,48 +182,79 @@ class CompassFile(SampledHeading):
 class HeadingMonitor:
     """A heading source checked against the LiDAR odometry's yaw increments (a degraded compass).
 
-    From the last trusted heading, the odometry's yaw change predicts the heading now; a compass
-    reading more than ``threshold_deg`` from that prediction (a spike, a magnetic disturbance) is
-    rejected and the prediction used instead, for at most ``max_reject_s`` in a row (then the
-    compass is trusted again: the odometry's yaw drifts too). ``rejected`` counts rejections.
-    Queries must come in non-decreasing time (the replay's order).
+    A compass reading is rejected when the compass JUMPS: its change since the previous reading
+    differs from the odometry's yaw change over the same interval by more than ``threshold_deg``,
+    and the compass's change departs from its own previous change by ``threshold_deg`` more than
+    the odometry's does (a platform's turn rate is continuous: a spike, a magnetic disturbance;
+    when it is the odometry's yaw that slipped or drifts, the compass is kept). While rejecting, the heading is the last trusted one
+    propagated by the odometry's yaw; the compass is trusted again once it is back within
+    ``threshold_deg`` of that prediction (the spike is over), or after ``max_reject_s`` in a row:
+    a disturbance is transient, and a jump that lasts is the odometry's (KISS-ICP dragged by
+    traffic passing under the default city's deck jumped and drifted tens of degrees; trusted
+    for 20 s, as until 2026-12-21, it took seed 4's `full` 194 m off). A slow divergence between
+    the two is never a jump: it is the odometry's yaw that drifts, and the compass, whose only
+    drift is its own bias walk, keeps the heading. ``rejected`` counts rejections. Queries must
+    come in non-decreasing time (the replay's order).
     """
 
     def __init__(
-        self, compass, odometry, threshold_deg: float = 5.0, max_reject_s: float = 20.0
+        self, compass, odometry, threshold_deg: float = 5.0, max_reject_s: float = 5.0
     ) -> None:
         self.compass, self.odometry = compass, odometry
         self.threshold_rad = math.radians(threshold_deg)
         self.max_reject_s = float(max_reject_s)
         self.simulated = getattr(compass, "simulated", False)
         self.description = getattr(compass, "description", "compass")
-        self.rejected = 0
-        self._ref: tuple[GpsTime, float] | None = None  # (time, trusted ENU yaw [rad])
-        self._reject_since: GpsTime | None = None
+        self.reset()
 
     def reset(self) -> None:
         """Forget the trusted heading and the count (a new pass over the data)."""
-        self.rejected, self._ref, self._reject_since = 0, None, None
+        self.rejected = 0
+        self._ref: tuple[GpsTime, float] | None = None  # (time, heading given out [rad])
+        self._raw: tuple[GpsTime, float] | None = None  # (time, last compass reading [rad])
+        self._steps: tuple[float, float] | None = None  # last (compass, odometry) yaw change
+        self._reject_since: GpsTime | None = None
 
     def heading_enu(self, t: GpsTime) -> float:
-        """ENU yaw [rad, from East CCW, wrapped] at ``t``: the compass, unless it disagrees with the
-        odometry-propagated heading (then the propagated one)."""
+        """ENU yaw [rad, from East CCW, wrapped] at ``t``: the compass, unless it has just jumped
+        against the odometry's yaw (then the heading propagated by the odometry)."""
         if self._ref is not None and abs(t - self._ref[0]) < 1e-9:
             return self._ref[1]
         h = self.compass.heading_enu(t)
+        raw, self._raw = self._raw, ((t, h) if math.isfinite(h) else self._raw)
         if self._ref is not None and math.isfinite(h) and self.odometry.covers(self._ref[0], t):
-            y0, y1 = self.odometry.pose_at(self._ref[0])[1], self.odometry.pose_at(t)[1]
-            pred = self._ref[1] + (y1 - y0)
-            off = (h - pred + math.pi) % (2.0 * math.pi) - math.pi
-            too_long = self._reject_since is not None and t - self._reject_since > self.max_reject_s
-            if abs(off) > self.threshold_rad and not too_long:
+            yaw_ref, yaw_now = self.odometry.pose_at(self._ref[0])[1], self.odometry.pose_at(t)[1]
+            pred = self._ref[1] + (yaw_now - yaw_ref)
+            if self._reject_since is None:
+                reject = False
+                if raw is not None and self.odometry.covers(raw[0], t):
+                    d_odo = yaw_now - self.odometry.pose_at(raw[0])[1]
+                    d_cmp = _wrap(h - raw[1])
+                    if abs(_wrap(d_cmp - d_odo)) > self.threshold_rad and self._steps is not None:
+                        # the compass jumped if its turn rate changed from its last step by
+                        # threshold more than the odometry's did (a platform's turn rate is
+                        # continuous; a spike is not; a steady disagreement is the ICP's drift)
+                        reject = (
+                            abs(_wrap(d_cmp - self._steps[0])) - abs(d_odo - self._steps[1])
+                            > self.threshold_rad
+                        )
+                    self._steps = (d_cmp, d_odo)
+            else:
+                too_long = t - self._reject_since > self.max_reject_s
+                reject = abs(_wrap(h - pred)) > self.threshold_rad and not too_long
+            if reject:
                 self.rejected += 1
                 self._reject_since = self._reject_since or t
-                h = float((pred + math.pi) % (2.0 * math.pi) - math.pi)
+                h = _wrap(pred)
             else:
                 self._reject_since = None
         self._ref = (t, h)
         return h
+
+
+def _wrap(a: float) -> float:
+    """An angle [rad] wrapped to [-pi, pi)."""
+    return float((a + math.pi) % (2.0 * math.pi) - math.pi)
 
 
 #: The constants the TST oracle heading was fitted with against the truth (an ablation only):
