@@ -23,29 +23,13 @@ import numpy as np
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla, lla_to_ecef
 from urbannav_gtsam.maps import BuildingMap
 from urbannav_gtsam.maps.readers import read_buildings
+from urbannav_gtsam.sim.path import free_street
 
 HEIGHT_M = 30.0  # above the ground
 GROUND_M = 5.0  # ellipsoidal height of the ground at the origin [m] (as the test)
 SPEED_MPS = 5.0  # along the street
 TURN_SPEED_MPS = 1.0  # in the turns: a half circle of 1.5 m takes 5 s (36 deg/s)
 TURN_RADII_M = (3.0, 2.0, 1.5, 1.0, 0.5)  # the largest turn that keeps clear
-
-
-def free_street(bmap: BuildingMap, z: float) -> tuple[float, float, float]:
-    """(north, east0, east1) [m, local ENU] of the longest east-west line at height ``z`` that
-    misses every building."""
-    lo, hi = bmap.bounds_enu
-    xs = np.arange(lo[0] + 5, hi[0] - 5, 1.0)
-    best = (0, 0.0, 0.0, 0.0)
-    for y in np.arange(lo[1] + 20, hi[1] - 20, 4.0):
-        inside = bmap.inside(np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, z)]))
-        start = 0
-        for i, v in enumerate(inside):
-            if v:
-                start = i + 1
-            elif i - start + 1 > best[0]:
-                best = (i - start + 1, float(y), float(xs[start]), float(xs[i]))
-    return best[1:]
 
 
 def racetrack(

@@ -182,22 +182,6 @@ def test_simulate_cli_bad_inputs_exit_2(tmp_path):
     assert result.exit_code == 2 and "leaves the building map" in result.output
 
 
-def _free_street(bmap, z: float) -> tuple[float, float, float]:
-    """(north, east0, east1) of the longest east-west line at height z that misses every building."""
-    lo, hi = bmap.bounds_enu
-    xs = np.arange(lo[0] + 5, hi[0] - 5, 1.0)
-    best = (0, 0.0, 0.0, 0.0)
-    for y in np.arange(lo[1] + 20, hi[1] - 20, 4.0):
-        inside = bmap.inside(np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, z)]))
-        start = 0
-        for i, v in enumerate(inside):
-            if v:
-                start = i + 1
-            elif i - start + 1 > best[0]:
-                best = (i - start + 1, float(y), float(xs[start]), float(xs[i]))
-    return best[1:]
-
-
 def test_simulate_real_plateau_city_along_a_path_file(shared_data, tmp_path):
     """Any building file works as the city: real PLATEAU Shibuya buildings, a CSV path along the
     longest free street at 30 m; regions then come from what the sky allowed."""
@@ -206,6 +190,7 @@ def test_simulate_real_plateau_city_along_a_path_file(shared_data, tmp_path):
         pytest.skip(f"{gpkg} not found")
     from urbannav_gtsam.maps import BuildingMap
     from urbannav_gtsam.maps.readers import read_buildings
+    from urbannav_gtsam.sim.path import free_street
 
     cents = np.array(
         [
@@ -218,7 +203,7 @@ def test_simulate_real_plateau_city_along_a_path_file(shared_data, tmp_path):
     bmap = BuildingMap.from_file(
         gpkg, origin, ground_height_m=5.0, crop_radius_m=None, use_cache=False
     )
-    north, e0, e1 = _free_street(bmap, 30.0)
+    north, e0, e1 = free_street(bmap, 30.0)
     assert e1 - e0 > 150.0
     frame = LocalFrame(origin)
     t = np.arange(0.0, (e1 - e0 - 10.0) / 5.0)

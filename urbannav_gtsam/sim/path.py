@@ -175,3 +175,21 @@ def path_from_file(
     t_out = np.arange(0.0, t[-1] + 1e-9, 1.0 / rate_hz)
     pos = np.stack([np.interp(t_out, t, enu[:, i]) for i in range(3)], axis=1)
     return _finish(t_out, pos, None), (None if fmt == "tum" else t0)
+
+
+def free_street(bmap, z_m: float) -> tuple[float, float, float]:
+    """(north, east0, east1) [m, the map's local ENU] of the longest east-west line at height
+    ``z_m`` above the map's ground that misses every building of ``bmap`` (a ``BuildingMap``):
+    a street a path can follow (the Shibuya flights of the tests and ``scripts/``)."""
+    lo, hi = bmap.bounds_enu
+    xs = np.arange(lo[0] + 5, hi[0] - 5, 1.0)
+    best = (0, 0.0, 0.0, 0.0)
+    for y in np.arange(lo[1] + 20, hi[1] - 20, 4.0):
+        inside = bmap.inside(np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, z_m)]))
+        start = 0
+        for i, v in enumerate(inside):
+            if v:
+                start = i + 1
+            elif i - start + 1 > best[0]:
+                best = (i - start + 1, float(y), float(xs[start]), float(xs[i]))
+    return best[1:]
