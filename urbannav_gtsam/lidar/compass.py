@@ -22,6 +22,7 @@ from urbannav_gtsam.lidar.odometry import (
     read_numeric_rows,
     unit_quaternions,
     unix_to_gps,
+    wrap_pi,
 )
 from urbannav_gtsam.records import GpsTime
 
@@ -186,8 +187,8 @@ class HeadingMonitor:
     differs from the odometry's yaw change over the same interval by more than ``threshold_deg``,
     and the compass's change departs from its own previous change by ``threshold_deg`` more than
     the odometry's does (a platform's turn rate is continuous: a spike, a magnetic disturbance;
-    when it is the odometry's yaw that slipped or drifts, the compass is kept). While rejecting, the heading is the last trusted one
-    propagated by the odometry's yaw; the compass is trusted again once it is back within
+    when it is the odometry's yaw that slipped or drifts, the compass is kept). While rejecting,
+    the heading is the last trusted one propagated by the odometry's yaw; the compass is trusted again once it is back within
     ``threshold_deg`` of that prediction (the spike is over), or after ``max_reject_s`` in a row:
     a disturbance is transient, and a jump that lasts is the odometry's (KISS-ICP dragged by
     traffic passing under the default city's deck jumped and drifted tens of degrees; trusted
@@ -229,32 +230,27 @@ class HeadingMonitor:
                 reject = False
                 if raw is not None and self.odometry.covers(raw[0], t):
                     d_odo = yaw_now - self.odometry.pose_at(raw[0])[1]
-                    d_cmp = _wrap(h - raw[1])
-                    if abs(_wrap(d_cmp - d_odo)) > self.threshold_rad and self._steps is not None:
+                    d_cmp = wrap_pi(h - raw[1])
+                    if abs(wrap_pi(d_cmp - d_odo)) > self.threshold_rad and self._steps is not None:
                         # the compass jumped if its turn rate changed from its last step by
                         # threshold more than the odometry's did (a platform's turn rate is
                         # continuous; a spike is not; a steady disagreement is the ICP's drift)
                         reject = (
-                            abs(_wrap(d_cmp - self._steps[0])) - abs(d_odo - self._steps[1])
+                            abs(wrap_pi(d_cmp - self._steps[0])) - abs(d_odo - self._steps[1])
                             > self.threshold_rad
                         )
                     self._steps = (d_cmp, d_odo)
             else:
                 too_long = t - self._reject_since > self.max_reject_s
-                reject = abs(_wrap(h - pred)) > self.threshold_rad and not too_long
+                reject = abs(wrap_pi(h - pred)) > self.threshold_rad and not too_long
             if reject:
                 self.rejected += 1
                 self._reject_since = self._reject_since or t
-                h = _wrap(pred)
+                h = float(wrap_pi(pred))
             else:
                 self._reject_since = None
         self._ref = (t, h)
         return h
-
-
-def _wrap(a: float) -> float:
-    """An angle [rad] wrapped to [-pi, pi)."""
-    return float((a + math.pi) % (2.0 * math.pi) - math.pi)
 
 
 #: The constants the TST oracle heading was fitted with against the truth (an ablation only):
