@@ -15,12 +15,13 @@ import json
 import sys
 from pathlib import Path
 
-from urbannav_gtsam.evaluate import _open_dataset, load_run, within_sigma_share
+from urbannav_gtsam.evaluate import _open_dataset, load_run
 from urbannav_gtsam.metrics import (
     accuracy_stats,
     beyond_sigma_share,
     epoch_errors_enu,
     sigmas_at_truth,
+    within_sigma_share,
 )
 from urbannav_gtsam.outputs import read_trajectory_csv
 

@@ -167,7 +167,7 @@ def test_run_without_truth_is_only_in_the_top_view(runs, tmp_path):
 
 
 def test_within_sigma_share_tells_honest_from_inflated_sigmas():
-    from urbannav_gtsam.evaluate import within_sigma_share
+    from urbannav_gtsam.metrics import within_sigma_share
 
     rng = np.random.default_rng(1)
     err = rng.normal(size=(4000, 3)) * [1.0, 2.0, 5.0]

@@ -48,6 +48,7 @@ from urbannav_gtsam.metrics import (
     beyond_sigma_share,
     epoch_errors_enu,
     sigmas_at_truth,
+    within_sigma_share,
 )
 from urbannav_gtsam.outputs import SATELLITES_HEADER, read_trajectory_csv
 from urbannav_gtsam.records import Estimate, GpsTime, Truth
@@ -634,20 +635,6 @@ def plot_error_vs_time(
     )
     fig.tight_layout()
     return _save(fig, path)
-
-
-def within_sigma_share(err_enu: np.ndarray, sigma_enu: np.ndarray, k: float = 1.0) -> np.ndarray:
-    """Per axis (E, N, U), the share of epochs whose |error| is within ``k`` reported sigmas
-    (epochs with an error and a finite sigma; NaN when none). Honest Gaussian sigmas give 68 % at
-    k = 1; much more means inflated sigmas, much less overconfident ones."""
-    err = np.asarray(err_enu, float).reshape(-1, 3)
-    sig = np.asarray(sigma_enu, float).reshape(-1, 3)
-    out = np.full(3, np.nan)
-    for a in range(3):
-        ok = np.isfinite(err[:, a]) & np.isfinite(sig[:, a])
-        if ok.any():
-            out[a] = float(np.mean(np.abs(err[ok, a]) <= k * sig[ok, a]))
-    return out
 
 
 def plot_error_enu_vs_time(path: Path, runs: list[RunData], truth: Truth, colours: list) -> Path:

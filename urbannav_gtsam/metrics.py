@@ -12,12 +12,16 @@ the truth point; 2D error = horizontal (E, N) norm, 3D = full norm. All distance
 ``metrics.json`` contract (``None`` -> JSON ``null`` where a value cannot be computed)::
 
     dataset, config, epochs, availability, rmse_2d_m, rmse_3d_m, mean_2d_m, median_2d_m,
-    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, runtime_s, realtime_factor, regions
+    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, within_1sigma_enu, runtime_s, realtime_factor,
+    regions
 
 ``epochs`` = number of truth epochs evaluated, ``availability`` = fraction of them with an
 estimate, ``beyond_3sigma`` = share of the scored epochs whose E, N or U error exceeds 3 reported
-sigmas (:func:`beyond_sigma_share`; ``None`` without sigmas), ``realtime_factor`` = data span /
-runtime, ``regions`` = {label: {epochs, availability, rmse_2d_m, ..., max_3d_m, beyond_3sigma}}
+sigmas (:func:`beyond_sigma_share`; ``None`` without sigmas), ``within_1sigma_enu`` = per axis
+the share within 1 sigma (:func:`within_sigma_share`: about 0.68 for honest sigmas, near 1 for
+inflated ones; NaN -> null without sigmas), ``realtime_factor`` = data span /
+runtime, ``regions`` = {label: {epochs, availability, rmse_2d_m, ..., beyond_3sigma,
+within_1sigma_enu}}
 when the truth has region labels, else {}.
 
 :func:`integrity_metrics` adds (``results.write_outputs`` puts them beside the keys above and in
@@ -199,6 +203,20 @@ def accuracy_stats(err_enu: np.ndarray) -> dict[str, Any]:
     return stats
 
 
+def within_sigma_share(err_enu: np.ndarray, sigma_enu: np.ndarray, k: float = 1.0) -> np.ndarray:
+    """Per axis (E, N, U), the share of epochs whose |error| is within ``k`` reported sigmas
+    (epochs with an error and a finite sigma; NaN when none). Honest Gaussian sigmas give 68 % at
+    k = 1; much more means inflated sigmas, much less overconfident ones."""
+    err = np.asarray(err_enu, float).reshape(-1, 3)
+    sig = np.asarray(sigma_enu, float).reshape(-1, 3)
+    out = np.full(3, np.nan)
+    for a in range(3):
+        ok = np.isfinite(err[:, a]) & np.isfinite(sig[:, a])
+        if ok.any():
+            out[a] = float(np.mean(np.abs(err[ok, a]) <= k * sig[ok, a]))
+    return out
+
+
 def compute_metrics(
     estimates: list[Estimate],
     truth: Truth,
@@ -222,6 +240,7 @@ def compute_metrics(
             regions[label] = {
                 **accuracy_stats(err[here]),
                 "beyond_3sigma": beyond_sigma_share(err[here], sig[here]),
+                "within_1sigma_enu": within_sigma_share(err[here], sig[here]).tolist(),
             }
     rtf = (float(data_span_s) / float(runtime_s)) if runtime_s and runtime_s > 0 else None
     metrics: dict[str, Any] = {
@@ -231,6 +250,7 @@ def compute_metrics(
         "availability": stats["availability"],
         **{key: stats[key] for key in ACCURACY_KEYS},
         "beyond_3sigma": beyond_sigma_share(err, sig),
+        "within_1sigma_enu": within_sigma_share(err, sig).tolist(),
         "runtime_s": float(runtime_s),
         "realtime_factor": rtf,
         "regions": regions,
