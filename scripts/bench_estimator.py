@@ -5,7 +5,9 @@
    beside the EKF baseline's per-epoch step on the same measurements (ratio iSAM2 / EKF).
 2. The full Levenberg-Marquardt re-solve of the whole graph (goal <= 1 s), and its ratio to
    the total iSAM2 time.
-3. With the real TST data present and RTKLIB's ``rnx2rtkp`` installed: our replay's wall time
+3. The smoothed sigma of every epoch: the correlated error model
+   (``estimator.correlated_covariance``, the default) against the graph's own marginals.
+4. With the real TST data present and RTKLIB's ``rnx2rtkp`` installed: our replay's wall time
    beside ``rnx2rtkp`` single-point on the same files (ratio).
 
 Usage: python scripts/bench_estimator.py [--epochs 5000] [--skip-real]
@@ -80,6 +82,17 @@ def bench_synthetic(n: int) -> None:
     print(
         f"  full LM re-solve of {est.graph.size()} factors: {res.runtime_s:.3f} s, {res.iterations} iterations "
         f"(goal <= 1 s); ratio to total iSAM2 time {res.runtime_s / (upd.sum() / 1e3):.3f}"
+    )
+    times = {}
+    for model in ("white", "correlated"):
+        est.cfg.smoothed_sigma.error_model = model
+        t = time.perf_counter()
+        est._smoothed_covariances()
+        times[model] = time.perf_counter() - t
+    print(
+        f"  smoothed sigma of all {est.num_epochs} epochs: graph marginals {times['white']:.2f} s, "
+        f"correlated error model ({est.cfg.smoothed_sigma.samples} draws) {times['correlated']:.2f} s "
+        f"-> ratio {times['correlated'] / times['white']:.2f}x"
     )
 
 

@@ -78,6 +78,13 @@ def run_stats(result: ReplayResult) -> dict:
         stats["batch_runtime_s_max"] = float(max(b.runtime_s for b in batches))
     if result.estimators:
         stats["recoveries"] = [r for e in result.estimators for r in e.recoveries]
+        # per graph segment: the error model the smoothed sigma was drawn from (its kinds'
+        # variance factor and Gauss-Markov parts, estimator.correlated_covariance)
+        models = [getattr(e, "smoothed_error_models", None) for e in result.estimators]
+        if any(models):
+            stats["smoothed_error_model"] = [
+                {kind: m.as_dict() for kind, m in ms.items()} for ms in models if ms
+            ]
     if result.visibility:
         vis = np.concatenate([lab.visibility for _, lab in result.visibility.values()])
         act = np.concatenate([lab.action for _, lab in result.visibility.values()])

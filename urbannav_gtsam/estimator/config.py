@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 RobustName = Literal["none", "huber", "cauchy", "dcs", "tukey"]
 
@@ -173,6 +173,54 @@ class OnlineSigmaConfig(BaseModel):
     )
 
 
+class StatedCorrelation(BaseModel):
+    """A Gauss-Markov part of a measurement kind's error, stated rather than fitted."""
+
+    model_config = ConfigDict(extra="forbid")
+    share: float = Field(gt=0, le=1, description="share of the factor's variance [-]")
+    tau_s: float | None = Field(None, gt=0, description="correlation time [s]")
+    length_m: float | None = Field(
+        None,
+        gt=0,
+        description="correlation length in space [m]: between measurements taken this far apart",
+    )
+
+    @model_validator(mode="after")
+    def _one_scale(self) -> StatedCorrelation:
+        if (self.tau_s is None) == (self.length_m is None):
+            raise ValueError("give exactly one of tau_s and length_m")
+        return self
+
+    def as_tuple(self) -> tuple[float, float, str]:
+        """(share, scale, along) for ``correlated_covariance``."""
+        if self.length_m is not None:
+            return self.share, self.length_m, "space"
+        return self.share, float(self.tau_s), "time"
+
+
+class SmoothedSigmaConfig(BaseModel):
+    """The smoothed trajectory's sigma (``estimator.correlated_covariance``): the graph's
+    marginals take every measurement error as independent; ``correlated`` draws errors with the
+    variance factor and the correlation the residuals show per measurement kind (or that
+    ``stated`` gives) and takes the covariance of the solution they produce."""
+
+    model_config = ConfigDict(extra="forbid")
+    error_model: Literal["white", "correlated"] = Field(
+        "correlated",
+        description="white: the graph's marginals; correlated: errors with the residuals' "
+        "variance factor and autocorrelation, per kind",
+    )
+    samples: int = Field(200, ge=20, description="Monte Carlo draws (sigma spread ~ 1/sqrt(2N))")
+    seed: int = Field(0, ge=0, description="seed of the draws (a replay stays reproducible)")
+    stated: dict[Literal["map_match", "loop_closure", "odometry"], StatedCorrelation] = Field(
+        default_factory=lambda: {"map_match": StatedCorrelation(share=0.8, length_m=30.0)},
+        description="kinds whose correlation is stated, not fitted: the map matches follow the "
+        "map's error (a footprint off by its survey error: the same while the sensor passes or "
+        "hovers by the building and again when it comes back, so correlated over about a "
+        "facade's length in space), which the position absorbs and the residuals cannot show",
+    )
+
+
 class FgoConfig(BaseModel):
     """Factor-graph estimator: process noise, priors, kernels, iSAM2 and the batch re-solve."""
 
@@ -212,6 +260,7 @@ class FgoConfig(BaseModel):
     batch: BatchConfig = BatchConfig()
     consistency: ConsistencyConfig = ConsistencyConfig()
     online_sigma: OnlineSigmaConfig = OnlineSigmaConfig()
+    smoothed_sigma: SmoothedSigmaConfig = SmoothedSigmaConfig()
     output: Literal["smoothed", "online"] = Field(
         "smoothed",
         description="trajectory written and scored: the final smoothed graph, or each epoch as it was known then",

@@ -35,6 +35,7 @@ from ..records import (
 )
 from ..vertical import BarometerConfig, CarVerticalConfig
 from .config import FgoConfig
+from .correlated_covariance import FactorStream, KindErrorModel, correlated_covariance
 from .executor import BatchExecutor, BatchJob, BatchResult, make_executor, solve
 
 log = logging.getLogger("urbannav_gtsam.estimator")
@@ -126,6 +127,10 @@ class FactorGraphEstimator:
         ]
         self._last_cov: tuple[np.ndarray, np.ndarray] | None = None
         self.excluded_pseudoranges = 0
+        # factor index -> what it measures, for the smoothed sigma's error model (the factors
+        # not in it are model factors: priors, motion, clock, vertical)
+        self._streams: dict[int, FactorStream] = {}
+        self.smoothed_error_models: dict[str, KindErrorModel] = {}
 
     # ------------------------------------------------------------------ public API
     @property
@@ -197,6 +202,7 @@ class FactorGraphEstimator:
         if position is not None:
             mk = self.cfg.map_match_kernel
             self._robust_idx.append(self.graph.size() + new_f.size())
+            self._streams[self._robust_idx[-1]] = FactorStream("map_match", "map_match", t_s, k)
             new_f.add(F.position(F.X(k), position[0], position[1], mk.kind, mk.k))
             self.map_matches += 1
         for j, delta, cov in loops or []:
@@ -206,6 +212,7 @@ class FactorGraphEstimator:
                 )
             lk = self.cfg.loop_closure_kernel
             self._robust_idx.append(self.graph.size() + new_f.size())
+            self._streams[self._robust_idx[-1]] = FactorStream("loop_closure", None, t_s, k)
             new_f.add(F.between_point3(F.X(j), F.X(k), delta, cov, lk.kind, lk.k))
             self.loop_closures += 1
         self._epochs.append(ep)
@@ -242,23 +249,57 @@ class FactorGraphEstimator:
         """All epochs at the current best estimate (after ``finish()``: the final re-solve)."""
         if self._merged_through != self.num_epochs - 1:
             self._refresh_values()  # else the running values are the merged full re-solve
-        marg = None
-        if with_sigma:
-            try:
-                marg = gtsam.Marginals(self._active_graph(), self._values)
-            except RuntimeError as exc:
-                log.warning(
-                    "marginals of the smoothed trajectory failed (%s); sigmas left NaN", exc
-                )
+        covs = self._smoothed_covariances() if with_sigma else {}
         out = []
         for ep in self._epochs:
             est = self._estimate_from(self._values, ep.k)
-            if marg is not None:
-                cov = np.asarray(marg.marginalCovariance(F.X(ep.k)))
+            cov = covs.get(F.X(ep.k))
+            if cov is not None:
                 est.sigma_enu_m = sigma_enu(cov, est.pos_ecef_m)
                 est.cov_enu_m2 = covariance_enu(cov, est.pos_ecef_m)
             out.append(est)
         return out
+
+    def _smoothed_covariances(self) -> dict[int, np.ndarray]:
+        """3x3 ECEF position covariance [m^2] per X key of the current values: under the error
+        model fitted to the residuals (``smoothed_sigma.error_model: correlated``,
+        ``correlated_covariance``) or the graph's own marginals (``white``, and the fallback)."""
+        active = [i for i in range(self.graph.size()) if i not in self._rejected]
+        graph = self._active_graph()
+        keys = [F.X(ep.k) for ep in self._epochs]
+        sc = self.cfg.smoothed_sigma
+        if sc.error_model == "correlated":
+            try:
+                res = correlated_covariance(
+                    graph,
+                    self._values,
+                    [self._streams.get(i) for i in active],
+                    keys,
+                    samples=sc.samples,
+                    seed=sc.seed,
+                    stated={k: v.as_tuple() for k, v in sc.stated.items()},
+                    epoch_pos_m=np.array(
+                        [np.asarray(self._values.atPoint3(F.X(ep.k))) for ep in self._epochs]
+                    ),
+                )
+                self.smoothed_error_models = res.models
+                log.info(
+                    "smoothed sigma error model: %s",
+                    "; ".join(m.describe() for m in res.models.values()),
+                )
+                return res.position_cov
+            except (RuntimeError, ValueError) as exc:
+                log.warning(
+                    "correlated covariance of the smoothed trajectory failed (%s); the graph's "
+                    "marginals instead",
+                    exc,
+                )
+        try:
+            marg = gtsam.Marginals(graph, self._values)
+        except RuntimeError as exc:
+            log.warning("marginals of the smoothed trajectory failed (%s); sigmas left NaN", exc)
+            return {}
+        return {key: np.asarray(marg.marginalCovariance(key)) for key in keys}
 
     def residuals_m(self, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Pseudorange residuals [m] (measured minus predicted) of epoch k (default: the latest)
@@ -487,6 +528,9 @@ class FactorGraphEstimator:
         x = x0 + v0 * dt if odometry is None else x0 + np.asarray(odometry[0], float)
         if odometry is not None:
             ok = cfg.odometry_kernel
+            self._streams[self.graph.size() + new_f.size()] = FactorStream(
+                "odometry", "odometry", ep.t_s, ep.k
+            )
             new_f.add(F.between_point3(F.X(k0), F.X(k), odometry[0], odometry[1], ok.kind, ok.k))
         new_v.insert(F.X(k), x)
         new_v.insert(F.V(k), v0)
@@ -581,6 +625,8 @@ class FactorGraphEstimator:
                 new_f.add(F.pseudorange(*args, prs.sigma_m[i], pk.kind, pk.k))
         ep.pr_factor_idx = [base + i for i in range(len(prs))]
         self._robust_idx.extend(ep.pr_factor_idx)
+        for i in range(len(prs)):
+            self._streams[base + i] = FactorStream("pseudorange", str(prs.sat_id[i]), ep.t_s, ep.k)
         if ep.k == 0 or ep.clock_jump:  # Doppler reads the drift from the bias change
             return
         prev = self._epochs[-1]
@@ -610,6 +656,9 @@ class FactorGraphEstimator:
                 )
             )
             self._robust_idx.append(self.graph.size() + new_f.size() - 1)
+            self._streams[self._robust_idx[-1]] = FactorStream(
+                "doppler", str(prs.sat_id[i]), ep.t_s, ep.k
+            )
 
     # ------------------------------------------------------------------ the vertical
     def _add_vertical(self, ep: _Epoch, new_f, new_v, baro: tuple[float, float] | None) -> None:
@@ -653,6 +702,9 @@ class FactorGraphEstimator:
             lin = gtsam.Values()
             lin.insert(F.X(k), x)
             lin.insert(hk, b0)
+            self._streams[self.graph.size() + new_f.size()] = FactorStream(
+                "barometer", "barometer", ep.t_s, ep.k
+            )
             new_f.add(F.barometer_height(F.X(k), hk, up, x, h, baro[0], baro[1], lin))
             self.barometer_epochs += 1
 
