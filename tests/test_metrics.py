@@ -39,6 +39,7 @@ CONTRACT_KEYS = [
     "max_2d_m",
     "max_3d_m",
     "beyond_3sigma",
+    "within_1sigma_enu",
     "runtime_s",
     "realtime_factor",
     "regions",
@@ -82,6 +83,7 @@ def test_perfect_estimate(truth: Truth) -> None:
         assert m[key] == pytest.approx(0.0, abs=1e-6)
     assert m["realtime_factor"] == pytest.approx(19.5)
     assert m["regions"] == {}
+    assert m["within_1sigma_enu"] == [1.0, 1.0, 1.0]
 
 
 def test_offset_estimate(truth: Truth) -> None:
