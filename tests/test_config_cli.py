@@ -159,10 +159,14 @@ def test_cli_replay_default_scenario(tmp_path, default_scenario):
     assert not [k for k in METRIC_KEYS if k not in metrics]
     assert metrics["dataset"] == "default_scenario" and metrics["config"] == "full"
     assert set(metrics["regions"]) == {"friendly", "challenged", "denied"}
-    for name, region in metrics["regions"].items():
+    for region in metrics["regions"].values():
         assert region["availability"] == pytest.approx(1.0)
         assert region["rmse_2d_m"] < 1.0  # 0.51 / 0.68 / 0.65 m
     assert metrics["rmse_3d_m"] <= 1.5  # issue 13's bar: 0.72 m on the realistic world
+    # issue 12's honest smoothed sigma (the correlated error model): 1.0 % beyond 3 sigma (the
+    # graph's own marginals: 31 %), 0.50 / 0.62 within 1 sigma E / N; Up is too wide (0.99)
+    assert metrics["beyond_3sigma"] <= 0.02
+    assert all(0.45 <= w <= 0.9 for w in metrics["within_1sigma_enu"][:2])
     assert metrics["regions"]["denied"]["max_3d_m"] <= 3.0
     mm, lc = metrics["stats"]["map_matching"], metrics["stats"]["loop_closure"]
     assert mm["accepted"] >= 200 and mm["median_error_2d_m"] <= 1.0
