@@ -168,6 +168,55 @@ def _nonneg_lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass
+class _LinearSystem:
+    """The solved graph linearised: whitened Jacobian ``J`` (rows x columns), residual ``b``,
+    each key's first column, and per row its factor and its row within that factor."""
+
+    J: sp.csr_matrix
+    b: np.ndarray
+    offset: dict[int, int]
+    factor_of_row: np.ndarray
+    row_in_factor: np.ndarray
+
+    @classmethod
+    def of(cls, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> _LinearSystem:
+        gfg = graph.linearize(values)
+        trip = gfg.sparseJacobian_()
+        rows, cols, vals = trip[0].astype(np.int64) - 1, trip[1].astype(np.int64) - 1, trip[2]
+        dims = values.dims()
+        offset, n = {}, 0
+        for key in sorted(gfg.keys()):
+            offset[key] = n
+            n += int(dims[key])
+        row_dims = np.array([len(gfg.at(i).jacobian()[1]) for i in range(gfg.size())], np.int64)
+        m = int(row_dims.sum())
+        is_b = cols == n  # the last column holds the right-hand side
+        J = sp.csr_matrix((vals[~is_b], (rows[~is_b], cols[~is_b])), shape=(m, n))
+        b = np.zeros(m)
+        np.add.at(b, rows[is_b], vals[is_b])
+        factor_of_row = np.repeat(np.arange(gfg.size()), row_dims)
+        row_in_factor = np.arange(m) - np.repeat(np.cumsum(row_dims) - row_dims, row_dims)
+        return cls(J, b, offset, factor_of_row, row_in_factor)
+
+    def solver(self):
+        """``e -> dx``: the solution's error for whitened row errors ``e`` (rows x draws)."""
+        try:
+            # symmetric positive definite: a symmetric fill-reducing order and no pivoting
+            # (with partial pivoting SuperLU filled 40x more of the factor at 2000 epochs)
+            lu = spl.splu(
+                (self.J.T @ self.J).tocsc(),
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError as exc:
+            raise RuntimeError(
+                f"the smoothed graph's normal equations are singular ({exc})"
+            ) from exc
+        return lambda e: lu.solve(np.asarray(self.J.T @ e))
+
+
 def correlated_covariance(
     graph: gtsam.NonlinearFactorGraph,
     values: gtsam.Values,
@@ -196,77 +245,104 @@ def correlated_covariance(
     stated = stated or {}
     if len(streams) != graph.size():
         raise ValueError(f"{len(streams)} stream entries for a graph of {graph.size()} factors")
-    gfg = graph.linearize(values)
-    trip = gfg.sparseJacobian_()
-    rows, cols, vals = trip[0].astype(np.int64) - 1, trip[1].astype(np.int64) - 1, trip[2]
-    dims = values.dims()
-    offset, n = {}, 0
-    for key in sorted(gfg.keys()):
-        offset[key] = n
-        n += int(dims[key])
-    row_dims = np.array([len(gfg.at(i).jacobian()[1]) for i in range(gfg.size())], np.int64)
-    m = int(row_dims.sum())
-    is_b = cols == n
-    J = sp.csr_matrix((vals[~is_b], (rows[~is_b], cols[~is_b])), shape=(m, n))
-    b = np.zeros(m)
-    np.add.at(b, rows[is_b], vals[is_b])
-    factor_of_row = np.repeat(np.arange(gfg.size()), row_dims)
-    row_in_factor = np.arange(m) - np.repeat(np.cumsum(row_dims) - row_dims, row_dims)
-
-    normal = (J.T @ J).tocsc()
-    try:
-        # symmetric positive definite: a symmetric fill-reducing order and no pivoting (with
-        # partial pivoting SuperLU filled 40x more of the factor on a 2000-epoch graph)
-        lu = spl.splu(
-            normal,
-            permc_spec="MMD_AT_PLUS_A",
-            diag_pivot_thresh=0.0,
-            options={"SymmetricMode": True},
-        )
-    except RuntimeError as exc:
-        raise RuntimeError(f"the smoothed graph's normal equations are singular ({exc})") from exc
+    ls = _LinearSystem.of(graph, values)
+    solve = ls.solver()
     rng = np.random.default_rng(seed)
-
-    def solve(rhs_rows: np.ndarray) -> np.ndarray:
-        return lu.solve(np.asarray(J.T @ rhs_rows))
-
+    m = ls.J.shape[0]
     # The hat matrix's diagonal: E[e_i (J dx)_i] for unit white e (Hutchinson's estimator).
     probe = rng.standard_normal((m, 64))
-    hat = np.mean(probe * (J @ solve(probe)), axis=1)
+    hat = np.mean(probe * (ls.J @ solve(probe)), axis=1)
 
+    row_kind = _row_kinds(graph, streams, ls.factor_of_row, set(stated), min_rows)
+    t_row = np.array([s.t_s if s is not None else np.nan for s in streams])[ls.factor_of_row]
+    stream_rows = _stream_rows(streams, ls, row_kind, t_row)
+    models, row_scale = _fit_models(
+        row_kind, ls.b, hat, stream_rows, t_row, stated, min_rows, epoch_pos_m is not None
+    )
+    spatial = _spatial_streams(streams, ls, stream_rows, models, t_row, epoch_pos_m)
+
+    sums = {key: np.zeros((3, 3)) for key in position_keys}
+    drawn = 0
+    while drawn < samples:
+        batch = min(50, samples - drawn)
+        e = rng.standard_normal((m, batch))
+        for key, idx in stream_rows.items():
+            model = models.get(key[0])
+            if model is None or model.correlated_share <= 0.0:
+                continue
+            if key in spatial:
+                a = model.correlated_share
+                part = spatial[key] @ rng.standard_normal((idx.size, batch))
+                e[idx] = np.sqrt(1.0 - a) * e[idx] + np.sqrt(a) * part
+            else:
+                e[idx] = _mix_gauss_markov(e[idx], rng, t_row[idx], model)
+        dx = solve(e * row_scale[:, None])
+        for key in position_keys:
+            d = dx[ls.offset[key] : ls.offset[key] + 3]
+            sums[key] += d @ d.T
+        drawn += batch
+    return CorrelatedCovariance({key: s / samples for key, s in sums.items()}, models)
+
+
+def _row_kinds(
+    graph: gtsam.NonlinearFactorGraph,
+    streams: list[FactorStream | None],
+    factor_of_row: np.ndarray,
+    stated: set[str],
+    min_rows: int,
+) -> np.ndarray:
+    """Per row: its error model's name, the factor's kind ("" for model factors), in bands of
+    the factors' sigma for fitted kinds (a front-end that widened some sigmas, as the NLOS
+    de-weighting does, changed their errors otherwise)."""
     kinds = np.array([s.kind if s is not None else "" for s in streams], dtype=object)
-    row_kind = kinds[factor_of_row]
-    t_row = np.array([s.t_s if s is not None else np.nan for s in streams])[factor_of_row]
-    # Each kind in bands of its factors' sigma, each band an error model of its own (a front-end
-    # that widened some sigmas, as the NLOS de-weighting does, changed their errors otherwise)
+    row_kind = kinds[factor_of_row].copy()
     row_sigma = _row_sigmas(graph, streams)[factor_of_row]
-    row_kind = row_kind.copy()
-    for kind in sorted({k for k in kinds if k} - set(stated)):
+    for kind in sorted({k for k in kinds if k} - stated):
         bands = _sigma_bands(row_sigma, row_kind == kind, min_rows)
         if len(bands) > 1:
             for band in bands:
                 lo, hi = np.min(row_sigma[band]), np.max(row_sigma[band])
                 row_kind[band] = f"{kind} (sigma {lo:.3g}-{hi:.3g})"
-    stream_rows: dict[tuple, list[int]] = {}
-    for i in range(m):
-        s = streams[factor_of_row[i]]
+    return row_kind
+
+
+def _stream_rows(
+    streams: list[FactorStream | None],
+    ls: _LinearSystem,
+    row_kind: np.ndarray,
+    t_row: np.ndarray,
+) -> dict[tuple, np.ndarray]:
+    """(model name, stream, row within the factor) -> its rows in time order."""
+    out: dict[tuple, list[int]] = {}
+    for i in range(ls.J.shape[0]):
+        s = streams[ls.factor_of_row[i]]
         if s is not None and s.stream is not None:
-            stream_rows.setdefault((row_kind[i], s.stream, int(row_in_factor[i])), []).append(i)
-    stream_rows = {
-        k: np.asarray(v)[np.argsort(t_row[v], kind="stable")] for k, v in stream_rows.items()
-    }
+            out.setdefault((row_kind[i], s.stream, int(ls.row_in_factor[i])), []).append(i)
+    return {k: np.asarray(v)[np.argsort(t_row[v], kind="stable")] for k, v in out.items()}
+
+
+def _fit_models(
+    row_kind: np.ndarray,
+    b: np.ndarray,
+    hat: np.ndarray,
+    stream_rows: dict[tuple, np.ndarray],
+    t_row: np.ndarray,
+    stated: dict[str, tuple[float, float, str]],
+    min_rows: int,
+    have_positions: bool,
+) -> tuple[dict[str, KindErrorModel], np.ndarray]:
+    """The error model of each row kind, and each row's scale (1 where none is fitted)."""
     epoch_times = np.unique(t_row[np.isfinite(t_row)])
     dt_nominal = float(np.median(np.diff(epoch_times))) if epoch_times.size > 1 else 1.0
-
     models: dict[str, KindErrorModel] = {}
-    row_scale = np.ones(m)
+    row_scale = np.ones(b.size)
     for kind in sorted({k for k in row_kind if k}):
         sel = row_kind == kind
         n_rows = int(np.sum(sel))
         redundancy = float(np.sum(1.0 - hat[sel]))
         if kind in stated:
             share, scale_c, along = stated[kind]
-            if along == "space" and epoch_pos_m is None:
+            if along == "space" and not have_positions:
                 raise ValueError(f"{kind}: a correlation in space needs epoch_pos_m")
             models[kind] = KindErrorModel(
                 kind, n_rows, redundancy, 1.0, (share,), (scale_c,), along=along
@@ -287,13 +363,27 @@ def correlated_covariance(
                 lags * dt_nominal, rho, np.array(list(weight.values())) / _bartlett(lags, rho)
             )
         models[kind] = KindErrorModel(kind, n_rows, redundancy, scale, shares, taus, acf)
+    return models, row_scale
 
+
+def _spatial_streams(
+    streams: list[FactorStream | None],
+    ls: _LinearSystem,
+    stream_rows: dict[tuple, np.ndarray],
+    models: dict[str, KindErrorModel],
+    t_row: np.ndarray,
+    epoch_pos_m: np.ndarray | None,
+) -> dict[tuple, np.ndarray]:
+    """Stream -> square root of its correlation in space, for the streams of kinds correlated
+    in space (a stream too long for a dense factor is correlated over time instead, at its
+    median speed: ``models`` is updated)."""
+    m = ls.J.shape[0]
     pos_row = np.full((m, 3), np.nan)
     if epoch_pos_m is not None:
-        epoch_row = np.array([s.epoch if s is not None else -1 for s in streams])[factor_of_row]
+        epoch_row = np.array([s.epoch if s is not None else -1 for s in streams])[ls.factor_of_row]
         ok = epoch_row >= 0
         pos_row[ok] = np.asarray(epoch_pos_m, float)[epoch_row[ok]]
-    spatial = {}  # stream -> square root of its correlation in space
+    spatial = {}
     for key, idx in stream_rows.items():
         model = models.get(key[0])
         if model is None or model.along != "space":
@@ -303,7 +393,6 @@ def correlated_covariance(
         if idx.size <= MAX_SPATIAL_ROWS:
             spatial[key] = _spatial_factor(pos_row[idx], model.taus_s[0])
             continue
-        # too many for a dense factor: correlated over time at the stream's median speed
         speed = np.median(
             np.linalg.norm(np.diff(pos_row[idx], axis=0), axis=1)
             / np.maximum(np.diff(t_row[idx]), 1e-3)
@@ -311,27 +400,7 @@ def correlated_covariance(
         tau = model.taus_s[0] / max(float(speed), 0.5)
         log.info("%s: %d rows, correlated over %.0f s instead of in space", key[0], idx.size, tau)
         models[key[0]] = replace(model, taus_s=(tau,), along="time")
-    sums = {key: np.zeros((3, 3)) for key in position_keys}
-    drawn = 0
-    while drawn < samples:
-        batch = min(50, samples - drawn)
-        e = rng.standard_normal((m, batch))
-        for key, idx in stream_rows.items():
-            model = models.get(key[0])
-            if model is None or model.correlated_share <= 0.0:
-                continue
-            if key in spatial:
-                a = model.correlated_share
-                part = spatial[key] @ rng.standard_normal((idx.size, batch))
-                e[idx] = np.sqrt(1.0 - a) * e[idx] + np.sqrt(a) * part
-            else:
-                e[idx] = _mix_gauss_markov(e[idx], rng, t_row[idx], model)
-        dx = solve(e * row_scale[:, None])
-        for key in position_keys:
-            d = dx[offset[key] : offset[key] + 3]
-            sums[key] += d @ d.T
-        drawn += batch
-    return CorrelatedCovariance({key: s / samples for key, s in sums.items()}, models)
+    return spatial
 
 
 def _row_sigmas(
