@@ -128,44 +128,48 @@ def fit_gauss_markov(
     if not np.any(ok) or float(np.max(acf[ok])) <= 0.0:
         return (), ()
     lags_s, acf, w = lags_s[ok], acf[ok], np.sqrt(weights[ok])
-    g = np.exp(-lags_s[:, None] / TAU_GRID_S[None, :])  # (lags, taus)
-    best = {0: (float(np.sum((w * acf) ** 2)), (), ())}
-    for i in range(TAU_GRID_S.size):
-        for j in range(i, TAU_GRID_S.size):
-            cols = [i] if i == j else [i, j]
-            a = _nonneg_lsq(g[:, cols] * w[:, None], acf * w)
-            if a.sum() > 1.0:
-                a = a / a.sum()
-            sse = float(np.sum((w * (acf - g[:, cols] @ a)) ** 2))
-            parts = len(cols)
-            if sse < best.get(parts, (np.inf,))[0] - 1e-12:
-                best[parts] = (
-                    sse,
-                    tuple(float(x) for x in a),
-                    tuple(float(TAU_GRID_S[c]) for c in cols),
-                )
+    A = np.exp(-lags_s[:, None] / TAU_GRID_S[None, :]) * w[:, None]  # (lags, taus), weighted
+    y = acf * w
+    yy, G, r = float(y @ y), A.T @ A, A.T @ y
+    d = np.diag(G)
+    # one part: the non-negative least-squares share of each tau, capped at 1
+    a1 = np.clip(r / d, 0.0, 1.0)
+    sse1 = yy - 2.0 * a1 * r + a1**2 * d
+    # two parts tau_i < tau_j: the best of both, i alone and j alone with shares >= 0, the pair
+    # then scaled down to a sum of 1 where it exceeds it
+    i, j = np.triu_indices(TAU_GRID_S.size, k=1)
+    gii, gjj, gij, ri, rj = d[i], d[j], G[i, j], r[i], r[j]
+    det = gii * gjj - gij**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xi, xj = (gjj * ri - gij * rj) / det, (gii * rj - gij * ri) / det
+    both = (det > 1e-12 * gii * gjj) & (xi >= 0) & (xj >= 0)
+    cand = [
+        (np.where(both, xi, 0.0), np.where(both, xj, 0.0), both),
+        (np.maximum(ri / gii, 0.0), np.zeros_like(ri), ri >= 0),
+        (np.zeros_like(rj), np.maximum(rj / gjj, 0.0), rj >= 0),
+    ]
+    ai, aj = np.zeros_like(ri), np.zeros_like(rj)
+    best_r = np.full(ri.shape, np.inf)
+    for ci, cj, feasible in cand:
+        res = yy - 2.0 * (ci * ri + cj * rj) + ci**2 * gii + 2.0 * ci * cj * gij + cj**2 * gjj
+        take = feasible & (res < best_r)
+        ai, aj, best_r = np.where(take, ci, ai), np.where(take, cj, aj), np.where(take, res, best_r)
+    scale = 1.0 / np.maximum(ai + aj, 1.0)
+    ai, aj = ai * scale, aj * scale
+    sse2 = yy - 2.0 * (ai * ri + aj * rj) + ai**2 * gii + 2.0 * ai * aj * gij + aj**2 * gjj
+    best = {0: (yy, (), ())}
+    k1, k2 = int(np.argmin(sse1)), int(np.argmin(sse2))
+    best[1] = (float(sse1[k1]), (float(a1[k1]),), (float(TAU_GRID_S[k1]),))
+    best[2] = (
+        float(sse2[k2]),
+        (float(ai[k2]), float(aj[k2])),
+        (float(TAU_GRID_S[i[k2]]), float(TAU_GRID_S[j[k2]])),
+    )
     chosen = best[0]
     for parts in (1, 2):
-        if parts in best and chosen[0] - best[parts][0] > ADD_PART_CHI2:
+        if chosen[0] - best[parts][0] > ADD_PART_CHI2:
             chosen = best[parts]
     return chosen[1], chosen[2]
-
-
-def _nonneg_lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Least squares with x >= 0 for one or two columns (exhaustive over the active sets)."""
-    n = A.shape[1]
-    best, out = np.inf, np.zeros(n)
-    for mask in range(1, 2**n):
-        cols = [c for c in range(n) if mask >> c & 1]
-        x, *_ = np.linalg.lstsq(A[:, cols], y, rcond=None)
-        if np.any(x < 0):
-            continue
-        full = np.zeros(n)
-        full[cols] = x
-        r = float(np.sum((A @ full - y) ** 2))
-        if r < best:
-            best, out = r, full
-    return out
 
 
 @dataclass
