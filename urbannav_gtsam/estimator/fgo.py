@@ -294,6 +294,8 @@ class FactorGraphEstimator:
                     "marginals instead",
                     exc,
                 )
+                # in the recoveries too, so a sweep's metrics show sigmas that fell back
+                self.recoveries.append(f"smoothed sigma: the graph's marginals ({exc})")
         try:
             marg = gtsam.Marginals(graph, self._values)
         except RuntimeError as exc:
