@@ -64,6 +64,10 @@ fgo:
     final_solver: lm           # LM with the Cauchy kernels, not GNC-TLS: on the default city's seeds 0-8
                                # (simulator v5) as good or better on every seed (seed 0 3D 1.00 vs 1.45 m)
     final: true
+  window:                    # GNC-TLS over the last 10 epochs before each epoch is published: the
+    enabled: true            # factors it rejects leave iSAM2, so the online estimate is robust
+    length_epochs: 10        # at every epoch, not only at the final solve
+    gnc_step: 3.0
   online_sigma:              # online sigma x sqrt(variance factor) per ENU axis: how far the next
     scale_by_variance_factor: true   # 20 (and 5) epochs revise each online position vs its covariance
     revision_lag_epochs: 20

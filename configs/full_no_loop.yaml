@@ -53,6 +53,10 @@ fgo:
     solver: lm
     final_solver: gnc
     final: true
+  window:                    # GNC-TLS over the last 10 epochs before each epoch is published: the
+    enabled: true            # factors it rejects leave iSAM2, so the online estimate is robust
+    length_epochs: 10        # at every epoch, not only at the final solve
+    gnc_step: 3.0
   online_sigma:              # online sigma x sqrt(variance factor) per ENU axis: how far the next
     scale_by_variance_factor: true   # 20 (and 5) epochs revise each online position vs its covariance
     revision_lag_epochs: 20

@@ -10,7 +10,8 @@ reading of the files, not the final solve, not a later pass), the online pass on
    (clip off, 1760 epochs). Per replay: p50 / p99 / max per epoch [ms], p99 over the epoch
    interval, the realtime factor (data span / replay wall time, as metrics.json's, and data span /
    the online pass's summed epoch time); then the whole file over its truth window (per-epoch
-   cost ratio, mean and p99).
+   cost ratio, mean and p99); with ``fgo.window`` on, the truth window again without it (the
+   window re-solve's cost as a ratio).
 2. Synthetic open-sky scenarios (``make_open_sky_scenario``, seed 1, as
    ``scripts/bench_estimator.py`` makes them) of 500, 2000 and 5000 epochs through the same
    replay with ``gnss_fgo`` (the synthetic world has no building map): p99 per epoch, its ratio
@@ -92,6 +93,16 @@ def bench_real(config: str) -> None:
         f"p99 {rf['p99'] / rw['p99']:.2f}x; realtime factor {rf['span_s'] / rf['wall_s']:.1f}x "
         f"vs {rw['span_s'] / rw['wall_s']:.1f}x"
     )
+    if cfg.method == "fgo" and cfg.fgo.window.enabled:  # what the window re-solve costs
+        off = cfg.model_copy(deep=True)
+        off.fgo.window.enabled = False
+        ro = _run(window, off)
+        print(_line("truth window, window re-solve off", ro))
+        print(
+            f"  window re-solve on / off (truth window): per-epoch cost p50 "
+            f"{rw['p50'] / ro['p50']:.2f}x, mean {rw['mean'] / ro['mean']:.2f}x, p99 "
+            f"{rw['p99'] / ro['p99']:.2f}x"
+        )
 
 
 def bench_synthetic(sizes: list[int]) -> None:

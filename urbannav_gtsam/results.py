@@ -78,6 +78,14 @@ def run_stats(result: ReplayResult) -> dict:
         stats["batch_runtime_s_max"] = float(max(b.runtime_s for b in batches))
     if result.estimators:
         stats["recoveries"] = [r for e in result.estimators for r in e.recoveries]
+        windows = [e for e in result.estimators if getattr(e, "window_times_s", None)]
+        if windows:  # the window re-solve (estimator.window): counts and its solve time
+            w_t = [t for e in windows for t in e.window_times_s]
+            stats["window_resolve"] = {
+                key: sum(e.window_stats[key] for e in windows) for key in windows[0].window_stats
+            }
+            stats["window_resolve"]["runtime_ms_p50"] = float(np.percentile(w_t, 50) * 1e3)
+            stats["window_resolve"]["runtime_ms_p99"] = float(np.percentile(w_t, 99) * 1e3)
         # per graph segment: the error model the smoothed sigma was drawn from (its kinds'
         # variance factor and Gauss-Markov parts, estimator.correlated_covariance)
         models = [getattr(e, "smoothed_error_models", None) for e in result.estimators]

@@ -95,6 +95,41 @@ class BatchConfig(BaseModel):
     )
 
 
+class WindowSolveConfig(BaseModel):
+    """A robust re-solve of the latest epochs (``estimator.window``): GNC-TLS over the last
+    ``length_epochs`` epochs, anchored at the oldest by iSAM2's marginals, every
+    ``every_n_epochs``. The factors it rejects leave iSAM2 (and come back when a later window
+    or the final solve accepts them), so an outlier stops dragging the current state as soon
+    as the window sees it, not only in the final solve."""
+
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = Field(False, description="run the window re-solve")
+    length_epochs: int = Field(10, ge=2, description="epochs in the window (the newest included)")
+    every_n_epochs: int = Field(1, ge=1, description="solve every N epochs")
+    merge_lag_epochs: int = Field(
+        0,
+        ge=0,
+        description="0: solve in the loop before the epoch is published (its own pseudoranges "
+        "are judged); L: solve in a background thread and merge L epochs later (waits if not "
+        "done, so a replay stays reproducible)",
+    )
+    gnc_inlier_probability: float = Field(
+        0.99, gt=0, lt=1, description="chi2 probability of the GNC inlier threshold"
+    )
+    judged: list[Literal["pseudorange", "doppler", "map_match", "loop_closure"]] = Field(
+        default_factory=lambda: ["pseudorange", "doppler"],
+        description="the factor kinds GNC may reject; the others in the window keep their "
+        "robust kernels and are left to the final solve",
+    )
+    max_iterations: int = Field(30, ge=1, description="LM iterations per GNC step at most")
+    gnc_step: float = Field(
+        1.4,
+        gt=1,
+        description="factor on GNC's control parameter per outer iteration (GTSAM's default "
+        "1.4); larger: fewer iterations",
+    )
+
+
 class ConsistencyConfig(BaseModel):
     """Per-epoch RAIM/FDE of the pseudoranges at the predicted state, before they enter the graph
     (``urbannav_gtsam.gnss.consistency``), and the online sigma scale from its variance factor."""
@@ -259,6 +294,7 @@ class FgoConfig(BaseModel):
     isam2: Isam2Config = Isam2Config()
     batch: BatchConfig = BatchConfig()
     consistency: ConsistencyConfig = ConsistencyConfig()
+    window: WindowSolveConfig = WindowSolveConfig()
     online_sigma: OnlineSigmaConfig = OnlineSigmaConfig()
     smoothed_sigma: SmoothedSigmaConfig = SmoothedSigmaConfig()
     output: Literal["smoothed", "online"] = Field(
@@ -270,7 +306,7 @@ class FgoConfig(BaseModel):
     def use_linear_motion(self) -> bool:
         if self.linear_motion is not None:
             return self.linear_motion
-        return "gnc" in (self.batch.solver, self.batch.final_solver)
+        return self.window.enabled or "gnc" in (self.batch.solver, self.batch.final_solver)
 
 
 class EkfConfig(BaseModel):

@@ -31,6 +31,9 @@ class BatchJob:
     max_iterations: int = 100
     relative_error_tol: float = 1e-5
     robust_factor_indices: list[int] = field(default_factory=list)
+    gnc_step: float = (
+        1.4  # GNC: factor on its control parameter per outer iteration (GTSAM's default)
+    )
 
 
 @dataclass
@@ -56,6 +59,7 @@ def solve(job: BatchJob) -> BatchResult:
     if job.solver == "gnc":
         params = gtsam.GncLMParams(lm)
         params.setLossType(gtsam.GncLossType.TLS if job.gnc_loss == "tls" else gtsam.GncLossType.GM)
+        params.setLambdaStep(job.gnc_step)
         params.setAllowNonNoiseModelFactors(True)  # the linear clock / motion containers
         robust = set(job.robust_factor_indices)
         params.setKnownInliers([i for i in range(job.graph.size()) if i not in robust])

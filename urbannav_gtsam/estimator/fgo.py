@@ -12,6 +12,7 @@ Only this class touches the graph, the values and iSAM2. Front-ends hand it
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import logging
 import time
@@ -37,6 +38,7 @@ from ..vertical import BarometerConfig, CarVerticalConfig
 from .config import FgoConfig
 from .correlated_covariance import FactorStream, KindErrorModel, correlated_covariance
 from .executor import BatchExecutor, BatchJob, BatchResult, make_executor, solve
+from .window import WindowJob, WindowVerdict, collapsed, verdict, window_job
 
 log = logging.getLogger("urbannav_gtsam.estimator")
 
@@ -131,6 +133,21 @@ class FactorGraphEstimator:
         # not in it are model factors: priors, motion, clock, vertical)
         self._streams: dict[int, FactorStream] = {}
         self.smoothed_error_models: dict[str, KindErrorModel] = {}
+        # The window re-solve (``window``): per epoch the graph index of its first factor; per
+        # graph factor its slot in iSAM2 (-1: not in iSAM2, e.g. rejected); the pending solve.
+        self._epoch_start: list[int] = []
+        self._slot: list[int] = []
+        wc = self.cfg.window
+        self._window_executor: BatchExecutor | None = (
+            make_executor("inline" if wc.merge_lag_epochs == 0 else "thread")
+            if wc.enabled
+            else None
+        )
+        self._window_pending: tuple[Future, WindowJob] | None = None
+        self._judged: dict[int, gtsam.NonlinearFactor] = {}  # _judged_factor's cache
+        self._window_epoch = -1
+        self.window_stats = {"solves": 0, "rejected": 0, "restored": 0, "collapsed": 0, "failed": 0}
+        self.window_times_s: list[float] = []
 
     # ------------------------------------------------------------------ public API
     @property
@@ -218,6 +235,7 @@ class FactorGraphEstimator:
         self._epochs.append(ep)
         self._update_isam(new_f, new_v, ep)
         self._last_new_values = new_v
+        self._window_step(k)
         ep.online = self._current_estimate(k, len(prs))
         self._maybe_batch(k)
         self.update_times_s.append(time.perf_counter() - t_start)
@@ -335,7 +353,10 @@ class FactorGraphEstimator:
         """
         solver = solver or self.cfg.batch.solver
         self._refresh_values()
-        graph = gtsam.NonlinearFactorGraph(self.graph)
+        # GNC judges every factor afresh (also those a window re-solve took out of iSAM2); LM
+        # solves the graph without them, as iSAM2 does: with them back under their Cauchy
+        # kernels a final LM fell from the online 2.9 m to 26.5 m 2D RMSE on seed 9's gnss_fgo
+        graph = gtsam.NonlinearFactorGraph(self.graph if solver == "gnc" else self._active_graph())
         if solver == "gnc":
             graph = self._gaussian_copy(graph)
         job = BatchJob(
@@ -422,6 +443,10 @@ class FactorGraphEstimator:
 
     def finish(self) -> None:
         """Wait for a pending re-solve, run the final one (if configured) and merge it."""
+        if self._window_pending is not None:
+            self._window_collect()
+        if self._window_executor is not None:
+            self._window_executor.shutdown()
         if self._pending is not None:
             self._collect(wait=True)
         if self.cfg.batch.final and self.num_epochs > 0:
@@ -845,10 +870,15 @@ class FactorGraphEstimator:
     def _update_isam(
         self, new_f: gtsam.NonlinearFactorGraph, new_v: gtsam.Values, ep: _Epoch
     ) -> None:
+        first = self.graph.size()
+        self._epoch_start.append(first)
         for i in range(new_f.size()):
             self.graph.add(new_f.at(i))
+            self._slot.append(-1)
         try:
-            self._isam.update(new_f, new_v)
+            res = self._isam.update(new_f, new_v)
+            for j, slot in enumerate(res.getNewFactorsIndices()):
+                self._slot[first + j] = int(slot)
             for _ in range(self.cfg.isam2.extra_steps):
                 self._isam.update(
                     gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True
@@ -901,6 +931,12 @@ class FactorGraphEstimator:
         """
         self._isam = self._new_isam(factorization)
         self._isam.update(self._active_graph(), self._values)
+        self._slot = [-1] * self.graph.size()  # the active graph's factors, in order
+        slot = 0
+        for i in range(self.graph.size()):
+            if i not in self._rejected:
+                self._slot[i] = slot
+                slot += 1
         if not keep_values:
             self._values = self._isam.calculateEstimate()
 
@@ -914,6 +950,7 @@ class FactorGraphEstimator:
         return g
 
     def _add_loose_priors(self, k: int) -> None:
+        """Loose priors on epoch k's keys, into the graph (``_rebuild_isam`` follows)."""
         x = self._values.atPoint3(F.X(k))
         self.graph.add(F.prior_point3(F.X(k), x, np.eye(3) * 1e6))
         self.graph.add(F.prior_point3(F.V(k), self._values.atPoint3(F.V(k)), np.eye(3) * 1e4))
@@ -966,13 +1003,17 @@ class FactorGraphEstimator:
                 [weights[i] if i < weights.shape[0] else 1.0 for i in ep.pr_factor_idx]
             )
 
-    def _pseudorange_residuals(self, ep: _Epoch) -> tuple[np.ndarray, np.ndarray]:
-        """Measured minus predicted pseudorange [m] and the same over its sigma."""
+    def _pseudorange_residuals(
+        self, ep: _Epoch, values: gtsam.Values | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Measured minus predicted pseudorange [m] and the same over its sigma, at ``values``
+        (default: the running values)."""
+        values = self._values if values is None else values
         resid, whitened = [], []
         for i in ep.pr_factor_idx:
             f = self.graph.at(i)
             r = -float(
-                np.asarray(f.unwhitenedError(self._values))[0]
+                np.asarray(f.unwhitenedError(values))[0]
             )  # the factor gives predicted - measured
             model = f.noiseModel()
             if isinstance(model, gtsam.noiseModel.Robust):
@@ -980,6 +1021,152 @@ class FactorGraphEstimator:
             resid.append(r)
             whitened.append(r / float(model.sigmas()[0]))
         return np.asarray(resid), np.asarray(whitened)
+
+    # ------------------------------------------------------------------ the window re-solve
+    def _window_step(self, k: int) -> None:
+        """Merge a window re-solve that is due, and start the next (``window``; with
+        ``merge_lag_epochs: 0`` it runs here, so epoch k's own pseudoranges are judged before
+        k is published)."""
+        wc = self.cfg.window
+        if not wc.enabled:
+            return
+        if self._window_pending is not None and k >= self._window_epoch + wc.merge_lag_epochs:
+            self._window_collect()
+        if self._window_pending is None and k >= 1 and k % wc.every_n_epochs == 0:
+            wj = self._window_job(k)
+            self._window_pending = (self._window_executor.submit(wj.job), wj)
+            self._window_epoch = k
+            if wc.merge_lag_epochs == 0:
+                self._window_collect()
+
+    def _isam_value(self, key: int) -> float | np.ndarray:
+        if chr(gtsam.Symbol(key).chr()) in "xv":
+            return np.asarray(self._isam.calculateEstimatePoint3(key))
+        return self._isam.calculateEstimateDouble(key)
+
+    def _window_job(self, k: int) -> WindowJob:
+        """GNC over the factors added at epochs k0..k (k0 = k - length + 1), anchored at epoch
+        k0 - 1 by iSAM2's marginal of each of its keys. (Anchoring the velocity, clocks and
+        drift only loosely, and the position by its online covariance, saves 6 marginals per
+        solve but moved TST gnss_fgo's online 2D RMSE from 4.41 to 4.69 m.)"""
+        wc = self.cfg.window
+        k0 = max(0, k - wc.length_epochs + 1)
+        keys = {
+            key
+            for j in range(max(0, k0 - 1), k + 1)
+            for key in self._epoch_keys(j)
+            if self._isam.valueExists(key)
+        }
+        anchor = []
+        if k0 > 0:
+            for key in self._epoch_keys(k0 - 1):
+                if key in keys:
+                    cov = np.atleast_2d(np.asarray(self._isam.marginalCovariance(key)))
+                    anchor.append((key, self._isam_value(key), cov))
+        first = self._epoch_start[k0]
+        for i in [i for i in self._judged if i < first]:  # out of the window for good
+            del self._judged[i]
+        judged = set(wc.judged)
+        robust = {
+            i
+            for i in self._robust_idx[bisect.bisect_left(self._robust_idx, first) :]
+            if i in self._streams and self._streams[i].kind in judged
+        }
+        factors = (
+            (i, self._judged_factor(i), True) if i in robust else (i, self.graph.at(i), False)
+            for i in range(first, self.graph.size())
+        )
+        return window_job(
+            factors,
+            keys,
+            self._isam_value,
+            anchor,
+            k,
+            k0,
+            wc.gnc_inlier_probability,
+            wc.max_iterations,
+            wc.gnc_step,
+        )
+
+    def _judged_factor(self, i: int) -> gtsam.NonlinearFactor:
+        """Robust factor i as a window's GNC judges it: at its own sigma (a pseudorange held
+        down-weighted by the consistency check: its held version), without its M-estimator.
+        Cached while it is in the window (each factor is judged ``length_epochs`` times)."""
+        f = self._judged.get(i)
+        if f is None:
+            f = self._held[i] if i in self._held else self.graph.at(i)
+            if isinstance(f.noiseModel(), gtsam.noiseModel.Robust):
+                f = f.cloneWithNewNoiseModel(f.noiseModel().noise())
+            self._judged[i] = f
+        return f
+
+    def _window_collect(self) -> None:
+        """Apply the pending window re-solve's verdict to iSAM2, unless it collapsed."""
+        fut, wj = self._window_pending
+        self._window_pending = None
+        try:
+            result = fut.result()
+            v = verdict(wj, result)
+        except (RuntimeError, ValueError) as exc:
+            self.window_stats["failed"] += 1
+            log.debug("window re-solve through epoch %d failed: %s", wj.job.last_epoch, exc)
+            return
+        self.window_stats["solves"] += 1
+        self.window_times_s.append(result.runtime_s)
+        eps = self._epochs[wj.first_epoch : wj.job.last_epoch + 1]
+        b = self.cfg.batch
+        bad = [
+            eps[p].k
+            for p in collapsed([ep.pr_factor_idx for ep in eps], v, b.gnc_min_inliers)
+            if np.median(np.abs(self._pseudorange_residuals(eps[p], wj.job.initial)[1]))
+            <= b.gnc_consistent_whitened
+        ]
+        if bad:  # consistent ranges all rejected: GNC bent the track instead; keep iSAM2's
+            self.window_stats["collapsed"] += 1
+            log.debug("window re-solve through epoch %d collapsed at epoch(s) %s", eps[-1].k, bad)
+            return
+        self._apply_window(v)
+        for ep in eps:
+            ep.weights = np.array([v.weights.get(i, 1.0) for i in ep.pr_factor_idx])
+
+    def _apply_window(self, v: WindowVerdict) -> None:
+        """Take the factors the window rejected out of iSAM2 and put back those it accepted
+        (a rejected one, or one entered down-weighted by the consistency check: at its own
+        sigma). One iSAM2 update; the graph keeps every factor for the final solve."""
+        remove: list[int] = []
+        add = gtsam.NonlinearFactorGraph()
+        add_idx: list[int] = []
+        newly = v.rejected - self._rejected
+        self.window_stats["rejected"] += len(newly)
+        self.window_stats["restored"] += len(v.accepted & self._rejected)
+        for i in sorted(newly):
+            self._rejected.add(i)
+            if self._slot[i] >= 0:
+                remove.append(self._slot[i])
+                self._slot[i] = -1
+        for i in sorted(v.accepted):
+            held = self._held.pop(i, None)
+            if held is not None:
+                self.graph.replace(i, held)
+                if self._slot[i] >= 0:
+                    remove.append(self._slot[i])
+                    self._slot[i] = -1
+            if held is not None or i in self._rejected:
+                self._rejected.discard(i)
+                add.add(self.graph.at(i))
+                add_idx.append(i)
+        if not remove and not add_idx:
+            return
+        try:
+            res = self._isam.update(add, gtsam.Values(), removeFactorIndices=remove)
+            for i, slot in zip(add_idx, res.getNewFactorsIndices(), strict=True):
+                self._slot[i] = int(slot)
+        except RuntimeError as exc:
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            log.warning("window re-solve: iSAM2 update failed (%s); rebuilding with QR", msg)
+            self.recoveries.append(f"window: {msg}")
+            self._rebuild_isam("qr")
+        self._latest_into_values(self.num_epochs - 1)
 
     # ------------------------------------------------------------------ helpers
     def _epoch_keys(self, k: int) -> list[int]:
