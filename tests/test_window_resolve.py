@@ -75,7 +75,9 @@ def test_the_window_rejects_the_biased_range_before_the_epoch_is_published(biase
     scen, epochs = biased
     est = _run(_cfg(WindowSolveConfig(enabled=True, length_epochs=8)), epochs)
     plain = _run(_cfg(), epochs)
-    assert est.window_stats["solves"] == N - 1 and est.window_stats["collapsed"] == 0
+    ws = est.window_stats
+    assert ws["solves"] + ws["skipped"] == N - 1 and ws["collapsed"] == 0
+    assert ws["skipped"] > 0  # open sky before the bias: nothing for GNC to reject
     for k in BAD_EPOCHS:
         ep = est._epochs[k]
         bad = int(np.flatnonzero(ep.sat_id == BAD_SAT)[0])

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from scipy.stats import chi2
 
 import factors as F
 
@@ -145,8 +146,18 @@ class FactorGraphEstimator:
         )
         self._window_pending: tuple[Future, WindowJob] | None = None
         self._judged: dict[int, gtsam.NonlinearFactor] = {}  # _judged_factor's cache
+        self._window_clean = False  # the last window applied kept every factor it judged
+        # GNC's inlier threshold on a 1-row factor's squared whitened error [-]
+        self._window_threshold = float(chi2.ppf(wc.gnc_inlier_probability, 1))
         self._window_epoch = -1
-        self.window_stats = {"solves": 0, "rejected": 0, "restored": 0, "collapsed": 0, "failed": 0}
+        self.window_stats = {
+            "solves": 0,
+            "skipped": 0,
+            "rejected": 0,
+            "restored": 0,
+            "collapsed": 0,
+            "failed": 0,
+        }
         self.window_times_s: list[float] = []
 
     # ------------------------------------------------------------------ public API
@@ -1033,11 +1044,30 @@ class FactorGraphEstimator:
         if self._window_pending is not None and k >= self._window_epoch + wc.merge_lag_epochs:
             self._window_collect()
         if self._window_pending is None and k >= 1 and k % wc.every_n_epochs == 0:
+            if self._window_clean and self._newest_consistent(k):
+                # the last window kept every factor and epoch k's fit at iSAM2's estimate: GNC
+                # would keep them all again (most epochs under open sky)
+                self.window_stats["skipped"] += 1
+                return
             wj = self._window_job(k)
             self._window_pending = (self._window_executor.submit(wj.job), wj)
             self._window_epoch = k
             if wc.merge_lag_epochs == 0:
                 self._window_collect()
+
+    def _newest_consistent(self, k: int) -> bool:
+        """Every factor of epoch k the window judges is within GNC's inlier threshold at the
+        running values (whitened at its own sigma)."""
+        judged = set(self.cfg.window.judged)
+        first = self._epoch_start[k]
+        for i in self._robust_idx[bisect.bisect_left(self._robust_idx, first) :]:
+            stream = self._streams.get(i)
+            if stream is None or stream.kind not in judged:
+                continue
+            e = np.asarray(self._judged_factor(i).whitenedError(self._values), float)
+            if float(e @ e) > self._window_threshold:
+                return False
+        return True
 
     def _isam_value(self, key: int) -> float | np.ndarray:
         if chr(gtsam.Symbol(key).chr()) in "xv":
@@ -1104,6 +1134,7 @@ class FactorGraphEstimator:
         """Apply the pending window re-solve's verdict to iSAM2, unless it collapsed."""
         fut, wj = self._window_pending
         self._window_pending = None
+        self._window_clean = False
         try:
             result = fut.result()
             v = verdict(wj, result)
@@ -1126,6 +1157,7 @@ class FactorGraphEstimator:
             log.debug("window re-solve through epoch %d collapsed at epoch(s) %s", eps[-1].k, bad)
             return
         self._apply_window(v)
+        self._window_clean = not v.rejected
         for ep in eps:
             ep.weights = np.array([v.weights.get(i, 1.0) for i in ep.pr_factor_idx])
 
