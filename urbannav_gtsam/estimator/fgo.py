@@ -1043,6 +1043,9 @@ class FactorGraphEstimator:
             return
         if self._window_pending is not None and k >= self._window_epoch + wc.merge_lag_epochs:
             self._window_collect()
+        first = self._epoch_start[max(0, k - wc.length_epochs + 1)]
+        for i in [i for i in self._judged if i < first]:  # out of every later window
+            del self._judged[i]
         if self._window_pending is None and k >= 1 and k % wc.every_n_epochs == 0:
             if self._window_clean and self._newest_consistent(k):
                 # the last window kept every factor and epoch k's fit at iSAM2's estimate: GNC
@@ -1094,8 +1097,6 @@ class FactorGraphEstimator:
                     cov = np.atleast_2d(np.asarray(self._isam.marginalCovariance(key)))
                     anchor.append((key, self._isam_value(key), cov))
         first = self._epoch_start[k0]
-        for i in [i for i in self._judged if i < first]:  # out of the window for good
-            del self._judged[i]
         judged = set(wc.judged)
         robust = {
             i
