@@ -6,11 +6,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from gnss_helpers import run_estimator
 
 from urbannav_gtsam.datasets.synthetic import make_open_sky_scenario
-from urbannav_gtsam.estimator import FactorGraphEstimator, FgoConfig
+from urbannav_gtsam.estimator import FgoConfig
 from urbannav_gtsam.estimator.config import ConsistencyConfig, OnlineSigmaConfig
-from urbannav_gtsam.gnss.config import GnssConfig
 from urbannav_gtsam.gnss.consistency import (
     SPEED_OF_LIGHT,
     RevisionTracker,
@@ -18,9 +18,6 @@ from urbannav_gtsam.gnss.consistency import (
     check_pseudoranges,
     chi2_quantile,
 )
-from urbannav_gtsam.gnss.frontend import GnssFrontEnd
-from urbannav_gtsam.gnss.wls import first_fix
-from urbannav_gtsam.pipeline import _clock_without_tag
 
 RX = np.array([-2418000.0, 5386000.0, 2405000.0])  # Hong Kong, ECEF [m]
 
@@ -141,22 +138,13 @@ def open_sky():
     return scen, epochs, bad
 
 
+def _sigmas_known(est) -> None:
+    assert np.all(np.isfinite(est.online_sigma_enu()))  # the online sigma, for front-ends
+    assert np.all(np.isfinite(est.model_sigma_enu()))
+
+
 def _run(cfg, epochs):
-    fe = GnssFrontEnd(GnssConfig(iono="none", tropo="none"), None)
-    est = FactorGraphEstimator(cfg)
-    for k, ep in enumerate(epochs):
-        if k == 0:
-            fix = first_fix(ep, fe)
-            prs = fe.measurements(ep, fix.pos_ecef_m)
-            clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
-            est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
-            continue
-        last = est.estimate()
-        assert np.all(np.isfinite(est.online_sigma_enu()))  # the online sigma, for front-ends
-        assert np.all(np.isfinite(est.model_sigma_enu()))
-        prs = fe.measurements(ep, last.pos_ecef_m + last.vel_ecef_mps * (ep.time - last.time))
-        est.add_epoch(prs)
-    return est
+    return run_estimator(cfg, epochs, before_epoch=_sigmas_known)
 
 
 def _cfg(**kw) -> FgoConfig:

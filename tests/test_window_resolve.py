@@ -8,6 +8,7 @@ import dataclasses
 import gtsam
 import numpy as np
 import pytest
+from gnss_helpers import run_estimator
 
 import factors as F
 from urbannav_gtsam.datasets.synthetic import make_open_sky_scenario
@@ -15,10 +16,6 @@ from urbannav_gtsam.estimator import FactorGraphEstimator, FgoConfig
 from urbannav_gtsam.estimator.config import WindowSolveConfig
 from urbannav_gtsam.estimator.executor import BatchResult
 from urbannav_gtsam.estimator.window import WindowVerdict, collapsed, verdict, window_job
-from urbannav_gtsam.gnss.config import GnssConfig
-from urbannav_gtsam.gnss.frontend import GnssFrontEnd
-from urbannav_gtsam.gnss.wls import first_fix
-from urbannav_gtsam.pipeline import _clock_without_tag
 
 N = 40
 BAD_EPOCHS = range(15, 25)
@@ -50,19 +47,7 @@ def _cfg(window: WindowSolveConfig | None = None) -> FgoConfig:
 
 
 def _run(cfg: FgoConfig, epochs) -> FactorGraphEstimator:
-    fe = GnssFrontEnd(GnssConfig(iono="none", tropo="none"), None)
-    est = FactorGraphEstimator(cfg)
-    for k, ep in enumerate(epochs):
-        if k == 0:
-            fix = first_fix(ep, fe)
-            prs = fe.measurements(ep, fix.pos_ecef_m)
-            clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
-            est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
-            continue
-        last = est.estimate()
-        prs = fe.measurements(ep, last.pos_ecef_m + last.vel_ecef_mps * (ep.time - last.time))
-        est.add_epoch(prs)
-    return est
+    return run_estimator(cfg, epochs)
 
 
 def _online_error_m(est: FactorGraphEstimator, scen) -> np.ndarray:

@@ -1,0 +1,39 @@
+"""Synthetic GNSS epochs through the factor-graph estimator, shared by the tests (not a test
+module)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from urbannav_gtsam.estimator import FactorGraphEstimator, FgoConfig
+from urbannav_gtsam.gnss.config import GnssConfig
+from urbannav_gtsam.gnss.frontend import GnssFrontEnd
+from urbannav_gtsam.gnss.wls import first_fix
+from urbannav_gtsam.pipeline import _clock_without_tag
+
+
+def run_estimator(
+    cfg: FgoConfig,
+    epochs,
+    before_epoch: Callable[[FactorGraphEstimator], None] | None = None,
+) -> FactorGraphEstimator:
+    """Add ``epochs`` (atmosphere-free ``GnssEpoch``s) to a new estimator: the first from its
+    single-point fix, each later one linearised at the constant-velocity prediction.
+    ``before_epoch(est)`` runs before each epoch after the first (checks on the running state)."""
+    fe = GnssFrontEnd(GnssConfig(iono="none", tropo="none"), None)
+    est = FactorGraphEstimator(cfg)
+    for k, ep in enumerate(epochs):
+        if k == 0:
+            fix = first_fix(ep, fe)
+            prs = fe.measurements(ep, fix.pos_ecef_m)
+            clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
+            est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
+            continue
+        if before_epoch is not None:
+            before_epoch(est)
+        last = est.estimate()
+        prs = fe.measurements(ep, last.pos_ecef_m + last.vel_ecef_mps * (ep.time - last.time))
+        est.add_epoch(prs)
+    return est
