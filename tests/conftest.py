@@ -13,6 +13,14 @@ from urbannav_gtsam.fuzz.writers import feature, feature_collection_bytes
 from urbannav_gtsam.geodesy import LocalFrame, ecef_to_lla
 
 
+def pytest_collection_modifyitems(config, items) -> None:
+    """Under pytest-xdist (``--dist loadgroup``) the tests that use the local Ray session run on
+    one worker: one Ray cluster for them all, not one per worker on the same cores."""
+    for item in items:
+        if "ray_local" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("ray"))
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The shared real-data folder ``../shared/data`` beside the project root (skip if absent)."""
@@ -106,4 +114,15 @@ def short_flight(tmp_path_factory) -> Path:
     cfg = SimConfig(seed=0, duration_s=30.0)
     cfg.lidar.enabled = False
     simulate(out, cfg)
+    return out
+
+
+@pytest.fixture(scope="session")
+def short_lidar_flight(tmp_path_factory) -> Path:
+    """The first 30 s of the procedural city's flight with its LiDAR scans, compass and building
+    map, so that a CLI replay picks ``full`` (a few seconds to make and to replay)."""
+    from urbannav_gtsam.sim import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("short_lidar_flight") / "flight"
+    simulate(out, SimConfig(seed=0, duration_s=30.0))
     return out

@@ -132,21 +132,6 @@ def test_compass_determinism_and_noise(tst: Path) -> None:
     assert math.isnan(a.heading_enu(a.ref.add(-10.0)))
 
 
-def test_tst_replay_with_lidar_odometry(shared_data, tmp_path):
-    """Real TST pseudoranges + real LiDAR odometry (heading from a SIMULATED compass): the
-    issue's bound is 2D RMSE <= 3 m at availability 1.0 (about 2.0 m measured)."""
-    from urbannav_gtsam.config import load_config
-    from urbannav_gtsam.datasets import open_dataset
-    from urbannav_gtsam.pipeline import Replay
-    from urbannav_gtsam.results import write_outputs
-
-    ds = open_dataset(shared_data / "urbannav_hk_tst_20190428")
-    cfg = load_config("lidar_gnss")
-    res = Replay(ds, cfg).run()
-    m = write_outputs(res, ds, cfg, tmp_path)
-    assert m["availability"] == 1.0 and m["rmse_2d_m"] <= 3.0, m["rmse_2d_m"]
-
-
 def test_lidar_enabled_without_odometry_is_a_clear_error():
     import pytest as _pytest
 

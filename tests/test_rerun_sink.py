@@ -5,6 +5,7 @@ final point-cloud map are recorded too."""
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 import shutil
@@ -109,18 +110,23 @@ def test_unavailable_live_viewer_is_a_warning(tmp_path, monkeypatch, caplog) -> 
     assert len(Replay(SyntheticDataset(n_epochs=5), _cfg(), sinks=[sink]).run().estimates) == 5
 
 
-def test_cli_replay_rerun_save(tmp_path) -> None:
+def test_cli_replay_rerun_save(tmp_path, short_lidar_flight) -> None:
+    """``urbannav replay --rerun-save`` on a short simulated flight with LiDAR and a map (the
+    default preset there is ``full``; the default scenario's own CLI run is tested elsewhere)."""
     from typer.testing import CliRunner
 
     from urbannav_gtsam.cli import app
 
     rrd, out = tmp_path / "X.rrd", tmp_path / "out"
     result = CliRunner().invoke(
-        app, ["replay", "--rerun-save", str(rrd), "--out", str(out), "--no-progress"]
+        app,
+        ["replay", str(short_lidar_flight), "--rerun-save", str(rrd), "--out", str(out)]
+        + ["--no-progress"],
     )
     assert result.exit_code == 0, result.output
     assert rrd.is_file() and rrd.stat().st_size > 0
     assert (out / "trajectory.csv").is_file()
+    assert json.loads((out / "run.json").read_text())["config"]["name"] == "full"
     _verify(rrd)
 
 
