@@ -226,3 +226,19 @@ def test_simulate_real_plateau_city_along_a_path_file(shared_data, tmp_path):
         "denied",
     }
     assert sum(len(e) for e in ds.gnss_epochs) > 4 * len(ds.gnss_epochs)
+
+
+def test_time_tags_agree_with_the_pseudoranges_as_written(tmp_path):
+    """A receiver clock drifting 2e-7 s/s (60 m/s of range) crosses six microseconds in 30 s:
+    the written tags must still agree with the pseudoranges. (Up to simulator v6 the tags
+    followed the clock, rounded to the 1 us a datetime holds, and every satellite's range
+    stepped by 300 m at each crossing: seed 1's flight lost all its pseudoranges for 90 s.)"""
+    cfg = SimConfig(seed=0, duration_s=30.0)
+    cfg.lidar.enabled = False
+    cfg.gnss.clock_drift0_sps = 2e-7  # 1-sigma of the initial drift [s/s]
+    simulate(tmp_path / "sim", cfg)
+    ds = open_dataset(tmp_path / "sim")
+    run = load_config("gnss_fgo")
+    metrics = write_outputs(Replay(ds, run).run(), ds, run, tmp_path / "run")
+    assert "epochs with most pseudoranges rejected as outliers" not in metrics["faults"]
+    assert metrics["rmse_2d_m"] < 1.5

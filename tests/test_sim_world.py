@@ -76,14 +76,16 @@ def test_world_differs_from_the_map_and_the_replay_reads_only_the_map(tmp_path):
 
 
 #: sha256 (first 16 hex) of a seed-7, 25 s, 2 Hz LiDAR simulation before the world existed
-#: (main at b1cf429): map_error "none" must give the very same data files.
+#: (main at b1cf429; the GNSS files and the truth's time tags as of simulator v7, whose epochs
+#: are tagged at a fixed offset from the GPS second): map_error "none" must give the very same
+#: data files.
 PERFECT_MAP_FILES = {
     "buildings/city.geojson": "76906809133ee83c",
     "compass/heading.csv": "a22bf2d1ba41dd05",
     "gnss/sim.nav": "38b4ae49bdffc2ed",
-    "gnss/sim.obs": "453d7bad80e7bfd2",
-    "groundtruth/satellites.csv": "e33cf278becb8b81",
-    "groundtruth/truth_llh.csv": "aa7cdf1fae618d8b",
+    "gnss/sim.obs": "dbeb5a2f66bde037",
+    "groundtruth/satellites.csv": "7d84709300f57d54",
+    "groundtruth/truth_llh.csv": "c13653a6ef14a051",
     "groundtruth/truth_tum.txt": "b6ed8fd885744479",
     "lidar/scans_00000.npz": "b77be06be399f05a",
     "lidar/sensor.json": "ed0e273d77488851",

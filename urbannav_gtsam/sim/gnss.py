@@ -22,8 +22,10 @@ float64), and their four side faces are walls that reflect like the buildings'; 
 Doppler off a moving face follows the receiver mirrored in that moving plane
 (v_r - 2 ((v_r - v_wall) . n) n).
 
-Pseudorange model (the real-receiver one, so RTKLIB's ``satposs`` is exact): the time tag is the
-receiver clock reading t_tag = t + dt_rx (t the true GPST of reception) and
+Pseudorange model (the real-receiver one; RTKLIB's ``satposs`` is exact to the drift of the
+clock from the tag, about 4 mm of satellite motion per microsecond): the time tag is
+t_tag = t + o (t the true GPST of reception on the whole second, o the clock's offset at the
+start to 0.1 us, the steered epoch offset a receiver writes) and
     P = |s(t - tau) - r(t)| + sagnac + c (dt_rx + isb_sys - dts) + I + T + e_sis + e_mp/nlos + noise
 with s and dts from the broadcast ephemeris through RTKLIB (``satpos``), I the Klobuchar delay
 scaled per satellite by (1 + e_iono) (a residual the broadcast model cannot remove), T the
@@ -354,6 +356,12 @@ class GnssSimulator:
         self._tropo = float(rng.normal(0.0, cfg.tropo_residual))
         self._bias = float(rng.uniform(-cfg.clock_bias0_s, cfg.clock_bias0_s))
         self._drift = float(rng.normal(0.0, cfg.clock_drift0_sps))
+        # The receiver tags its epochs at a fixed offset from the GPS second (RINEX keeps 0.1
+        # us of it), as a receiver that steers its measurement epochs does; its free-running
+        # clock drifts away from that offset inside the pseudoranges. (Tags that followed the
+        # clock, rounded to the 1 us a datetime holds, stepped every range by 300 m each time
+        # the clock crossed a microsecond: seed 1 lost all its pseudoranges for 90 s.)
+        self._tag_offset_s = round(self._bias, 7)
         self._last_t: float | None = None
 
     def _boxes_near(self, rx: np.ndarray, t_s: float):
@@ -400,7 +408,7 @@ class GnssSimulator:
                 tau = (np.linalg.norm(s - r) + OMEGA_E * (s[0] * r[1] - s[1] * r[0]) / C) / C
             if st is not None:
                 rows.append((sid, st[0], st[1], st[2], tau))
-        tag = t.add(self._bias)
+        tag = t.add(self._tag_offset_s)
         if not rows:
             return SimEpoch(tag, [], [], self._bias)
         sat_ids = [row[0] for row in rows]

@@ -10,6 +10,7 @@ project's own reader (:func:`urbannav_gtsam.gnss.rinex.read_rinex`).
 from __future__ import annotations
 
 import datetime as _dt
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,8 +28,22 @@ LEAP_SECONDS = 18
 
 
 def gpst_datetime(t: GpsTime) -> _dt.datetime:
-    """Calendar date-time (GPST, no leap seconds) of a GPS week/time of week."""
+    """Calendar date-time (GPST, no leap seconds) of a GPS week/time of week (to 1 us: use
+    ``_minute_and_seconds`` for an epoch's time tag)."""
     return GPS_EPOCH + _dt.timedelta(weeks=t.week, seconds=t.tow)
+
+
+def _minute_and_seconds(t: GpsTime) -> tuple[_dt.datetime, float]:
+    """The calendar minute of ``t`` and the seconds into it at full float precision.
+
+    A ``datetime`` holds whole microseconds: a time tag rounded to 1 us is off by up to
+    0.5 us (150 m of range) from the pseudoranges measured at it, and steps by 1 us (300 m, on
+    every satellite at once) whenever the drifting receiver clock crosses a microsecond.
+    """
+    whole = math.floor(t.tow)
+    base = gpst_datetime(GpsTime(t.week, float(whole)))
+    minute = base.replace(second=0)
+    return minute, base.second + (t.tow - whole)
 
 
 def _label(text: str, label: str) -> str:
@@ -135,7 +150,7 @@ def write_obs(
         codes = OBS_CODES[sys]
         lines.append(_label(f"{sys}  {len(codes):3d} " + " ".join(codes), "SYS / # / OBS TYPES"))
     lines.append(_label(f"{interval_s:10.3f}", "INTERVAL"))
-    sec = t0.second + t0.microsecond * 1e-6
+    t0, sec = _minute_and_seconds(first)
     lines.append(
         _label(
             f"  {t0.year:4d}    {t0.month:2d}    {t0.day:2d}    {t0.hour:2d}    {t0.minute:2d}"
@@ -149,8 +164,7 @@ def write_obs(
         recs = sorted(
             (r for r in recs if r.sat_id[0] in order), key=lambda r: (order[r.sat_id[0]], r.sat_id)
         )
-        dt = gpst_datetime(t)
-        sec = dt.second + dt.microsecond * 1e-6
+        dt, sec = _minute_and_seconds(t)
         lines.append(
             f"> {dt.year:4d} {dt.month:02d} {dt.day:02d} {dt.hour:02d} {dt.minute:02d}{sec:11.7f}"
             f"  0{len(recs):3d}\n"

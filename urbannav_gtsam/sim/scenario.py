@@ -75,7 +75,10 @@ GENERATOR = "urbannav-gtsam simulator"
 # 5: a UAV carries a barometer (barometer/pressure.csv);
 # 6: moving traffic (map_error moving_share of the buses and cars drive their lanes; GNSS and
 #    LiDAR see them where they are at each epoch and scan)
-SIM_VERSION = 6
+# 7: the GNSS epochs are tagged at a fixed offset from the GPS second, written at RINEX's full
+#    0.1 us, and the clock drifts inside the pseudoranges (the tags followed the clock, rounded
+#    to 1 us: a 300 m step on every satellite each time the clock crossed a microsecond)
+SIM_VERSION = 7
 UNIX_TO_GPS_EPOCH_S = 315964800.0
 LEAP_S = 18.0
 
@@ -624,7 +627,7 @@ def _simulate(
             "Klobuchar and Saastamoinen delays with residuals",
             "single-bounce specular NLOS",
             "LOS code multipath (narrow-correlator DLL)",
-            "receiver clock random walk",
+            "receiver clock random walk (epochs tagged at a fixed offset from the GPS second)",
             "C/N0 by elevation, fading and reflection loss",
             "VLP-16 ray casting (level sensor)",
             "compass noise and bias",
