@@ -2,16 +2,21 @@
 """Benchmark the online estimate's latency; prints ratios, never asserts a time.
 
 The per-GNSS-epoch processing time is the navigator's own (``ReplayResult.epoch_times_s``: fix
-monitor, front-ends, the estimator's update, merged re-solves and the integrity gate; not the
-reading of the files, not the final solve, not a later pass), the online pass only.
+monitor, front-ends, the estimator's update, the merges of re-solves and the integrity gate; not
+the reading of the files, not the final solve, not a later pass), the online pass only. An epoch
+at which a periodic re-solve is due (``fgo.batch.merge_lag_epochs`` after it was submitted) but
+not done waits for it: a replay runs faster than real time, a live run 10 epochs later would
+have it. That wait is reported on its own (``ReplayResult.epoch_waits_s``) and left out of the
+per-epoch times; the time a re-solve in a thread takes from the loop (GTSAM holds the GIL) is not.
 
 1. The real TST drive with ``--config`` (default ``gnss_fgo_nlos``), in one run: its truth window
    (``dataset.clip_to_truth``, the default: 485 truth epochs plus the margin) and the whole file
    (clip off, 1760 epochs). Per replay: p50 / p99 / max per epoch [ms], p99 over the epoch
    interval, the realtime factor (data span / replay wall time, as metrics.json's, and data span /
    the online pass's summed epoch time); then the whole file over its truth window (per-epoch
-   cost ratio, mean and p99); with ``fgo.window`` on, the truth window again without it (the
-   window re-solve's cost as a ratio).
+   cost ratio, mean and p99); the whole file again with the re-solve in a thread of this process
+   (``fgo.batch.executor: thread``, the ratio to the worker process, the default); with
+   ``fgo.window`` on, the truth window again without it (the window re-solve's cost as a ratio).
 2. Synthetic open-sky scenarios (``make_open_sky_scenario``, seed 1, as
    ``scripts/bench_estimator.py`` makes them) of 500, 2000 and 5000 epochs through the same
    replay with ``gnss_fgo`` (the synthetic world has no building map): p99 per epoch, its ratio
@@ -58,7 +63,7 @@ def _run(dataset, cfg) -> dict:
     wall = time.perf_counter() - t0
     span = float(dataset.span_s)
     return {
-        **latency_stats(result.epoch_times_s),
+        **latency_stats(result.epoch_times_s, result.epoch_waits_s),
         "wall_s": wall,
         "online_s": float(np.sum(result.epoch_times_s)),
         "span_s": span,
@@ -72,7 +77,9 @@ def _line(name: str, r: dict) -> str:
         f"p99 {r['p99']:.1f} ms, max {r['max']:.0f} ms, mean {r['mean']:.1f} ms; "
         f"p99 / epoch interval {r['p99'] / (1e3 * r['interval_s']):.3f}; realtime factor "
         f"{r['span_s'] / r['wall_s']:.1f}x (replay wall {r['wall_s']:.1f} s), "
-        f"{r['span_s'] / r['online_s']:.1f}x (online pass {r['online_s']:.1f} s)"
+        f"{r['span_s'] / r['online_s']:.1f}x (online pass {r['online_s']:.1f} s); waited for a "
+        f"re-solve due at its merge lag at {r['waited']['epochs']} epochs, "
+        f"{r['waited']['total'] / 1e3:.1f} s in all (not in the per-epoch times)"
     )
 
 
@@ -93,6 +100,16 @@ def bench_real(config: str) -> None:
         f"p99 {rf['p99'] / rw['p99']:.2f}x; realtime factor {rf['span_s'] / rf['wall_s']:.1f}x "
         f"vs {rw['span_s'] / rw['wall_s']:.1f}x"
     )
+    if cfg.method == "fgo" and cfg.fgo.batch.executor != "thread":  # the GIL's cost
+        thr = cfg.model_copy(deep=True)
+        thr.fgo.batch.executor = "thread"
+        rt = _run(whole, thr)
+        print(_line("whole file, re-solve in a thread", rt))
+        print(
+            f"  re-solve in a thread / in the {cfg.fgo.batch.executor} executor (whole file): "
+            f"per-epoch cost p50 {rt['p50'] / rf['p50']:.2f}x, mean {rt['mean'] / rf['mean']:.2f}x, "
+            f"p99 {rt['p99'] / rf['p99']:.2f}x, max {rt['max'] / rf['max']:.2f}x"
+        )
     if cfg.method == "fgo" and cfg.fgo.window.enabled:  # what the window re-solve costs
         off = cfg.model_copy(deep=True)
         off.fgo.window.enabled = False

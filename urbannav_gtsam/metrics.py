@@ -267,19 +267,31 @@ def integrity_metrics(
     return _json_safe(misleading_stats(err, pl))
 
 
-def latency_stats(epoch_times_s: list[float]) -> dict[str, Any]:
+def latency_stats(
+    epoch_times_s: list[float], epoch_waits_s: list[float] | None = None
+) -> dict[str, Any]:
     """Per-GNSS-epoch processing time [ms]: ``epochs``, ``p50``, ``p99``, ``max``, ``mean``
-    (``None`` without epochs)."""
+    (``None`` without epochs). With ``epoch_waits_s`` (per epoch, the part of its time spent
+    waiting for a periodic re-solve due at its merge lag, which only a replay faster than real
+    time does), the statistics are of the time less the wait, and ``waited`` gives the waits:
+    ``epochs`` that waited, ``total`` and ``max`` [ms]."""
     t = np.asarray(epoch_times_s, float) * 1e3
+    w = np.zeros_like(t) if epoch_waits_s is None else np.asarray(epoch_waits_s, float) * 1e3
+    if w.shape != t.shape:
+        raise ValueError(f"{len(w)} epoch waits for {len(t)} epoch times")
+    waited = {"epochs": int(np.sum(w > 0)), "total": float(w.sum()), "max": float(w.max(initial=0))}
     if not len(t):
-        return {"epochs": 0, "p50": None, "p99": None, "max": None, "mean": None}
-    return {
-        "epochs": len(t),
-        "p50": float(np.percentile(t, 50)),
-        "p99": float(np.percentile(t, 99)),
-        "max": float(t.max()),
-        "mean": float(t.mean()),
-    }
+        out = {"epochs": 0, "p50": None, "p99": None, "max": None, "mean": None}
+    else:
+        t = t - w
+        out = {
+            "epochs": len(t),
+            "p50": float(np.percentile(t, 50)),
+            "p99": float(np.percentile(t, 99)),
+            "max": float(t.max()),
+            "mean": float(t.mean()),
+        }
+    return out if epoch_waits_s is None else {**out, "waited": waited}
 
 
 def nlos_classification(

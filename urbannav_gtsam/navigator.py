@@ -316,6 +316,8 @@ class Navigator:
             )
             return
         t0 = time.perf_counter()
+        stepping = self._est
+        waited0 = getattr(stepping, "resolve_wait_s", 0.0)
         try:
             estimate, self._est, self._last_time = self._epoch(epoch)
         except RuntimeError as exc:  # gtsam's IndeterminantLinearSystem and kin: restart
@@ -325,6 +327,8 @@ class Navigator:
             self._finish_estimator(self._est)  # the estimator that was stepping
             estimate, self._est = None, None
         result.epoch_times_s.append(time.perf_counter() - t0)  # bridging and re-solves included
+        # of which waiting for a periodic re-solve due at its merge lag
+        result.epoch_waits_s.append(getattr(stepping, "resolve_wait_s", 0.0) - waited0)
         if estimate is None:
             return
         self._last_time = epoch.time

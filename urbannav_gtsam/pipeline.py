@@ -93,6 +93,9 @@ class ReplayResult:
     lagged: dict = field(default_factory=dict)  # lag [s] -> fixed-lag estimates (lagged.py)
     refused_online: list = field(default_factory=list)  # online estimates the gate refused
     epoch_times_s: list = field(default_factory=list)  # processing time of each GNSS epoch [s]
+    # of each epoch's time, the part spent waiting for a periodic re-solve due at its merge lag
+    # that had not finished (``fgo.batch.merge_lag_epochs``: a replay faster than real time) [s]
+    epoch_waits_s: list = field(default_factory=list)
     refused: list = field(default_factory=list)  # smoothed estimates the gate refused
 
 
@@ -532,6 +535,7 @@ def _keep_online_outputs(again: ReplayResult, first: ReplayResult) -> None:
     """A later pass reports the first pass's online outputs (they are what ran in real time)."""
     again.lagged, again.refused_online = first.lagged, first.refused_online
     again.epoch_times_s = first.epoch_times_s
+    again.epoch_waits_s = first.epoch_waits_s
 
 
 def _outlier_epochs(result: ReplayResult, weight: float = 0.5, share: float = 0.5) -> int:

@@ -375,7 +375,7 @@ def write_outputs(
 
         for lag, lagged in sorted(result.lagged.items()):
             metrics[lag_name(lag)] = scored(lagged)
-        metrics["latency_ms"] = latency_stats(result.epoch_times_s)
+        metrics["latency_ms"] = latency_stats(result.epoch_times_s, result.epoch_waits_s)
         metrics["stats"] = run_stats(result)
         metrics["faults"] = result.faults
         metrics["failed_epochs"] = failed_epochs(result)
@@ -414,7 +414,7 @@ def write_outputs(
             "skipped": len(result.skipped),
             "failed_epochs": len(result.failures),
             "stats": run_stats(result),
-            "latency_ms": latency_stats(result.epoch_times_s),
+            "latency_ms": latency_stats(result.epoch_times_s, result.epoch_waits_s),
         },
     )
     return metrics

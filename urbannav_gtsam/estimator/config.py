@@ -84,9 +84,11 @@ class BatchConfig(BaseModel):
     merge: bool = Field(
         True, description="merge background results back into iSAM2 (with GNC: drop its outliers)"
     )
-    executor: Literal["thread", "inline", "ray"] = Field(
-        "thread",
-        description="where the periodic re-solve runs: a local thread, inline, or a Ray task",
+    executor: Literal["process", "thread", "inline", "ray"] = Field(
+        "process",
+        description="where the periodic re-solve runs: a worker process that keeps a copy of "
+        "the graph (the epoch loop never waits for it), a thread of this process (GTSAM holds "
+        "the GIL while it solves: the loop stops meanwhile), inline, or a Ray task",
     )
     ray_address: str | None = Field(
         None,

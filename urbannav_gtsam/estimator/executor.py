@@ -1,10 +1,12 @@
 """Where the full re-solve runs: behind a tiny interface so a remote backend can replace it.
 
 A ``BatchJob`` is self-contained (graph, initial values, solver settings); a ``BatchExecutor``
-turns it into a ``concurrent.futures.Future`` of a ``BatchResult``. The local thread executor
-is the paper's "cloud offload" done on this machine; ``InlineExecutor`` runs in the caller
-(deterministic, for tests and the final solve); ``remote.RayExecutor`` sends it to a Ray worker
-(local or on a cluster).
+turns it into a ``concurrent.futures.Future`` of a ``BatchResult``. ``process.ProcessExecutor``
+is the paper's "cloud offload" done on this machine, in a worker process that keeps its own
+copy of the graph (``sync`` sends it each epoch's new factors); ``ThreadExecutor`` runs it in a
+thread of this process, which GTSAM's Python wrapper stops while it solves (it holds the GIL,
+``scripts/bench_resolve_stall.py``); ``InlineExecutor`` runs in the caller (deterministic, for
+tests); ``remote.RayExecutor`` sends it to a Ray worker (local or on a cluster).
 """
 
 from __future__ import annotations
@@ -34,6 +36,26 @@ class BatchJob:
     gnc_step: float = (
         1.4  # GNC: factor on its control parameter per outer iteration (GTSAM's default)
     )
+    exclude: frozenset[int] = frozenset()  # factors of ``graph`` the solve leaves out
+    strip_robust: bool = False  # solve the robust factors without their M-estimators (for GNC)
+
+
+def job_graph(job: BatchJob) -> gtsam.NonlinearFactorGraph:
+    """The graph the job solves: ``job.graph`` without its ``exclude`` factors and, with
+    ``strip_robust``, its robust factors at their Gaussian noise (GNC brings its own loss).
+    Factor indices (and so GNC's weights) stay those of ``job.graph`` when nothing is excluded."""
+    if not job.exclude and not job.strip_robust:
+        return job.graph
+    robust = set(job.robust_factor_indices) if job.strip_robust else set()
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(job.graph.size()):
+        if i in job.exclude:
+            continue
+        f = job.graph.at(i)
+        if i in robust and isinstance(f.noiseModel(), gtsam.noiseModel.Robust):
+            f = f.cloneWithNewNoiseModel(f.noiseModel().noise())
+        out.add(f)
+    return out
 
 
 @dataclass
@@ -49,12 +71,15 @@ class BatchResult:
 
 def solve(job: BatchJob) -> BatchResult:
     """Run Levenberg-Marquardt (or GNC over LM) on the whole graph."""
+    if job.exclude and job.solver == "gnc":
+        raise ValueError("a GNC job judges every factor: it cannot exclude any")
     t0 = time.perf_counter()
+    graph = job_graph(job)
     lm = gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(job.max_iterations)
     lm.setRelativeErrorTol(job.relative_error_tol)
     lm.setAbsoluteErrorTol(1e-6)
-    err0 = job.graph.error(job.initial)
+    err0 = graph.error(job.initial)
     weights = None
     if job.solver == "gnc":
         params = gtsam.GncLMParams(lm)
@@ -62,14 +87,14 @@ def solve(job: BatchJob) -> BatchResult:
         params.setLambdaStep(job.gnc_step)
         params.setAllowNonNoiseModelFactors(True)  # the linear clock / motion containers
         robust = set(job.robust_factor_indices)
-        params.setKnownInliers([i for i in range(job.graph.size()) if i not in robust])
-        opt = gtsam.GncLMOptimizer(job.graph, job.initial, params)
+        params.setKnownInliers([i for i in range(graph.size()) if i not in robust])
+        opt = gtsam.GncLMOptimizer(graph, job.initial, params)
         opt.setInlierCostThresholdsAtProbability(job.gnc_inlier_probability)
         values = opt.optimize()
         weights = np.asarray(opt.getWeights(), float)
         iterations = -1
     else:
-        opt = gtsam.LevenbergMarquardtOptimizer(job.graph, job.initial, lm)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, job.initial, lm)
         values = opt.optimize()
         iterations = opt.iterations()
     return BatchResult(
@@ -77,22 +102,35 @@ def solve(job: BatchJob) -> BatchResult:
         job.last_epoch,
         time.perf_counter() - t0,
         err0,
-        job.graph.error(values),
+        graph.error(values),
         iterations,
         weights,
     )
 
 
 class BatchExecutor(Protocol):
+    def sync(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, replaced: list[int]
+    ) -> None:
+        """The estimator's graph after an epoch (factors only appended to it; ``replaced``: the
+        indices it replaced since the last call), so an executor that keeps a copy can follow
+        it a little each epoch rather than all at once at the next submit."""
+        ...
+
     def submit(self, job: BatchJob) -> Future: ...
     def shutdown(self) -> None: ...
 
 
 class ThreadExecutor:
-    """One background worker thread (GTSAM's optimizers run in C++)."""
+    """One background worker thread. GTSAM's Python wrapper holds the GIL while it solves, so
+    the caller's thread stops for as long as the solve runs (``process.ProcessExecutor`` does
+    not)."""
 
     def __init__(self) -> None:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-resolve")
+
+    def sync(self, graph, values, replaced) -> None:
+        pass
 
     def submit(self, job: BatchJob) -> Future:
         return self._pool.submit(solve, job)
@@ -103,6 +141,9 @@ class ThreadExecutor:
 
 class InlineExecutor:
     """Runs the job immediately in the caller; the returned future is already done."""
+
+    def sync(self, graph, values, replaced) -> None:
+        pass
 
     def submit(self, job: BatchJob) -> Future:
         fut: Future = Future()
@@ -117,8 +158,12 @@ class InlineExecutor:
 
 
 def make_executor(kind: str, ray_address: str | None = None) -> BatchExecutor:
-    """``thread`` | ``inline`` | ``ray`` (a Ray task per re-solve; ``ray_address`` as in
-    ``ray.init``: None = the running session or a new local one)."""
+    """``process`` | ``thread`` | ``inline`` | ``ray`` (a Ray task per re-solve; ``ray_address``
+    as in ``ray.init``: None = the running session or a new local one)."""
+    if kind == "process":
+        from .process import ProcessExecutor
+
+        return ProcessExecutor()
     if kind == "thread":
         return ThreadExecutor()
     if kind == "inline":
@@ -127,4 +172,6 @@ def make_executor(kind: str, ray_address: str | None = None) -> BatchExecutor:
         from .remote import RayExecutor  # imports Ray: only when asked for
 
         return RayExecutor(ray_address)
-    raise ValueError(f"unknown batch executor {kind!r}; expected 'thread', 'inline' or 'ray'")
+    raise ValueError(
+        f"unknown batch executor {kind!r}; expected 'process', 'thread', 'inline' or 'ray'"
+    )

@@ -16,7 +16,7 @@ import bisect
 import contextlib
 import logging
 import time
-from concurrent.futures import Future
+from concurrent.futures import Future, wait
 from dataclasses import dataclass, field
 
 import gtsam
@@ -102,6 +102,8 @@ class FactorGraphEstimator:
         self._rejected: set[int] = set()  # factor indices GNC rejected (left out of iSAM2)
         self._robust_idx: list[int] = []  # pseudorange/Doppler factor indices
         self._pending: Future | None = None
+        self._replaced: list[int] = []  # graph indices replaced since the executor's last sync
+        self._syncing = False  # the executor is sent the graph each epoch (``_maybe_batch``)
         self._pending_epoch = -1  # epoch at which the pending re-solve was submitted
         self._last_new_values = gtsam.Values()  # initial values of the previous epoch's keys
         self._merged_through = -1  # last epoch covered by the latest merged re-solve
@@ -109,6 +111,10 @@ class FactorGraphEstimator:
         self.recoveries: list[str] = []
         self.faults: dict[str, int] = {}  # fault name -> count (clock jumps, ...)
         self.update_times_s: list[float] = []
+        # time the epoch loop spent waiting for a periodic re-solve due at merge_lag_epochs that
+        # had not finished [s] (a replay faster than real time; with the ``process`` executor
+        # the only time a re-solve costs the loop, besides its merge)
+        self.resolve_wait_s = 0.0
         self.map_matches = 0  # position factors from map matching
         self.loop_closures = 0  # loop-closure factors
         self.isam2_vs_batch_m: np.ndarray | None = None  # per epoch, set by finish()
@@ -366,12 +372,14 @@ class FactorGraphEstimator:
         self._refresh_values()
         # GNC judges every factor afresh (also those a window re-solve took out of iSAM2); LM
         # solves the graph without them, as iSAM2 does: with them back under their Cauchy
-        # kernels a final LM fell from the online 2.9 m to 26.5 m 2D RMSE on seed 9's gnss_fgo
-        graph = gtsam.NonlinearFactorGraph(self.graph if solver == "gnc" else self._active_graph())
-        if solver == "gnc":
-            graph = self._gaussian_copy(graph)
+        # kernels a final LM fell from the online 2.9 m to 26.5 m 2D RMSE on seed 9's gnss_fgo.
+        # The job carries the whole graph and says what to leave out: an executor that keeps a
+        # copy of the graph (``process``) then needs only the factors added since.
+        if self._syncing:
+            self._executor.sync(self.graph, self._values, self._replaced)
+            self._replaced = []
         job = BatchJob(
-            graph=graph,
+            graph=gtsam.NonlinearFactorGraph(self.graph),
             initial=gtsam.Values(self._values),
             last_epoch=self.num_epochs - 1,
             solver=solver,
@@ -380,19 +388,10 @@ class FactorGraphEstimator:
             max_iterations=self.cfg.batch.max_iterations,
             relative_error_tol=self.cfg.batch.relative_error_tol,
             robust_factor_indices=list(self._robust_idx),
+            exclude=frozenset() if solver == "gnc" else frozenset(self._rejected),
+            strip_robust=solver == "gnc",
         )
         return self._executor.submit(job)
-
-    def _gaussian_copy(self, graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
-        """The graph with the M-estimators of the GNSS factors removed: GNC brings its own loss."""
-        out = gtsam.NonlinearFactorGraph()
-        robust = set(self._robust_idx)
-        for i in range(graph.size()):
-            f = graph.at(i)
-            if i in robust and isinstance(f.noiseModel(), gtsam.noiseModel.Robust):
-                f = f.cloneWithNewNoiseModel(f.noiseModel().noise())
-            out.add(f)
-        return out
 
     def merge(self, result: BatchResult) -> None:
         """Merge a re-solve of epochs 0..result.last_epoch into the running estimate.
@@ -796,6 +795,7 @@ class FactorGraphEstimator:
         """Put the excluded pseudoranges back at their own sigma (before the final re-solve)."""
         for i, f in self._held.items():
             self.graph.replace(i, f)
+            self._replaced.append(i)
         self._held.clear()
 
     def online_sigma_enu(self, k: int | None = None) -> np.ndarray | None:
@@ -987,10 +987,18 @@ class FactorGraphEstimator:
         lag = self.cfg.batch.merge_lag_epochs
         if self._pending is not None and lag is not None:
             if k >= self._pending_epoch + lag:
+                if not self._pending.done():  # the solve outlasted its lag: the loop waits
+                    t0 = time.perf_counter()
+                    wait([self._pending])
+                    self.resolve_wait_s += time.perf_counter() - t0
                 self._collect(wait=True)
         else:
             self._collect(wait=False)
         n = self.cfg.batch.every_n_epochs
+        if n > 0 and k + 1 >= n // 2:  # from halfway to the first periodic re-solve on
+            self._syncing = True
+            self._executor.sync(self.graph, self._values, self._replaced)
+            self._replaced = []
         if n > 0 and self._pending is None and (k + 1) % n == 0:
             self._pending = self.batch_resolve()
             self._pending_epoch = k
@@ -1181,6 +1189,7 @@ class FactorGraphEstimator:
             held = self._held.pop(i, None)
             if held is not None:
                 self.graph.replace(i, held)
+                self._replaced.append(i)
                 if self._slot[i] >= 0:
                     remove.append(self._slot[i])
                     self._slot[i] = -1

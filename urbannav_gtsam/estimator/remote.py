@@ -286,6 +286,9 @@ class RayExecutor:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ray-resolve")
         self._warned = False
 
+    def sync(self, graph, values, replaced) -> None:
+        pass  # each Ray task carries its whole graph
+
     def submit(self, job: BatchJob) -> Future:
         try:
             payload = encode_job(job)
