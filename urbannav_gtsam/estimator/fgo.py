@@ -396,36 +396,44 @@ class FactorGraphEstimator:
     def merge(self, result: BatchResult) -> None:
         """Merge a re-solve of epochs 0..result.last_epoch into the running estimate.
 
-        Epochs added since the job was submitted are kept and shifted by the correction the
-        re-solve made at its last epoch; iSAM2 is then rebuilt around the merged values (with
-        GNC: without the factors it rejected).
+        A background re-solve is taken up to the last epoch it settled: with the window
+        re-solve on, the windows after its submission judged the factors of its last
+        ``window.length_epochs`` epochs again (and may have rejected some it solved with), so
+        those epochs, like the ones added since, keep the running values, shifted by the
+        correction the re-solve made at its last settled epoch. iSAM2 is then rebuilt around
+        the merged values (with GNC: without the factors it rejected).
         """
         self.batch_results.append(result)
         if not self.cfg.batch.merge and result.last_epoch < self.num_epochs - 1:
             return  # background results are only recorded; a result covering every epoch is always used
         kb = result.last_epoch
+        ks = kb  # the last epoch whose values are taken from the result
+        if kb < self.num_epochs - 1 and self.cfg.window.enabled and result.weights is None:
+            ks = max(0, kb - self.cfg.window.length_epochs)
         merged = gtsam.Values(result.values)
-        dx = result.values.atPoint3(F.X(kb)) - self._values.atPoint3(F.X(kb))
+        dx = result.values.atPoint3(F.X(ks)) - self._values.atPoint3(F.X(ks))
         dbs = {
-            s: result.values.atDouble(F.B(s, kb)) - self._values.atDouble(F.B(s, kb))
+            s: result.values.atDouble(F.B(s, ks)) - self._values.atDouble(F.B(s, ks))
             for s in self._bias_systems
-            if result.values.exists(F.B(s, kb))
+            if result.values.exists(F.B(s, ks)) and self._values.exists(F.B(s, ks))
         }
-        for ep in self._epochs[kb + 1 :]:
+        for ep in self._epochs[ks + 1 :]:
             for key in self._epoch_keys(ep.k):
-                if merged.exists(key):
-                    continue
                 sym = gtsam.Symbol(key)
                 ch = chr(sym.chr())
                 if ch == "x":
-                    merged.insert(key, self._values.atPoint3(key) + dx)
+                    value = self._values.atPoint3(key) + dx
                 elif ch == "v":
-                    merged.insert(key, self._values.atPoint3(key))
+                    value = self._values.atPoint3(key)
                 elif ch in "dh":  # clock drift, barometer bias
-                    merged.insert(key, self._values.atDouble(key))
+                    value = self._values.atDouble(key)
                 else:
                     system = next(s for s in SYSTEMS if F.B(s, ep.k) == key)
-                    merged.insert(key, self._values.atDouble(key) + dbs.get(system, 0.0))
+                    value = self._values.atDouble(key) + dbs.get(system, 0.0)
+                if merged.exists(key):
+                    merged.update(key, value)
+                else:
+                    merged.insert(key, value)
         if result.weights is not None:
             self._apply_gnc_weights(result.weights, kb)
         self._values = merged
