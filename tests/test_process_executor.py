@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 
 import gtsam
 import numpy as np
@@ -11,7 +12,8 @@ import pytest
 import factors as F
 from urbannav_gtsam.config import load_config
 from urbannav_gtsam.datasets import open_dataset
-from urbannav_gtsam.estimator.executor import BatchJob, job_graph, solve
+from urbannav_gtsam.estimator import fgo
+from urbannav_gtsam.estimator.executor import BatchJob, ThreadExecutor, job_graph, solve
 from urbannav_gtsam.estimator.process import ProcessExecutor
 from urbannav_gtsam.metrics import latency_stats
 from urbannav_gtsam.pipeline import Replay
@@ -149,3 +151,29 @@ def test_latency_leaves_out_the_waits_and_reports_them() -> None:
         "max": pytest.approx(500.0),
     }
     assert "waited" not in latency_stats([0.01])
+
+
+class _SlowExecutor(ThreadExecutor):
+    """A thread executor whose solves take at least 0.4 s (the sleep releases the GIL)."""
+
+    def submit(self, job):
+        def slow():
+            time.sleep(0.4)
+            return solve(job)
+
+        return self._pool.submit(slow)
+
+
+def test_a_replay_that_outruns_its_re_solve_reports_the_wait(short_flight, monkeypatch) -> None:
+    """An epoch at which a re-solve is due but not done waits for it: the wait is recorded per
+    epoch and metrics' latency leaves it out and reports it under ``waited``."""
+    monkeypatch.setattr(fgo, "make_executor", lambda kind, address=None: _SlowExecutor())
+    cfg = load_config("gnss_fgo")
+    cfg.fgo.batch.every_n_epochs, cfg.fgo.batch.merge_lag_epochs = 10, 1
+    res = Replay(open_dataset(short_flight, systems=tuple(cfg.gnss.systems)), cfg).run()
+    waits = np.asarray(res.epoch_waits_s)
+    assert len(waits) == len(res.epoch_times_s) and np.sum(waits > 0.2) >= 2
+    stats = latency_stats(res.epoch_times_s, res.epoch_waits_s)
+    assert stats["waited"]["epochs"] >= 2
+    assert stats["waited"]["total"] == pytest.approx(1e3 * waits.sum())
+    assert stats["mean"] == pytest.approx(1e3 * np.mean(np.asarray(res.epoch_times_s) - waits))

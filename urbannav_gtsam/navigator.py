@@ -316,8 +316,8 @@ class Navigator:
             )
             return
         t0 = time.perf_counter()
-        stepping = self._est
-        waited0 = getattr(stepping, "resolve_wait_s", 0.0)
+        stepping = self._est.graph if self._est is not None else None  # the factor graph's
+        waited0 = stepping.resolve_wait_s if stepping is not None else 0.0
         try:
             estimate, self._est, self._last_time = self._epoch(epoch)
         except RuntimeError as exc:  # gtsam's IndeterminantLinearSystem and kin: restart
@@ -328,7 +328,9 @@ class Navigator:
             estimate, self._est = None, None
         result.epoch_times_s.append(time.perf_counter() - t0)  # bridging and re-solves included
         # of which waiting for a periodic re-solve due at its merge lag
-        result.epoch_waits_s.append(getattr(stepping, "resolve_wait_s", 0.0) - waited0)
+        result.epoch_waits_s.append(
+            stepping.resolve_wait_s - waited0 if stepping is not None else 0.0
+        )
         if estimate is None:
             return
         self._last_time = epoch.time
