@@ -7,7 +7,9 @@ Python wrapper holds the GIL through ``optimize()``, the main thread (the epoch 
 Python time until the solve ends. This runs LM on a chain of Point3 factors in a thread while
 the main thread ticks (a little Python work every 10 ms) and prints the longest gap between
 ticks over the LM's run time: about 0 if the GIL is released, about 1 if it is held (GTSAM 4.3
-from PyPI: 1.0).
+from PyPI: 1.0). Then the same LM through the estimator's default executor, the worker process
+that keeps a copy of the graph (``estimator.process.ProcessExecutor``): the same ratio, which
+should be about 0, and the gap over the longest gap with the thread.
 
 Usage: python scripts/bench_resolve_stall.py [--factors 40000]
 """
@@ -68,7 +70,36 @@ def main(argv: list[str] | None = None) -> int:
         f"gap between 10 ms ticks meanwhile {gap:.2f} s; gap / LM time {gap / (t1 - t0):.2f} "
         "(about 0: the solve runs beside the loop; about 1: it holds the GIL)"
     )
+    pgap, lm_s = _in_worker_process(graph, values)
+    print(
+        f"the same LM in the worker process: {lm_s:.2f} s; the main thread's longest gap "
+        f"{pgap:.3f} s; gap / LM time {pgap / lm_s:.3f}; gap / the thread's gap {pgap / gap:.3f}"
+    )
     return 0
+
+
+def _in_worker_process(graph, values) -> tuple[float, float]:
+    """Longest gap between the main thread's ticks while the worker process solves, and the
+    solve's own time [s] (the graph is sent before the clock starts, as the estimator sends it
+    epoch by epoch)."""
+    from urbannav_gtsam.estimator.executor import BatchJob
+    from urbannav_gtsam.estimator.process import ProcessExecutor
+
+    ex = ProcessExecutor()
+    try:
+        ex.sync(graph, values, [])
+        warm = ex.submit(BatchJob(graph, values, 0, max_iterations=1))  # the child is up
+        warm.result()
+        fut = ex.submit(BatchJob(graph, values, 0, max_iterations=50))
+        ticks = [time.perf_counter()]
+        while not fut.done():
+            sum(range(20000))
+            time.sleep(0.01)
+            ticks.append(time.perf_counter())
+        result = fut.result()
+    finally:
+        ex.shutdown()
+    return max(b - a for a, b in itertools.pairwise(ticks)), result.runtime_s
 
 
 if __name__ == "__main__":
