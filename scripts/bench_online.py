@@ -83,6 +83,12 @@ def _line(name: str, r: dict) -> str:
     )
 
 
+def _ratios(label: str, a: dict, b: dict) -> None:
+    """Per-epoch cost of run ``a`` over run ``b`` (p50, mean, p99, max)."""
+    parts = ", ".join(f"{k} {a[k] / b[k]:.2f}x" for k in ("p50", "mean", "p99", "max"))
+    print(f"  {label}: per-epoch cost {parts}")
+
+
 def bench_real(config: str) -> None:
     if not (TST / "gnss").is_dir():
         print(f"real TST data absent ({TST}): skipped")
@@ -105,21 +111,15 @@ def bench_real(config: str) -> None:
         thr.fgo.batch.executor = "thread"
         rt = _run(whole, thr)
         print(_line("whole file, re-solve in a thread", rt))
-        print(
-            f"  re-solve in a thread / in the {cfg.fgo.batch.executor} executor (whole file): "
-            f"per-epoch cost p50 {rt['p50'] / rf['p50']:.2f}x, mean {rt['mean'] / rf['mean']:.2f}x, "
-            f"p99 {rt['p99'] / rf['p99']:.2f}x, max {rt['max'] / rf['max']:.2f}x"
+        _ratios(
+            f"re-solve in a thread / in the {cfg.fgo.batch.executor} executor (whole file)", rt, rf
         )
     if cfg.method == "fgo" and cfg.fgo.window.enabled:  # what the window re-solve costs
         off = cfg.model_copy(deep=True)
         off.fgo.window.enabled = False
         ro = _run(window, off)
         print(_line("truth window, window re-solve off", ro))
-        print(
-            f"  window re-solve on / off (truth window): per-epoch cost p50 "
-            f"{rw['p50'] / ro['p50']:.2f}x, mean {rw['mean'] / ro['mean']:.2f}x, p99 "
-            f"{rw['p99'] / ro['p99']:.2f}x"
-        )
+        _ratios("window re-solve on / off (truth window)", rw, ro)
 
 
 def bench_synthetic(sizes: list[int]) -> None:
