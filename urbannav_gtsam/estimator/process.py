@@ -39,6 +39,7 @@ import gtsam
 
 from .executor import BatchJob, solve
 from .remote import (
+    _LINEAR_KINDS,
     SINGLE_THREAD_ENV,
     RemoteSolveError,
     decode_graph,
@@ -51,7 +52,6 @@ from .remote import (
 
 log = logging.getLogger("urbannav_gtsam.estimator")
 
-_LINEAR_KINDS = ("LinearContainerFactor", "WnoaMotionFactorPoint3")
 _PROTOCOL = pickle.HIGHEST_PROTOCOL
 
 
