@@ -100,6 +100,8 @@ class Navigator:
             self.lidar, self.keyframes, maker = lidar_from.lidar, lidar_from.keyframes, None
             if heading is not None:
                 self.lidar = replace(self.lidar, compass=heading)
+                if self.keyframes is not None:  # the keyframes turn to ENU with it too
+                    self.keyframes.heading = getattr(heading, "unmonitored", None) or heading
             if hasattr(self.lidar.compass, "reset"):
                 self.lidar.compass.reset()  # the heading monitor / online alignment start again
             self.map_frontend = lidar_from.map_frontend

@@ -267,11 +267,25 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset | NavContext) -> LidarI
             path=Path(compass_file),
         )
         streamed = compass
+    readings = compass
     if lc.compass_check_deg is not None:
         from .lidar.compass import HeadingMonitor
 
         compass = HeadingMonitor(compass, odom, lc.compass_check_deg)
     mount = float(np.radians(calib["mount_yaw_deg"].value))
+    if lc.compass_bias_learn and not lc.oracle_heading:
+        from .lidar.compass_bias import GnssCalibratedCompass
+
+        compass = GnssCalibratedCompass(
+            compass,
+            odom,
+            mount,
+            level,
+            readings=readings,
+            bias_sigma_deg=lc.compass_bias_sigma_deg,
+            bias_walk_deg_per_sqrt_s=lc.compass_bias_walk_deg_per_sqrt_s,
+        )
+        log.info("heading: %s", compass.description)
     return LidarInputs(
         odom, compass, mount, level, vertical, kind, streamed_heading=streamed, calibration=calib
     )
@@ -310,9 +324,9 @@ def make_keyframes(cfg: RunConfig, dataset: Dataset | NavContext, lidar: LidarIn
         return None, None
     from .lidar.keyframes import KeyframeIndex, KeyframeMaker
 
-    heading = getattr(
+    heading = getattr(lidar.compass, "unmonitored", None) or getattr(
         lidar.compass, "compass", lidar.compass
-    )  # the raw compass, or the online alignment
+    )  # the compass less its learnt bias, the raw compass, or the online alignment
     off = lc.map_matching.max_time_offset_s
     maker = KeyframeMaker(
         mount_yaw_rad=lidar.mount_yaw_rad,

@@ -86,10 +86,15 @@ def calibration_entry(value) -> dict:
 
 def _heading_entry(compass, dataset) -> dict:
     from .lidar.compass import CompassFile, SimulatedCompass
+    from .lidar.compass_bias import GnssCalibratedCompass
     from .lidar.heading_alignment import GnssAlignedHeading, SmoothedGnssHeading
     from .lidar.streaming import StreamedHeading
 
-    raw = getattr(compass, "compass", compass)  # a HeadingMonitor wraps the compass
+    raw, learnt = compass, ""  # a HeadingMonitor, a GnssCalibratedCompass wrap the compass
+    while getattr(raw, "compass", None) is not None:
+        if isinstance(raw, GnssCalibratedCompass):
+            learnt = "; its bias learnt online from the GNSS Doppler direction of travel"
+        raw = raw.compass
     if isinstance(raw, (GnssAlignedHeading, SmoothedGnssHeading)):
         return _entry("estimated_online", None, raw.description)
     if isinstance(raw, SimulatedCompass):
@@ -97,7 +102,9 @@ def _heading_entry(compass, dataset) -> dict:
     if isinstance(
         raw, (CompassFile, StreamedHeading)
     ):  # read whole, or streamed as Heading messages
-        return _entry(_data_kind(dataset), getattr(raw, "path", None), "the dataset's compass file")
+        return _entry(
+            _data_kind(dataset), getattr(raw, "path", None), "the dataset's compass file" + learnt
+        )
     return _entry(
         "derived_from_truth" if getattr(raw, "simulated", False) else _data_kind(dataset),
         None,

@@ -53,8 +53,9 @@ class LidarConfig(BaseModel):
     )
     heading_smoothed_pass: bool = Field(
         True,
-        description="gnss_aligned with a smoothed factor-graph output: replay once more with the heading offset "
-        "smoothed over the whole first pass (the online trajectory stays the first pass's)",
+        description="a heading learnt online (gnss_aligned, or a compass with compass_bias_learn) and a smoothed "
+        "factor-graph output: replay once more with the heading offset (the compass bias) smoothed over the whole "
+        "first pass (the online trajectory stays the first pass's)",
     )
     heading_doppler: bool = Field(
         True,
@@ -91,7 +92,20 @@ class LidarConfig(BaseModel):
     )
     compass_noise_deg: float = Field(1.0, ge=0, description="white heading noise, 1-sigma [deg]")
     compass_bias_walk_deg_per_sqrt_s: float = Field(
-        0.05, ge=0, description="random-walk heading bias [deg/sqrt(s)]"
+        0.05,
+        ge=0,
+        description="random walk of the compass's heading bias [deg/sqrt(s)]: the walk the bias filter "
+        "(compass_bias_learn) allows, and the oracle heading's simulated one",
+    )
+    compass_bias_learn: bool = Field(
+        True,
+        description="learn the dataset compass's bias (and any mount-yaw error) online from the GNSS Doppler "
+        "direction of travel against the odometry's step turned by the compass (lidar/compass_bias.py): eq. 10 turns "
+        "every step by the compass, so a bias of b drifts the track sideways by b times the distance; False: the "
+        "compass as read",
+    )
+    compass_bias_sigma_deg: float = Field(
+        3.0, gt=0, description="the compass bias's 1-sigma before anything is learnt [deg]"
     )
     compass_seed: int = 0
     mount_yaw_deg: float | None = Field(

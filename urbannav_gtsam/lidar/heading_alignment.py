@@ -363,25 +363,7 @@ class GnssAlignedHeading:
 
     def _doppler_fit(self, st: _Segment) -> _Fit | None:
         """Robust weighted mean of the open Doppler window's offsets, or None (< min_fixes)."""
-        n = len(st.doppler)
-        if n < self.min_fixes:
-            return None
-        a = np.array([d[1] for d in st.doppler])
-        sig = np.array([d[2] for d in st.doppler])
-        ref = float(np.angle(np.sum(np.exp(1j * a))))
-        r = np.angle(np.exp(1j * (a - ref)))
-        med = float(np.median(r))
-        scale = max(1.0, float(np.median(np.abs(r - med) / sig)) / 0.6745)
-        inl = np.abs(r - med) < _INLIER_NSIGMA * scale * sig
-        if inl.sum() < self.min_fixes:
-            return None
-        w = 1.0 / sig[inl] ** 2
-        mean = float(np.sum(w * r[inl]) / np.sum(w))
-        chi2 = float(np.sum(w * (r[inl] - mean) ** 2))
-        k = int(inl.sum())
-        scale = max(1.0, math.sqrt(chi2 / max(k - 1, 1)))
-        sigma = max(scale / math.sqrt(float(np.sum(w))), self.doppler_window_floor_rad)
-        return _Fit(wrap_pi(ref + mean), sigma, k, n - k, st.doppler[-1][0])
+        return robust_angle_mean(st.doppler, self.min_fixes, self.doppler_window_floor_rad)
 
     def smoothed(self) -> SmoothedGnssHeading:
         """The heading from everything learnt so far (a first pass over the recording): per
@@ -510,6 +492,35 @@ class GnssAlignedHeading:
         if float(dist[np.ix_(k, k)].max()) < self.min_baseline_m:
             return None
         return _Fit(wrap_pi(theta), scale / math.sqrt(info), len(k), n - len(k), window[-1].t)
+
+
+def robust_angle_mean(
+    samples: list[tuple[GpsTime, float, float]], min_samples: int, floor_rad: float
+) -> _Fit | None:
+    """Robust weighted mean of angle samples (time, angle [rad], 1-sigma [rad]) in time order: the
+    circular mean as reference, the median as start, inliers within 3.5 (scaled) sigmas, then the
+    weighted mean with its sigma scaled by sqrt(chi2 / dof) (at least 1) and floored at
+    ``floor_rad``. None with fewer than ``min_samples`` samples or inliers. The fit's time is the
+    last sample's."""
+    n = len(samples)
+    if n < min_samples:
+        return None
+    a = np.array([d[1] for d in samples])
+    sig = np.array([d[2] for d in samples])
+    ref = float(np.angle(np.sum(np.exp(1j * a))))
+    r = np.angle(np.exp(1j * (a - ref)))
+    med = float(np.median(r))
+    scale = max(1.0, float(np.median(np.abs(r - med) / sig)) / 0.6745)
+    inl = np.abs(r - med) < _INLIER_NSIGMA * scale * sig
+    if inl.sum() < min_samples:
+        return None
+    w = 1.0 / sig[inl] ** 2
+    mean = float(np.sum(w * r[inl]) / np.sum(w))
+    chi2 = float(np.sum(w * (r[inl] - mean) ** 2))
+    k = int(inl.sum())
+    scale = max(1.0, math.sqrt(chi2 / max(k - 1, 1)))
+    sigma = max(scale / math.sqrt(float(np.sum(w))), floor_rad)
+    return _Fit(wrap_pi(ref + mean), sigma, k, n - k, samples[-1][0])
 
 
 def _procrustes(
