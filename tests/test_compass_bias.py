@@ -124,6 +124,9 @@ def test_standing_still_and_bad_inputs_teach_nothing() -> None:
     assert not h.add_velocity(REF.add(500.0), np.array([5.0, 0.0, 0.0]), 0.1)  # no odometry
     assert not h.add_velocity(REF.add(70.0), np.array([15.0, 0.0, 0.0]), 0.1)  # speeds disagree
     assert h.bias_deg == 0.0 and h.smoothed() is None and h.velocities_used == 0
+    # canyon fixes teach nothing (the navigator asks before it fits the Doppler)
+    assert h.wants_velocity(14, 1.2)
+    assert not h.wants_velocity(8, 1.2) and not h.wants_velocity(14, 4.0)
     # no bias learnt yet: the heading is the compass's
     tq = REF.add(70.0)
     assert h.heading_enu(tq) == pytest.approx(wrap_pi(compass.heading_enu(tq)))

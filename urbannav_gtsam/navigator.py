@@ -510,6 +510,11 @@ class Navigator:
         )
         if add_velocity is None:
             return
+        wants = getattr(self.lidar.compass, "wants_velocity", None)
+        if wants is not None:  # a learner that takes open-sky Doppler only
+            rms = float(np.sqrt(np.mean(np.square(fix.residuals_m))))
+            if not wants(int(fix.n_sats), rms):
+                return
         from .lidar.self_calibration import doppler_velocity_at
 
         found = doppler_velocity_at(epoch, self.frontend, fix.pos_ecef_m)

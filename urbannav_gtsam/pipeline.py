@@ -284,6 +284,8 @@ def make_lidar_odometry(cfg: RunConfig, dataset: Dataset | NavContext) -> LidarI
             readings=readings,
             bias_sigma_deg=lc.compass_bias_sigma_deg,
             bias_walk_deg_per_sqrt_s=lc.compass_bias_walk_deg_per_sqrt_s,
+            min_satellites=lc.odometry_gate_min_satellites,
+            max_fix_rms_m=lc.odometry_gate_max_rms_m,
         )
         log.info("heading: %s", compass.description)
     return LidarInputs(

@@ -64,6 +64,8 @@ class GnssCalibratedCompass:
       window_s, min_samples: a window of samples is closed after this long, with this many.
       min_speed_mps: slower epochs say nothing of the direction of travel.
       sample_floor_deg, window_floor_deg: floors of a sample's and a window's sigma [deg].
+      min_satellites, max_fix_rms_m: the open-sky single-point fixes whose Doppler teaches the
+        bias (``wants_velocity``; the odometry gate's).
     """
 
     def __init__(
@@ -81,6 +83,8 @@ class GnssCalibratedCompass:
         min_speed_mps: float = 3.0,
         sample_floor_deg: float = 0.5,
         window_floor_deg: float = 0.2,
+        min_satellites: int = 12,
+        max_fix_rms_m: float = 3.0,
     ) -> None:
         if bias_sigma_deg <= 0 or bias_walk_deg_per_sqrt_s < 0 or window_s <= 0:
             raise ValueError("bias_sigma_deg and window_s must be > 0, the walk >= 0")
@@ -94,6 +98,7 @@ class GnssCalibratedCompass:
         self.min_speed_mps = float(min_speed_mps)
         self.sample_floor_rad = math.radians(sample_floor_deg)
         self.window_floor_rad = math.radians(window_floor_deg)
+        self.min_satellites, self.max_fix_rms_m = int(min_satellites), float(max_fix_rms_m)
         self.simulated = getattr(compass, "simulated", False)
         self.description = (
             f"{getattr(compass, 'description', 'compass')}, its bias learnt online from the GNSS Doppler "
@@ -130,7 +135,8 @@ class GnssCalibratedCompass:
 
     @property
     def bias_deg(self) -> float:
-        """The bias now [deg] (compass minus the heading it should have read)."""
+        """The bias now [deg]: the compass's ENU yaw (from East, counter-clockwise) minus the one
+        it should have read; a compass file's heading (from North, clockwise) is off by minus this."""
         return math.degrees(self.bias_rad)
 
     @property
@@ -166,6 +172,14 @@ class GnssCalibratedCompass:
         }
 
     # ---- learning -----------------------------------------------------------------------------
+    def wants_velocity(self, n_sats: int, rms_m: float) -> bool:
+        """Whether the Doppler velocity at a single-point fix of ``n_sats`` satellites and
+        residual RMS ``rms_m`` [m] may teach the bias: open sky only. In a canyon the reflected
+        range rates of a street's facades bend the direction of travel alike for tens of
+        seconds (Shibuya's street: windows 12-46 deg off, the learnt bias -2 deg against a true
+        +0.5), which no robust mean can tell from a bias."""
+        return n_sats >= self.min_satellites and rms_m < self.max_fix_rms_m
+
     def add_velocity(self, t: GpsTime, vel_enu_mps: np.ndarray, sigma_mps: float) -> bool:
         """Learn from one GNSS Doppler velocity (ENU [m/s], horizontal 1-sigma per axis [m/s]).
         Returns True if taken (False: too slow, no odometry or compass over t -/+ 0.5 s, or the

@@ -170,10 +170,15 @@ class LidarConfig(BaseModel):
         "report no motion for long",
     )
     odometry_gate_min_satellites: int = Field(
-        12, ge=4, description="the gate's fixes use at least this many satellites"
+        12,
+        ge=4,
+        description="the gate's fixes use at least this many satellites (and the fixes whose Doppler "
+        "teaches the compass bias, compass_bias_learn: open sky only)",
     )
     odometry_gate_max_rms_m: float = Field(
-        3.0, gt=0, description="the gate's fixes have residual RMS below this [m]"
+        3.0,
+        gt=0,
+        description="the gate's fixes (and the compass bias's) have residual RMS below this [m]",
     )
 
     @field_validator("compass", mode="before")
