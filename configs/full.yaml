@@ -18,6 +18,7 @@ lidar:
   compass: auto              # the dataset's compass, else the odometry yaw aligned online to GNSS (TST); never the truth
   compass_noise_deg: 1.0
   compass_bias_walk_deg_per_sqrt_s: 0.05
+  compass_bias_learn: true   # the compass's bias learnt from open-sky GNSS Doppler (lidar/compass_bias.py)
   mount_yaw_deg: null        # the dataset's (simulator 0), else the calibration pass (TST: from the odometry)
   sigma_m: 0.05              # per-step floor [m]
   sigma_fraction: 0.02       # + 2% of the step's path (about 1 deg of heading)
