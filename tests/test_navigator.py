@@ -24,9 +24,15 @@ def flight45(tmp_path_factory) -> Path:
 
 
 def _full_one_pass():
-    """The full fusion (KISS-ICP, keyframes, walls, map matching, loop closure, NLOS), one pass."""
+    """The full fusion (KISS-ICP, keyframes, walls, map matching, loop closure, NLOS), one pass:
+    no map pass, and no smoothed-heading pass with the compass bias smoothed over the first."""
     cfg = load_config("full")
-    return cfg.model_copy(update={"nlos": cfg.nlos.model_copy(update={"smoothed_passes": 0})})
+    return cfg.model_copy(
+        update={
+            "nlos": cfg.nlos.model_copy(update={"smoothed_passes": 0}),
+            "lidar": cfg.lidar.model_copy(update={"heading_smoothed_pass": False}),
+        }
+    )
 
 
 def _time(msg) -> float:
