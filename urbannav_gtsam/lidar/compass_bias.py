@@ -35,15 +35,19 @@ import math
 
 import numpy as np
 
-from urbannav_gtsam.lidar.heading_alignment import _Fit, _rts_smooth, robust_angle_mean
+from urbannav_gtsam.lidar.heading_alignment import (
+    _Fit,
+    _rts_smooth,
+    _Segment,
+    gated_update,
+    robust_angle_mean,
+)
 from urbannav_gtsam.lidar.odometry import odometry_delta_enu, wrap_pi
 from urbannav_gtsam.records import GpsTime
 
 log = logging.getLogger("urbannav_gtsam.lidar")
 
 _HALF_STEP_S = 0.5  # the odometry's direction of travel at t: over t -/+ this [s]
-_GATE_NSIGMA = 3.0  # a window this many sigmas from a confident bias is dropped
-_RESTART_AFTER = 3  # ... and this many dropped in a row restart the filter
 _CONFIDENT_RAD = math.radians(1.0)  # the gate applies once the bias is known this well
 
 
@@ -112,14 +116,9 @@ class GnssCalibratedCompass:
         """Forget the bias and the counts (a new pass over the data)."""
         if hasattr(self.compass, "reset"):
             self.compass.reset()
-        self.bias_rad = 0.0
-        self.bias_var = self.bias0_var
-        self._t_filter: GpsTime | None = None
+        # the filter's state: x the bias [rad], var its variance [rad^2], the windows it took
+        self._filter = _Segment(x=0.0, var=self.bias0_var)
         self._window: list[tuple[GpsTime, float, float]] = []
-        self.accepted: list[_Fit] = []  # the windows the filter took, for ``smoothed``
-        self.windows = 0
-        self.rejected_windows = 0
-        self._rejected_in_row = 0
         self.velocities_used = 0
         self.velocities_ignored = 0
 
@@ -132,6 +131,29 @@ class GnssCalibratedCompass:
     def odometry_lookahead_s(self) -> float:
         """How far past an epoch ``add_velocity`` reads the odometry [s] (the navigator waits)."""
         return _HALF_STEP_S
+
+    @property
+    def bias_rad(self) -> float:
+        """The bias now [rad] (see ``bias_deg``)."""
+        return float(self._filter.x)
+
+    @property
+    def bias_var(self) -> float:
+        """Its variance [rad^2] at the last window."""
+        return float(self._filter.var)
+
+    @property
+    def accepted(self) -> list[_Fit]:
+        """The windows the filter took since its last restart (for ``smoothed``)."""
+        return self._filter.accepted
+
+    @property
+    def windows(self) -> int:
+        return self._filter.windows
+
+    @property
+    def rejected_windows(self) -> int:
+        return self._filter.rejected_windows
 
     @property
     def bias_deg(self) -> float:
@@ -220,38 +242,11 @@ class GnssCalibratedCompass:
     def _update(self, fit: _Fit) -> None:
         """Feed one closed window to the filter (gated once confident; restarted after three
         dropped in a row)."""
-        var = self.bias_var
-        if self._t_filter is not None:
-            var += self.walk_var_per_s * max(fit.t - self._t_filter, 0.0)
-        innov = wrap_pi(fit.theta - self.bias_rad)
-        if math.sqrt(var) < _CONFIDENT_RAD and abs(innov) > _GATE_NSIGMA * math.sqrt(
-            var + fit.sigma**2
-        ):
-            self.rejected_windows += 1
-            self._rejected_in_row += 1
-            log.info(
-                "compass bias: window to %s dropped (%.2f deg, %.1f deg from %.2f)",
-                fit.t,
-                math.degrees(fit.theta),
-                math.degrees(innov),
-                self.bias_deg,
-            )
-            if self._rejected_in_row < _RESTART_AFTER:
-                return
-            log.warning(
-                "compass bias: %d windows in a row disagree, restarted at %.2f deg",
-                self._rejected_in_row,
-                math.degrees(fit.theta),
-            )
-            self.bias_rad, self.bias_var = fit.theta, fit.sigma**2
-            self.accepted = []  # the earlier windows disagree with what follows: dropped
-        else:
-            gain = var / (var + fit.sigma**2)
-            self.bias_rad, self.bias_var = wrap_pi(self.bias_rad + gain * innov), (1 - gain) * var
-        self.accepted.append(fit)
-        self._rejected_in_row = 0
-        self._t_filter = fit.t
-        self.windows += 1
+        st = self._filter
+        var = st.var
+        if st.t_filter is not None:
+            var += self.walk_var_per_s * max(fit.t - st.t_filter, 0.0)
+        gated_update(st, (st.x, var), fit, _CONFIDENT_RAD, "compass bias")
 
     def smoothed(self) -> SmoothedCompassBias | None:
         """After a whole pass: the compass less its bias smoothed over every window the filter

@@ -388,45 +388,16 @@ class GnssAlignedHeading:
 
     def _gate(self, prior: tuple[float, float], fit: _Fit) -> tuple[bool, float]:
         """(accepted, innovation [rad]) of a window's fit against the filter's prediction."""
-        innov = wrap_pi(fit.theta - prior[0])
-        confident = math.sqrt(prior[1]) < self.max_offset_sigma_rad
-        return not (
-            confident and abs(innov) > _GATE_NSIGMA * math.sqrt(prior[1] + fit.sigma**2)
-        ), innov
+        return gate(prior, fit, self.max_offset_sigma_rad)
 
     def _update(self, st: _Segment, fit: _Fit) -> None:
         """Feed a closed window's fit to the segment's filter (gated, restarted after repeated rejections)."""
         prior = self._predicted(st, fit.t)
         if prior is None:
             st.x, st.var = fit.theta, fit.sigma**2
+            accept(st, fit)
         else:
-            ok, innov = self._gate(prior, fit)
-            if not ok:
-                st.rejected_windows += 1
-                st.rejected_in_row += 1
-                log.info(
-                    "GNSS heading alignment: window to %s rejected (offset %.2f deg, %.1f deg from %.2f)",
-                    fit.t,
-                    math.degrees(fit.theta),
-                    math.degrees(innov),
-                    math.degrees(prior[0]),
-                )
-                if st.rejected_in_row < _RESTART_AFTER:
-                    return
-                log.warning(
-                    "GNSS heading alignment: %d windows in a row disagree, offset restarted at %.2f deg",
-                    st.rejected_in_row,
-                    math.degrees(fit.theta),
-                )
-                st.x, st.var = fit.theta, fit.sigma**2
-                st.accepted = []  # the earlier windows disagree with what follows: dropped
-            else:
-                gain = prior[1] / (prior[1] + fit.sigma**2)
-                st.x, st.var = wrap_pi(prior[0] + gain * innov), (1.0 - gain) * prior[1]
-        st.accepted.append(fit)
-        st.rejected_in_row = 0
-        st.t_filter = fit.t
-        st.windows += 1
+            gated_update(st, prior, fit, self.max_offset_sigma_rad, "GNSS heading alignment")
 
     def _current(
         self, st: _Segment, fits: list[_Fit | None], t: GpsTime
@@ -492,6 +463,59 @@ class GnssAlignedHeading:
         if float(dist[np.ix_(k, k)].max()) < self.min_baseline_m:
             return None
         return _Fit(wrap_pi(theta), scale / math.sqrt(info), len(k), n - len(k), window[-1].t)
+
+
+def gate(prior: tuple[float, float], fit: _Fit, confident_rad: float) -> tuple[bool, float]:
+    """(accepted, innovation [rad]) of a window's fit against a filter's prediction (mean [rad],
+    variance [rad^2]): rejected only once the filter is confident (sigma below
+    ``confident_rad``) and the fit is more than 3 sigmas of both away."""
+    innov = wrap_pi(fit.theta - prior[0])
+    confident = math.sqrt(prior[1]) < confident_rad
+    far = abs(innov) > _GATE_NSIGMA * math.sqrt(prior[1] + fit.sigma**2)
+    return not (confident and far), innov
+
+
+def accept(st, fit: _Fit) -> None:
+    """Book a window the filter took (``st``: x, var, t_filter, windows, rejected_in_row, accepted)."""
+    st.accepted.append(fit)
+    st.rejected_in_row = 0
+    st.t_filter = fit.t
+    st.windows += 1
+
+
+def gated_update(
+    st, prior: tuple[float, float], fit: _Fit, confident_rad: float, what: str
+) -> None:
+    """A random-walk filter's update by one window fit: ``st`` (a :class:`_Segment` or alike:
+    x, var, t_filter, windows, rejected_windows, rejected_in_row, accepted) from ``prior``, its
+    prediction at the fit's time. A fit the gate rejects is dropped; the third in a row restarts
+    the filter there and forgets the windows before it. ``what`` names the filter in the log."""
+    ok, innov = gate(prior, fit, confident_rad)
+    if not ok:
+        st.rejected_windows += 1
+        st.rejected_in_row += 1
+        log.info(
+            "%s: window to %s rejected (%.2f deg, %.1f deg from %.2f)",
+            what,
+            fit.t,
+            math.degrees(fit.theta),
+            math.degrees(innov),
+            math.degrees(prior[0]),
+        )
+        if st.rejected_in_row < _RESTART_AFTER:
+            return
+        log.warning(
+            "%s: %d windows in a row disagree, restarted at %.2f deg",
+            what,
+            st.rejected_in_row,
+            math.degrees(fit.theta),
+        )
+        st.x, st.var = fit.theta, fit.sigma**2
+        st.accepted = []  # the earlier windows disagree with what follows: dropped
+    else:
+        gain = prior[1] / (prior[1] + fit.sigma**2)
+        st.x, st.var = wrap_pi(prior[0] + gain * innov), (1.0 - gain) * prior[1]
+    accept(st, fit)
 
 
 def robust_angle_mean(
