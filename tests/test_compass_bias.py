@@ -167,6 +167,14 @@ def test_the_pipeline_learns_the_bias_of_a_dataset_compass_unless_told_not_to() 
     assert isinstance(li.compass.compass, HeadingMonitor)
     entry = _heading_entry(li.compass, _Ctx())
     assert "bias learnt online" in str(entry)
+    # the smoothed-heading pass's compass (the last pass's provenance) says so too
+    t, pos, yaw = _square_drive(120.0)
+    odom = _odometry(t, pos, yaw, 0.0)
+    learnt = GnssCalibratedCompass(
+        HeadingMonitor(_Compass(t, yaw, lambda s: np.full_like(s, 2.0)), odom), odom, MOUNT
+    )
+    _learn(learnt, _velocities(t, pos, 5))
+    assert "bias learnt online" in str(_heading_entry(learnt.smoothed(), _Ctx()))
     off = cfg.model_copy(
         update={"lidar": cfg.lidar.model_copy(update={"compass_bias_learn": False})}
     )

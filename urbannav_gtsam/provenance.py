@@ -86,13 +86,13 @@ def calibration_entry(value) -> dict:
 
 def _heading_entry(compass, dataset) -> dict:
     from .lidar.compass import CompassFile, SimulatedCompass
-    from .lidar.compass_bias import GnssCalibratedCompass
+    from .lidar.compass_bias import GnssCalibratedCompass, SmoothedCompassBias
     from .lidar.heading_alignment import GnssAlignedHeading, SmoothedGnssHeading
     from .lidar.streaming import StreamedHeading
 
     raw, learnt = compass, ""  # a HeadingMonitor, a GnssCalibratedCompass wrap the compass
     while getattr(raw, "compass", None) is not None:
-        if isinstance(raw, GnssCalibratedCompass):
+        if isinstance(raw, (GnssCalibratedCompass, SmoothedCompassBias)):
             learnt = "; its bias learnt online from the GNSS Doppler direction of travel"
         raw = raw.compass
     if isinstance(raw, (GnssAlignedHeading, SmoothedGnssHeading)):
@@ -108,7 +108,7 @@ def _heading_entry(compass, dataset) -> dict:
     return _entry(
         "derived_from_truth" if getattr(raw, "simulated", False) else _data_kind(dataset),
         None,
-        str(getattr(raw, "description", type(raw).__name__)),
+        str(getattr(raw, "description", type(raw).__name__)) + learnt,
     )
 
 
