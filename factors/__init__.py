@@ -5,7 +5,8 @@ nothing here knows of datasets, configs or the CLI.
 """
 
 from .gnss import doppler, pseudorange
-from .keys import B, D, H, V, X, describe
+from .keys import B, D, H, M, V, X, describe, is_point3
+from .map_error import map_correction_prior, map_correction_step, map_position
 from .motion import clock, constant_velocity, wnoa_covariance
 from .priors import between_point3, position, prior_point3, prior_scalar
 from .robust import m_estimator, robust, robust_weight
@@ -21,6 +22,7 @@ __all__ = [
     "B",
     "D",
     "H",
+    "M",
     "V",
     "X",
     "barometer_bias_walk",
@@ -30,7 +32,11 @@ __all__ = [
     "constant_velocity",
     "describe",
     "doppler",
+    "is_point3",
     "m_estimator",
+    "map_correction_prior",
+    "map_correction_step",
+    "map_position",
     "position",
     "prior_point3",
     "prior_scalar",

@@ -3,7 +3,8 @@
 Per epoch k: ``X(k)`` ECEF position [m] (Point3), ``V(k)`` ECEF velocity [m/s] (Point3),
 ``B(system, k)`` receiver clock bias of one GNSS system [s] (double), ``D(k)`` receiver clock
 drift [m/s] (double; shared by all systems: one oscillator), ``H(k)`` barometer bias [m] (double;
-pressure altitude minus ellipsoidal height).
+pressure altitude minus ellipsoidal height), ``M(k)`` the building map's error at a map-matched
+epoch [m] (Point3, ECEF: true position minus the position the map gives).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import gtsam
 
 _CLOCK_CHARS = {"G": "g", "C": "c", "E": "e", "R": "r", "J": "j"}
+_POINT3_CHARS = "xvm"  # the keys whose values are Point3 (the others are doubles)
 
 
 def X(k: int) -> int:
@@ -43,6 +45,17 @@ def H(k: int) -> int:
     return gtsam.symbol("h", k)
 
 
+def M(k: int) -> int:
+    """Key of the map correction at map-matched epoch k: true ECEF position minus the position
+    the building map gives there [m] (the map's footprint error, ``map_correction``)."""
+    return gtsam.symbol("m", k)
+
+
+def is_point3(key: int) -> bool:
+    """True for the Point3 keys (position, velocity, map correction), False for the doubles."""
+    return chr(gtsam.Symbol(key).chr()) in _POINT3_CHARS
+
+
 def describe(key: int) -> str:
     """Human-readable name of a key, e.g. 'x12' or 'clock G 12', for logs."""
     sym = gtsam.Symbol(key)
@@ -50,5 +63,11 @@ def describe(key: int) -> str:
     for system, c in _CLOCK_CHARS.items():
         if ch == c:
             return f"clock {system} {idx}"
-    names = {"x": "position", "v": "velocity", "d": "clock drift", "h": "barometer bias"}
+    names = {
+        "x": "position",
+        "v": "velocity",
+        "d": "clock drift",
+        "h": "barometer bias",
+        "m": "map correction",
+    }
     return f"{names.get(ch, ch)} {idx}"
