@@ -59,6 +59,11 @@ fgo:
   odometry_kernel: {kind: none}
   map_match_kernel: {kind: cauchy, k: 3.0}
   loop_closure_kernel: {kind: cauchy, k: 3.0}
+  map_error:                 # the map's footprint error as a state M(k) (factors/map_error.py): open-sky
+    enabled: true            # GNSS teaches it, canyon matches take what it taught; off = eq. 16's
+    sigma_h_m: 0.5           # independent positions, which pull the open-sky track onto the map
+    sigma_v_m: 0.1
+    length_m: 30.0
   batch:
     every_n_epochs: 100
     solver: lm

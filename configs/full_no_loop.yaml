@@ -49,6 +49,7 @@ fgo:
   doppler_kernel: {kind: cauchy, k: 2.0}
   odometry_kernel: {kind: none}
   map_match_kernel: {kind: cauchy, k: 3.0}
+  map_error: {enabled: true, sigma_h_m: 0.5, sigma_v_m: 0.1, length_m: 30.0}  # as in full.yaml
   batch:
     every_n_epochs: 100
     solver: lm

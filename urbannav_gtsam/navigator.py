@@ -280,6 +280,10 @@ class Navigator:
             }
         if self.map_frontend is not None:
             result.stats["map_matching"] = self.map_frontend.stats.as_dict()
+            if self._est is not None and self._est.graph is not None:  # the last segment's
+                result.stats["map_matching"]["map_correction"] = (
+                    self._est.graph.map_correction_stats()
+                )
             result.map_matches = list(self.map_frontend.stats.matches)
             result.building_map = self.map_frontend.map
         result.lidar = self.lidar

@@ -258,6 +258,43 @@ class SmoothedSigmaConfig(BaseModel):
     )
 
 
+class MapErrorConfig(BaseModel):
+    """The building map's error as a state (``factors.map_error``): each map match measures the
+    position minus the map correction ``M(k)``, a Gauss-Markov process along the path."""
+
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = Field(
+        True,
+        description="estimate the map's error (off: each match is an independent position, "
+        "the paper's eq. 16)",
+    )
+    learn_from: Literal["open_sky", "every_fix"] = Field(
+        "open_sky",
+        description="which epochs' matches teach the correction: open_sky, those with a clean "
+        "single-point fix (the odometry gate's test; a street canyon's reflected ranges would "
+        "teach the map their own error), or every_fix",
+    )
+    sigma_h_m: float = Field(
+        0.5,
+        gt=0,
+        description="the map's horizontal accuracy per axis, 1-sigma [m] (a city model's "
+        "footprints: 0.5-1 m)",
+    )
+    sigma_v_m: float = Field(
+        0.1,
+        gt=0,
+        description="the vertical correction's 1-sigma [m]: small, so the heights matched are "
+        "taken as mapped (open-sky single-frequency GNSS is off vertically by metres for whole "
+        "flights, and at 0.5 m it taught the map that error: seed 6 3D 1.14 -> 1.35 m)",
+    )
+    length_m: float = Field(
+        30.0,
+        gt=0,
+        description="correlation length of the map's error along the path [m]: about a "
+        "building's facade",
+    )
+
+
 class FgoConfig(BaseModel):
     """Factor-graph estimator: process noise, priors, kernels, iSAM2 and the batch re-solve."""
 
@@ -290,6 +327,7 @@ class FgoConfig(BaseModel):
     odometry_kernel: KernelConfig = KernelConfig(kind="none")
     map_match_kernel: KernelConfig = KernelConfig(kind="cauchy", k=3.0)
     loop_closure_kernel: KernelConfig = KernelConfig(kind="cauchy", k=3.0)
+    map_error: MapErrorConfig = MapErrorConfig()
     linear_motion: bool | None = Field(
         None, description="constant velocity as a linear container (None: only when GNC needs it)"
     )

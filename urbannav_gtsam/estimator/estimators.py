@@ -171,7 +171,12 @@ class GraphEstimator:
         if lidar is None:
             return self.graph.add_epoch(prs, baro=baro)
         return self.graph.add_epoch(
-            prs, odometry=lidar.odometry, position=lidar.position, loops=lidar.loops, baro=baro
+            prs,
+            odometry=lidar.odometry,
+            position=lidar.position,
+            loops=lidar.loops,
+            baro=baro,
+            map_teaches=lidar.open_sky,
         )
 
     def predicted_position(self, t: GpsTime) -> np.ndarray:

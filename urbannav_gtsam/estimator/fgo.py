@@ -116,6 +116,9 @@ class FactorGraphEstimator:
         # the only time a re-solve costs the loop, besides its merge)
         self.resolve_wait_s = 0.0
         self.map_matches = 0  # position factors from map matching
+        self.map_matches_corrected = 0  # ... taken at the map correction learnt before them
+        self._map_epochs: list[int] = []  # epochs with a map correction key M(k), in order
+        self._map_enu: np.ndarray | None = None  # ECEF -> ENU rotation of the map corrections
         self.loop_closures = 0  # loop-closure factors
         self.isam2_vs_batch_m: np.ndarray | None = None  # per epoch, set by finish()
         self.gnc_fallbacks = 0  # final GNC solves that collapsed and were redone by LM
@@ -181,6 +184,7 @@ class FactorGraphEstimator:
         position: tuple[np.ndarray, np.ndarray] | None = None,
         loops: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
         baro: tuple[float, float] | None = None,
+        map_teaches: bool = True,
     ) -> Estimate:
         """Add one epoch of corrected pseudoranges (and Doppler); returns its online estimate.
 
@@ -190,8 +194,10 @@ class FactorGraphEstimator:
         ``odometry``: (translation [m], 3x3 covariance [m^2]) in ECEF from the previous epoch to
         this one (LiDAR odometry rotated to ECEF): a ``BetweenFactorPoint3``, and the prediction.
         ``position``: (ECEF position [m], 3x3 covariance [m^2]) measured at this epoch (LiDAR map
-        matching, eq. 16): a ``PriorFactorPoint3`` with ``map_match_kernel``, which the final GNC
-        solve may reject like a pseudorange.
+        matching, eq. 16), with ``map_match_kernel``, which the final GNC solve may reject like
+        a pseudorange; with ``map_error`` on, measured against the map correction M(k), which
+        it teaches when ``map_teaches`` (the epoch's GNSS is open-sky clean), else taken at the
+        correction learnt so far (``_add_map_match``).
         ``loops``: loop closures (earlier epoch j, ECEF delta X(k) - X(j) [m], 3x3 covariance
         [m^2]): a ``BetweenFactorPoint3`` each, with ``loop_closure_kernel``.
         ``baro``: (pressure altitude [m], 1-sigma [m]) at this epoch (with ``barometer`` set):
@@ -234,11 +240,7 @@ class FactorGraphEstimator:
         self._add_vertical(ep, new_f, new_v, baro)
         self._add_gnss_factors(prs, ep, new_f, new_v)
         if position is not None:
-            mk = self.cfg.map_match_kernel
-            self._robust_idx.append(self.graph.size() + new_f.size())
-            self._streams[self._robust_idx[-1]] = FactorStream("map_match", "map_match", t_s, k)
-            new_f.add(F.position(F.X(k), position[0], position[1], mk.kind, mk.k))
-            self.map_matches += 1
+            self._add_map_match(ep, position, map_teaches, new_f, new_v)
         for j, delta, cov in loops or []:
             if not 0 <= j < k:
                 raise ValueError(
@@ -257,6 +259,90 @@ class FactorGraphEstimator:
         self._maybe_batch(k)
         self.update_times_s.append(time.perf_counter() - t_start)
         return ep.online
+
+    def _add_map_match(
+        self,
+        ep: _Epoch,
+        position: tuple[np.ndarray, np.ndarray],
+        teaches_map: bool,
+        new_f: gtsam.NonlinearFactorGraph,
+        new_v: gtsam.Values,
+    ) -> None:
+        """The map match of epoch ``ep`` (ECEF position [m], 3x3 covariance [m^2]).
+
+        With ``map_error`` on and ``teaches_map`` (open sky: GNSS good enough to tell the map's
+        error): X(k) - M(k) = position, M(k) following the previous map correction by a
+        Gauss-Markov step over the horizontal distance flown since (``factors.map_error``; the
+        first gets the map's a-priori accuracy as its prior). Otherwise (a street canyon, whose
+        reflected ranges would teach the map their own error), a position prior on X(k) at the
+        match moved by the map correction learnt so far, decayed over the distance since; with
+        ``map_error`` off, at the match itself (the paper's eq. 16).
+        """
+        k = ep.k
+        mk = self.cfg.map_match_kernel
+        me = self.cfg.map_error
+        value = np.asarray(position[0], float)
+        learn = me.enabled and (teaches_map or me.learn_from == "every_fix")
+        if me.enabled and (learn or self._map_epochs):
+            x = np.asarray(self._values.atPoint3(F.X(k)))  # its prediction (``_predict``)
+            if self._map_enu is None:  # ECEF -> ENU where the map matching began (a city)
+                lat, lon, _ = ecef_to_lla(x)
+                self._map_enu = enu_rotation(float(lat), float(lon))
+            r = self._map_enu
+            cov = r.T @ np.diag([me.sigma_h_m**2, me.sigma_h_m**2, me.sigma_v_m**2]) @ r
+            step = None
+            if self._map_epochs:
+                j = self._map_epochs[-1]
+                d = float(np.linalg.norm((r @ (x - self._values.atPoint3(F.X(j))))[:2]))
+                mj = np.asarray(self._isam.calculateEstimatePoint3(F.M(j)))
+                step = (j, d, np.exp(-d / me.length_m) * mj)
+            if learn:
+                if step is None:
+                    new_f.add(F.map_correction_prior(F.M(k), cov))
+                    guess = np.zeros(3)
+                else:
+                    new_f.add(
+                        F.map_correction_step(F.M(step[0]), F.M(k), step[1], me.length_m, cov)
+                    )
+                    guess = step[2]
+                new_v.insert(F.M(k), guess)
+                self._values.insert(F.M(k), guess)
+                self._map_epochs.append(k)
+            else:
+                value = value + step[2]
+                self.map_matches_corrected += 1
+        self._robust_idx.append(self.graph.size() + new_f.size())
+        self._streams[self._robust_idx[-1]] = FactorStream("map_match", "map_match", ep.t_s, k)
+        if learn:
+            new_f.add(F.map_position(F.M(k), F.X(k), value, position[1], mk.kind, mk.k))
+        else:
+            new_f.add(F.position(F.X(k), value, position[1], mk.kind, mk.k))
+        self.map_matches += 1
+
+    def map_corrections(self) -> dict[int, np.ndarray]:
+        """Epoch -> the map correction M(k) at the current values (true minus map position,
+        ECEF [m]), for the map-matched epochs (empty with ``map_error`` off)."""
+        if self._merged_through != self.num_epochs - 1:
+            self._refresh_values()
+        return {k: np.asarray(self._values.atPoint3(F.M(k))) for k in self._map_epochs}
+
+    def map_correction_stats(self) -> dict:
+        """What the graph learnt of the map's error (``map_corrections``, in ENU where the map
+        matching began): the number of epochs that taught it, of matches taken at it, and the
+        horizontal correction's median and largest magnitude [m], the vertical's median
+        magnitude [m]."""
+        corr = self.map_corrections()
+        if not corr:
+            return {"epochs": 0, "corrected_matches": self.map_matches_corrected}
+        enu = np.array([self._map_enu @ c for c in corr.values()])
+        h = np.linalg.norm(enu[:, :2], axis=1)
+        return {
+            "epochs": len(corr),
+            "corrected_matches": self.map_matches_corrected,
+            "horizontal_median_m": round(float(np.median(h)), 3),
+            "horizontal_max_m": round(float(h.max()), 3),
+            "vertical_median_abs_m": round(float(np.median(np.abs(enu[:, 2]))), 3),
+        }
 
     def estimate(self, k: int | None = None) -> Estimate:
         """The current (smoothed-so-far) estimate of epoch k (default: the latest)."""
@@ -423,7 +509,7 @@ class FactorGraphEstimator:
                 ch = chr(sym.chr())
                 if ch == "x":
                     value = self._values.atPoint3(key) + dx
-                elif ch == "v":
+                elif ch in "vm":  # velocity, map correction
                     value = self._values.atPoint3(key)
                 elif ch in "dh":  # clock drift, barometer bias
                     value = self._values.atDouble(key)
@@ -882,6 +968,7 @@ class FactorGraphEstimator:
         m.insert(("v", np.full(3, th)))
         m.insert(("d", np.full(1, th)))
         m.insert(("h", np.full(1, th)))  # barometer bias [m]
+        m.insert(("m", np.full(3, th)))  # map correction [m]
         for s in SYSTEMS:
             m.insert((chr(gtsam.Symbol(F.B(s, 0)).chr()), np.full(1, th / SPEED_OF_LIGHT)))
         return m
@@ -933,10 +1020,9 @@ class FactorGraphEstimator:
         for key in self._epoch_keys(k):
             if not self._isam.valueExists(key):
                 continue
-            ch = chr(gtsam.Symbol(key).chr())
             new = (
                 self._isam.calculateEstimatePoint3(key)
-                if ch in "xv"
+                if F.is_point3(key)
                 else self._isam.calculateEstimateDouble(key)
             )
             vals.update(key, new)
@@ -1089,7 +1175,7 @@ class FactorGraphEstimator:
         return True
 
     def _isam_value(self, key: int) -> float | np.ndarray:
-        if chr(gtsam.Symbol(key).chr()) in "xv":
+        if F.is_point3(key):
             return np.asarray(self._isam.calculateEstimatePoint3(key))
         return self._isam.calculateEstimateDouble(key)
 
@@ -1108,7 +1194,13 @@ class FactorGraphEstimator:
         }
         anchor = []
         if k0 > 0:
-            for key in self._epoch_keys(k0 - 1):
+            anchor_keys = self._epoch_keys(k0 - 1)
+            i = bisect.bisect_left(self._map_epochs, k0 - 1)
+            if i > 0 and (i == len(self._map_epochs) or self._map_epochs[i] != k0 - 1):
+                # the map correction the window's first match steps from (an older epoch's)
+                anchor_keys.append(F.M(self._map_epochs[i - 1]))
+                keys.add(anchor_keys[-1])
+            for key in anchor_keys:
                 if key in keys:
                     cov = np.atleast_2d(np.asarray(self._isam.marginalCovariance(key)))
                     anchor.append((key, self._isam_value(key), cov))
@@ -1224,6 +1316,8 @@ class FactorGraphEstimator:
         keys += [F.B(s, k) for s in self._bias_systems if self._key_known(F.B(s, k))]
         if self._key_known(F.H(k)):
             keys.append(F.H(k))
+        if self._key_known(F.M(k)):
+            keys.append(F.M(k))
         return keys
 
     def _key_known(self, key: int) -> bool:

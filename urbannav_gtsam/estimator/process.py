@@ -37,6 +37,8 @@ from typing import BinaryIO
 
 import gtsam
 
+import factors as F
+
 from .executor import BatchJob, solve
 from .remote import (
     _LINEAR_KINDS,
@@ -90,7 +92,7 @@ def encode_factors(
 
 
 def _copy_value(src: gtsam.Values, key: int, dst: gtsam.Values) -> None:
-    if chr(gtsam.Symbol(key).chr()) in "xv":  # positions, velocities (factors.keys)
+    if F.is_point3(key):  # positions, velocities, map corrections
         dst.insert(key, src.atPoint3(key))
     else:
         dst.insert(key, src.atDouble(key))

@@ -36,6 +36,8 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+import factors as F
+
 from .executor import BatchJob, BatchResult, solve
 
 log = logging.getLogger("urbannav_gtsam.estimator")
@@ -65,7 +67,7 @@ def encode_values(values: gtsam.Values) -> dict:
     """``Values`` of ``Point3`` and ``double`` keys as arrays (exact float64)."""
     p_keys, p_vals, d_keys, d_vals = [], [], [], []
     for key in values.keys():  # noqa: SIM118 - gtsam.Values is not iterable
-        point_first = chr(gtsam.Symbol(key).chr()) in "xv"  # positions, velocities (factors.keys)
+        point_first = F.is_point3(key)  # positions, velocities, map corrections
         for is_point in (True, False) if point_first else (False, True):
             try:
                 if is_point:

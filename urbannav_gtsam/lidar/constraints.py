@@ -39,6 +39,7 @@ class LidarRecord:
     position: tuple[np.ndarray, np.ndarray] | None = None
     loops: list | None = None
     view: Any = None  # what the map matcher saw (``lidar.view.LidarView``) for the viewer
+    open_sky: bool = False  # the epoch's single-point fix is clean (the odometry gate's test)
 
 
 def horizontal_miss(
@@ -161,10 +162,23 @@ class LidarConstraints:
         else:
             odo = self.odometry(last.time, t, last.pos_ecef_m)
         odo = self.gate_odometry(graph, t, odo)
-        rec = LidarRecord(odometry=odo)
+        rec = LidarRecord(odometry=odo, open_sky=self.open_sky(t))
         rec.position, rec.view = self.map_match(graph, t, odo)
         rec.loops = self.loop_closure(graph, t, odo)
         return rec
+
+    def open_sky(self, t: GpsTime) -> bool:
+        """This epoch (at ``t``) has a clean single-point fix by the odometry gate's test: at
+        least ``lidar.odometry_gate_min_satellites``, residual RMS at most
+        ``odometry_gate_max_rms_m`` (what may teach the map correction, ``fgo.map_error``)."""
+        fix = self.fixes.last if self.fixes is not None else None
+        lc = self.cfg.lidar
+        return (
+            fix is not None
+            and abs(fix.time - t) < 1e-3
+            and fix.n_sats >= lc.odometry_gate_min_satellites
+            and fix.rms_m <= lc.odometry_gate_max_rms_m
+        )
 
     def map_match(self, graph, t: GpsTime, odometry):
         """The map-matching position measurement at ``t`` (ECEF [m], 3x3 [m^2]) or None, and
