@@ -285,7 +285,8 @@ class MapErrorConfig(BaseModel):
         gt=0,
         description="the vertical correction's 1-sigma [m]: small, so the heights matched are "
         "taken as mapped (open-sky single-frequency GNSS is off vertically by metres for whole "
-        "flights, and at 0.5 m it taught the map that error: seed 6 3D 1.14 -> 1.35 m)",
+        "flights, and at 0.5 m, with every fix teaching, it taught the map that error: seed 6 3D "
+        "1.14 -> 1.35 m)",
     )
     length_m: float = Field(
         30.0,
