@@ -18,7 +18,8 @@ import gtsam
 import numpy as np
 
 from .linear import zero_mean_linear
-from .robust import RobustKind, robust
+from .priors import between_point3, prior_point3
+from .robust import RobustKind
 
 
 def map_position(
@@ -31,15 +32,12 @@ def map_position(
 ) -> gtsam.BetweenFactorPoint3:
     """A map-matched ECEF position [m] with its 3x3 covariance [m^2]: X(k) - M(k) = value, where
     M(k) is the map correction (true minus map position, ECEF [m]); a ``BetweenFactorPoint3``."""
-    noise = robust(kernel, gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float)), kernel_k)
-    return gtsam.BetweenFactorPoint3(correction_key, position_key, np.asarray(value, float), noise)
+    return between_point3(correction_key, position_key, value, cov, kernel, kernel_k)
 
 
 def map_correction_prior(key: int, cov: np.ndarray) -> gtsam.PriorFactorPoint3:
     """The map's a-priori accuracy: M = 0 with the 3x3 ECEF covariance ``cov`` [m^2]."""
-    return gtsam.PriorFactorPoint3(
-        key, np.zeros(3), gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
-    )
+    return prior_point3(key, np.zeros(3), cov)
 
 
 def map_correction_step(
