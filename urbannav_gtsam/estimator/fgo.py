@@ -184,7 +184,7 @@ class FactorGraphEstimator:
         position: tuple[np.ndarray, np.ndarray] | None = None,
         loops: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
         baro: tuple[float, float] | None = None,
-        map_teaches: bool = True,
+        map_teaches: bool = False,
     ) -> Estimate:
         """Add one epoch of corrected pseudoranges (and Doppler); returns its online estimate.
 
@@ -196,8 +196,9 @@ class FactorGraphEstimator:
         ``position``: (ECEF position [m], 3x3 covariance [m^2]) measured at this epoch (LiDAR map
         matching, eq. 16), with ``map_match_kernel``, which the final GNC solve may reject like
         a pseudorange; with ``map_error`` on, measured against the map correction M(k), which
-        it teaches when ``map_teaches`` (the epoch's GNSS is open-sky clean), else taken at the
-        correction learnt so far (``_add_map_match``).
+        it teaches when ``map_teaches`` (the caller found the epoch's GNSS open-sky clean, as
+        the navigator does with ``LidarConstraints.open_sky``), else taken at the correction
+        learnt so far: at the match itself until one is (``_add_map_match``).
         ``loops``: loop closures (earlier epoch j, ECEF delta X(k) - X(j) [m], 3x3 covariance
         [m^2]): a ``BetweenFactorPoint3`` each, with ``loop_closure_kernel``.
         ``baro``: (pressure altitude [m], 1-sigma [m]) at this epoch (with ``barometer`` set):
