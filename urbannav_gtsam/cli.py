@@ -162,6 +162,13 @@ def _metrics_table(metrics: dict) -> str:
             f"\nMap matching: {mm['accepted']} of {mm['tried']} epochs matched, median error "
             f"{cell(mm.get('median_error_2d_m'))} m, {cell(100 * mm.get('share_within_1m', 0), 0)} % within 1 m"
         )
+    mc = (mm or {}).get("map_correction")
+    if mc and mc.get("epochs"):
+        lines.append(
+            f"Map correction: learnt at {mc['epochs']} epochs (median "
+            f"{cell(mc.get('horizontal_median_m'))} m, largest {cell(mc.get('horizontal_max_m'))} m "
+            f"horizontal); the other {mc.get('corrected_matches', 0)} matches were taken at it"
+        )
     if lc:
         lines.append(
             f"Loop closure: {lc.get('candidates', 0)} candidates, {lc.get('accepted', 0)} accepted "
