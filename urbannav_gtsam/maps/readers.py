@@ -421,7 +421,7 @@ def _read_kml_bytes(path: Path, data: bytes, height_field: str | None) -> list[B
         raise BuildingFileError(
             path, f"refused for safety: XML uses a DTD/entities/external references ({exc!r})"
         ) from exc
-    except ParseError as exc:
+    except (ParseError, DET.ParseError) as exc:  # defusedxml 0.7.0 raises its own copy's class
         line, col = exc.position
         raise BuildingFileError(
             path, f"malformed XML: {exc}", where=f"line {line}, column {col}"
