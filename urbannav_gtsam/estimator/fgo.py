@@ -4,7 +4,9 @@ State per epoch k (keys in ``factors.keys``): ECEF position X(k) [m], ECEF veloc
 [m/s], one receiver clock bias per GNSS system B(s, k) [s] and one clock drift D(k) [m/s].
 The clock bias held in the graph is the *smooth* bias: the receiver's time-tag offset (its
 jumps of a few ms, see ``PseudorangeSet.clock_tag_offset_s``) is folded into the satellite
-clock term of each pseudorange factor, so the clock model sees no kilometre steps.
+clock term of each pseudorange factor, so the clock model sees no kilometre steps. Where
+needed: the barometer bias H(k) [m], and at open-sky map-matched epochs the map correction M(k)
+[m ECEF] (``fgo.map_error``, ``_add_map_match``).
 
 Only this class touches the graph, the values and iSAM2. Front-ends hand it
 ``PseudorangeSet`` records; it hands back ``Estimate`` records.
