@@ -6,6 +6,7 @@ nothing here knows of datasets, configs or the CLI.
 
 from .gnss import doppler, pseudorange
 from .keys import B, D, H, M, V, X, describe, is_point3
+from .linear import marginal_prior
 from .map_error import map_correction_prior, map_correction_step, map_position
 from .motion import clock, constant_velocity, wnoa_covariance
 from .priors import between_point3, position, prior_point3, prior_scalar
@@ -37,6 +38,7 @@ __all__ = [
     "map_correction_prior",
     "map_correction_step",
     "map_position",
+    "marginal_prior",
     "position",
     "prior_point3",
     "prior_scalar",

@@ -10,6 +10,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from .keys import is_point3
+
 
 def zero_mean_linear(
     keys: list[int],
@@ -40,7 +42,44 @@ def zero_mean_linear(
             for k, d in zip(keys, dims)
         ]
         rhs = -sum(a @ x for a, x in zip(wa, x0))
-    unit = gtsam.noiseModel.Unit.Create(cov.shape[0])
+    return _container(keys, wa, rhs, lin)
+
+
+def marginal_prior(
+    keys: list[int], mean: gtsam.Values, cov: np.ndarray
+) -> gtsam.LinearContainerFactor:
+    """A joint Gaussian prior x ~ N(mean, cov) on vector-space keys (Point3 or double).
+
+    ``cov``: the joint covariance over ``keys`` stacked in order (3 rows per Point3, 1 per
+    double; the keys' own units: m, m/s, s), e.g. a marginal of the keys where older epochs were
+    cut off (``FactorGraphEstimator``'s bounded iSAM2). The error is W (x - mean) with
+    W cov W' = I, exact for vector spaces; ``mean`` is the linearisation point. The covariance
+    is scaled to unit diagonal before its Cholesky factor is taken, so clock biases in seconds
+    beside positions in metres lose no precision.
+    """
+    cov = np.asarray(cov, float)
+    dims = [3 if is_point3(k) else 1 for k in keys]
+    if cov.shape != (sum(dims), sum(dims)):
+        raise ValueError(f"covariance is {cov.shape}, the keys need {sum(dims)} rows")
+    s = 1.0 / np.sqrt(np.diag(cov))
+    w = np.linalg.inv(np.linalg.cholesky(s[:, None] * cov * s[None, :])) * s[None, :]
+    wa, col = [], 0
+    for d in dims:
+        wa.append(w[:, col : col + d])
+        col += d
+    lin = gtsam.Values()
+    for k, d in zip(keys, dims):
+        lin.insert(k, mean.atPoint3(k) if d == 3 else mean.atDouble(k))
+    return _container(keys, wa, np.zeros(cov.shape[0]), lin)
+
+
+def _container(
+    keys: list[int], wa: list[np.ndarray], rhs: np.ndarray, lin: gtsam.Values
+) -> gtsam.LinearContainerFactor:
+    """The linear factor ||sum_i wa_i dx_i - rhs||^2 (whitened) at linearisation point ``lin``,
+    in a ``LinearContainerFactor``: a ``JacobianFactor`` up to three keys, else the same
+    information summed into a ``HessianFactor`` (GTSAM's Python API has no n-ary Jacobian)."""
+    unit = gtsam.noiseModel.Unit.Create(rhs.shape[0])
     if len(keys) == 1:
         gf = gtsam.JacobianFactor(keys[0], wa[0], rhs, unit)
     elif len(keys) == 2:

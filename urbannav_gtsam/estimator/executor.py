@@ -38,6 +38,11 @@ class BatchJob:
     )
     exclude: frozenset[int] = frozenset()  # factors of ``graph`` the solve leaves out
     strip_robust: bool = False  # solve the robust factors without their M-estimators (for GNC)
+    # The joint marginal to return (``BatchResult.marginal``): over ``marginal_keys``, of the
+    # factors of ``graph`` before index ``marginal_cut`` (not excluded) at the solution; what
+    # the epochs those factors cover know of the keys that later factors share with them.
+    marginal_cut: int = 0  # 0: none
+    marginal_keys: list[int] = field(default_factory=list)
 
 
 def job_graph(job: BatchJob) -> gtsam.NonlinearFactorGraph:
@@ -67,6 +72,28 @@ class BatchResult:
     error_after: float
     iterations: int
     weights: np.ndarray | None = None  # GNC weight per factor of the job's graph (1 = inlier)
+    # joint covariance over the job's ``marginal_keys`` in order (3 rows per Point3, 1 per
+    # double; m, m/s, s), or None (not asked, a GNC solve, or it failed: see the log)
+    marginal: np.ndarray | None = None
+
+
+def cut_marginal(job: BatchJob, values: gtsam.Values) -> np.ndarray | None:
+    """The joint covariance over ``job.marginal_keys`` of the factors of ``job.graph`` before
+    ``job.marginal_cut`` (those not excluded), linearised at ``values``; None if not asked or
+    singular or not reached by those factors."""
+    if job.marginal_cut <= 0 or not job.marginal_keys:
+        return None
+    old = gtsam.NonlinearFactorGraph()
+    for i in range(min(job.marginal_cut, job.graph.size())):
+        if i not in job.exclude:
+            old.add(job.graph.at(i))
+    try:
+        marg = gtsam.Marginals(old, values)
+        return np.asarray(
+            marg.jointMarginalCovariance(gtsam.KeyVector(job.marginal_keys)).fullMatrix()
+        )
+    except (RuntimeError, IndexError):  # singular, or a key the factors before the cut lack
+        return None
 
 
 def solve(job: BatchJob) -> BatchResult:
@@ -97,6 +124,8 @@ def solve(job: BatchJob) -> BatchResult:
         opt = gtsam.LevenbergMarquardtOptimizer(graph, job.initial, lm)
         values = opt.optimize()
         iterations = opt.iterations()
+    # with GNC the cut would need its weights: such a result is merged in full
+    marginal = cut_marginal(job, values) if job.solver == "lm" else None
     return BatchResult(
         values,
         job.last_epoch,
@@ -105,6 +134,7 @@ def solve(job: BatchJob) -> BatchResult:
         graph.error(values),
         iterations,
         weights,
+        marginal,
     )
 
 

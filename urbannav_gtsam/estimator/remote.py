@@ -208,6 +208,7 @@ def encode_result(r: BatchResult) -> dict:
         "error_after": r.error_after,
         "iterations": r.iterations,
         "weights": r.weights,
+        "marginal": r.marginal,
     }
 
 
@@ -220,6 +221,7 @@ def decode_result(data: dict) -> BatchResult:
         data["error_after"],
         data["iterations"],
         data["weights"],
+        data.get("marginal"),
     )
 
 
