@@ -32,6 +32,16 @@ class Isam2Config(BaseModel):
         gt=0,
         description="stop back-substitution where a variable's update is below this [m, m/s]",
     )
+    keep_epochs: int | None = Field(
+        40,
+        ge=2,
+        description="bounded iSAM2: each merged periodic re-solve rebuilds iSAM2 over the epochs "
+        "after its last one minus this only, anchored by the re-solve's joint marginal of the "
+        "epoch before them (the graph keeps every epoch for the next re-solve and the final "
+        "one), so the cost per epoch stays flat as the flight grows. Keep it above the window "
+        "re-solve's reach, the online sigma's revision lags and the longest fixed lag in "
+        "epochs (an older epoch's lagged output has no sigma). None: iSAM2 keeps every epoch",
+    )
 
 
 class BatchConfig(BaseModel):
@@ -342,6 +352,27 @@ class FgoConfig(BaseModel):
         "smoothed",
         description="trajectory written and scored: the final smoothed graph, or each epoch as it was known then",
     )
+
+    @model_validator(mode="after")
+    def _keep_covers_the_lags(self) -> FgoConfig:
+        keep = self.isam2.keep_epochs
+        if keep is None:
+            return self
+        reach = {
+            "window.length_epochs + window.merge_lag_epochs": self.window.length_epochs
+            + self.window.merge_lag_epochs
+            if self.window.enabled
+            else 0,
+            "online_sigma.revision_lag_epochs": self.online_sigma.revision_lag_epochs,
+            "online_sigma.revision_short_lag_epochs": self.online_sigma.revision_short_lag_epochs,
+        }
+        name, need = max(reach.items(), key=lambda kv: kv[1])
+        if keep <= need:
+            raise ValueError(
+                f"isam2.keep_epochs ({keep}) must exceed {name} ({need}): those epochs are read "
+                "from iSAM2"
+            )
+        return self
 
     @property
     def use_linear_motion(self) -> bool:

@@ -70,6 +70,18 @@ class _Epoch:
     online_cov: np.ndarray | None = None  # 3x3 ECEF iSAM2 covariance when published [m^2]
 
 
+@dataclass(frozen=True)
+class _Cut:
+    """Where the bounded iSAM2 begins (``isam2.keep_epochs``): epochs up to ``epoch`` are left
+    to the graph, summarised in iSAM2 by ``prior``, a periodic re-solve's joint marginal of
+    ``keys`` (the keys that the factors from graph index ``first_factor`` on share with them)."""
+
+    epoch: int
+    first_factor: int
+    keys: frozenset[int]
+    prior: gtsam.NonlinearFactor
+
+
 class FactorGraphEstimator:
     """GNSS factor-graph estimator (library API, no CLI needed).
 
@@ -109,6 +121,14 @@ class FactorGraphEstimator:
         self._pending_epoch = -1  # epoch at which the pending re-solve was submitted
         self._last_new_values = gtsam.Values()  # initial values of the previous epoch's keys
         self._merged_through = -1  # last epoch covered by the latest merged re-solve
+        # bounded iSAM2 (``isam2.keep_epochs``): the cut iSAM2 starts after (None: every epoch),
+        # the cut the pending periodic re-solve computes the marginal for (epoch, first factor,
+        # keys), the loop closures' graph indices (the factors that reach back past a cut), and
+        # those left out of iSAM2 until a re-solve's cut includes their older epoch
+        self._cut: _Cut | None = None
+        self._pending_cut: tuple[int, int, list[int]] | None = None
+        self._loop_idx: list[int] = []
+        self.deferred_loop_closures = 0
         self.batch_results: list[BatchResult] = []
         self.recoveries: list[str] = []
         self.faults: dict[str, int] = {}  # fault name -> count (clock jumps, ...)
@@ -251,6 +271,7 @@ class FactorGraphEstimator:
                 )
             lk = self.cfg.loop_closure_kernel
             self._robust_idx.append(self.graph.size() + new_f.size())
+            self._loop_idx.append(self._robust_idx[-1])
             self._streams[self._robust_idx[-1]] = FactorStream("loop_closure", None, t_s, k)
             new_f.add(F.between_point3(F.X(j), F.X(k), delta, cov, lk.kind, lk.k))
             self.loop_closures += 1
@@ -452,13 +473,16 @@ class FactorGraphEstimator:
             )
         return out
 
-    def batch_resolve(self, solver: str | None = None) -> Future:
+    def batch_resolve(self, solver: str | None = None, cut: bool = False) -> Future:
         """Submit a full re-solve of the whole graph to the executor; returns its future.
 
-        ``solver``: "lm" or "gnc" (default: the config's periodic solver).
+        ``solver``: "lm" or "gnc" (default: the config's periodic solver). ``cut`` (a periodic
+        re-solve, with ``isam2.keep_epochs`` set and LM): the solve also returns the joint
+        marginal at which its merge cuts iSAM2 (``_cut_spec``, ``merge``).
         """
         solver = solver or self.cfg.batch.solver
         self._refresh_values()
+        spec = self._cut_spec() if cut and solver == "lm" else None
         # GNC judges every factor afresh (also those a window re-solve took out of iSAM2); LM
         # solves the graph without them, as iSAM2 does: with them back under their Cauchy
         # kernels a final LM fell from the online 2.9 m to 26.5 m 2D RMSE on seed 9's gnss_fgo.
@@ -479,10 +503,35 @@ class FactorGraphEstimator:
             robust_factor_indices=list(self._robust_idx),
             exclude=frozenset() if solver == "gnc" else frozenset(self._rejected),
             strip_robust=solver == "gnc",
+            marginal_cut=spec[1] if spec else 0,
+            marginal_keys=spec[2] if spec else [],
         )
+        self._pending_cut = spec
         return self._executor.submit(job)
 
-    def merge(self, result: BatchResult) -> None:
+    def _cut_spec(self) -> tuple[int, int, list[int]] | None:
+        """Where a merge of a re-solve submitted now cuts iSAM2: (the last epoch cut off, the
+        graph index of the first factor kept, the keys the kept factors share with the cut-off
+        epochs: that epoch's own, the map correction in force there, and the older positions
+        the kept loop closures reach), or None (``keep_epochs`` off, or too few epochs)."""
+        keep = self.cfg.isam2.keep_epochs
+        if keep is None:
+            return None
+        kc = self.num_epochs - 1 - keep
+        if kc < 0 or (self._cut is not None and kc <= self._cut.epoch):
+            return None
+        first = self._epoch_start[kc + 1]
+        keys = self._epoch_keys(kc)
+        i = bisect.bisect_right(self._map_epochs, kc)
+        if i > 0 and F.M(self._map_epochs[i - 1]) not in keys:
+            keys.append(F.M(self._map_epochs[i - 1]))
+        for j in self._loop_idx[bisect.bisect_left(self._loop_idx, first) :]:
+            for key in self.graph.at(j).keys():  # noqa: SIM118 (a gtsam factor)
+                if gtsam.Symbol(key).index() <= kc and key not in keys:
+                    keys.append(key)
+        return kc, first, keys
+
+    def merge(self, result: BatchResult, cut: tuple[int, int, list[int]] | None = None) -> None:
         """Merge a re-solve of epochs 0..result.last_epoch into the running estimate.
 
         A background re-solve is taken up to the last epoch it settled: with the window
@@ -491,6 +540,11 @@ class FactorGraphEstimator:
         those epochs, like the ones added since, keep the running values, shifted by the
         correction the re-solve made at its last settled epoch. iSAM2 is then rebuilt around
         the merged values (with GNC: without the factors it rejected).
+
+        Bounded iSAM2 (``isam2.keep_epochs``): with ``cut`` (``_cut_spec`` when the re-solve
+        was submitted) and the result's marginal there, iSAM2 is rebuilt over the epochs after
+        the cut only, anchored by that marginal (``factors.marginal_prior``); a result covering
+        every epoch (the final re-solve) rebuilds it over the whole graph.
         """
         self.batch_results.append(result)
         if not self.cfg.batch.merge and result.last_epoch < self.num_epochs - 1:
@@ -526,6 +580,14 @@ class FactorGraphEstimator:
         if result.weights is not None:
             self._apply_gnc_weights(result.weights, kb)
         self._values = merged
+        if kb >= self.num_epochs - 1:
+            self._cut = None
+        elif cut is not None and result.marginal is not None:
+            kc, first, keys = cut
+            prior = F.marginal_prior(keys, result.values, result.marginal)
+            self._cut = _Cut(kc, first, frozenset(keys), prior)
+        elif cut is not None:
+            log.debug("re-solve through epoch %d: no marginal at its cut; iSAM2 not cut", kb)
         # After GNC the inliers are settled; iSAM2's step on the graph without its outliers
         # (robust kernels kept) refines the estimate. After LM the result is kept as it is.
         self._rebuild_isam(self.cfg.isam2.factorization, keep_values=result.weights is None)
@@ -540,8 +602,10 @@ class FactorGraphEstimator:
         for step in range(1, max_steps + 1):  # noqa: B007 (returned after the loop)
             self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             delta = self._isam.getDelta()
+            first = 0 if self._cut is None else self._cut.epoch + 1
             biggest = max(
-                (float(np.max(np.abs(delta.at(F.X(e.k))))) for e in self._epochs), default=0.0
+                (float(np.max(np.abs(delta.at(F.X(e.k))))) for e in self._epochs[first:]),
+                default=0.0,
             )
             if biggest < tol_m:
                 break
@@ -560,7 +624,7 @@ class FactorGraphEstimator:
             if self.cfg.consistency.restore_in_final:
                 self._restore_held()
             self.converge()
-            isam_values = self._isam.calculateEstimate()
+            isam_values = gtsam.Values(self._values)  # iSAM2's epochs, the older ones as merged
             solver = self.cfg.batch.final_solver or self.cfg.batch.solver
             self._pending = self.batch_resolve(solver)
             if solver == "gnc":
@@ -984,10 +1048,20 @@ class FactorGraphEstimator:
         for i in range(new_f.size()):
             self.graph.add(new_f.at(i))
             self._slot.append(-1)
+        into = list(range(first, first + new_f.size()))
+        if self._cut is not None and self._loop_idx and self._loop_idx[-1] >= first:
+            # a loop closure to an epoch before the cut waits for a re-solve's cut to include
+            # that epoch (the graph has it at once: the re-solves and the final one solve it)
+            into = [i for i in into if self._reaches_isam(i, new_v)]
+            if len(into) < new_f.size():
+                self.deferred_loop_closures += new_f.size() - len(into)
+                new_f = gtsam.NonlinearFactorGraph()
+                for i in into:
+                    new_f.add(self.graph.at(i))
         try:
             res = self._isam.update(new_f, new_v)
-            for j, slot in enumerate(res.getNewFactorsIndices()):
-                self._slot[first + j] = int(slot)
+            for i, slot in zip(into, res.getNewFactorsIndices(), strict=True):
+                self._slot[i] = int(slot)
             for _ in range(self.cfg.isam2.extra_steps):
                 self._isam.update(
                     gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True
@@ -1013,9 +1087,17 @@ class FactorGraphEstimator:
                 self._add_loose_priors(ep.k)
                 self._rebuild_isam("qr")
 
+    def _reaches_isam(self, i: int, new_v: gtsam.Values) -> bool:
+        """Every key of graph factor i is in iSAM2 or among the new values."""
+        return all(
+            self._isam.valueExists(key) or new_v.exists(key)
+            for key in self.graph.at(i).keys()  # noqa: SIM118 (a gtsam factor)
+        )
+
     def _refresh_values(self) -> None:
-        """Bring every key of the running values up to the iSAM2 estimate (O(n): not per epoch)."""
-        self._values = self._isam.calculateEstimate()
+        """Bring the running values of iSAM2's keys up to its estimate (O(iSAM2's size): not per
+        epoch); the epochs before a cut keep their merged values."""
+        self._values.update(self._isam.calculateEstimate())
 
     def _latest_into_values(self, k: int) -> gtsam.Values:
         """Refresh the values of the newest epoch (cheap) instead of the whole estimate."""
@@ -1038,15 +1120,48 @@ class FactorGraphEstimator:
         taking iSAM2's first step from them.
         """
         self._isam = self._new_isam(factorization)
-        self._isam.update(self._active_graph(), self._values)
-        self._slot = [-1] * self.graph.size()  # the active graph's factors, in order
-        slot = 0
-        for i in range(self.graph.size()):
-            if i not in self._rejected:
-                self._slot[i] = slot
-                slot += 1
+        if self._cut is None:
+            self._isam.update(self._active_graph(), self._values)
+            self._slot = [-1] * self.graph.size()  # the active graph's factors, in order
+            slot = 0
+            for i in range(self.graph.size()):
+                if i not in self._rejected:
+                    self._slot[i] = slot
+                    slot += 1
+        else:
+            self._rebuild_after_cut(self._cut)
         if not keep_values:
-            self._values = self._isam.calculateEstimate()
+            self._refresh_values()
+
+    def _rebuild_after_cut(self, cut: _Cut) -> None:
+        """The fresh iSAM2 of ``_rebuild_isam`` over the cut's prior and the active factors
+        after it (a loop closure to an epoch before the cut that the cut's keys do not include
+        waits, ``_update_isam``); at the running values of their keys."""
+        g = gtsam.NonlinearFactorGraph()
+        g.add(cut.prior)
+        self._slot = [-1] * self.graph.size()
+        loops = set(self._loop_idx[bisect.bisect_left(self._loop_idx, cut.first_factor) :])
+        for i in range(cut.first_factor, self.graph.size()):
+            if i in self._rejected:
+                continue
+            f = self.graph.at(i)
+            if i in loops and not all(
+                key in cut.keys or gtsam.Symbol(key).index() > cut.epoch
+                for key in f.keys()  # noqa: SIM118 (a gtsam factor)
+            ):
+                continue
+            self._slot[i] = g.size()
+            g.add(f)
+        values = gtsam.Values()
+        keys = set(cut.keys)
+        for ep in self._epochs[cut.epoch + 1 :]:
+            keys.update(self._epoch_keys(ep.k))
+        for key in keys:
+            values.insert(
+                key,
+                self._values.atPoint3(key) if F.is_point3(key) else self._values.atDouble(key),
+            )
+        self._isam.update(g, values)
 
     def _active_graph(self) -> gtsam.NonlinearFactorGraph:
         if not self._rejected:
@@ -1097,20 +1212,21 @@ class FactorGraphEstimator:
             self._executor.sync(self.graph, self._values, self._replaced)
             self._replaced = []
         if n > 0 and self._pending is None and (k + 1) % n == 0:
-            self._pending = self.batch_resolve()
+            self._pending = self.batch_resolve(cut=True)
             self._pending_epoch = k
 
     def _collect(self, wait: bool) -> None:
         if self._pending is None or (not wait and not self._pending.done()):
             return
         fut, self._pending = self._pending, None
+        cut, self._pending_cut = self._pending_cut, None
         try:
             result = fut.result()
         except RuntimeError as exc:
             log.warning("background re-solve failed: %s; keeping the iSAM2 estimate", exc)
             self.recoveries.append(f"batch: {exc}")
             return
-        self.merge(result)
+        self.merge(result, cut)
 
     def _apply_gnc_weights(self, weights: np.ndarray, last_epoch: int) -> None:
         self._rejected = {i for i in self._robust_idx if i < weights.shape[0] and weights[i] < 0.5}
