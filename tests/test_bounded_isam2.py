@@ -9,14 +9,16 @@ import pytest
 from pydantic import ValidationError
 
 import factors as F
-from urbannav_gtsam.datasets.synthetic import make_open_sky_scenario
+from urbannav_gtsam.config import load_config
+from urbannav_gtsam.datasets.synthetic import SyntheticDataset, make_open_sky_scenario
 from urbannav_gtsam.estimator import FactorGraphEstimator, FgoConfig
 from urbannav_gtsam.estimator.executor import BatchJob, solve
 from urbannav_gtsam.estimator.process import ProcessExecutor
 from urbannav_gtsam.gnss.config import GnssConfig
 from urbannav_gtsam.gnss.frontend import GnssFrontEnd
 from urbannav_gtsam.gnss.wls import first_fix
-from urbannav_gtsam.pipeline import _clock_without_tag
+from urbannav_gtsam.pipeline import Replay, _clock_without_tag
+from urbannav_gtsam.results import run_stats
 
 N = 150
 EVERY, LAG, KEEP = 30, 5, 25
@@ -54,7 +56,9 @@ def _step(est: FactorGraphEstimator, ep, frontend, loops=None):
 
 
 def _isam2_epochs(est: FactorGraphEstimator) -> int:
-    return sum(est._isam.valueExists(F.X(k)) for k in range(est.num_epochs))
+    n = sum(est._isam.valueExists(F.X(k)) for k in range(est.num_epochs))
+    assert n == est.isam2_epochs
+    return n
 
 
 def test_marginal_prior_reproduces_the_covariance() -> None:
@@ -122,7 +126,8 @@ def test_isam2_stays_bounded_and_agrees_with_the_whole_graph(scenario, frontend)
         runs[keep] = (est, np.array([e.pos_ecef_m for e in online]), sizes)
     bounded, unbounded = runs[KEEP], runs[None]
     assert bounded[0]._cut is None  # the final re-solve covers every epoch: iSAM2 whole again
-    assert max(bounded[2][:-1]) <= KEEP + EVERY + LAG + 1
+    assert max(bounded[2][:-1]) <= bounded[0].isam2_epochs_max <= KEEP + EVERY + LAG + 1
+    assert bounded[0].isam2_cuts == 4  # the merges at epochs 34, 64, 94 and 124
     assert bounded[2][-1] == N == unbounded[2][-2]
     assert not bounded[0].recoveries
     d_online = np.linalg.norm(bounded[1] - unbounded[1], axis=1)
@@ -159,3 +164,16 @@ def test_keep_must_cover_what_is_read_from_isam2() -> None:
         FgoConfig.model_validate(cfg)
     cfg["isam2"] = {"keep_epochs": None}
     FgoConfig.model_validate(cfg)
+
+
+def test_a_replay_reports_the_cuts() -> None:
+    """``metrics.json``'s ``stats.bounded_isam2``: how often iSAM2 was cut, its largest size."""
+    cfg = load_config("gnss_fgo")
+    cfg.fgo.batch.every_n_epochs = EVERY
+    cfg.fgo.batch.merge_lag_epochs = LAG
+    cfg.fgo.isam2.keep_epochs = KEEP
+    ds = SyntheticDataset(scenario=make_open_sky_scenario(n_epochs=100, seed=1))
+    stats = run_stats(Replay(ds, cfg).run())["bounded_isam2"]
+    assert stats["keep_epochs"] == KEEP and stats["cuts"] == 3  # merged at 34, 64 and 94
+    assert stats["largest_epochs"] <= KEEP + EVERY + LAG + 1
+    assert stats["deferred_loop_closures"] == 0

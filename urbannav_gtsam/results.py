@@ -86,6 +86,14 @@ def run_stats(result: ReplayResult) -> dict:
             }
             stats["window_resolve"]["runtime_ms_p50"] = float(np.percentile(w_t, 50) * 1e3)
             stats["window_resolve"]["runtime_ms_p99"] = float(np.percentile(w_t, 99) * 1e3)
+        cut = [e for e in result.estimators if getattr(e, "isam2_cuts", 0)]
+        if cut:  # the bounded iSAM2 (fgo.isam2.keep_epochs)
+            stats["bounded_isam2"] = {
+                "keep_epochs": cut[0].cfg.isam2.keep_epochs,
+                "cuts": sum(e.isam2_cuts for e in cut),
+                "largest_epochs": max(e.isam2_epochs_max for e in cut),
+                "deferred_loop_closures": sum(e.deferred_loop_closures for e in cut),
+            }
         # per graph segment: the error model the smoothed sigma was drawn from (its kinds'
         # variance factor and Gauss-Markov parts, estimator.correlated_covariance)
         models = [getattr(e, "smoothed_error_models", None) for e in result.estimators]

@@ -129,6 +129,8 @@ class FactorGraphEstimator:
         self._pending_cut: tuple[int, int, list[int]] | None = None
         self._loop_idx: list[int] = []
         self.deferred_loop_closures = 0
+        self.isam2_cuts = 0  # merges that cut iSAM2
+        self.isam2_epochs_max = 0  # the most epochs iSAM2 held after an epoch's update
         self.batch_results: list[BatchResult] = []
         self.recoveries: list[str] = []
         self.faults: dict[str, int] = {}  # fault name -> count (clock jumps, ...)
@@ -192,6 +194,12 @@ class FactorGraphEstimator:
         self.window_times_s: list[float] = []
 
     # ------------------------------------------------------------------ public API
+    @property
+    def isam2_epochs(self) -> int:
+        """Epochs whose keys iSAM2 holds now: all of them until a merge cuts it, then those after
+        the cut and the cut's own (its keys carry the cut's prior)."""
+        return self.num_epochs - (0 if self._cut is None else self._cut.epoch)
+
     @property
     def num_epochs(self) -> int:
         return len(self._epochs)
@@ -277,6 +285,7 @@ class FactorGraphEstimator:
             self.loop_closures += 1
         self._epochs.append(ep)
         self._update_isam(new_f, new_v, ep)
+        self.isam2_epochs_max = max(self.isam2_epochs_max, self.isam2_epochs)
         self._last_new_values = new_v
         self._window_step(k)
         ep.online = self._current_estimate(k, len(prs))
@@ -586,6 +595,7 @@ class FactorGraphEstimator:
             kc, first, keys = cut
             prior = F.marginal_prior(keys, result.values, result.marginal)
             self._cut = _Cut(kc, first, frozenset(keys), prior)
+            self.isam2_cuts += 1
         elif cut is not None:
             log.debug("re-solve through epoch %d: no marginal at its cut; iSAM2 not cut", kb)
         # After GNC the inliers are settled; iSAM2's step on the graph without its outliers
