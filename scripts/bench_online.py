@@ -16,14 +16,17 @@ per-epoch times; the time a re-solve in a thread takes from the loop (GTSAM hold
    the online pass's summed epoch time); then the whole file over its truth window (per-epoch
    cost ratio, mean and p99); the whole file again with the re-solve in a thread of this process
    (``fgo.batch.executor: thread``, the ratio to the worker process, the default); with
-   ``fgo.window`` on, the truth window again without it (the window re-solve's cost as a ratio).
+   ``fgo.window`` on, the truth window again without it (the window re-solve's cost as a ratio);
+   with ``fgo.isam2.keep_epochs`` set, the whole file again with iSAM2 over every epoch (what
+   the bounded iSAM2 saves, as a ratio). ``--skip-thread`` leaves out the thread and window
+   comparisons.
 2. Synthetic open-sky scenarios (``make_open_sky_scenario``, seed 1, as
    ``scripts/bench_estimator.py`` makes them) of 500, 2000 and 5000 epochs through the same
    replay with ``gnss_fgo`` (the synthetic world has no building map): p99 per epoch, its ratio
    to the epoch interval and to the 500-epoch run.
 
 Usage: python scripts/bench_online.py [--config gnss_fgo_nlos] [--epochs 500,2000,5000]
-       [--skip-real] [--skip-synthetic]
+       [--skip-real] [--skip-synthetic] [--skip-thread]
 """
 
 from __future__ import annotations
@@ -89,7 +92,7 @@ def _ratios(label: str, a: dict, b: dict) -> None:
     print(f"  {label}: per-epoch cost {parts}")
 
 
-def bench_real(config: str) -> None:
+def bench_real(config: str, skip_thread: bool = False) -> None:
     if not (TST / "gnss").is_dir():
         print(f"real TST data absent ({TST}): skipped")
         return
@@ -106,6 +109,19 @@ def bench_real(config: str) -> None:
         f"p99 {rf['p99'] / rw['p99']:.2f}x; realtime factor {rf['span_s'] / rf['wall_s']:.1f}x "
         f"vs {rw['span_s'] / rw['wall_s']:.1f}x"
     )
+    if cfg.method == "fgo" and cfg.fgo.isam2.keep_epochs is not None:  # what the cut saves
+        unb = cfg.model_copy(deep=True)
+        unb.fgo.isam2.keep_epochs = None
+        ru = _run(whole, unb)
+        print(_line("whole file, iSAM2 over every epoch (isam2.keep_epochs: null)", ru))
+        _ratios(
+            f"iSAM2 cut to {cfg.fgo.isam2.keep_epochs} epochs at each merge / over every epoch "
+            "(whole file)",
+            rf,
+            ru,
+        )
+    if skip_thread:
+        return
     if cfg.method == "fgo" and cfg.fgo.batch.executor != "thread":  # the GIL's cost
         thr = cfg.model_copy(deep=True)
         thr.fgo.batch.executor = "thread"
@@ -144,10 +160,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", default="500,2000,5000")
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument(
+        "--skip-thread",
+        action="store_true",
+        help="leave out the thread-executor and window-off comparisons",
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     if not args.skip_real:
-        bench_real(args.config)
+        bench_real(args.config, args.skip_thread)
     if not args.skip_synthetic:
         bench_synthetic([int(x) for x in args.epochs.split(",") if x.strip()])
     return 0
