@@ -177,3 +177,21 @@ def test_a_replay_reports_the_cuts() -> None:
     assert stats["keep_epochs"] == KEEP and stats["cuts"] == 3  # merged at 34, 64 and 94
     assert stats["largest_epochs"] <= KEEP + EVERY + LAG + 1
     assert stats["deferred_loop_closures"] == 0
+
+
+def test_the_worker_process_cuts_as_the_inline_solve_does() -> None:
+    """The marginal crosses the process boundary intact: the same cuts and trajectory."""
+    runs = {}
+    for executor in ("inline", "process"):
+        cfg = load_config("gnss_fgo")
+        cfg.fgo.batch.every_n_epochs = EVERY
+        cfg.fgo.batch.merge_lag_epochs = LAG
+        cfg.fgo.isam2.keep_epochs = KEEP
+        cfg.fgo.batch.executor = executor
+        ds = SyntheticDataset(scenario=make_open_sky_scenario(n_epochs=100, seed=1))
+        runs[executor] = Replay(ds, cfg).run()
+    a, b = runs["inline"], runs["process"]
+    assert b.estimators[0]._executor.solved_in_worker >= 3
+    assert run_stats(a)["bounded_isam2"] == run_stats(b)["bounded_isam2"]
+    for x, y in zip(a.online, b.online, strict=True):
+        assert np.linalg.norm(x.pos_ecef_m - y.pos_ecef_m) < 1e-6
