@@ -180,7 +180,8 @@ def test_a_replay_reports_the_cuts() -> None:
 
 
 def test_the_worker_process_cuts_as_the_inline_solve_does() -> None:
-    """The marginal crosses the process boundary intact: the same cuts and trajectory."""
+    """The marginal crosses the process boundary intact: the same cuts and trajectory. After a
+    cut a job sends the worker only iSAM2's values (it keeps the rest from its last solution)."""
     runs = {}
     for executor in ("inline", "process"):
         cfg = load_config("gnss_fgo")
@@ -191,7 +192,10 @@ def test_the_worker_process_cuts_as_the_inline_solve_does() -> None:
         ds = SyntheticDataset(scenario=make_open_sky_scenario(n_epochs=100, seed=1))
         runs[executor] = Replay(ds, cfg).run()
     a, b = runs["inline"], runs["process"]
-    assert b.estimators[0]._executor.solved_in_worker >= 3
+    ex = b.estimators[0]._executor
+    assert ex.solved_in_worker >= 3 and ex.solved_locally == 0
+    # 5 keys per epoch; the final job after the cut at epoch 64: epochs 64-99 only, not all 100
+    assert ex.values_sent[-1] == 5 * 36 < b.estimators[0]._values.size() == 5 * 100
     assert run_stats(a)["bounded_isam2"] == run_stats(b)["bounded_isam2"]
     for x, y in zip(a.online, b.online, strict=True):
         assert np.linalg.norm(x.pos_ecef_m - y.pos_ecef_m) < 1e-6

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Protocol
 
 import gtsam
@@ -43,6 +43,20 @@ class BatchJob:
     # the epochs those factors cover know of the keys that later factors share with them.
     marginal_cut: int = 0  # 0: none
     marginal_keys: list[int] = field(default_factory=list)
+    # A hint for an executor that keeps the last result it computed (``process``): ``initial``
+    # equals ``initial_base.values`` (a result the estimator merged) but at ``initial_fresh_keys``
+    # (and the keys the base lacks), so only those need sending. The others ignore it.
+    initial_base: BatchResult | None = None
+    initial_fresh_keys: list[int] | None = None
+
+
+#: BatchJob fields that are not settings: the data, and the hint of what the data repeats
+JOB_DATA_FIELDS = ("graph", "initial", "initial_base", "initial_fresh_keys")
+
+
+def job_settings(job: BatchJob) -> dict:
+    """The job's plain settings (picklable), without its graph, values and their hint."""
+    return {f.name: getattr(job, f.name) for f in fields(job) if f.name not in JOB_DATA_FIELDS}
 
 
 def job_graph(job: BatchJob) -> gtsam.NonlinearFactorGraph:

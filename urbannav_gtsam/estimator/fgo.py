@@ -126,6 +126,7 @@ class FactorGraphEstimator:
         # keys), the loop closures' graph indices (the factors that reach back past a cut), and
         # those left out of iSAM2 until a re-solve's cut includes their older epoch
         self._cut: _Cut | None = None
+        self._merged: BatchResult | None = None  # the last result merged into the running values
         self._pending_cut: tuple[int, int, list[int]] | None = None
         self._loop_idx: list[int] = []
         self.deferred_loop_closures = 0
@@ -514,6 +515,10 @@ class FactorGraphEstimator:
             strip_robust=solver == "gnc",
             marginal_cut=spec[1] if spec else 0,
             marginal_keys=spec[2] if spec else [],
+            # with a cut, only iSAM2's keys have moved since the last merge: the others still
+            # hold its values (an executor that kept them need not be sent them again)
+            initial_base=self._merged if self._cut is not None else None,
+            initial_fresh_keys=self._isam_keys() if self._cut is not None else None,
         )
         self._pending_cut = spec
         return self._executor.submit(job)
@@ -589,6 +594,7 @@ class FactorGraphEstimator:
         if result.weights is not None:
             self._apply_gnc_weights(result.weights, kb)
         self._values = merged
+        self._merged = result
         if kb >= self.num_epochs - 1:
             self._cut = None
         elif cut is not None and result.marginal is not None:
@@ -1097,6 +1103,13 @@ class FactorGraphEstimator:
                 self._add_loose_priors(ep.k)
                 self._rebuild_isam("qr")
 
+    def _isam_keys(self) -> list[int]:
+        """The keys iSAM2 holds after a cut: the cut's and those of the epochs after it."""
+        keys = set(self._cut.keys)
+        for ep in self._epochs[self._cut.epoch + 1 :]:
+            keys.update(self._epoch_keys(ep.k))
+        return sorted(keys)
+
     def _reaches_isam(self, i: int, new_v: gtsam.Values) -> bool:
         """Every key of graph factor i is in iSAM2 or among the new values."""
         return all(
@@ -1163,10 +1176,7 @@ class FactorGraphEstimator:
             self._slot[i] = g.size()
             g.add(f)
         values = gtsam.Values()
-        keys = set(cut.keys)
-        for ep in self._epochs[cut.epoch + 1 :]:
-            keys.update(self._epoch_keys(ep.k))
-        for key in keys:
+        for key in self._isam_keys():
             values.insert(
                 key,
                 self._values.atPoint3(key) if F.is_point3(key) else self._values.atDouble(key),

@@ -12,6 +12,9 @@ graph only grows, and each epoch :meth:`ProcessExecutor.sync` sends the factors 
 the last call (and any it replaced), encoded as for Ray (``remote.encode_graph``: plain factors
 serialised, the linear ones as their Gaussian factors). A job then carries only its values
 (arrays) and settings; the child checks that its copy has as many factors as the job's graph.
+The child also keeps its last solution: a job that says its values are that solution's but at
+some keys (``BatchJob.initial_base``, ``initial_fresh_keys``: a bounded iSAM2's keys) is sent
+those keys' values only, so its encoding does not grow with the flight either.
 
 A factor kind that does not serialise faithfully (``remote.RemoteSolveError``), a child that
 cannot be started or that dies: the executor says so in the log once and solves every later
@@ -31,7 +34,6 @@ import subprocess
 import sys
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import fields
 from pathlib import Path
 from typing import BinaryIO
 
@@ -39,7 +41,7 @@ import gtsam
 
 import factors as F
 
-from .executor import BatchJob, solve
+from .executor import BatchJob, BatchResult, job_settings, solve
 from .remote import (
     _LINEAR_KINDS,
     SINGLE_THREAD_ENV,
@@ -113,12 +115,21 @@ def apply_factors(mirror: gtsam.NonlinearFactorGraph, msg: dict) -> None:
         mirror.replace(i, sub.at(n_new + j))
 
 
+def _subset(values: gtsam.Values, keys: list[int]) -> gtsam.Values:
+    """The values of ``keys`` (Point3 or double) from ``values``."""
+    out = gtsam.Values()
+    for key in keys:
+        out.insert(key, values.atPoint3(key) if F.is_point3(key) else values.atDouble(key))
+    return out
+
+
 # ---------------------------------------------------------------------- the child
 def serve(inp: BinaryIO, out: BinaryIO) -> None:
     """The child's loop: ``sync`` messages update its copy, ``solve`` ones are answered with an
     encoded ``BatchResult`` (or the error); ``stop`` or end of input ends it."""
     mirror = gtsam.NonlinearFactorGraph()
     broken: str | None = None  # a failed sync: every later solve reports it
+    last: tuple[int, gtsam.Values] | None = None  # the last job solved here, its solution
     while True:
         try:
             msg = pickle.load(inp)
@@ -139,6 +150,8 @@ def serve(inp: BinaryIO, out: BinaryIO) -> None:
             broken = (
                 f"graph copy out of step: {mirror.size()} factors, the job has {msg['n_factors']}"
             )
+        if broken is None and "base" in msg and (last is None or last[0] != msg["base"]):
+            broken = f"the job's values build on job {msg['base']}, not on the last solved here"
         if broken is not None:  # the parent solves this job and all later ones itself
             reply["desync"] = broken
             pickle.dump(reply, out, protocol=_PROTOCOL)
@@ -146,8 +159,13 @@ def serve(inp: BinaryIO, out: BinaryIO) -> None:
             continue
         try:
             initial = decode_values(msg["values"])
+            if "base" in msg:  # only the values changed since the solution of job ``base``
+                fresh, initial = initial, gtsam.Values(last[1])
+                initial.insert_or_assign(fresh)
             job = BatchJob(graph=mirror, initial=initial, **msg["settings"])
-            reply["result"] = encode_result(solve(job))
+            result = solve(job)
+            reply["result"] = encode_result(result)
+            last = (msg["id"], result.values)
         except Exception as exc:
             reply["error"] = f"{type(exc).__name__}: {exc}"
         pickle.dump(reply, out, protocol=_PROTOCOL)
@@ -188,6 +206,10 @@ class ProcessExecutor:
         self._closed = False  # the child's output has ended
         self._stopping = False
         self.solved_in_worker = 0  # jobs the child solved
+        self.values_sent: list[int] = []  # per job sent to the child: the values it carried
+        # the child's last result (as decoded here) and its job id: a job whose values build on
+        # it (``BatchJob.initial_base``) sends only those that changed since
+        self._last_result: tuple[BatchResult, int] | None = None
         self.solved_locally = 0  # jobs solved in the local thread (see ``_fallback``)
 
     # -------------------------------------------------------------- public
@@ -216,25 +238,33 @@ class ProcessExecutor:
         if self._proc is None or self._fallback is not None:
             self.solved_locally += 1
             return self._local_pool().submit(solve, job)
-        settings = {
-            f.name: getattr(job, f.name) for f in fields(job) if f.name not in ("graph", "initial")
-        }
         fut: Future = Future()
         with self._lock:
             if self._closed:  # the child has gone (the receiver said why)
                 self.solved_locally += 1
                 return self._local_pool().submit(solve, job)
+            base = None
+            if (  # the child's last solution is the job's base, and nothing is in flight
+                job.initial_fresh_keys is not None
+                and self._last_result is not None
+                and self._last_result[0] is job.initial_base
+                and not self._jobs
+            ):
+                base = self._last_result[1]
             job_id = next(self._ids)
             self._jobs[job_id] = (fut, job)
-        self._outbox.put(
-            {
-                "op": "solve",
-                "id": job_id,
-                "n_factors": job.graph.size(),
-                "values": encode_values(job.initial),
-                "settings": settings,
-            }
-        )
+        values = job.initial if base is None else _subset(job.initial, job.initial_fresh_keys)
+        msg = {
+            "op": "solve",
+            "id": job_id,
+            "n_factors": job.graph.size(),
+            "values": encode_values(values),
+            "settings": job_settings(job),
+        }
+        if base is not None:
+            msg["base"] = base
+        self.values_sent.append(values.size())
+        self._outbox.put(msg)
         return fut
 
     def shutdown(self) -> None:
@@ -307,7 +337,10 @@ class ProcessExecutor:
                 fut.set_exception(RuntimeError(f"re-solve worker: {reply['error']}"))
             else:
                 self.solved_in_worker += 1
-                fut.set_result(decode_result(reply["result"]))
+                result = decode_result(reply["result"])
+                with self._lock:
+                    self._last_result = (result, reply["id"])
+                fut.set_result(result)
         proc = self._proc
         code = proc.wait() if proc is not None else None
         with self._lock:

@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 import os
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import gtsam
@@ -38,7 +38,7 @@ import numpy as np
 
 import factors as F
 
-from .executor import BatchJob, BatchResult, solve
+from .executor import BatchJob, BatchResult, job_settings, solve
 
 log = logging.getLogger("urbannav_gtsam.estimator")
 
@@ -184,9 +184,7 @@ def decode_graph(data: dict, at: gtsam.Values) -> gtsam.NonlinearFactorGraph:
 
 
 def encode_job(job: BatchJob) -> dict:
-    settings = {
-        f.name: getattr(job, f.name) for f in fields(job) if f.name not in ("graph", "initial")
-    }
+    settings = job_settings(job)
     return {
         "graph": encode_graph(job.graph, job.initial),
         "initial": encode_values(job.initial),
