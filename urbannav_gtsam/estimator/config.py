@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -217,6 +217,19 @@ class OnlineSigmaConfig(BaseModel):
         gt=0,
         description="a constant factor on top [-]: time-correlated errors (NLOS, multipath) the "
         "per-epoch variance factor does not see",
+    )
+    satellite_bias_scales_epochs: tuple[Annotated[int, Field(ge=2)], ...] = Field(
+        (30, 120, 480),
+        description="add the position error of pseudorange errors that stay with a satellite: "
+        "each satellite's mean residual over about these many epochs, through the epoch's "
+        "least squares and averaged as the estimate averages (gnss.consistency."
+        "SatelliteBiasTracker, LastingErrorAverager); () = off",
+    )
+    satellite_bias_axes: Literal["up", "all"] = Field(
+        "all",
+        description="where that floor is added: all three axes (the GNSS alone fixes the "
+        "position) or 'up' only (LiDAR map matching also fixes E and N; the GNSS remains the "
+        "only absolute height)",
     )
 
 

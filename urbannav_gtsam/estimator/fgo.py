@@ -28,7 +28,15 @@ from scipy.stats import chi2
 import factors as F
 
 from ..geodesy import covariance_enu, ecef_to_lla, enu_rotation, sigma_enu
-from ..gnss.consistency import RevisionTracker, VarianceFactorTracker, check_pseudoranges
+from ..gnss.consistency import (
+    LastingErrorAverager,
+    RevisionTracker,
+    SatelliteBiasTracker,
+    VarianceFactorTracker,
+    check_pseudoranges,
+    lasting_error_terms,
+    prefit_residuals_m,
+)
 from ..records import (
     SPEED_OF_LIGHT,
     SYSTEMS,
@@ -68,6 +76,7 @@ class _Epoch:
     pred_cov: np.ndarray | None = None  # 3x3 ECEF covariance of the predicted position [m^2]
     excluded: np.ndarray | None = None  # per pseudorange: excluded by the consistency check
     online_cov: np.ndarray | None = None  # 3x3 ECEF iSAM2 covariance when published [m^2]
+    bias_cov: np.ndarray | None = None  # 3x3 ECEF: the satellite-bias floor added to it [m^2]
 
 
 @dataclass(frozen=True)
@@ -163,6 +172,9 @@ class FactorGraphEstimator:
             if lag > 0
         ]
         self._last_cov: tuple[np.ndarray, np.ndarray] | None = None
+        scales = tuple(sorted(os_cfg.satellite_bias_scales_epochs))
+        self._sat_bias = SatelliteBiasTracker(scales) if scales else None
+        self._lasting = LastingErrorAverager(scales) if scales else None
         self.excluded_pseudoranges = 0
         # factor index -> what it measures, for the smoothed sigma's error model (the factors
         # not in it are model factors: priors, motion, clock, vertical)
@@ -289,7 +301,7 @@ class FactorGraphEstimator:
         self.isam2_epochs_max = max(self.isam2_epochs_max, self.isam2_epochs)
         self._last_new_values = new_v
         self._window_step(k)
-        ep.online = self._current_estimate(k, len(prs))
+        ep.online = self._current_estimate(k, prs)
         self._maybe_batch(k)
         self.update_times_s.append(time.perf_counter() - t_start)
         return ep.online
@@ -1476,7 +1488,9 @@ class FactorGraphEstimator:
             - prs.clock_tag_offset_s
         )
 
-    def _current_estimate(self, k: int, n_sats: int) -> Estimate:
+    def _current_estimate(self, k: int, prs: PseudorangeSet) -> Estimate:
+        """Epoch k's online estimate: iSAM2's position with its covariance scaled
+        (``sigma_scale``) plus the lasting range errors' (``_satellite_bias_cov``)."""
         est = self._estimate_from(self._values, k)
         self._track_revision(k)
         scale = self.sigma_scale()
@@ -1491,8 +1505,68 @@ class FactorGraphEstimator:
                     np.asarray(self._isam.marginalCovariance(F.V(k))) * float(np.max(scale)) ** 2
                 )
                 self._last_cov = (cov, cov_v)
-        est.n_sats = n_sats
+            ep = self._epochs[k]
+            ep.bias_cov = self._satellite_bias_cov(prs, ep, cov0)
+            if ep.bias_cov is not None:
+                cov = cov + ep.bias_cov
+                est.sigma_enu_m = sigma_enu(cov, est.pos_ecef_m)
+                est.cov_enu_m2 = covariance_enu(cov, est.pos_ecef_m)
+        est.n_sats = len(prs)
         return est
+
+    def _satellite_bias_cov(
+        self, prs: PseudorangeSet, ep: _Epoch, graph_cov: np.ndarray
+    ) -> np.ndarray | None:
+        """The position covariance [m^2, ECEF] of the pseudorange errors that stay with a
+        satellite (``online_sigma.satellite_bias_scales_epochs``): each satellite's lasting residual
+        at the online estimate (``SatelliteBiasTracker``) through the epoch's robustly weighted
+        least squares (``lasting_error_terms``; the ranges the solution used: not rejected by
+        the window, not excluded by the consistency check, with their kernel's weight),
+        averaged over the epochs the estimate spans (``LastingErrorAverager``: per axis the
+        single-epoch variance over iSAM2's). On the up axis only with ``satellite_bias_axes``
+        "up". ``graph_cov``: iSAM2's 3x3 ECEF covariance of the epoch [m^2]. None when off or
+        not yet known."""
+        if self._sat_bias is None or len(prs) == 0:
+            return None
+        k = ep.k
+        x = np.asarray(self._values.atPoint3(F.X(k)))
+        resid, _ = prefit_residuals_m(
+            prs.pseudorange_m,
+            prs.sat_pos_ecef_m,
+            np.asarray(prs.sat_clock_s) - prs.clock_tag_offset_s,
+            x,
+        )
+        clock = np.array(
+            [
+                self._values.atDouble(F.B(str(s), k)) * SPEED_OF_LIGHT
+                if self._values.exists(F.B(str(s), k))
+                else np.nan
+                for s in prs.system
+            ]
+        )
+        whitened = (resid - clock) / prs.sigma_m
+        used = np.array([i not in self._rejected for i in ep.pr_factor_idx], bool)
+        if ep.excluded is not None:
+            used &= ~np.asarray(ep.excluded, bool)
+        used &= np.isfinite(whitened)
+        lasting = self._sat_bias.add(prs.sat_id, whitened, used)
+        pk = self.cfg.pseudorange_kernel
+        weight = np.where(
+            used, F.robust_weight(pk.kind, pk.k, np.where(used, whitened, 0.0)), 0.0
+        )
+        terms = lasting_error_terms(
+            prs.sat_pos_ecef_m, x, prs.sigma_m, weight, prs.system, lasting
+        )
+        if terms is None:
+            return None
+        sens, c2, single = terms
+        r = _enu_rotation_at(x)
+        graph_var = np.diag(r @ np.asarray(graph_cov) @ r.T)
+        spans = np.diag(r @ single @ r.T) / np.maximum(graph_var, 1e-12)
+        cov = self._lasting.add(prs.sat_id, r @ sens, c2, spans)
+        if self.cfg.online_sigma.satellite_bias_axes == "up":
+            cov = np.diag([0.0, 0.0, cov[2, 2]])
+        return r.T @ cov @ r
 
     def lagged_estimate(self, k: int) -> Estimate:
         """Epoch k as iSAM2 knows it now (position, velocity, sigma; no full re-estimate: a
@@ -1507,6 +1581,8 @@ class FactorGraphEstimator:
         est = Estimate(ep.time, pos, vel, n_sats=len(ep.sat_id))
         with contextlib.suppress(RuntimeError):
             cov = _scaled_along_enu(self.covariance(k), pos, self.sigma_scale())
+            if ep.bias_cov is not None:  # a satellite's lasting error stays with the epoch too
+                cov = cov + ep.bias_cov
             est.sigma_enu_m = sigma_enu(cov, pos)
             est.cov_enu_m2 = covariance_enu(cov, pos)
         return est

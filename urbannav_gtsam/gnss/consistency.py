@@ -277,3 +277,162 @@ class RevisionTracker:
         if not self._num:
             return np.full(3, np.nan)
         return np.sum(self._num, axis=0) / np.sum(self._den, axis=0)
+
+
+class SatelliteBiasTracker:
+    """How large each satellite's lasting pseudorange error is, from its mean residual.
+
+    Orbit and clock errors, the ionosphere the broadcast model leaves and long multipath stay
+    with a satellite for minutes to hours. The graph takes every epoch's pseudoranges as
+    independent, so its covariance averages them down over the epochs while the position error
+    they cause stays: the online height of a GNSS-only run sat 3.8 m low for 200 s of open sky
+    on simulator seed 6 with a 1 m sigma. Such an error c shows in the residuals as a mean per
+    satellite: the online solution absorbs the part H c (H the epoch's hat matrix) and leaves
+    (I - H) c. Per satellite and per time scale in ``scales_epochs``, an exponentially
+    weighted mean m of the whitened residuals over about that many epochs, less its white part
+    (the weighted variance over the effective count), estimates ((I - H) c)^2 for the errors
+    that last that long: ``add`` returns it (it may be negative; a sum over satellites is
+    unbiased). Whitened residuals are clipped at ``clip`` so that an outlier not yet rejected
+    does not dominate.
+    """
+
+    def __init__(
+        self,
+        scales_epochs: tuple[float, ...] = (30.0, 120.0, 480.0),
+        min_effective: float = 10.0,
+        clip: float = 4.0,
+    ) -> None:
+        self.scales = np.asarray(scales_epochs, float)
+        self.decay = 1.0 - 1.0 / self.scales
+        self.min_effective = float(min_effective)
+        self.clip = float(clip)
+        # satellite -> per scale [sum w, sum w^2, sum w r, sum w r^2], shape (scales, 4)
+        self._sums: dict[str, np.ndarray] = {}
+
+    def add(self, sat_ids, whitened: np.ndarray, used: np.ndarray) -> np.ndarray:
+        """One epoch: its satellites, the whitened residuals [-] of their pseudoranges at the
+        online estimate and which of them the solution used. Returns (n, scales): per satellite
+        and time scale the squared lasting residual [-] (whitened), NaN where the satellite
+        has fewer than ``min_effective`` epochs at that scale or was not used."""
+        r = np.clip(np.asarray(whitened, float), -self.clip, self.clip)
+        ids = [str(sid) for sid in sat_ids]
+        ok = np.asarray(used, bool)
+        add = ok & np.isfinite(r)
+        empty = np.zeros((len(self.scales), 4))
+        sums = np.array([self._sums.get(sid, empty) for sid in ids]).reshape(
+            len(ids), len(self.scales), 4
+        )
+        sums *= self.decay[None, :, None]
+        one = add.astype(float)
+        ra = np.where(add, r, 0.0)
+        sums += np.column_stack([one, one, ra, ra * ra])[:, None, :]
+        seen = set(ids)
+        for sid, row in zip(ids, sums, strict=True):
+            self._sums[sid] = row
+        w, w2, sr, sr2 = np.moveaxis(sums, 2, 0)  # each (n, scales)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            n_eff = w * w / w2
+            m = sr / w
+            lasting = m * m - np.maximum(sr2 / w - m * m, 0.0) / n_eff
+            good = (w > 0) & (n_eff >= self.min_effective) & ok[:, None]
+        out = np.where(good, lasting, np.nan)
+        for sid in [s for s in self._sums if s not in seen]:
+            del self._sums[sid]  # set or lost: a satellite that comes back starts again
+        return out
+
+
+def lasting_error_terms(
+    sat_pos_ecef_m: np.ndarray,
+    rx_ecef_m: np.ndarray,
+    sigma_m: np.ndarray,
+    weight: np.ndarray,
+    systems,
+    lasting_whitened2: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """How one epoch's lasting pseudorange errors reach its position.
+
+    The epoch's weighted least squares (1-sigma ``sigma_m`` [m], robust ``weight`` [0, 1],
+    one clock per system) maps a range error c [m] to the position by S = (G'WG)^-1 G'W. Each
+    satellite's c^2 per time scale is its ``lasting_whitened2`` (n, scales)
+    (``SatelliteBiasTracker.add``: the squared lasting residual, whitened) over 1 - h_ii, the
+    share the solution leaves in the residual, times sigma^2; those without one take the
+    weighted mean of the others. Returns (S's position rows (3, n) [m/m, ECEF], c^2 (n, scales)
+    [m^2], the single-epoch position covariance (3, 3) [m^2, ECEF]), or None if the ranges do
+    not fix the position or none has a lasting value.
+    S diag(c^2) S' is the position covariance they cause (a sandwich: an outlier the weights
+    ignore adds little).
+    """
+    los = np.asarray(sat_pos_ecef_m, float) - np.asarray(rx_ecef_m, float)
+    u = los / np.linalg.norm(los, axis=1)[:, None]
+    names = sorted({str(s) for s in systems})
+    g = np.zeros((len(u), 3 + len(names)))
+    g[:, :3] = -u
+    for i, s in enumerate(systems):
+        g[i, 3 + names.index(str(s))] = 1.0
+    sig = np.asarray(sigma_m, float)
+    w = np.asarray(weight, float) / sig**2
+    info = g.T @ (w[:, None] * g)
+    if np.count_nonzero(w > 0) < g.shape[1] or np.linalg.cond(info) > 1e12:
+        return None
+    inv = np.linalg.inv(info)
+    sens = inv @ (g * w[:, None]).T  # (p, n): parameters per metre of range
+    h = np.einsum("ij,ji->i", g, sens)  # the hat matrix diagonal
+    c2 = np.asarray(lasting_whitened2, float).reshape(len(u), -1)
+    c2 = c2 / np.maximum(1.0 - h, 0.2)[:, None]
+    known = np.isfinite(c2) & (w > 0)[:, None]
+    if not known.any(axis=0).all():
+        return None
+    fill = np.sum(np.where(known, c2, 0.0) * w[:, None], axis=0) / np.sum(
+        known * w[:, None], axis=0
+    )
+    c2 = np.where(np.isfinite(c2), c2, fill[None, :]) * (sig**2)[:, None]
+    return sens[:3], c2, inv[:3, :3]
+
+
+class LastingErrorAverager:
+    """The position covariance of lasting range errors when the estimate spans many epochs.
+
+    The online position averages the epochs before it: over about N = (single-epoch variance /
+    the graph's variance) epochs per axis. A satellite's lasting error c_i reaches it through
+    each epoch's sensitivity S_i (zero where the satellite was not used), so the part it puts
+    on the position is about the mean of S_i |c_i| over those N epochs: a satellite seen for a
+    moment counts little, one seen throughout fully, and one whose error was large only while
+    the solution ignored it (an NLOS stretch) little. Only the part of c_i that lasts about N
+    epochs stays (errors that change faster average out): of the tracker's time scales
+    (``scales_epochs``), the longest not above N. Per satellite an exponentially weighted mean
+    of S_i |c_i| (ENU, per axis over that axis's N, per scale); the covariance of axes a, b is
+    the sum over satellites of the products of those means at the scale of the longer of their
+    N, clipped to be positive semi-definite. With an unchanging sky and errors constant over N
+    epochs it is S diag(c^2) S'.
+    """
+
+    def __init__(self, scales_epochs: tuple[float, ...], max_epochs: float = 600.0) -> None:
+        self.scales = np.asarray(scales_epochs, float)
+        self.max_epochs = float(max_epochs)
+        self._mean: dict[str, np.ndarray] = {}  # satellite -> mean S |c|, (3, scales) ENU [m]
+
+    def add(
+        self, sat_ids, sens_enu: np.ndarray, c2_m2: np.ndarray, epochs_enu: np.ndarray
+    ) -> np.ndarray:
+        """One epoch: its satellites, their sensitivities (3, n) [m/m, ENU] and c^2 (n, scales)
+        [m^2] (``lasting_error_terms``), and how many epochs the estimate averages per axis
+        (3,). Returns the 3x3 ENU covariance [m^2]."""
+        n_eff = np.clip(np.nan_to_num(np.asarray(epochs_enu, float), nan=1.0), 1.0, self.max_epochs)
+        keep = (1.0 - 1.0 / n_eff)[:, None]
+        now = [str(sid) for sid in sat_ids]
+        size = np.sqrt(np.maximum(np.asarray(c2_m2, float), 0.0))  # |c| (n, scales) [m]
+        fresh = np.asarray(sens_enu, float).T[:, :, None] * size[:, None, :]  # (n, 3, scales)
+        for sid in set(self._mean) - set(now):
+            self._mean[sid] *= keep
+            if np.all(np.abs(self._mean[sid]) < 1e-4):
+                del self._mean[sid]
+        for sid, f in zip(now, fresh, strict=True):
+            self._mean[sid] = keep * self._mean.get(sid, 0.0) + (1.0 - keep) * f
+        # per pair of axes, the scale of the longer span
+        idx = np.maximum(np.searchsorted(self.scales, n_eff, side="right") - 1, 0)
+        pair = np.maximum.outer(idx, idx)
+        t = np.array(list(self._mean.values())).reshape(-1, 3, len(self.scales))
+        rows = np.arange(3)
+        cov = np.einsum("kab,kab->ab", t[:, rows[:, None], pair], t[:, rows[None, :], pair])
+        val, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+        return (vec * np.maximum(val, 0.0)) @ vec.T
