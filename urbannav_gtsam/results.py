@@ -166,6 +166,7 @@ ONLINE_KEYS = (
     "p95_2d_m",
     "max_2d_m",
     "beyond_3sigma",
+    "within_1sigma_enu",
     "misleading_epochs",
     "misleading_share",
     "protected_epochs",
