@@ -47,10 +47,10 @@ def _sandwich(terms):
 def test_lasting_error_terms_give_the_dop_matrix_for_equal_errors():
     """Every satellite's lasting error of variance v (as the tracker sees it, (1 - h_ii) v):
     the position covariance is v sigma^2 (G'G)^-1; an outlier the weights ignore adds nothing."""
-    n, v = 14, 0.5
+    n, v = 24, 0.5
     sat, system = _geometry(n)
     hat = np.diag(_hat(sat, system))
-    assert hat.max() < 0.8  # the solution leaves every range more than the floor of 1 - h_ii
+    assert hat.max() < 0.5  # the solution leaves every range more than the floor of 1 - h_ii
     u = (sat - RX) / np.linalg.norm(sat - RX, axis=1)[:, None]
     g = np.column_stack([-u, system == "G", system == "C"]).astype(float)
     ones = np.ones(n)
@@ -59,11 +59,11 @@ def test_lasting_error_terms_give_the_dop_matrix_for_equal_errors():
     assert terms[2] == pytest.approx(single)
     assert _sandwich(terms) == pytest.approx(v * single)
     sat2, system2 = np.vstack([sat, sat[:1] * 1.01]), np.append(system, "G")
-    w = np.append(ones, 0.0)  # a 15th range, rejected, with a huge lasting error
+    w = np.append(ones, 0.0)  # one more range, rejected, with a huge lasting error
     lasting = np.append(v * (1.0 - hat), 1e6)
     terms2 = lasting_error_terms(sat2, RX, 2.0 * np.append(ones, 1), w, system2, lasting)
     assert _sandwich(terms2) == pytest.approx(v * single)
-    four = [0, 1, 7, 8]  # two systems: 5 unknowns
+    four = [0, 1, 12, 13]  # two systems: 5 unknowns
     assert lasting_error_terms(sat[four], RX, ones[:4], ones[:4], system[four], ones[:4]) is None
     assert lasting_error_terms(sat, RX, ones, ones, system, np.full(n, np.nan)) is None
 

@@ -355,8 +355,11 @@ def lasting_error_terms(
     one clock per system) maps a range error c [m] to the position by S = (G'WG)^-1 G'W. Each
     satellite's c^2 per time scale is its ``lasting_whitened2`` (n, scales)
     (``SatelliteBiasTracker.add``: the squared lasting residual, whitened) over 1 - h_ii, the
-    share the solution leaves in the residual, times sigma^2; those without one take the
-    weighted mean of the others. Returns (S's position rows (3, n) [m/m, ECEF], c^2 (n, scales)
+    share the solution leaves in the residual (at least 0.5: a range of high leverage leaves
+    little of its error in its residual, and that little, noisy and clipped at zero, would be
+    amplified into a bias upward; TST's online Up sigma came out 0.89 within 1 sigma with a
+    floor of 0.2, 0.84 with 0.5), times sigma^2; those without one take the weighted mean of
+    the others. Returns (S's position rows (3, n) [m/m, ECEF], c^2 (n, scales)
     [m^2], the single-epoch position covariance (3, 3) [m^2, ECEF]), or None if the ranges do
     not fix the position or none has a lasting value.
     S diag(c^2) S' is the position covariance they cause (a sandwich: an outlier the weights
@@ -378,7 +381,7 @@ def lasting_error_terms(
     sens = inv @ (g * w[:, None]).T  # (p, n): parameters per metre of range
     h = np.einsum("ij,ji->i", g, sens)  # the hat matrix diagonal
     c2 = np.asarray(lasting_whitened2, float).reshape(len(u), -1)
-    c2 = c2 / np.maximum(1.0 - h, 0.2)[:, None]
+    c2 = c2 / np.maximum(1.0 - h, 0.5)[:, None]
     known = np.isfinite(c2) & (w > 0)[:, None]
     if not known.any(axis=0).all():
         return None
@@ -400,7 +403,8 @@ class LastingErrorAverager:
     the solution ignored it (an NLOS stretch) little. Only the part of c_i that lasts about N
     epochs stays (errors that change faster average out): of the tracker's time scales
     (``scales_epochs``), the longest not above N. Per satellite an exponentially weighted mean
-    of S_i |c_i| (ENU, per axis over that axis's N, per scale); the covariance of axes a, b is
+    of S_i |c_i| (ENU, per axis over that axis's N, per scale; over the epochs so far while
+    there are fewer than N); the covariance of axes a, b is
     the sum over satellites of the products of those means at the scale of the longer of their
     N, clipped to be positive semi-definite. With an unchanging sky and errors constant over N
     epochs it is S diag(c^2) S'.
@@ -410,6 +414,7 @@ class LastingErrorAverager:
         self.scales = np.asarray(scales_epochs, float)
         self.max_epochs = float(max_epochs)
         self._mean: dict[str, np.ndarray] = {}  # satellite -> mean S |c|, (3, scales) ENU [m]
+        self._norm = np.zeros(3)  # the weight of the epochs so far in those means, per axis
 
     def add(
         self, sat_ids, sens_enu: np.ndarray, c2_m2: np.ndarray, epochs_enu: np.ndarray
@@ -428,10 +433,13 @@ class LastingErrorAverager:
                 del self._mean[sid]
         for sid, f in zip(now, fresh, strict=True):
             self._mean[sid] = keep * self._mean.get(sid, 0.0) + (1.0 - keep) * f
+        self._norm = keep[:, 0] * self._norm + (1.0 - keep[:, 0])
         # per pair of axes, the scale of the longer span
         idx = np.maximum(np.searchsorted(self.scales, n_eff, side="right") - 1, 0)
         pair = np.maximum.outer(idx, idx)
+        # over the epochs so far: early in a flight the estimate has averaged only those
         t = np.array(list(self._mean.values())).reshape(-1, 3, len(self.scales))
+        t = t / self._norm[None, :, None]
         rows = np.arange(3)
         cov = np.einsum("kab,kab->ab", t[:, rows[:, None], pair], t[:, rows[None, :], pair])
         val, vec = np.linalg.eigh(0.5 * (cov + cov.T))
