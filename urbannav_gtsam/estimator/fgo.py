@@ -1551,12 +1551,8 @@ class FactorGraphEstimator:
         used &= np.isfinite(whitened)
         lasting = self._sat_bias.add(prs.sat_id, whitened, used)
         pk = self.cfg.pseudorange_kernel
-        weight = np.where(
-            used, F.robust_weight(pk.kind, pk.k, np.where(used, whitened, 0.0)), 0.0
-        )
-        terms = lasting_error_terms(
-            prs.sat_pos_ecef_m, x, prs.sigma_m, weight, prs.system, lasting
-        )
+        weight = np.where(used, F.robust_weight(pk.kind, pk.k, np.where(used, whitened, 0.0)), 0.0)
+        terms = lasting_error_terms(prs.sat_pos_ecef_m, x, prs.sigma_m, weight, prs.system, lasting)
         if terms is None:
             return None
         sens, c2, single = terms
