@@ -186,3 +186,11 @@ def test_the_floor_on_every_axis():
     assert np.median(z_off[:, 1]) > 3.0
     assert np.all(np.median(z_on, axis=0) < 2.0)
     assert np.all(z_on <= z_off + 1e-9)
+
+
+def test_config_refuses_a_time_scale_below_two_epochs():
+    with pytest.raises(ValueError, match="satellite_bias_scales_epochs"):
+        OnlineSigmaConfig(satellite_bias_scales_epochs=(1, 30))
+    with pytest.raises(ValueError, match="satellite_bias_axes"):
+        OnlineSigmaConfig(satellite_bias_axes="north")
+    assert OnlineSigmaConfig(satellite_bias_scales_epochs=()).satellite_bias_scales_epochs == ()
