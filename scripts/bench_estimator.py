@@ -6,7 +6,8 @@
 2. The full Levenberg-Marquardt re-solve of the whole graph (goal <= 1 s), and its ratio to
    the total iSAM2 time.
 3. The smoothed sigma of every epoch: the correlated error model
-   (``estimator.correlated_covariance``, the default) against the graph's own marginals.
+   (``estimator.correlated_covariance``, the default), without and with the lasting range
+   errors (``estimator.lasting_range_error``), against the graph's own marginals.
 4. With the real TST data present and RTKLIB's ``rnx2rtkp`` installed: our replay's wall time
    beside ``rnx2rtkp`` single-point on the same files (ratio).
 
@@ -84,15 +85,24 @@ def bench_synthetic(n: int) -> None:
         f"(goal <= 1 s); ratio to total iSAM2 time {res.runtime_s / (upd.sum() / 1e3):.3f}"
     )
     times = {}
-    for model in ("white", "correlated"):
-        est.cfg.smoothed_sigma.error_model = model
+    sc = est.cfg.smoothed_sigma
+    scales = tuple(sc.lasting_scales_s)
+    for name, model, lasting in (
+        ("white", "white", ()),
+        ("correlated", "correlated", ()),
+        ("lasting", "correlated", scales),
+    ):
+        sc.error_model, sc.lasting_scales_s = model, lasting
         t = time.perf_counter()
         est._smoothed_covariances()
-        times[model] = time.perf_counter() - t
+        times[name] = time.perf_counter() - t
     print(
         f"  smoothed sigma of all {est.num_epochs} epochs: graph marginals {times['white']:.2f} s, "
-        f"correlated error model ({est.cfg.smoothed_sigma.samples} draws) {times['correlated']:.2f} s "
-        f"-> ratio {times['correlated'] / times['white']:.2f}x"
+        f"correlated error model ({sc.samples} draws) {times['correlated']:.2f} s "
+        f"-> ratio {times['correlated'] / times['white']:.2f}x; with the lasting range errors at "
+        f"{len(scales)} time scales {times['lasting']:.2f} s -> ratio "
+        f"{times['lasting'] / times['white']:.2f}x ({times['lasting'] / times['correlated']:.2f}x "
+        f"the correlated model alone)"
     )
 
 

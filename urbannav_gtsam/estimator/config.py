@@ -279,6 +279,13 @@ class SmoothedSigmaConfig(BaseModel):
         "hovers by the building and again when it comes back, so correlated over about a "
         "facade's length in space), which the position absorbs and the residuals cannot show",
     )
+    lasting_scales_s: tuple[Annotated[float, Field(ge=2.0)], ...] = Field(
+        (30.0, 120.0, 480.0),
+        description="time scales [s] of the satellites' lasting pseudorange errors added to the "
+        "smoothed covariance (estimator.lasting_range_error: each satellite's mean residual over "
+        "the share its epochs' position and clock leave, propagated through the smoother); "
+        "the one of largest trace per epoch; [] = off",
+    )
 
 
 class MapErrorConfig(BaseModel):

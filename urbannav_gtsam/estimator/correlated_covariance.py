@@ -43,6 +43,13 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
+from urbannav_gtsam.estimator.lasting_range_error import (
+    RangeRows,
+    epoch_leverages,
+    lasting_errors_m,
+    lasting_position_cov,
+)
+
 log = logging.getLogger("urbannav_gtsam.estimator")
 
 LAGS_EPOCHS = (1, 2, 3, 5, 8, 12, 20, 30, 45, 60, 90, 120, 180)
@@ -114,6 +121,7 @@ class CorrelatedCovariance:
 
     position_cov: dict[int, np.ndarray]
     models: dict[str, KindErrorModel]
+    lasting_rms_m: dict[float, float] = field(default_factory=dict)  # time scale [s] -> rms [m]
 
 
 def fit_gauss_markov(
@@ -231,6 +239,8 @@ def correlated_covariance(
     min_rows: int = 30,
     stated: dict[str, tuple[float, float, str]] | None = None,
     epoch_pos_m: np.ndarray | None = None,
+    lasting_scales_s: tuple[float, ...] = (),
+    lasting_kind: str = "pseudorange",
 ) -> CorrelatedCovariance:
     """Position covariances of ``position_keys`` at ``values`` under the error model fitted to
     ``graph``'s residuals (see the module docstring).
@@ -243,8 +253,10 @@ def correlated_covariance(
     a kind keeps the graph's sigma (scale 1). ``along`` "time" (scale in s) or "space" (scale
     in m of the distance between the positions ``epoch_pos_m`` (one ECEF row per epoch) where
     the measurements were taken: a map's error stays while the sensor hovers, changes as it
-    passes buildings and is the same again when it comes back). Raises RuntimeError if the
-    linearised system is singular.
+    passes buildings and is the same again when it comes back). ``lasting_scales_s``: time
+    scales [s] at which the satellites' lasting range errors (``lasting_range_error``, rows of
+    ``lasting_kind``) are added to the covariance, the largest per epoch (empty: none). Raises
+    RuntimeError if the linearised system is singular.
     """
     stated = stated or {}
     if len(streams) != graph.size():
@@ -257,9 +269,11 @@ def correlated_covariance(
     probe = rng.standard_normal((m, 64))
     hat = np.mean(probe * (ls.J @ solve(probe)), axis=1)
 
-    row_kind = _row_kinds(graph, streams, ls.factor_of_row, set(stated), min_rows)
+    factor_sigma = _row_sigmas(graph, streams)
+    row_kind = _row_kinds(streams, factor_sigma, ls.factor_of_row, set(stated), min_rows)
     t_row = np.array([s.t_s if s is not None else np.nan for s in streams])[ls.factor_of_row]
     stream_rows = _stream_rows(streams, ls, row_kind, t_row)
+    rr = _range_rows(graph, streams, factor_sigma, ls, lasting_kind) if lasting_scales_s else None
     models, row_scale = _fit_models(
         row_kind, ls.b, hat, stream_rows, t_row, stated, min_rows, epoch_pos_m is not None
     )
@@ -285,12 +299,92 @@ def correlated_covariance(
             d = dx[ls.offset[key] : ls.offset[key] + 3]
             sums[key] += d @ d.T
         drawn += batch
-    return CorrelatedCovariance({key: s / samples for key, s in sums.items()}, models)
+    cov = {key: s / samples for key, s in sums.items()}
+    lasting: dict[float, float] = {}
+    if rr is not None:
+        extra, lasting = _lasting_cov(ls, solve, rr, position_keys, lasting_scales_s)
+        cov = {key: c + extra[key] for key, c in cov.items()}
+    return CorrelatedCovariance(cov, models, lasting)
+
+
+def _range_rows(
+    graph: gtsam.NonlinearFactorGraph,
+    streams: list[FactorStream | None],
+    sig: np.ndarray,
+    ls: _LinearSystem,
+    kind: str,
+) -> RangeRows | None:
+    """The rows of ``kind`` (one-row factors on a position and a clock key) with a stream, and
+    their whitened Jacobian blocks; ``sig`` each factor's sigma (``_row_sigmas``)."""
+    rows, pos_col, clk_col = [], [], []
+    for i in np.flatnonzero(ls.row_in_factor == 0):
+        f = int(ls.factor_of_row[i])
+        s = streams[f]
+        if s is None or s.kind != kind or s.stream is None or not np.isfinite(sig[f]):
+            continue
+        keys = graph.at(f).keys()
+        rows.append(int(i))
+        pos_col.append(ls.offset[keys[0]])
+        clk_col.append(ls.offset[keys[1]])
+    if not rows:
+        return None
+    rows_a, pos_a, clk_a = np.asarray(rows), np.asarray(pos_col), np.asarray(clk_col)
+    jr = ls.J[rows_a].tocoo()
+    pos_jac, clk_jac = np.zeros((rows_a.size, 3)), np.zeros(rows_a.size)
+    j = jr.col - pos_a[jr.row]
+    in_pos = (j >= 0) & (j < 3)
+    pos_jac[jr.row[in_pos], j[in_pos]] = jr.data[in_pos]
+    in_clk = jr.col == clk_a[jr.row]
+    clk_jac[jr.row[in_clk]] = jr.data[in_clk]
+    f_of = ls.factor_of_row[rows_a]
+    return RangeRows(
+        rows=rows_a,
+        satellite=np.array([streams[f].stream for f in f_of]),
+        epoch=np.array([streams[f].epoch for f in f_of]),
+        t_s=np.array([streams[f].t_s for f in f_of], float),
+        whiten=np.linalg.norm(pos_jac, axis=1),
+        sigma_m=sig[f_of],
+        pos_jac=pos_jac,
+        clock_jac=clk_jac,
+        clock_col=clk_a,
+    )
+
+
+def _whitened(ls: _LinearSystem, rr: RangeRows) -> np.ndarray:
+    """The range rows' residuals over their sigma, without the robust weight [-] (0 where the
+    kernel ignores the row)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = ls.b[rr.rows] / (rr.whiten * rr.sigma_m)
+    return np.where(rr.whiten * rr.sigma_m > 1e-3, z, 0.0)
+
+
+def _lasting_cov(
+    ls: _LinearSystem,
+    solve,
+    rr: RangeRows,
+    position_keys: list[int],
+    scales_s: tuple[float, ...],
+) -> tuple[dict[int, np.ndarray], dict[float, float]]:
+    """Per key the lasting range errors' position covariance [m^2], the largest trace of the
+    time scales; and per scale the rms lasting error [m] over the rows."""
+    lev = epoch_leverages(rr)
+    z = _whitened(ls, rr)
+    cols = {key: ls.offset[key] for key in position_keys}
+    best = {key: np.zeros((3, 3)) for key in position_keys}
+    rms = {}
+    for scale in scales_s:
+        err = lasting_errors_m(rr, z, lev, float(scale))
+        rms[float(scale)] = float(np.sqrt(np.mean(err**2)))
+        cov = lasting_position_cov(solve, ls.J.shape[0], rr, err, cols)
+        for key, c in cov.items():
+            if np.trace(c) > np.trace(best[key]):
+                best[key] = c
+    return best, rms
 
 
 def _row_kinds(
-    graph: gtsam.NonlinearFactorGraph,
     streams: list[FactorStream | None],
+    factor_sigma: np.ndarray,
     factor_of_row: np.ndarray,
     stated: set[str],
     min_rows: int,
@@ -300,7 +394,7 @@ def _row_kinds(
     de-weighting does, changed their errors otherwise)."""
     kinds = np.array([s.kind if s is not None else "" for s in streams], dtype=object)
     row_kind = kinds[factor_of_row].copy()
-    row_sigma = _row_sigmas(graph, streams)[factor_of_row]
+    row_sigma = factor_sigma[factor_of_row]
     for kind in sorted({k for k in kinds if k} - stated):
         bands = _sigma_bands(row_sigma, row_kind == kind, min_rows)
         if len(bands) > 1:

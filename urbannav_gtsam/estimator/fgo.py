@@ -448,11 +448,16 @@ class FactorGraphEstimator:
                     epoch_pos_m=np.array(
                         [np.asarray(self._values.atPoint3(F.X(ep.k))) for ep in self._epochs]
                     ),
+                    lasting_scales_s=tuple(sc.lasting_scales_s),
                 )
                 self.smoothed_error_models = res.models
                 log.info(
-                    "smoothed sigma error model: %s",
+                    "smoothed sigma error model: %s%s",
                     "; ".join(m.describe() for m in res.models.values()),
+                    "".join(
+                        f"; lasting range errors rms {v:.2f} m over {t:.0f} s"
+                        for t, v in res.lasting_rms_m.items()
+                    ),
                 )
                 return res.position_cov
             except (RuntimeError, ValueError) as exc:
