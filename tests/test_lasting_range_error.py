@@ -68,7 +68,8 @@ def test_lasting_errors_find_a_constant_bias_and_not_white_noise():
 
 def _smoothed_run(bias_seed: int, scales: tuple[float, ...]):
     """120 open-sky epochs with a constant error of 3 m per satellite (the factors' sigma is
-    11 m): per epoch the smoothed estimate's |error| / sigma per ENU axis."""
+    about 4 m): per epoch the smoothed estimate's |error| / sigma per ENU axis, and the rms
+    lasting error per time scale [m]."""
     scen = make_open_sky_scenario(n_epochs=120, seed=2, pr_sigma_m=0.5)
     rng = np.random.default_rng(bias_seed)
     ids = sorted({s for ep in scen.epochs for s in ep.sat_id})
@@ -95,7 +96,7 @@ def _smoothed_run(bias_seed: int, scales: tuple[float, ...]):
         lat, lon, _ = ecef_to_lla(truth)
         err = enu_rotation(float(lat), float(lon)) @ (e.pos_ecef_m - truth)
         z.append(np.abs(err) / e.sigma_enu_m)
-    return smoothed, np.array(z)
+    return smoothed, np.array(z), est.smoothed_lasting_rms_m
 
 
 @pytest.mark.parametrize("bias_seed", [3, 4])
@@ -104,8 +105,11 @@ def test_the_smoothed_sigma_covers_lasting_satellite_errors(bias_seed):
     smoothed error lies about 2 sigmas off on the worst axis at the median. With the lasting part
     every epoch is within 1.7 on every axis and each closer than before; the positions are the
     same."""
-    off, z_off = _smoothed_run(bias_seed, ())
-    on, z_on = _smoothed_run(bias_seed, (30.0, 120.0, 480.0))
+    off, z_off, rms_off = _smoothed_run(bias_seed, ())
+    on, z_on, rms_on = _smoothed_run(bias_seed, (30.0, 120.0, 480.0))
+    assert rms_off == {}
+    assert set(rms_on) == {30.0, 120.0, 480.0}  # metrics.json's stats show them
+    assert 0.5 < rms_on[480.0] < 6.0  # m: the errors are 3 m per satellite
     for a, b in zip(on, off, strict=True):
         assert a.pos_ecef_m == pytest.approx(b.pos_ecef_m, abs=1e-9)
     assert np.max(np.median(z_off, axis=0)) > 1.9

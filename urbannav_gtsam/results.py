@@ -96,10 +96,21 @@ def run_stats(result: ReplayResult) -> dict:
             }
         # per graph segment: the error model the smoothed sigma was drawn from (its kinds'
         # variance factor and Gauss-Markov parts, estimator.correlated_covariance)
-        models = [getattr(e, "smoothed_error_models", None) for e in result.estimators]
-        if any(models):
+        # and the rms lasting range error per time scale (estimator.lasting_range_error)
+        segments = [
+            (e.smoothed_error_models, getattr(e, "smoothed_lasting_rms_m", {}))
+            for e in result.estimators
+            if getattr(e, "smoothed_error_models", None)
+        ]
+        if segments:
             stats["smoothed_error_model"] = [
-                {kind: m.as_dict() for kind, m in ms.items()} for ms in models if ms
+                {kind: m.as_dict() for kind, m in ms.items()}
+                | (
+                    {"lasting_range_error_rms_m": {f"{t:g} s": round(v, 3) for t, v in rms.items()}}
+                    if rms
+                    else {}
+                )
+                for ms, rms in segments
             ]
     if result.visibility:
         vis = np.concatenate([lab.visibility for _, lab in result.visibility.values()])

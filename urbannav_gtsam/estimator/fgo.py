@@ -180,6 +180,7 @@ class FactorGraphEstimator:
         # not in it are model factors: priors, motion, clock, vertical)
         self._streams: dict[int, FactorStream] = {}
         self.smoothed_error_models: dict[str, KindErrorModel] = {}
+        self.smoothed_lasting_rms_m: dict[float, float] = {}  # time scale [s] -> rms [m]
         # The window re-solve (``window``): per epoch the graph index of its first factor; per
         # graph factor its slot in iSAM2 (-1: not in iSAM2, e.g. rejected); the pending solve.
         self._epoch_start: list[int] = []
@@ -451,6 +452,7 @@ class FactorGraphEstimator:
                     lasting_scales_s=tuple(sc.lasting_scales_s),
                 )
                 self.smoothed_error_models = res.models
+                self.smoothed_lasting_rms_m = res.lasting_rms_m
                 log.info(
                     "smoothed sigma error model: %s%s",
                     "; ".join(m.describe() for m in res.models.values()),
