@@ -5,7 +5,8 @@
 Per run: 2D / 3D RMSE [m] of trajectory.csv (smoothed), trajectory_online.csv (online) and the
 fixed-lag trajectory_lag{L}s.csv files, the
 share of epochs with an E, N or U error beyond 3 reported sigmas and the share within 1 sigma
-per axis (honest: <= 3 % and 50-85 %). The truth is the one recorded in the run's run.json.
+per axis (honest: <= 3 % and 50-85 %), and per axis the rms of error / sigma (honest: about 1;
+it pools over runs, see ``urbannav_gtsam.metrics.error_over_sigma_rms``). The truth is the one recorded in the run's run.json.
 Writes score.json into each run folder.
 """
 
@@ -20,6 +21,7 @@ from urbannav_gtsam.metrics import (
     accuracy_stats,
     beyond_sigma_share,
     epoch_errors_enu,
+    error_over_sigma_rms,
     sigmas_at_truth,
     within_sigma_share,
 )
@@ -43,6 +45,7 @@ def score(run: Path) -> dict:
             "rmse_3d_m": a["rmse_3d_m"],
             "beyond_3sigma": beyond_sigma_share(e, s),
             "within_1sigma_enu": [round(float(x), 3) for x in within_sigma_share(e, s)],
+            "error_over_sigma_rms_enu": [round(float(x), 3) for x in error_over_sigma_rms(e, s)],
         }
     return out
 
@@ -58,7 +61,8 @@ def main(argv: list[str]) -> None:
             b3s = "-" if b3 is None else f"{100 * b3:.1f} %"
             parts.append(
                 f"{k}: 2D {v['rmse_2d_m']:.2f} 3D {v['rmse_3d_m']:.2f} beyond 3 sigma {b3s} "
-                f"within 1 sigma E/N/U {v['within_1sigma_enu']}"
+                f"within 1 sigma E/N/U {v['within_1sigma_enu']} "
+                f"error/sigma rms E/N/U {v['error_over_sigma_rms_enu']}"
             )
         print(f"{run}: " + " | ".join(parts))
 

@@ -195,3 +195,16 @@ def test_single_replay_does_not_import_ray(tmp_path: Path, short_flight) -> None
         [sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300
     )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-2000:]
+
+
+def test_pooled_error_over_sigma_is_the_rms_of_the_jobs_values() -> None:
+    """Each job counts by its squared value (a level error that is one draw per run pools to
+    about 1 over honest runs); jobs or axes without sigmas are left out."""
+    from urbannav_gtsam.batch.report import pooled_error_over_sigma
+
+    rows = [
+        {"_error_over_sigma_rms_enu": [1.0, 0.0, None]},
+        {"_error_over_sigma_rms_enu": [7.0, 2.0, None]},
+        {"_error_over_sigma_rms_enu": None},
+    ]
+    assert pooled_error_over_sigma(rows) == pytest.approx([5.0, 2.0**0.5, None])

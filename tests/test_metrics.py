@@ -40,6 +40,7 @@ CONTRACT_KEYS = [
     "max_3d_m",
     "beyond_3sigma",
     "within_1sigma_enu",
+    "error_over_sigma_rms_enu",
     "runtime_s",
     "realtime_factor",
     "regions",
@@ -95,6 +96,9 @@ def test_offset_estimate(truth: Truth) -> None:
     assert m["rmse_3d_m"] == pytest.approx(13.0, abs=1e-6)
     err = epoch_errors_enu(_estimates(truth, (3.0, -4.0, 1.0)), truth)
     np.testing.assert_allclose(err, np.tile([3.0, -4.0, 1.0], (40, 1)), atol=1e-6)
+    # sigmas 1 / 2 / 3 m: error / sigma is 3 / 2 / 4 on every epoch
+    m = _metrics(_estimates(truth, (3.0, 4.0, 12.0)), truth)
+    assert m["error_over_sigma_rms_enu"] == pytest.approx([3.0, 2.0, 4.0], abs=1e-6)
 
 
 def test_interpolation_of_offset_time_tags(truth: Truth) -> None:

@@ -12,16 +12,17 @@ the truth point; 2D error = horizontal (E, N) norm, 3D = full norm. All distance
 ``metrics.json`` contract (``None`` -> JSON ``null`` where a value cannot be computed)::
 
     dataset, config, epochs, availability, rmse_2d_m, rmse_3d_m, mean_2d_m, median_2d_m,
-    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, within_1sigma_enu, runtime_s, realtime_factor,
-    regions
+    p95_2d_m, max_2d_m, max_3d_m, beyond_3sigma, within_1sigma_enu, error_over_sigma_rms_enu,
+    runtime_s, realtime_factor, regions
 
 ``epochs`` = number of truth epochs evaluated, ``availability`` = fraction of them with an
 estimate, ``beyond_3sigma`` = share of the scored epochs whose E, N or U error exceeds 3 reported
 sigmas (:func:`beyond_sigma_share`; ``None`` without sigmas), ``within_1sigma_enu`` = per axis
 the share within 1 sigma (:func:`within_sigma_share`: about 0.68 for honest sigmas, near 1 for
-inflated ones; NaN -> null without sigmas), ``realtime_factor`` = data span /
+inflated ones; NaN -> null without sigmas), ``error_over_sigma_rms_enu`` = per axis the rms of
+error / sigma (:func:`error_over_sigma_rms`: about 1 for honest sigmas), ``realtime_factor`` = data span /
 runtime, ``regions`` = {label: {epochs, availability, rmse_2d_m, ..., beyond_3sigma,
-within_1sigma_enu}}
+within_1sigma_enu, error_over_sigma_rms_enu}}
 when the truth has region labels, else {}.
 
 :func:`integrity_metrics` adds (``results.write_outputs`` puts them beside the keys above and in
@@ -217,6 +218,26 @@ def within_sigma_share(err_enu: np.ndarray, sigma_enu: np.ndarray, k: float = 1.
     return out
 
 
+def error_over_sigma_rms(err_enu: np.ndarray, sigma_enu: np.ndarray) -> np.ndarray:
+    """Per axis (E, N, U), the rms of error / reported sigma (epochs with an error and a finite,
+    positive sigma; NaN when none). Honest sigmas give about 1, inflated ones less, overconfident
+    ones more.
+
+    Unlike the share within 1 sigma it pools over runs: when a run's error is mostly one level
+    error (a lasting GNSS bias), that run is a single draw of it, and its share within 1 sigma is
+    near 0 or 1 whatever the sigma; over many runs the rms of the runs' values (square root of
+    the mean of their squares) still comes to about 1 for honest sigmas.
+    """
+    err = np.asarray(err_enu, float).reshape(-1, 3)
+    sig = np.asarray(sigma_enu, float).reshape(-1, 3)
+    out = np.full(3, np.nan)
+    for a in range(3):
+        ok = np.isfinite(err[:, a]) & np.isfinite(sig[:, a]) & (sig[:, a] > 0)
+        if ok.any():
+            out[a] = float(np.sqrt(np.mean((err[ok, a] / sig[ok, a]) ** 2)))
+    return out
+
+
 def compute_metrics(
     estimates: list[Estimate],
     truth: Truth,
@@ -241,6 +262,7 @@ def compute_metrics(
                 **accuracy_stats(err[here]),
                 "beyond_3sigma": beyond_sigma_share(err[here], sig[here]),
                 "within_1sigma_enu": within_sigma_share(err[here], sig[here]).tolist(),
+                "error_over_sigma_rms_enu": error_over_sigma_rms(err[here], sig[here]).tolist(),
             }
     rtf = (float(data_span_s) / float(runtime_s)) if runtime_s and runtime_s > 0 else None
     metrics: dict[str, Any] = {
@@ -251,6 +273,7 @@ def compute_metrics(
         **{key: stats[key] for key in ACCURACY_KEYS},
         "beyond_3sigma": beyond_sigma_share(err, sig),
         "within_1sigma_enu": within_sigma_share(err, sig).tolist(),
+        "error_over_sigma_rms_enu": error_over_sigma_rms(err, sig).tolist(),
         "runtime_s": float(runtime_s),
         "realtime_factor": rtf,
         "regions": regions,

@@ -178,6 +178,7 @@ ONLINE_KEYS = (
     "max_2d_m",
     "beyond_3sigma",
     "within_1sigma_enu",
+    "error_over_sigma_rms_enu",
     "misleading_epochs",
     "misleading_share",
     "protected_epochs",

@@ -8,7 +8,9 @@ region. ``status``: ok | failed | timeout | interrupted | not run; empty cells w
 unknown.
 
 ``summary.md``: per config (all its ok jobs) and per config, dataset and region, the median,
-worst and spread (worst minus best) of the 3D and 2D RMSE over the seeds; the failed jobs; and,
+worst and spread (worst minus best) of the 3D and 2D RMSE over the seeds, and per config the
+smoothed sigma's calibration over its jobs (the median share beyond 3 sigma, and per axis the rms
+of the jobs' ``error_over_sigma_rms_enu``, about 1 for honest sigmas); the failed jobs; and,
 per config, the ``urbannav evaluate`` report of its worst and its median job (by 3D RMSE).
 """
 
@@ -65,6 +67,7 @@ def job_row(job: Job, out: Path, record: dict | None) -> dict:
         "runtime_s": rec.get("runtime_s"),
         "job_id": job.id,
         "_regions": {},
+        "_error_over_sigma_rms_enu": None,
     }
     m = _metrics(job.dir(out)) if status == "ok" else None
     if m is not None:
@@ -79,6 +82,7 @@ def job_row(job: Job, out: Path, record: dict | None) -> dict:
             row[k] = m.get(k)
         row["online_rmse_2d_m"] = (m.get("online") or {}).get("rmse_2d_m", m.get("rmse_2d_m"))
         row["_regions"] = m.get("regions") or {}
+        row["_error_over_sigma_rms_enu"] = m.get("error_over_sigma_rms_enu")
     return row
 
 
@@ -115,6 +119,22 @@ def _f(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
+def pooled_error_over_sigma(rows: list[dict]) -> list[float | None]:
+    """Per axis (E, N, U) the rms over the rows of their ``error_over_sigma_rms_enu`` (the
+    square root of the mean of their squares, so each job counts by its share of the error
+    variance, not its epochs); None on an axis no row has."""
+    out: list[float | None] = []
+    for a in range(3):
+        v = [
+            float(r["_error_over_sigma_rms_enu"][a])
+            for r in rows
+            if r.get("_error_over_sigma_rms_enu") is not None
+            and r["_error_over_sigma_rms_enu"][a] is not None
+        ]
+        out.append(float(np.sqrt(np.mean(np.square(v)))) if v else None)
+    return out
+
+
 def summary_tables(rows: list[dict]) -> tuple[str, str]:
     """(per config table, per config x dataset x region table) in Markdown."""
     ok = [r for r in rows if r["status"] == "ok"]
@@ -122,9 +142,9 @@ def summary_tables(rows: list[dict]) -> tuple[str, str]:
     t1 = [
         (
             "| config | jobs ok / all | median 3D RMSE m | worst 3D RMSE m | spread 3D m | median 2D RMSE m | "
-            "worst 2D RMSE m | median beyond 3 sigma |"
+            "worst 2D RMSE m | median beyond 3 sigma | error / sigma rms E / N / U |"
         ),
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for c in configs:
         rc = [r for r in ok if r["config"] == c]
@@ -133,7 +153,8 @@ def summary_tables(rows: list[dict]) -> tuple[str, str]:
         _, mb, _, _ = _stats([r.get("beyond_3sigma") for r in rc])
         t1.append(
             f"| {c} | {len(rc)} / {sum(r['config'] == c for r in rows)} | {_f(med3)} | {_f(w3)} | {_f(s3)} | "
-            f"{_f(med2)} | {_f(w2)} | {'-' if mb is None else f'{100 * mb:.1f} %'} |"
+            f"{_f(med2)} | {_f(w2)} | {'-' if mb is None else f'{100 * mb:.1f} %'} | "
+            f"{' / '.join(_f(x) for x in pooled_error_over_sigma(rc))} |"
         )
     t2 = [
         (
@@ -222,7 +243,8 @@ def write_report(
         (
             "Per-job numbers in [batch.csv](batch.csv); each job's outputs in jobs/<id>/. Errors in metres at the "
             "truth epochs (2D = horizontal); spread = worst minus best over the jobs; beyond 3 sigma = share of "
-            "epochs with an E, N or U error over 3 reported sigmas."
+            "epochs with an E, N or U error over 3 reported sigmas; error / sigma rms = per axis over the "
+            "jobs' epochs, pooled as the rms of the jobs' values (about 1 for honest sigmas)."
         ),
         "",
         "## Per config",
