@@ -9,6 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -208,3 +209,16 @@ def test_pooled_error_over_sigma_is_the_rms_of_the_jobs_values() -> None:
         {"_error_over_sigma_rms_enu": None},
     ]
     assert pooled_error_over_sigma(rows) == pytest.approx([5.0, 2.0**0.5, None])
+
+
+def test_honest_range_is_the_spread_of_the_rms_of_n_unit_normal_draws() -> None:
+    """10 jobs: an honest sigma's pooled rms lies in 0.57-1.43 (95 %), 30 jobs in 0.75-1.25, so
+    a pooled 0.74 over 10 jobs does not show a too-wide sigma; a Monte Carlo check agrees."""
+    from urbannav_gtsam.batch.report import _range_text, honest_rms_range
+
+    assert honest_rms_range(10) == pytest.approx((0.570, 1.431), abs=1e-3)
+    assert honest_rms_range(30) == pytest.approx((0.748, 1.251), abs=1e-3)
+    assert honest_rms_range(0) is None and _range_text(None) == "-"
+    rms = np.sqrt(np.mean(np.random.default_rng(0).normal(size=(20000, 10)) ** 2, axis=1))
+    lo, hi = honest_rms_range(10)
+    assert np.mean((rms >= lo) & (rms <= hi)) == pytest.approx(0.95, abs=0.01)

@@ -10,7 +10,8 @@ unknown.
 ``summary.md``: per config (all its ok jobs) and per config, dataset and region, the median,
 worst and spread (worst minus best) of the 3D and 2D RMSE over the seeds, and per config the
 smoothed sigma's calibration over its jobs (the median share beyond 3 sigma, and per axis the rms
-of the jobs' ``error_over_sigma_rms_enu``, about 1 for honest sigmas); the failed jobs; and,
+of the jobs' ``error_over_sigma_rms_enu``, about 1 for honest sigmas, beside the range an honest
+sigma's rms shows over that many jobs, ``honest_rms_range``); the failed jobs; and,
 per config, the ``urbannav evaluate`` report of its worst and its median job (by 3D RMSE).
 """
 
@@ -135,6 +136,24 @@ def pooled_error_over_sigma(rows: list[dict]) -> list[float | None]:
     return out
 
 
+def honest_rms_range(n_jobs: int, coverage: float = 0.95) -> tuple[float, float] | None:
+    """The range [-] that the rms of ``n_jobs`` independent unit-normal draws falls in with
+    probability ``coverage`` (the chi-square quantiles over ``n_jobs`` degrees of freedom, square
+    root of their mean): what a pooled error / sigma rms of honest sigmas shows when each job's
+    error on an axis is one draw, as a level error is. An axis whose error varies within the jobs
+    pools more draws, so its honest rms lies closer to 1 than this. None without jobs."""
+    if n_jobs < 1:
+        return None
+    from scipy.stats import chi2
+
+    lo, hi = chi2.ppf([(1 - coverage) / 2, (1 + coverage) / 2], n_jobs)
+    return float(np.sqrt(lo / n_jobs)), float(np.sqrt(hi / n_jobs))
+
+
+def _range_text(r: tuple[float, float] | None) -> str:
+    return "-" if r is None else f"{r[0]:.2f}-{r[1]:.2f}"
+
+
 def summary_tables(rows: list[dict]) -> tuple[str, str]:
     """(per config table, per config x dataset x region table) in Markdown."""
     ok = [r for r in rows if r["status"] == "ok"]
@@ -142,9 +161,10 @@ def summary_tables(rows: list[dict]) -> tuple[str, str]:
     t1 = [
         (
             "| config | jobs ok / all | median 3D RMSE m | worst 3D RMSE m | spread 3D m | median 2D RMSE m | "
-            "worst 2D RMSE m | median beyond 3 sigma | error / sigma rms E / N / U |"
+            "worst 2D RMSE m | median beyond 3 sigma | error / sigma rms E / N / U | "
+            "honest range, one draw per job (95 %) |"
         ),
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in configs:
         rc = [r for r in ok if r["config"] == c]
@@ -154,7 +174,8 @@ def summary_tables(rows: list[dict]) -> tuple[str, str]:
         t1.append(
             f"| {c} | {len(rc)} / {sum(r['config'] == c for r in rows)} | {_f(med3)} | {_f(w3)} | {_f(s3)} | "
             f"{_f(med2)} | {_f(w2)} | {'-' if mb is None else f'{100 * mb:.1f} %'} | "
-            f"{' / '.join(_f(x) for x in pooled_error_over_sigma(rc))} |"
+            f"{' / '.join(_f(x) for x in pooled_error_over_sigma(rc))} | "
+            f"{_range_text(honest_rms_range(sum(r.get('_error_over_sigma_rms_enu') is not None for r in rc)))} |"
         )
     t2 = [
         (
