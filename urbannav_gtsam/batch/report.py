@@ -265,7 +265,9 @@ def write_report(
             "Per-job numbers in [batch.csv](batch.csv); each job's outputs in jobs/<id>/. Errors in metres at the "
             "truth epochs (2D = horizontal); spread = worst minus best over the jobs; beyond 3 sigma = share of "
             "epochs with an E, N or U error over 3 reported sigmas; error / sigma rms = per axis over the "
-            "jobs' epochs, pooled as the rms of the jobs' values (about 1 for honest sigmas)."
+            "jobs' epochs, pooled as the rms of the jobs' values (about 1 for honest sigmas); honest range = "
+            "where that rms falls for honest sigmas (95 %) when each job's error on an axis is one draw, as a "
+            "level error is (an axis whose error varies within the jobs comes closer to 1)."
         ),
         "",
         "## Per config",
