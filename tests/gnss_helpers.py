@@ -37,3 +37,24 @@ def run_estimator(
         prs = fe.measurements(ep, last.pos_ecef_m + last.vel_ecef_mps * (ep.time - last.time))
         est.add_epoch(prs)
     return est
+
+
+def open_sky_with_satellite_biases(bias_seed: int, bias_sigma_m: float = 3.0):
+    """120 open-sky epochs (``make_open_sky_scenario``, seed 2, 0.5 m noise) with a constant
+    pseudorange error per satellite, drawn with ``bias_sigma_m`` [m] from ``bias_seed``: the
+    scenario (its truth) and the biased epochs."""
+    import dataclasses
+
+    from urbannav_gtsam.datasets.synthetic import make_open_sky_scenario
+
+    scen = make_open_sky_scenario(n_epochs=120, seed=2, pr_sigma_m=0.5)
+    rng = np.random.default_rng(bias_seed)
+    ids = sorted({s for ep in scen.epochs for s in ep.sat_id})
+    bias = dict(zip(ids, rng.normal(size=len(ids)) * bias_sigma_m))
+    epochs = [
+        dataclasses.replace(
+            ep, pseudorange_m=ep.pseudorange_m + np.array([bias[s] for s in ep.sat_id])
+        )
+        for ep in scen.epochs
+    ]
+    return scen, epochs

@@ -3,13 +3,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
-from gnss_helpers import run_estimator
+from gnss_helpers import open_sky_with_satellite_biases, run_estimator
 
-from urbannav_gtsam.datasets.synthetic import make_open_sky_scenario
 from urbannav_gtsam.estimator import FgoConfig
 from urbannav_gtsam.estimator.config import OnlineSigmaConfig
 from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
@@ -145,16 +142,7 @@ def _run(epochs, **online):
 def _biased_run(bias_seed: int, **online):
     """120 open-sky epochs with a constant error of 3 m per satellite (the factors' sigma is
     11 m); per epoch from the 60th the online estimate's |error| / sigma per ENU axis."""
-    scen = make_open_sky_scenario(n_epochs=120, seed=2, pr_sigma_m=0.5)
-    rng = np.random.default_rng(bias_seed)
-    ids = sorted({s for ep in scen.epochs for s in ep.sat_id})
-    bias = dict(zip(ids, rng.normal(size=len(ids)) * 3.0))
-    epochs = [
-        dataclasses.replace(
-            ep, pseudorange_m=ep.pseudorange_m + np.array([bias[s] for s in ep.sat_id])
-        )
-        for ep in scen.epochs
-    ]
+    scen, epochs = open_sky_with_satellite_biases(bias_seed)
     online = _run(epochs, **online).online_trajectory()
     z = []
     for k in range(60, 120):
