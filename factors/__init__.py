@@ -5,10 +5,11 @@ nothing here knows of datasets, configs or the CLI.
 """
 
 from .gnss import doppler, pseudorange
-from .keys import B, D, H, M, V, X, describe, is_point3
+from .keys import B, D, H, M, V, X, Y, describe, is_point3
 from .linear import marginal_prior
 from .map_error import map_correction_prior, map_correction_step, map_position
 from .motion import clock, constant_velocity, wnoa_covariance
+from .odometry import heading_lever, heading_walk, step_with_heading
 from .priors import between_point3, position, prior_point3, prior_scalar
 from .robust import m_estimator, robust, robust_weight
 from .vertical import (
@@ -26,6 +27,7 @@ __all__ = [
     "M",
     "V",
     "X",
+    "Y",
     "barometer_bias_walk",
     "barometer_height",
     "between_point3",
@@ -33,6 +35,8 @@ __all__ = [
     "constant_velocity",
     "describe",
     "doppler",
+    "heading_lever",
+    "heading_walk",
     "is_point3",
     "m_estimator",
     "map_correction_prior",
@@ -45,6 +49,7 @@ __all__ = [
     "pseudorange",
     "robust",
     "robust_weight",
+    "step_with_heading",
     "up_noise",
     "vertical_velocity",
     "vertical_velocity_change",

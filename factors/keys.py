@@ -4,7 +4,9 @@ Per epoch k: ``X(k)`` ECEF position [m] (Point3), ``V(k)`` ECEF velocity [m/s] (
 ``B(system, k)`` receiver clock bias of one GNSS system [s] (double), ``D(k)`` receiver clock
 drift [m/s] (double; shared by all systems: one oscillator), ``H(k)`` barometer bias [m] (double;
 pressure altitude minus ellipsoidal height), ``M(k)`` the building map's error at a map-matched
-epoch [m] (Point3, ECEF: true position minus the position the map gives).
+epoch [m] (Point3, ECEF: true position minus the position the map gives), ``Y(k)`` the heading
+correction of the odometry step starting at epoch k [rad] (double; CCW about Up: the step's true
+ENU direction is the one the heading gave turned by it).
 """
 
 from __future__ import annotations
@@ -51,6 +53,12 @@ def M(k: int) -> int:
     return gtsam.symbol("m", k)
 
 
+def Y(k: int) -> int:
+    """Key of the heading correction [rad, CCW about Up] of the odometry step from epoch k: what
+    the heading the step was turned to ENU with lacks (``factors.odometry``)."""
+    return gtsam.symbol("y", k)
+
+
 def is_point3(key: int) -> bool:
     """True for the Point3 keys (position, velocity, map correction), False for the doubles."""
     return chr(gtsam.Symbol(key).chr()) in _POINT3_CHARS
@@ -69,5 +77,6 @@ def describe(key: int) -> str:
         "d": "clock drift",
         "h": "barometer bias",
         "m": "map correction",
+        "y": "heading correction",
     }
     return f"{names.get(ch, ch)} {idx}"

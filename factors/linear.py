@@ -28,20 +28,34 @@ def zero_mean_linear(
     Up to three keys it is a whitened ``JacobianFactor``; with more (GTSAM's Python API has
     no n-ary Jacobian constructor) the same information is summed into a ``HessianFactor``.
     """
+    return linear_measurement(keys, blocks, np.zeros(cov.shape[0]), cov, dims, linearization)
+
+
+def linear_measurement(
+    keys: list[int],
+    blocks: list[np.ndarray],
+    z: np.ndarray,
+    cov: np.ndarray,
+    dims: list[int],
+    linearization: gtsam.Values | None,
+) -> gtsam.LinearContainerFactor:
+    """The linear measurement sum_i A_i x_i = z + N(0, cov) on vector-space keys, exact at any
+    linearisation point (``zero_mean_linear`` with a mean ``z``): the container's error
+    W A (x - x0) - r with r = W z - W A x0 is W (A x - z)."""
     w = np.linalg.inv(np.linalg.cholesky(cov))  # w @ cov @ w.T = I
     wa = [w @ a for a in blocks]
+    rhs = w @ np.asarray(z, float)
     if linearization is None:
         lin = gtsam.Values()
         for k, d in zip(keys, dims):
             lin.insert(k, 0.0 if d == 1 else np.zeros(d))
-        rhs = np.zeros(cov.shape[0])
     else:
         lin = linearization
         x0 = [
             np.atleast_1d(lin.atDouble(k) if d == 1 else lin.atPoint3(k))
             for k, d in zip(keys, dims)
         ]
-        rhs = -sum(a @ x for a, x in zip(wa, x0))
+        rhs = rhs - sum(a @ x for a, x in zip(wa, x0))
     return _container(keys, wa, rhs, lin)
 
 

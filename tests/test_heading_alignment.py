@@ -324,6 +324,10 @@ def test_tst_replay_without_a_compass(shared_data: Path, tmp_path: Path) -> None
     assert metrics["truth_in_loop"] is False
     assert metrics["inputs"]["heading"]["kind"] == "estimated_online"
     assert metrics["availability"] == pytest.approx(1.0) and metrics["rmse_2d_m"] < 2.5
+    # the online track with the heading a state of the graph (lidar.heading_state): measured
+    # 2.78 m, 3.54 m with each step's heading taken as given (issue 14's bar: 3.0 m)
+    assert metrics["online"]["rmse_2d_m"] < 3.0
+    assert result.stats["heading_state_online"]["epochs"] > 400
     with pytest.raises(DatasetError, match="urbannav simulate --platform car --path"):
         Replay(ds, load_config("full"))
 

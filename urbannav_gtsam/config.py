@@ -147,6 +147,16 @@ class RunConfig(BaseModel):
             data["platform"] = old
         return data
 
+    @model_validator(mode="after")
+    def _heading_state_needs_plain_odometry(self):
+        """The heading state's step is a linear factor, which takes no robust kernel."""
+        if self.lidar.heading_state and self.fgo.odometry_kernel.kind != "none":
+            raise ValueError(
+                "lidar.heading_state needs fgo.odometry_kernel kind none (its odometry step is a "
+                f"linear factor, which takes no robust kernel), not {self.fgo.odometry_kernel.kind!r}"
+            )
+        return self
+
 
 def _preset_dirs() -> list[Path]:
     dirs = []

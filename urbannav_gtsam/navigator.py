@@ -411,7 +411,7 @@ class Navigator:
             coast = 0.0 if odo is not None else coast + step
             if coast > self.cfg.lidar.max_coast_s:  # no odometry either: let the gap rule decide
                 break
-            rec = LidarRecord(odometry=odo)
+            rec = LidarRecord(odometry=odo, odometry_heading=lc.step_heading(odo))
             rec.position, rec.view = lc.map_match(graph, t, odo)
             rec.loops = lc.loop_closure(graph, t, odo)
             estimate = est.add(PseudorangeSet.empty(t), rec, baro=self._baro_at(t))

@@ -552,6 +552,11 @@ def _keep_online_outputs(again: ReplayResult, first: ReplayResult) -> None:
     again.lagged, again.refused_online = first.lagged, first.refused_online
     again.epoch_times_s = first.epoch_times_s
     again.epoch_waits_s = first.epoch_waits_s
+    from .results import heading_state_stats  # results reads ReplayResult from here
+
+    held = heading_state_stats(first.estimators)
+    if held and "heading_state_online" not in again.stats:  # the first pass held the heading
+        again.stats["heading_state_online"] = held
 
 
 def _outlier_epochs(result: ReplayResult, weight: float = 0.5, share: float = 0.5) -> int:

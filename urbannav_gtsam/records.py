@@ -251,3 +251,18 @@ class Barometer:
     time: GpsTime
     pressure_altitude_m: float
     sigma_m: float = float("nan")
+
+
+@dataclass(frozen=True)
+class StepHeading:
+    """How an odometry step depends on the heading it was turned with, for a heading held as a
+    state of the graph (``lidar.heading_state``): ``chain`` names the heading estimate it shares
+    with other steps (an odometry segment; a new chain starts a new state), ``lever_ecef_m`` the
+    step's derivative by a heading correction (the step turned 90 degrees CCW about Up) [m/rad,
+    ECEF], ``prior_sigma_rad`` the heading's 1-sigma where the chain starts [rad], and
+    ``walk_rad_per_sqrt_s`` its random walk (the odometry's yaw drift) [rad/sqrt(s)]."""
+
+    chain: int
+    lever_ecef_m: np.ndarray
+    prior_sigma_rad: float
+    walk_rad_per_sqrt_s: float

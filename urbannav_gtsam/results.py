@@ -65,6 +65,26 @@ def predicted_visibility(result: ReplayResult) -> dict[tuple[int, float, str], s
     return out
 
 
+def heading_state_stats(estimators) -> dict | None:
+    """The graph's heading corrections (``lidar.heading_state``) over the estimators' epochs
+    [deg]: first, last, min and max, or None where none was held."""
+    held = [
+        y
+        for e in estimators
+        if hasattr(e, "heading_corrections_deg")
+        for y in [e.heading_corrections_deg()]
+        if y.size
+    ]
+    if not held:
+        return None
+    y = np.concatenate(held)
+    return {
+        "epochs": int(y.size),
+        "correction_deg_first_last": [round(float(held[0][0]), 3), round(float(held[-1][-1]), 3)],
+        "correction_deg_min_max": [round(float(y.min()), 3), round(float(y.max()), 3)],
+    }
+
+
 def run_stats(result: ReplayResult) -> dict:
     """Estimator statistics for metrics.json: iSAM2 timing, re-solves, iSAM2-vs-batch agreement."""
     upd = [t for e in result.estimators for t in e.update_times_s]
@@ -86,6 +106,9 @@ def run_stats(result: ReplayResult) -> dict:
             }
             stats["window_resolve"]["runtime_ms_p50"] = float(np.percentile(w_t, 50) * 1e3)
             stats["window_resolve"]["runtime_ms_p99"] = float(np.percentile(w_t, 99) * 1e3)
+        held = heading_state_stats(result.estimators)
+        if held:  # lidar.heading_state: the graph's correction to the heading it was given
+            stats["heading_state"] = held
         cut = [e for e in result.estimators if getattr(e, "isam2_cuts", 0)]
         if cut:  # the bounded iSAM2 (fgo.isam2.keep_epochs)
             stats["bounded_isam2"] = {

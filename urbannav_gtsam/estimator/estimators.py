@@ -173,6 +173,7 @@ class GraphEstimator:
         return self.graph.add_epoch(
             prs,
             odometry=lidar.odometry,
+            odometry_heading=lidar.odometry_heading,
             position=lidar.position,
             loops=lidar.loops,
             baro=baro,

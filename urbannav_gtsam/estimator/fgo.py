@@ -44,6 +44,7 @@ from ..records import (
     GpsTime,
     PseudorangeSet,
     SatelliteLabels,
+    StepHeading,
 )
 from ..vertical import BarometerConfig, CarVerticalConfig
 from .config import FgoConfig
@@ -114,6 +115,9 @@ class FactorGraphEstimator:
         )
         self.barometer = barometer
         self.barometer_epochs = 0  # epochs with a barometer factor
+        # lidar.heading_state: (chain, walk [rad/sqrt(s)]) of the heading correction chain going on
+        self._heading_chain: tuple[int, float] | None = None
+        self.heading_chains = 0  # chains started after the first (new odometry segments)
         self._executor = executor or make_executor(
             self.cfg.batch.executor, self.cfg.batch.ray_address
         )
@@ -225,6 +229,7 @@ class FactorGraphEstimator:
         init_clock_m: dict[str, float] | None = None,
         init_pos_cov: np.ndarray | None = None,
         odometry: tuple[np.ndarray, np.ndarray] | None = None,
+        odometry_heading: StepHeading | None = None,
         position: tuple[np.ndarray, np.ndarray] | None = None,
         loops: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
         baro: tuple[float, float] | None = None,
@@ -237,6 +242,10 @@ class FactorGraphEstimator:
         previous state by constant velocity.
         ``odometry``: (translation [m], 3x3 covariance [m^2]) in ECEF from the previous epoch to
         this one (LiDAR odometry rotated to ECEF): a ``BetweenFactorPoint3``, and the prediction.
+        ``odometry_heading``: the step's dependence on its heading (``records.StepHeading``,
+        ``lidar.heading_state``): the step then takes the heading correction Y of its first
+        epoch (``factors.odometry``), a random walk from the chain's first step on
+        (``_heading_chain_step``).
         ``position``: (ECEF position [m], 3x3 covariance [m^2]) measured at this epoch (LiDAR map
         matching, eq. 16), with ``map_match_kernel``, which the final GNC solve may reject like
         a pseudorange; with ``map_error`` on, measured against the map correction M(k), which
@@ -280,7 +289,7 @@ class FactorGraphEstimator:
                 new_v,
             )
         else:
-            self._predict(prs, ep, new_f, new_v, init_clock_m or {}, odometry)
+            self._predict(prs, ep, new_f, new_v, init_clock_m or {}, odometry, odometry_heading)
             ep.pred_cov = self._predicted_cov(ep, odometry)
         self._add_vertical(ep, new_f, new_v, baro)
         self._add_gnss_factors(prs, ep, new_f, new_v)
@@ -601,7 +610,7 @@ class FactorGraphEstimator:
                     value = self._values.atPoint3(key) + dx
                 elif ch in "vm":  # velocity, map correction
                     value = self._values.atPoint3(key)
-                elif ch in "dh":  # clock drift, barometer bias
+                elif ch in "dhy":  # clock drift, barometer bias, heading correction
                     value = self._values.atDouble(key)
                 else:
                     system = next(s for s in SYSTEMS if F.B(s, ep.k) == key)
@@ -746,7 +755,7 @@ class FactorGraphEstimator:
             self._bias_systems.append(s)
         self._values.insert(new_v)
 
-    def _predict(self, prs, ep, new_f, new_v, clock_m, odometry=None) -> None:
+    def _predict(self, prs, ep, new_f, new_v, clock_m, odometry=None, heading=None) -> None:
         """Initial values of epoch k by constant velocity, and the process-model factors.
 
         The new values go into ``new_v`` (for iSAM2) and into the running values at once.
@@ -764,7 +773,17 @@ class FactorGraphEstimator:
             self._streams[self.graph.size() + new_f.size()] = FactorStream(
                 "odometry", "odometry", ep.t_s, ep.k
             )
-            new_f.add(F.between_point3(F.X(k0), F.X(k), odometry[0], odometry[1], ok.kind, ok.k))
+            yk = self._heading_chain_step(prev, ep, heading, new_f, new_v)
+            if yk is not None:
+                new_f.add(F.step_with_heading(F.X(k0), F.X(k), yk, *odometry, heading.lever_ecef_m))
+            else:
+                cov = np.asarray(odometry[1], float)
+                if heading is not None:  # a new chain starts after this step: heading as variance
+                    lever = np.asarray(heading.lever_ecef_m, float)
+                    cov = cov + heading.prior_sigma_rad**2 * np.outer(lever, lever)
+                new_f.add(F.between_point3(F.X(k0), F.X(k), odometry[0], cov, ok.kind, ok.k))
+        else:
+            self._heading_chain_step(prev, ep, None, new_f, new_v)
         new_v.insert(F.X(k), x)
         new_v.insert(F.V(k), v0)
         new_v.insert(F.D(k), d0)
@@ -817,6 +836,46 @@ class FactorGraphEstimator:
         )
         for f in F.clock(pairs, k0, k, dt, bias_psd, cfg.clock_drift_psd_m2s3, lin):
             new_f.add(f)
+
+    def _heading_chain_step(
+        self, prev: _Epoch, ep: _Epoch, heading: StepHeading | None, new_f, new_v
+    ) -> int | None:
+        """The heading correction chain (``lidar.heading_state``) at the step prev -> ep: the key
+        of Y(prev) for this step's factor, or None (no heading state for it).
+
+        A chain starts at the first step that brings a ``StepHeading`` (Y(prev) = 0 with the
+        chain's prior sigma) and then goes on at every epoch, with or without odometry, as a
+        random walk (Y(ep) - Y(prev) ~ N(0, walk^2 dt)). A step of another chain (a new odometry
+        segment) while Y(prev) is the old chain's goes in without a state (its heading as
+        variance, by the caller), and the new chain starts at ep."""
+        k0, k = prev.k, ep.k
+        y0 = F.Y(k0)
+        active = self._heading_chain is not None and self._key_known(y0)
+        use = None
+        if heading is not None and active and self._heading_chain[0] == heading.chain:
+            use = y0
+        elif heading is not None and not self._key_known(y0):  # the chain starts at prev
+            new_v.insert(y0, 0.0)
+            new_f.add(F.prior_scalar(y0, 0.0, heading.prior_sigma_rad))
+            self._heading_chain = (heading.chain, heading.walk_rad_per_sqrt_s)
+            use, active = y0, True
+        if heading is not None and use is None:  # another chain: it starts at ep
+            new_v.insert(F.Y(k), 0.0)
+            new_f.add(F.prior_scalar(F.Y(k), 0.0, heading.prior_sigma_rad))
+            self._heading_chain = (heading.chain, heading.walk_rad_per_sqrt_s)
+            self.heading_chains += 1
+        elif active:  # the chain goes on
+            walk = self._heading_chain[1] * np.sqrt(max(ep.t_s - prev.t_s, 1e-6))
+            y = new_v.atDouble(y0) if new_v.exists(y0) else self._values.atDouble(y0)
+            new_v.insert(F.Y(k), y)
+            new_f.add(F.heading_walk(y0, F.Y(k), walk))
+        return use
+
+    def heading_corrections_deg(self) -> np.ndarray:
+        """The heading correction [deg] (``lidar.heading_state``) at each epoch that has one, in
+        the running values (after ``finish``: the smoothed ones)."""
+        keys = [F.Y(ep.k) for ep in self._epochs if self._key_known(F.Y(ep.k))]
+        return np.degrees([self._values.atDouble(key) for key in keys])
 
     def _clock_jump(self, prs: PseudorangeSet, x: np.ndarray, b_pred_s: dict[str, float]) -> float:
         """A receiver clock step [m] at this epoch (0 if none): the median pseudorange residual at
@@ -1071,6 +1130,7 @@ class FactorGraphEstimator:
         m.insert(("d", np.full(1, th)))
         m.insert(("h", np.full(1, th)))  # barometer bias [m]
         m.insert(("m", np.full(3, th)))  # map correction [m]
+        m.insert(("y", np.full(1, th / 100.0)))  # heading correction [rad]: th over a 100 m lever
         for s in SYSTEMS:
             m.insert((chr(gtsam.Symbol(F.B(s, 0)).chr()), np.full(1, th / SPEED_OF_LIGHT)))
         return m
@@ -1476,6 +1536,8 @@ class FactorGraphEstimator:
             keys.append(F.H(k))
         if self._key_known(F.M(k)):
             keys.append(F.M(k))
+        if self._key_known(F.Y(k)):
+            keys.append(F.Y(k))
         return keys
 
     def _key_known(self, key: int) -> bool:

@@ -57,6 +57,13 @@ class LidarConfig(BaseModel):
         "factor-graph output: replay once more with the heading offset (the compass bias) smoothed over the whole "
         "first pass (the online trajectory stays the first pass's)",
     )
+    heading_state: bool = Field(
+        False,
+        description="gnss_aligned: hold the heading's error as a state of the factor graph (a random walk at the "
+        "alignment's offset walk, from the alignment's sigma where its offset is first known) instead of taking "
+        "each step's heading as given: each step is turned with that first offset and the ranges correct it "
+        "(factors.odometry); needs fgo.odometry_kernel none",
+    )
     heading_doppler: bool = Field(
         True,
         description="gnss_aligned: also learn the offset from the Doppler velocity's direction of travel against "

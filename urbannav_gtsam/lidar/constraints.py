@@ -26,7 +26,14 @@ from typing import Any
 import numpy as np
 
 from ..geodesy import ecef_to_lla, enu_rotation
-from ..records import SECONDS_PER_WEEK, GpsTime, Heading, LidarPose, PseudorangeSet
+from ..records import (
+    SECONDS_PER_WEEK,
+    GpsTime,
+    Heading,
+    LidarPose,
+    PseudorangeSet,
+    StepHeading,
+)
 
 log = logging.getLogger("urbannav_gtsam.lidar")
 
@@ -36,6 +43,9 @@ class LidarRecord:
     """The LiDAR constraints of one epoch (see the module docstring). ECEF [m], [m^2]."""
 
     odometry: tuple[np.ndarray, np.ndarray] | None = None
+    odometry_heading: StepHeading | None = (
+        None  # with lidar.heading_state: the step's heading state
+    )
     position: tuple[np.ndarray, np.ndarray] | None = None
     loops: list | None = None
     view: Any = None  # what the map matcher saw (``lidar.view.LidarView``) for the viewer
@@ -88,6 +98,10 @@ class LidarConstraints:
         self._doppler = None  # (time, DopplerVelocity or None) of the last GNSS epoch
         self._scan_time: GpsTime | None = None  # the latest scan's time
         self.keyframe_seconds: list[float] = []  # time of each keyframe made [s] (for timing)
+        self._first_offset: dict[
+            int, tuple[float, float]
+        ] = {}  # heading state: segment -> (offset, sigma) [rad]
+        self._last_step = None  # (the step odometry() last returned, its StepHeading or None)
 
     # ---- the streams ---------------------------------------------------------------------------
     def add_scan(self, scan) -> None:
@@ -141,11 +155,15 @@ class LidarConstraints:
 
     # ---- per epoch -----------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the Doppler history (a new pass)."""
+        """Forget the Doppler history and the held headings (a new pass)."""
         self._doppler = None
+        self._first_offset.clear()
+        self._last_step = None
 
     def new_graph(self, t: GpsTime, fix_ecef_m: np.ndarray) -> None:
-        """A new factor graph starts at ``t``: loop closures start again with it."""
+        """A new factor graph starts at ``t``: loop closures start again with it, and a held
+        heading from the alignment's offset now."""
+        self._first_offset.clear()
         if self.loops is not None:
             self.loops.reset()
             self.loops.close(0, t, self.frame.to_enu(np.asarray(fix_ecef_m, float)), None)
@@ -162,7 +180,9 @@ class LidarConstraints:
         else:
             odo = self.odometry(last.time, t, last.pos_ecef_m)
         odo = self.gate_odometry(graph, t, odo)
-        rec = LidarRecord(odometry=odo, open_sky=self.open_sky(t))
+        rec = LidarRecord(
+            odometry=odo, odometry_heading=self.step_heading(odo), open_sky=self.open_sky(t)
+        )
         rec.position, rec.view = self.map_match(graph, t, odo)
         rec.loops = self.loop_closure(graph, t, odo)
         return rec
@@ -304,6 +324,8 @@ class LidarConstraints:
         delta_enu, _ = odometry_delta_enu(
             li.odometry, li.compass, t0, t1, mount_yaw_rad=li.mount_yaw_rad, level=li.level
         )
+        turn, held = self._held_heading(t0) if np.all(np.isfinite(delta_enu)) else (0.0, None)
+        delta_enu = rot_z(turn) @ delta_enu
         unaligned = None
         if not np.all(np.isfinite(delta_enu)):  # no heading yet: only a short step says anything
             unaligned = unaligned_step(li.odometry, t0, t1, lc.unaligned_step_max_m, li.level)
@@ -323,7 +345,7 @@ class LidarConstraints:
                     1
                 ]
                 for a in axes:
-                    u = rot_z(yaw_offset) @ a
+                    u = rot_z(yaw_offset + turn) @ a
                     cov_enu = cov_enu + lc.icp.degenerate_sigma_m**2 * np.outer(u, u)
                 self.degenerate_steps += 1
         if self.doppler_check is not None:
@@ -332,7 +354,36 @@ class LidarConstraints:
             )
         lat, lon, _ = ecef_to_lla(np.asarray(rx_ecef_m, float))
         r = enu_rotation(float(lat), float(lon))  # ECEF -> ENU
-        return r.T @ delta_enu, r.T @ cov_enu @ r
+        step = (r.T @ delta_enu, r.T @ cov_enu @ r)
+        heading = None
+        if held is not None:
+            lever = r.T @ np.array([-delta_enu[1], delta_enu[0], 0.0])  # up x step
+            heading = StepHeading(held[0], lever, held[1], li.compass.offset_walk_rad_per_sqrt_s)
+        self._last_step = (step, heading)
+        return step
+
+    def _held_heading(self, t0: GpsTime) -> tuple[float, tuple[int, float] | None]:
+        """With ``lidar.heading_state`` and a heading aligned to GNSS: the turn [rad] from the
+        alignment's current offset of t0's segment back to the offset it had at the segment's
+        first step (the graph's heading state carries what is learnt since: ``factors.odometry``),
+        and (chain, prior sigma [rad]) of that state; else (0, None)."""
+        offset_at = getattr(self.lidar.compass, "offset_at", None)
+        if not self.cfg.lidar.heading_state or offset_at is None:
+            return 0.0, None
+        now = offset_at(t0)
+        if now is None:
+            return 0.0, None
+        seg, theta, sigma = now
+        first = self._first_offset.setdefault(seg, (theta, sigma))
+        return first[0] - theta, (seg, first[1])
+
+    def step_heading(self, odometry) -> StepHeading | None:
+        """The heading dependence (``records.StepHeading``) of the step ``odometry`` last
+        returned, or None (no heading state, or another step)."""
+        last = getattr(self, "_last_step", None)
+        if odometry is None or last is None or last[0] is not odometry:
+            return None
+        return last[1]
 
     # ---- counts --------------------------------------------------------------------------------
     def faults(self) -> dict[str, int]:

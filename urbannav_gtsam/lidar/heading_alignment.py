@@ -244,6 +244,19 @@ class GnssAlignedHeading:
         yaw = self.segments[i].pose_at(t)[1]
         return wrap_pi(yaw + theta - self.mount_yaw_rad) if math.isfinite(yaw) else math.nan
 
+    def offset_at(self, t: GpsTime) -> tuple[int, float, float] | None:
+        """(segment index, current offset [rad], its 1-sigma [rad]) of t's segment where
+        ``covers(t)``, else None."""
+        if not self.covers(t):
+            return None
+        i, (theta, sigma) = self._estimate(t)
+        return i, float(theta), float(sigma)
+
+    @property
+    def offset_walk_rad_per_sqrt_s(self) -> float:
+        """The offset's random walk (the odometry's yaw drift) [rad/sqrt(s)]."""
+        return math.sqrt(self.walk_var_per_s)
+
     def offset_deg(self, t: GpsTime) -> float:
         """Current offset ENU yaw - odometry world yaw of t's segment [deg, wrapped]; NaN if none yet."""
         est = self._estimate(t)
