@@ -89,6 +89,12 @@ def test_a_constant_bias_is_learnt_and_taken_out(seed: int) -> None:
             turn = math.atan2(d_enu[1], d_enu[0]) - math.atan2(true_d[1], true_d[0])
             turns[name].append(math.degrees(wrap_pi(turn)))
     assert abs(np.mean(turns["learnt"])) < 0.7 and abs(np.mean(turns["raw"]) - 2.5) < 0.5
+    # for a heading held as a state (lidar.heading_state): the offset added to the compass
+    # (minus the bias) and its sigma, one chain for the flight; none where there is no reading
+    chain, offset, sigma = h.offset_at(REF.add(150.0))
+    assert chain == 0 and offset == pytest.approx(-h.bias_rad)
+    assert sigma == pytest.approx(math.radians(h.bias_sigma_deg))
+    assert h.offset_at(REF.add(5000.0)) is None
 
 
 def test_a_walking_bias_is_followed_and_smoothed_back_to_the_start() -> None:

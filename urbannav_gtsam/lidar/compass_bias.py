@@ -176,6 +176,19 @@ class GnssCalibratedCompass:
         """True where the compass has readings around ``t``."""
         return bool(self.readings.covers(t))
 
+    def offset_at(self, t: GpsTime) -> tuple[int, float, float] | None:
+        """For a heading held as a state (``lidar.heading_state``): (0, the offset added to the
+        compass now, minus the bias [rad], its 1-sigma [rad]) where ``covers(t)``, else None. One
+        chain: the bias is one for the whole flight."""
+        if not self.covers(t):
+            return None
+        return 0, -self.bias_rad, math.sqrt(self.bias_var)
+
+    @property
+    def offset_walk_rad_per_sqrt_s(self) -> float:
+        """The bias's random walk [rad/sqrt(s)]."""
+        return math.sqrt(self.walk_var_per_s)
+
     @property
     def unmonitored(self) -> _CorrectedReadings:
         """The readings minus the bias learnt so far, for queries in any time order (the

@@ -59,10 +59,10 @@ class LidarConfig(BaseModel):
     )
     heading_state: bool = Field(
         False,
-        description="gnss_aligned: hold the heading's error as a state of the factor graph (a random walk at the "
-        "alignment's offset walk, from the alignment's sigma where its offset is first known) instead of taking "
-        "each step's heading as given: each step is turned with that first offset and the ranges correct it "
-        "(factors.odometry); needs fgo.odometry_kernel none",
+        description="a heading learnt online (gnss_aligned, or a compass with compass_bias_learn): hold its error "
+        "as a state of the factor graph (a random walk at the offset's (the bias's) own walk, from its sigma where "
+        "it is first known) instead of taking each step's heading as given: each step is turned with that first "
+        "offset and the ranges correct it (factors.odometry); needs fgo.odometry_kernel none",
     )
     heading_doppler: bool = Field(
         True,
