@@ -96,6 +96,12 @@ def test_heading_state_learns_a_heading_error() -> None:
     assert y.size == N  # from the first step's epoch on
     assert abs(y[-1] + HEADING_ERROR_DEG) < 0.5, y[-1]
     assert given.heading_corrections_deg().size == 0
+    # the error model reads the odometry rows from the steps, not from the chain's factors
+    odo = [i for i, st in held._streams.items() if st.kind == "odometry"]
+    assert len(odo) == N - 1
+    for i in odo:
+        k = held._streams[i].epoch
+        assert set(held.graph.at(i).keys()) == {F.X(k - 1), F.X(k), F.Y(k - 1)}
     late = slice(N // 2, None)  # once the correction is learnt
     rms_held = float(np.sqrt(np.mean(err_held[late] ** 2)))
     rms_given = float(np.sqrt(np.mean(err_given[late] ** 2)))
@@ -107,3 +113,50 @@ def test_heading_state_refuses_a_robust_odometry_kernel() -> None:
     with pytest.raises(ValidationError, match="heading_state"):
         RunConfig(lidar={"heading_state": True}, fgo={"odometry_kernel": {"kind": "cauchy"}})
     RunConfig(lidar={"heading_state": True})  # with no kernel it is fine
+
+
+class _Aligned:
+    """A heading learnt online: its current offset [rad] and sigma, one segment."""
+
+    follows_odometry_yaw = True
+
+    def __init__(self) -> None:
+        self.now = (0, 0.02, 0.01)
+
+    def offset_at(self, t):
+        return self.now
+
+
+def _constraints(kind: str, compass, heading_state: bool = True):
+    from types import SimpleNamespace
+
+    from urbannav_gtsam.lidar.constraints import LidarConstraints
+
+    lc = LidarConstraints.__new__(LidarConstraints)  # only what _held_heading reads
+    lc.cfg = RunConfig(lidar={"heading_state": heading_state})
+    lc.lidar = SimpleNamespace(kind=kind, compass=compass)
+    lc._first_offset = {}
+    return lc
+
+
+def test_steps_are_turned_back_to_the_first_offset() -> None:
+    """Each step is turned with the offset its chain started from: the alignment's later
+    learning is the graph's to make (it sees the same GNSS), so it is turned back out."""
+    compass = _Aligned()
+    lc = _constraints("precomputed", compass)
+    assert lc._held_heading(None) == (0.0, (0, 0.01))
+    compass.now = (0, 0.05, 0.004)  # the alignment learnt 0.03 rad more
+    turn, (chain, sigma) = lc._held_heading(None)
+    assert turn == pytest.approx(-0.03) and (chain, sigma) == (0, 0.01)
+    compass.now = (1, 0.5, 0.02)  # a new odometry segment: a new chain from its own offset
+    assert lc._held_heading(None) == (0.0, (1, 0.02))
+
+
+def test_no_state_for_kiss_icp_yaw_or_when_off() -> None:
+    """KISS-ICP's own yaw aligned to GNSS is not held (its yaw error jumps at turns), nor any
+    heading with lidar.heading_state off; a compass bias over KISS-ICP is."""
+    assert _constraints("kiss_icp", _Aligned())._held_heading(None) == (0.0, None)
+    assert _constraints("precomputed", _Aligned(), False)._held_heading(None) == (0.0, None)
+    compass = _Aligned()
+    compass.follows_odometry_yaw = False  # a compass's bias: each step turned by the compass
+    assert _constraints("kiss_icp", compass)._held_heading(None)[1] == (0, 0.01)

@@ -770,12 +770,14 @@ class FactorGraphEstimator:
         x = x0 + v0 * dt if odometry is None else x0 + np.asarray(odometry[0], float)
         if odometry is not None:
             ok = cfg.odometry_kernel
+            yk = self._heading_chain_step(prev, ep, heading, new_f, new_v)  # may add its factors
             self._streams[self.graph.size() + new_f.size()] = FactorStream(
                 "odometry", "odometry", ep.t_s, ep.k
             )
-            yk = self._heading_chain_step(prev, ep, heading, new_f, new_v)
             if yk is not None:
                 new_f.add(F.step_with_heading(F.X(k0), F.X(k), yk, *odometry, heading.lever_ecef_m))
+                y = new_v.atDouble(yk) if new_v.exists(yk) else self._values.atDouble(yk)
+                x = x + y * np.asarray(heading.lever_ecef_m, float)  # the step as corrected so far
             else:
                 cov = np.asarray(odometry[1], float)
                 if heading is not None:  # a new chain starts after this step: heading as variance
