@@ -367,8 +367,15 @@ class LidarConstraints:
         alignment's current offset of t0's segment back to the offset it had at the segment's
         first step (the graph's heading state carries what is learnt since: ``factors.odometry``),
         and (chain, prior sigma [rad]) of that state; else (0, None)."""
-        offset_at = getattr(self.lidar.compass, "offset_at", None)
+        li = self.lidar
+        offset_at = getattr(li.compass, "offset_at", None)
         if not self.cfg.lidar.heading_state or offset_at is None:
+            return 0.0, None
+        if li.kind == "kiss_icp" and getattr(li.compass, "follows_odometry_yaw", False):
+            # the heading is KISS-ICP's own yaw plus the offset, so the offset carries ICP's yaw
+            # error, which jumps by 1-2.5 deg at turns and in the covered alley (the simulator):
+            # not the slow walk the state assumes, and over 10 seeds the online 2D went from
+            # 1.61 to 2.30 m at the median with it; the steps take the alignment's heading
             return 0.0, None
         now = offset_at(t0)
         if now is None:

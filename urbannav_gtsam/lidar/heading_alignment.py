@@ -109,6 +109,10 @@ class _Segment:
 class GnssAlignedHeading:
     """Vehicle heading (ENU yaw) = odometry yaw + a per-segment offset learned from GNSS fixes.
 
+    ``follows_odometry_yaw``: the heading is the odometry's own yaw turned, so the odometry's yaw
+    drift is in the offset (``lidar.heading_state`` holds it as a state only where that drift is
+    slow: a precomputed odometry, not KISS-ICP's).
+
     Args:
       odometry: a :class:`~urbannav_gtsam.lidar.odometry.PrecomputedOdometry` (one segment) or a
         :class:`~urbannav_gtsam.lidar.icp_odometry.SegmentedOdometry` (``segments``: one offset each).
@@ -135,6 +139,8 @@ class GnssAlignedHeading:
     """
 
     simulated: bool = False
+
+    follows_odometry_yaw = True
 
     def __init__(
         self,
