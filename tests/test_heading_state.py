@@ -160,3 +160,28 @@ def test_no_state_for_kiss_icp_yaw_or_when_off() -> None:
     compass = _Aligned()
     compass.follows_odometry_yaw = False  # a compass's bias: each step turned by the compass
     assert _constraints("kiss_icp", compass)._held_heading(None)[1] == (0, 0.01)
+
+
+def test_the_first_pass_heading_state_reaches_the_last_pass_metrics() -> None:
+    """A heading pass and then map passes: metrics.json reports the first (online) pass's
+    heading state, which only that pass holds."""
+    from types import SimpleNamespace
+
+    from urbannav_gtsam.pipeline import _keep_online_outputs
+
+    def result(stats, estimators=()):
+        return SimpleNamespace(
+            stats=stats,
+            estimators=list(estimators),
+            lagged=None,
+            refused_online=[],
+            epoch_times_s=[],
+            epoch_waits_s=[],
+        )
+
+    scen = make_open_sky_scenario(n_epochs=20, seed=0, pr_sigma_m=2.0)
+    est, _ = _run(scen, heading_state=True)
+    first, heading_pass, map_pass = result({}, [est]), result({}), result({})
+    _keep_online_outputs(heading_pass, first)
+    _keep_online_outputs(map_pass, heading_pass)
+    assert map_pass.stats["heading_state_online"]["epochs"] == 20

@@ -554,8 +554,9 @@ def _keep_online_outputs(again: ReplayResult, first: ReplayResult) -> None:
     again.epoch_waits_s = first.epoch_waits_s
     from .results import heading_state_stats  # results reads ReplayResult from here
 
-    held = heading_state_stats(first.estimators)
-    if held and "heading_state_online" not in again.stats:  # the first pass held the heading
+    # the first pass's heading state, carried through every later pass
+    held = first.stats.get("heading_state_online") or heading_state_stats(first.estimators)
+    if held:
         again.stats["heading_state_online"] = held
 
 
