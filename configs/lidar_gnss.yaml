@@ -18,7 +18,7 @@ lidar:
   enabled: true
   odometry: auto             # precomputed poses if the dataset has them, else KISS-ICP on its scans
   compass: auto              # the dataset's compass, else the odometry yaw aligned online to GNSS (TST); never the truth
-  heading_state: true       # gnss_aligned: the heading's error a state of the graph, corrected by the ranges
+  heading_state: true       # the aligned yaw (or the compass bias) learnt online: its error a state of the graph
   compass_noise_deg: 1.0
   compass_bias_walk_deg_per_sqrt_s: 0.05
   compass_bias_learn: true   # the compass's bias learnt from open-sky GNSS Doppler (lidar/compass_bias.py)

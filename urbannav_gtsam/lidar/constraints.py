@@ -10,6 +10,8 @@ made at the keyframe rate and its walls fitted; ``add_pose``: a precomputed odom
   known only a short step, ``lidar.unaligned_step_max_m``, its unknown direction as variance),
   or None when the odometry does not cover the step or the gate against two clean fixes
   dropped it;
+* ``odometry_heading``: with ``lidar.heading_state``, how that step depends on the heading it
+  was turned with (``records.StepHeading``), for the graph's heading correction state;
 * ``position``: an accepted map match (eqs. 15-16) or None;
 * ``loops``: loop closures against older keyframes.
 
@@ -43,9 +45,8 @@ class LidarRecord:
     """The LiDAR constraints of one epoch (see the module docstring). ECEF [m], [m^2]."""
 
     odometry: tuple[np.ndarray, np.ndarray] | None = None
-    odometry_heading: StepHeading | None = (
-        None  # with lidar.heading_state: the step's heading state
-    )
+    # with lidar.heading_state: how the step depends on its heading (the graph's state)
+    odometry_heading: StepHeading | None = None
     position: tuple[np.ndarray, np.ndarray] | None = None
     loops: list | None = None
     view: Any = None  # what the map matcher saw (``lidar.view.LidarView``) for the viewer
@@ -98,9 +99,8 @@ class LidarConstraints:
         self._doppler = None  # (time, DopplerVelocity or None) of the last GNSS epoch
         self._scan_time: GpsTime | None = None  # the latest scan's time
         self.keyframe_seconds: list[float] = []  # time of each keyframe made [s] (for timing)
-        self._first_offset: dict[
-            int, tuple[float, float]
-        ] = {}  # heading state: segment -> (offset, sigma) [rad]
+        # lidar.heading_state: per chain (segment), the offset and sigma [rad] it started from
+        self._first_offset: dict[int, tuple[float, float]] = {}
         self._last_step = None  # (the step odometry() last returned, its StepHeading or None)
 
     # ---- the streams ---------------------------------------------------------------------------
@@ -310,7 +310,9 @@ class LidarConstraints:
         """LiDAR odometry from t0 to t1 in ECEF (translation [m], 3x3 covariance [m^2]), or None.
 
         The odometry's translation is rotated to ENU with the heading at t0 (the paper's eq. 10)
-        and to ECEF at the receiver's latitude/longitude (eq. 11). With the Doppler check on
+        and to ECEF at the receiver's latitude/longitude (eq. 11); with ``lidar.heading_state``
+        turned back to the heading's first offset, its dependence on the graph's heading state
+        kept for ``step_heading``. With the Doppler check on
         (``lidar.doppler_check``), the step's covariance is matched to the Doppler velocity: a step
         that disagrees with it by more than both claim gets the excess as variance along the
         disagreement (see ``lidar/doppler_check.py``).
@@ -363,10 +365,11 @@ class LidarConstraints:
         return step
 
     def _held_heading(self, t0: GpsTime) -> tuple[float, tuple[int, float] | None]:
-        """With ``lidar.heading_state`` and a heading aligned to GNSS: the turn [rad] from the
-        alignment's current offset of t0's segment back to the offset it had at the segment's
-        first step (the graph's heading state carries what is learnt since: ``factors.odometry``),
-        and (chain, prior sigma [rad]) of that state; else (0, None)."""
+        """With ``lidar.heading_state`` and a heading learnt online (``offset_at``: the odometry
+        yaw aligned to GNSS, a compass's learnt bias): the turn [rad] from its current offset
+        of t0's segment back to the offset it had at the segment's first step (the graph's
+        heading state carries what is learnt since: ``factors.odometry``), and (chain, prior
+        sigma [rad]) of that state; else (0, None)."""
         li = self.lidar
         offset_at = getattr(li.compass, "offset_at", None)
         if not self.cfg.lidar.heading_state or offset_at is None:
