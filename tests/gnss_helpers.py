@@ -26,10 +26,7 @@ def run_estimator(
     est = FactorGraphEstimator(cfg)
     for k, ep in enumerate(epochs):
         if k == 0:
-            fix = first_fix(ep, fe)
-            prs = fe.measurements(ep, fix.pos_ecef_m)
-            clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
-            est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
+            start_from_first_fix(est, ep, fe)
             continue
         if before_epoch is not None:
             before_epoch(est)
@@ -37,6 +34,14 @@ def run_estimator(
         prs = fe.measurements(ep, last.pos_ecef_m + last.vel_ecef_mps * (ep.time - last.time))
         est.add_epoch(prs)
     return est
+
+
+def start_from_first_fix(est: FactorGraphEstimator, ep, fe: GnssFrontEnd) -> None:
+    """The estimator's first epoch, from the epoch's single-point fix (as the pipeline does)."""
+    fix = first_fix(ep, fe)
+    prs = fe.measurements(ep, fix.pos_ecef_m)
+    clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
+    est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
 
 
 def open_sky_with_satellite_biases(bias_seed: int, bias_sigma_m: float = 3.0):

@@ -8,6 +8,7 @@ import math
 import gtsam
 import numpy as np
 import pytest
+from gnss_helpers import start_from_first_fix
 from pydantic import ValidationError
 
 import factors as F
@@ -17,9 +18,7 @@ from urbannav_gtsam.estimator import FactorGraphEstimator, FgoConfig
 from urbannav_gtsam.geodesy import ecef_to_lla, enu_rotation
 from urbannav_gtsam.gnss.config import GnssConfig
 from urbannav_gtsam.gnss.frontend import GnssFrontEnd
-from urbannav_gtsam.gnss.wls import first_fix
 from urbannav_gtsam.lidar.odometry import rot_z
-from urbannav_gtsam.pipeline import _clock_without_tag
 from urbannav_gtsam.records import StepHeading
 
 HEADING_ERROR_DEG = 2.5
@@ -66,10 +65,7 @@ def _run(scen, heading_state: bool) -> tuple[FactorGraphEstimator, np.ndarray]:
     errs = []
     for k, ep in enumerate(scen.epochs):
         if k == 0:
-            fix = first_fix(ep, fe)
-            prs = fe.measurements(ep, fix.pos_ecef_m)
-            clocks = _clock_without_tag(fix.clock_bias_m, prs.clock_tag_offset_s)
-            est.add_epoch(prs, fix.pos_ecef_m, clocks, np.asarray(fix.covariance))
+            start_from_first_fix(est, ep, fe)
             continue
         step = turn @ (truth[k] - truth[k - 1])
         sig = math.hypot(0.05, 0.02 * np.linalg.norm(step))
