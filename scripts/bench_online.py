@@ -18,8 +18,9 @@ per-epoch times; the time a re-solve in a thread takes from the loop (GTSAM hold
    (``fgo.batch.executor: thread``, the ratio to the worker process, the default); with
    ``fgo.window`` on, the truth window again without it (the window re-solve's cost as a ratio);
    with ``fgo.isam2.keep_epochs`` set, the whole file again with iSAM2 over every epoch (what
-   the bounded iSAM2 saves, as a ratio). ``--skip-thread`` leaves out the thread and window
-   comparisons.
+   the bounded iSAM2 saves, as a ratio); with ``lidar.heading_state`` on (``--config
+   lidar_gnss``), the truth window again without it (the state's cost as a ratio).
+   ``--skip-thread`` leaves out the thread and window comparisons.
 2. Synthetic open-sky scenarios (``make_open_sky_scenario``, seed 1, as
    ``scripts/bench_estimator.py`` makes them) of 500, 2000 and 5000 epochs through the same
    replay with ``gnss_fgo`` (the synthetic world has no building map): p99 per epoch, its ratio
@@ -120,6 +121,12 @@ def bench_real(config: str, skip_thread: bool = False) -> None:
             rf,
             ru,
         )
+    if cfg.lidar.enabled and cfg.lidar.heading_state:  # what the heading state costs
+        given = cfg.model_copy(deep=True)
+        given.lidar.heading_state = False
+        rg = _run(window, given)
+        print(_line("truth window, lidar.heading_state off", rg))
+        _ratios("heading state on / off (truth window)", rw, rg)
     if skip_thread:
         return
     if cfg.method == "fgo" and cfg.fgo.batch.executor != "thread":  # the GIL's cost
