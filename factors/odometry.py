@@ -1,11 +1,11 @@
 """An odometry step whose heading is a state: X(k1) - X(k0) = d + Y(k0) * lever.
 
 A LiDAR odometry step is turned to ENU with a heading (the paper's eq. 10). Where that heading
-is itself an estimate (the odometry's yaw aligned to GNSS, ``lidar.heading_alignment``), its
-error is one angle shared by every step until the alignment learns better, so the steps' errors
-add up along the path: a 1 degree error over 500 m of driving is 9 m across it. Taken as white
-noise per step, that error leaves the graph believing the odometry; as a state ``Y`` (a random
-walk, ``factors.vertical.barometer_bias_walk`` is the same model), the ranges correct the
+is itself an estimate learnt online (the odometry's yaw aligned to GNSS, a compass's learnt
+bias), its error is one angle shared by every step until that estimate improves, so the steps'
+errors add up along the path: a 1 degree error over 500 m of driving is 9 m across it. Taken as
+white noise per step, that error leaves the graph believing the odometry; as a state ``Y`` (a
+random walk, ``priors.scalar_walk``, the barometer bias's model too), the ranges correct the
 heading where the path's shape shows it.
 
 The step turned by a small angle ``y`` about Up is ``d + y * (up x d) + O(y^2 |d|)``; for the
@@ -21,6 +21,7 @@ import gtsam
 import numpy as np
 
 from .linear import linear_measurement
+from .priors import scalar_walk
 
 
 def heading_lever(step_ecef_m: np.ndarray, up_ecef: np.ndarray) -> np.ndarray:
@@ -59,6 +60,4 @@ def step_with_heading(
 
 def heading_walk(key0: int, key1: int, sigma_rad: float) -> gtsam.BetweenFactorDouble:
     """``y1 - y0 ~ N(0, sigma_rad^2)`` [rad]: the heading correction's random walk over one step."""
-    return gtsam.BetweenFactorDouble(
-        key0, key1, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_rad))
-    )
+    return scalar_walk(key0, key1, sigma_rad)

@@ -22,6 +22,14 @@ def prior_scalar(key: int, value: float, sigma: float) -> gtsam.PriorFactorDoubl
     )
 
 
+def scalar_walk(key0: int, key1: int, sigma: float) -> gtsam.BetweenFactorDouble:
+    """``x1 - x0 ~ N(0, sigma^2)`` on two scalar keys: a random walk over one step (in the keys'
+    own unit)."""
+    return gtsam.BetweenFactorDouble(
+        key0, key1, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+    )
+
+
 def position(
     key: int, value: np.ndarray, cov: np.ndarray, kernel: RobustKind = "none", kernel_k: float = 3.0
 ) -> gtsam.PriorFactorPoint3:

@@ -20,6 +20,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from .priors import scalar_walk
+
 
 def _up_information(up_ecef: np.ndarray, sigma: float, horizontal_sigma: float) -> np.ndarray:
     u = np.asarray(up_ecef, float).reshape(3)
@@ -93,6 +95,4 @@ def barometer_bias_walk(
     bias_key0: int, bias_key1: int, sigma_m: float
 ) -> gtsam.BetweenFactorDouble:
     """``b1 - b0 ~ N(0, sigma_m^2)`` [m]: the barometer bias's random walk over one step."""
-    return gtsam.BetweenFactorDouble(
-        bias_key0, bias_key1, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
-    )
+    return scalar_walk(bias_key0, bias_key1, sigma_m)
